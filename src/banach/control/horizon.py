@@ -1,0 +1,263 @@
+"""The horizon problem of receding-horizon control (SPEC §4.1; thesis (2.8), (3.2), (3.5), (3.7)).
+
+Over a horizon of ``N`` control *steps* at Δt a plant of order k has the grid positions
+q_0 … q_{N+k-1}. The first k are fixed by the measured state (explicit Euler:
+q_j = Σ_i C(j, i) Δt^i q^(i)(t_0), e.g. q_1 = q_0 + Δt·q̇_0, SPEC §4.1a); the free variables are
+
+    z = (q_k … q_{N+k-1},  v_0 … v_{N-1},  λ_0 … λ_{N-1})      (positions, controls, multipliers)
+
+with the inputs u_j = map(v_j) (identity, or the bounded map u_bias + Δu·tanh v of (2.9)).
+Constraint j ties q_j … q_{j+k} to the approximate model f̌ with forward differences,
+
+    position form      c_j = Δ^k q_j − Δt^k f̌(t_j, x_j, u_j)                 (3.5)
+    derivative form    c_j = f̌(t_j, x_j, u_j) − Δ^k q_j / Δt^k               (3.7; (2.8) up to sign)
+
+where x_j = (q_j, Δq_j/Δt, …) is the state read off the grid. For k = 2 the thesis's "G grid
+points" are G = N + 2 (its G = 10 has 8 controls, 8 free positions and 8 multipliers).
+
+The objective (no λ terms) is
+
+    Σ_{free j < last} h_x(y^N_j − y_j) + B Σ_j h_u(u_j) + h_T(y^N_last − y_last)
+
+with the running tracking term also on the last point when there is no terminal term — (2.8)
+with its constant j = 0 term dropped, (3.5) and (3.7) exactly. y is the tracked output: for
+first-order plants ``plant.output(q_j)`` (the state), for k ≥ 2 the position q_j. The
+auxiliary function (Lagrangian) is Φ(z) = objective + Σ_j λ_jᵀ c_j; its gradient and Hessian come
+from autodiff (:meth:`HorizonProblem.grad`, :meth:`HorizonProblem.hvp`).
+"""
+
+from __future__ import annotations
+
+from math import comb
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..costs import CostTerm
+from ..models.base import Plant, as_f64
+
+
+class HorizonContext(NamedTuple):
+    """The data of one horizon: start time, measured state, nominal output on the grid."""
+
+    t0: jax.Array
+    x0: jax.Array  # measured state at t0, shape (k·n,)
+    y_nom: jax.Array  # nominal output at the N + k grid points, shape (N + k, n_y)
+
+
+class IdentityMap(eqx.Module):
+    """u = v."""
+
+    def __call__(self, v):
+        return v
+
+    def inverse(self, u):
+        return u
+
+
+class BoundedMap(eqx.Module):
+    """u = u_bias + Δu·tanh(v) (2.9; Δu = 1 in the thesis's literal form), u ∈ (u_bias − Δu, u_bias + Δu)."""
+
+    u_bias: jax.Array = eqx.field(converter=as_f64)
+    du: jax.Array = eqx.field(converter=as_f64)
+
+    def __call__(self, v):
+        return self.u_bias + self.du * jnp.tanh(v)
+
+    def inverse(self, u):
+        """v for a given u, clipped just inside the open range."""
+        s = jnp.clip((u - self.u_bias) / self.du, -1 + 1e-12, 1 - 1e-12)
+        return jnp.arctanh(s)
+
+
+class HorizonProblem(eqx.Module):
+    """Build Φ(z) from the approximate model and the cost terms; inspect it before solving.
+
+    Parameters: ``model`` (approximate plant), ``dt``, ``horizon`` (N control steps),
+    ``tracking`` (h_x), ``control`` (h_u) with weight ``control_weight`` (B), ``terminal``
+    (h_T or None), ``control_map``, ``constraint_form`` ("position" or "derivative").
+    """
+
+    model: Plant
+    tracking: CostTerm
+    control: CostTerm
+    dt: jax.Array = eqx.field(converter=as_f64)
+    horizon: int = eqx.field(static=True)
+    control_weight: jax.Array = eqx.field(converter=as_f64, default=1.0)
+    terminal: CostTerm | None = None
+    control_map: eqx.Module = IdentityMap()
+    constraint_form: str = eqx.field(static=True, default="position")
+
+    def __check_init__(self):
+        if self.horizon < 1:
+            raise ValueError(f"horizon={self.horizon}: must be an integer >= 1")
+        if self.constraint_form not in ("position", "derivative"):
+            raise ValueError(f"constraint_form={self.constraint_form!r}: must be 'position' or 'derivative'")
+
+    # ---- layout -------------------------------------------------------------------------
+    @property
+    def order(self) -> int:
+        return self.model.order
+
+    @property
+    def n(self) -> int:
+        return self.model.n_dof
+
+    @property
+    def n_u(self) -> int:
+        return self.model.n_u
+
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        """Numbers of free positions, controls and multipliers (each N·dim)."""
+        N = self.horizon
+        return N * self.n, N * self.n_u, N * self.n
+
+    @property
+    def size(self) -> int:
+        return sum(self.sizes)
+
+    def split(self, z):
+        """z -> (q_free (N, n), v (N, n_u), λ (N, n))."""
+        a, b, _ = self.sizes
+        N = self.horizon
+        return z[:a].reshape(N, self.n), z[a:a + b].reshape(N, self.n_u), z[a + b:].reshape(N, self.n)
+
+    def join(self, q_free, v, lam):
+        return jnp.concatenate([jnp.ravel(q_free), jnp.ravel(v), jnp.ravel(lam)])
+
+    # ---- grid ---------------------------------------------------------------------------
+    def fixed_points(self, x0):
+        """q_0 … q_{k-1} from the measured state by explicit Euler (SPEC §4.1a)."""
+        k, n = self.order, self.n
+        derivs = x0.reshape(k, n)
+        return jnp.stack([sum(comb(j, i) * self.dt**i * derivs[i] for i in range(j + 1)) for j in range(k)])
+
+    def grid(self, q_free, ctx: HorizonContext):
+        """All N + k grid positions."""
+        return jnp.concatenate([self.fixed_points(ctx.x0), q_free])
+
+    def grid_states(self, q):
+        """States x_j = (q_j, Δq_j/Δt, …, Δ^{k-1}q_j/Δt^{k-1}) for j = 0 … N, shape (N + 1, k·n)."""
+        k, N = self.order, self.horizon
+        rows, diff = [q[: N + 1]], q
+        for i in range(1, k):
+            diff = jnp.diff(diff, axis=0)
+            rows.append(diff[: N + 1] / self.dt**i)
+        return jnp.concatenate(rows, axis=1)
+
+    def _kth_difference(self, q):
+        """Δ^k q_j for j = 0 … N − 1."""
+        k = self.order
+        return sum((-1) ** (k - i) * comb(k, i) * q[i: i + self.horizon] for i in range(k + 1))
+
+    def responses(self, q, u, ctx: HorizonContext):
+        """f̌(t_j, x_j, u_j) for j = 0 … N − 1 (shape (N, n))."""
+        ts = ctx.t0 + self.dt * jnp.arange(self.horizon)
+        xs = self.grid_states(q)[: self.horizon]
+        return jax.vmap(self.model.response)(ts, xs, u)
+
+    def outputs(self, q):
+        """Tracked output at every grid point."""
+        if self.order == 1:
+            return jax.vmap(self.model.output)(q)
+        return q
+
+    # ---- the functions of z -------------------------------------------------------------
+    def constraints(self, z, ctx: HorizonContext):
+        """c_j in the chosen form, shape (N, n)."""
+        q_free, v, _ = self.split(z)
+        q = self.grid(q_free, ctx)
+        f = self.responses(q, self.control_map(v), ctx)
+        d = self._kth_difference(q)
+        if self.constraint_form == "position":
+            return d - self.dt**self.order * f
+        return f - d / self.dt**self.order
+
+    def position_residual(self, z, ctx: HorizonContext):
+        """The position-form residual Δ^k q_j − Δt^k f̌ in the state's units, whatever the form."""
+        c = self.constraints(z, ctx)
+        return c if self.constraint_form == "position" else -c * self.dt**self.order
+
+    def objective(self, z, ctx: HorizonContext):
+        """The cost without the λ terms."""
+        q_free, v, _ = self.split(z)
+        q = self.grid(q_free, ctx)
+        err = (ctx.y_nom - self.outputs(q))[self.order:]
+        u = self.control_map(v)
+        if self.terminal is None:
+            track = jnp.sum(self.tracking(err))
+        else:
+            track = jnp.sum(self.tracking(err[:-1])) + jnp.sum(self.terminal(err[-1]))
+        return track + self.control_weight * jnp.sum(self.control(u))
+
+    def lagrangian(self, z, ctx: HorizonContext):
+        """The auxiliary function Φ(z) (3.2)/(3.5)."""
+        _, _, lam = self.split(z)
+        return self.objective(z, ctx) + jnp.sum(lam * self.constraints(z, ctx))
+
+    def grad(self, z, ctx: HorizonContext):
+        """∇Φ(z) by autodiff."""
+        return jax.grad(self.lagrangian)(z, ctx)
+
+    def hvp(self, z, ctx: HorizonContext, w):
+        """∇∇Φ(z)·w without forming the Hessian (forward-over-reverse)."""
+        return jax.jvp(lambda zz: self.grad(zz, ctx), (z,), (w,))[1]
+
+    def hessian(self, z, ctx: HorizonContext):
+        """∇∇Φ(z) as a dense matrix (diagnostics; the solvers use :meth:`hvp`)."""
+        return jax.hessian(self.lagrangian)(z, ctx)
+
+    # ---- feasible points ----------------------------------------------------------------
+    def shoot(self, v, ctx: HorizonContext):
+        """Free positions that satisfy every constraint for the controls v (single shooting)."""
+        k, dt = self.order, self.dt
+        u = self.control_map(v)
+        ts = ctx.t0 + dt * jnp.arange(self.horizon)
+
+        def body(window, tu):
+            t, uj = tu
+            derivs = [window[0]]
+            diff = window
+            for i in range(1, k):
+                diff = jnp.diff(diff, axis=0)
+                derivs.append(diff[0] / dt**i)
+            f = self.model.response(t, jnp.concatenate(derivs), uj)
+            # Δ^k q_j = Δt^k f  solved for q_{j+k}
+            q_next = dt**k * f - sum((-1) ** (k - i) * comb(k, i) * window[i] for i in range(k))
+            return jnp.concatenate([window[1:], q_next[None]]), q_next
+
+        _, q_free = jax.lax.scan(body, self.fixed_points(ctx.x0), (ts, u))
+        return q_free
+
+    def multipliers(self, q_free, v, ctx: HorizonContext):
+        """λ that makes ∂Φ/∂q = 0 at (q_free, v): the adjoint of the constraints (a linear solve)."""
+        lam0 = jnp.zeros((self.horizon, self.n))
+        z0 = self.join(q_free, v, lam0)
+        a = self.sizes[0]
+        g_q = jax.grad(self.objective)(z0, ctx)[:a]
+        C_q = jax.jacfwd(lambda zz: jnp.ravel(self.constraints(zz, ctx)))(z0)[:, :a]
+        return jnp.linalg.solve(C_q.T, -g_q).reshape(self.horizon, self.n)
+
+    def feasible_point(self, v, ctx: HorizonContext):
+        """z with the positions shot from v and the adjoint multipliers."""
+        q_free = self.shoot(v, ctx)
+        return self.join(q_free, v, self.multipliers(q_free, v, ctx))
+
+    # ---- what the RHC loops need --------------------------------------------------------
+    def trajectory(self, z, ctx: HorizonContext):
+        """(x_opt at steps 0 … N (N + 1, k·n), u_opt (N, n_u), nominal for tracking (N, k + 1, n)).
+
+        The tracking nominal holds x_opt, its forward-difference derivatives and, as the
+        highest derivative, ẍ_opt,j = f̌(x_j, (x_{j+1} − x_j)/Δt, u_j) (SPEC §4.1a).
+        """
+        q_free, v, _ = self.split(z)
+        q = self.grid(q_free, ctx)
+        u = self.control_map(v)
+        states = self.grid_states(q)
+        f = self.responses(q, u, ctx)
+        nominal = jnp.concatenate([states[: self.horizon].reshape(self.horizon, self.order, self.n),
+                                   f[:, None, :]], axis=1)
+        return states, u, nominal

@@ -1,0 +1,208 @@
+"""The classic and the adaptive receding-horizon loops (SPEC §4.4; thesis §2.3, §3.4).
+
+Per horizon: build the horizon context from the measured state, solve the horizon problem
+with the *approximate* model, then drive the *exact* plant for ``apply_steps`` steps
+
+- **classic RHC**: exert the optimised controls u_opt;
+- **adaptive RHC** (the thesis's invention): track the optimised trajectory x_opt with the
+  FPT-based adaptive controller (§3) instead — its desired derivative comes from x_opt, its
+  deformation state carries over the horizon boundaries, and adaptivity is on from horizon
+  ``adaptive_from`` (the thesis: the 2nd, i.e. index 1); before that the non-adaptive law runs.
+
+``apply_steps = horizon`` is the thesis's scheme (the next horizon starts from the state measured
+at the end of this one); ``apply_steps = 1`` is standard MPC (apply the first move and recede).
+The next horizon's solver starts from the previous controls shifted by ``apply_steps``.
+
+The whole run is one compiled function per *chunk* of horizons (``lax.scan`` over horizons, an
+inner ``lax.scan`` over steps); the Python loop over chunks only reports progress.
+A non-finite state or a diverged solver stops the run: the state freezes, ``valid`` turns False
+and ``diverged_at`` says where — no NaN reaches the results.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..integrate import euler_step
+from ..models.base import Plant
+from .adaptive import AdaptiveController
+from .horizon import HorizonContext, HorizonProblem
+from .solvers import DIVERGED
+
+
+class _Carry(NamedTuple):
+    x: jax.Array
+    v_prev: jax.Array
+    ad_state: tuple
+    dead: jax.Array
+    diverged_at: jax.Array  # (horizon, step, solver iteration or -1)
+
+
+class RHCResult(NamedTuple):
+    """Stacked results; per-step arrays are indexed by the step *ending* at ``t``.
+
+    ``x``, ``x_opt``, ``y_ref`` are at time t (after the step); ``u`` (exerted), ``u_opt``
+    (optimised) and the derivatives ``r_des``/``r_def``/``r_real`` belong to the step (t − Δt, t].
+    For classic RHC ``r_des = r_def`` is the optimised derivative f̌(x_opt, u_opt).
+    """
+
+    t: np.ndarray
+    y_ref: np.ndarray
+    x: np.ndarray
+    x_opt: np.ndarray
+    u: np.ndarray
+    u_opt: np.ndarray
+    r_des: np.ndarray
+    r_def: np.ndarray
+    r_real: np.ndarray
+    valid: np.ndarray
+    horizon_index: np.ndarray
+    step_in_horizon: np.ndarray
+    reports: dict  # per horizon: SolverReport fields as arrays
+    diverged_at: dict | None
+    compile_s: float
+    run_s: float
+
+
+class RecedingHorizon(eqx.Module):
+    """A receding-horizon loop: classic RHC when ``controller`` is None or ``adaptive`` is False,
+    else adaptive RHC.
+
+    ``adaptive`` is data, not structure: a classic and an adaptive loop that share a controller
+    type compile to one executable (the classic one still runs the controller, unused).
+    """
+
+    plant: Plant  # the exact (simulated) system
+    problem: HorizonProblem  # built on the approximate model
+    solver: eqx.Module
+    controller: AdaptiveController | None = None
+    adaptive: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=bool), default=True)
+    apply_steps: int | None = eqx.field(static=True, default=None)
+    adaptive_from: int = eqx.field(static=True, default=1)
+    step: Callable = eqx.field(static=True, default=euler_step)
+
+    @property
+    def M(self) -> int:
+        return self.problem.horizon if self.apply_steps is None else self.apply_steps
+
+    def __check_init__(self):
+        N = self.problem.horizon
+        if not 1 <= self.M <= N:
+            raise ValueError(f"apply_steps={self.apply_steps}: must be in [1, horizon={N}]")
+
+    def init(self, x0, u_init):
+        """Initial carry: measured state x0, controls guess u_init (shape (n_u,) or (N, n_u))."""
+        N, n_u = self.problem.horizon, self.problem.n_u
+        u = jnp.broadcast_to(jnp.asarray(u_init, dtype=jnp.float64), (N, n_u))
+        ad = self.controller.init() if self.controller is not None else ()
+        return _Carry(jnp.asarray(x0, dtype=jnp.float64), self.problem.control_map.inverse(u), ad,
+                      jnp.array(False), jnp.array([-1, -1, -1]))
+
+    def horizon_step(self, carry: _Carry, h, y_nom_full):
+        """One horizon: solve, then apply ``apply_steps`` steps to the exact plant."""
+        P, M, k = self.problem, self.M, self.problem.order
+        dt = P.dt
+        i0 = h * M
+        ctx = HorizonContext(i0 * dt, carry.x, jax.lax.dynamic_slice_in_dim(y_nom_full, i0, P.horizon + k))
+        v_guess = jnp.concatenate([carry.v_prev[M:], jnp.repeat(carry.v_prev[-1:], M, axis=0)])
+        z0 = P.join(jnp.zeros((P.horizon, P.n)), v_guess, jnp.zeros((P.horizon, P.n)))
+        z, rep = self.solver.solve(P, ctx, z0)
+        states, u_opt, nominal = P.trajectory(z, ctx)
+        adaptive_on = h >= self.adaptive_from
+
+        def inner(c, j):
+            x, ad = c
+            t = (i0 + j) * dt
+            u = u_opt[j]
+            r_des = r_def = nominal[j, -1]
+            if self.controller is not None:
+                u_ad, r_des_ad, r_def_ad, ad = self.controller.control(t, x, nominal[j], ad, dt, adaptive_on)
+                u, r_des, r_def = (jnp.where(self.adaptive, a, b) for a, b in
+                                   ((u_ad, u), (r_des_ad, r_des), (r_def_ad, r_def)))
+            r_real = self.plant.response(t, x, u)
+            x_next = self.step(self.plant, t, x, u, dt)
+            if self.controller is not None:
+                ad = self.controller.observe(ad, r_real)
+            y_ref = jax.lax.dynamic_index_in_dim(y_nom_full, i0 + j + 1, keepdims=False)
+            return (x_next, ad), (x_next, states[j + 1], u, r_des, r_def, r_real, y_ref, u_opt[j])
+
+        (x_end, ad_end), out = jax.lax.scan(inner, (carry.x, carry.ad_state), jnp.arange(M))
+        xs = out[0]
+        finite_steps = jnp.all(jnp.isfinite(xs), axis=1) & jnp.all(jnp.isfinite(out[2]), axis=1)
+        solver_ok = (rep.status != DIVERGED) & jnp.all(jnp.isfinite(z))
+        ok = solver_ok & jnp.all(finite_steps)
+        newly_dead = ~carry.dead & ~ok
+        where = jnp.array([h, jnp.where(solver_ok, jnp.argmin(finite_steps), 0),
+                           jnp.where(solver_ok, -1, rep.iterations)])
+        dead = carry.dead | ~ok
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(dead, b, a), new, old)
+        new_carry = _Carry(keep(x_end, carry.x), keep(z[P.sizes[0]:P.sizes[0] + P.sizes[1]].reshape(P.horizon, P.n_u), carry.v_prev),
+                           keep(ad_end, carry.ad_state), dead,
+                           jnp.where(newly_dead, where, carry.diverged_at))
+        return new_carry, (out, ~dead, rep)
+
+
+    def run(self, x0, y_nom_full, n_horizons: int, *, u_init=0.0, chunk: int | None = None,
+            progress=None) -> RHCResult:
+        """Run ``n_horizons`` horizons from x0 against the nominal output ``y_nom_full``.
+
+        ``y_nom_full[i]`` is the nominal output at t_i = i·Δt (shape (T, n_y)); it is padded with
+        its last value when shorter than the run needs. ``progress`` (optional) gets
+        ``start(total, description)`` and ``advance(n)`` per chunk of horizons.
+        """
+        if n_horizons < 1:
+            raise ValueError(f"n_horizons={n_horizons}: must be >= 1")
+        P, M = self.problem, self.M
+        size = min(n_horizons, chunk or max(1, n_horizons // 20))
+        n_chunks = -(-n_horizons // size)
+        need = n_chunks * size * M + P.horizon + P.order + 1
+        y = jnp.asarray(y_nom_full, dtype=jnp.float64)
+        if y.ndim == 1:
+            y = y[:, None]
+        if y.shape[0] < need:
+            y = jnp.concatenate([y, jnp.repeat(y[-1:], need - y.shape[0], axis=0)])
+        carry = self.init(x0, u_init)
+        if progress is not None:
+            progress.start(n_chunks, "horizons")
+        outs, seconds = [], []
+        for i in range(n_chunks):
+            t0 = time.perf_counter()
+            carry, out = _run_chunk(self, carry, jnp.asarray(i * size), y, size)
+            jax.block_until_ready(carry)
+            seconds.append(time.perf_counter() - t0)
+            outs.append(out)
+            if progress is not None:
+                progress.advance(1)
+        # the first call compiles (or finds the executable of an equal-structured loop)
+        per_chunk = float(np.median(seconds[1:])) if n_chunks > 1 else 0.0
+        compile_s = max(seconds[0] - per_chunk, 0.0)
+        run_s = sum(seconds) - compile_s
+        out = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(b) for b in a])[:n_horizons], *outs)
+        (xs, x_opt, u, r_des, r_def, r_real, y_ref, u_opt), valid_h, rep = out
+        T = n_horizons * M
+        flat = lambda a: a.reshape((T,) + a.shape[2:])
+        dv = np.asarray(carry.diverged_at)
+        diverged_at = None
+        if bool(carry.dead):
+            diverged_at = {"horizon": int(dv[0]), "step": int(dv[1]),
+                           "iteration": None if dv[2] < 0 else int(dv[2])}
+        return RHCResult(
+            t=P.dt.item() * np.arange(1, T + 1), y_ref=flat(y_ref), x=flat(xs), x_opt=flat(x_opt), u=flat(u), u_opt=flat(u_opt),
+            r_des=flat(r_des), r_def=flat(r_def), r_real=flat(r_real),
+            valid=np.repeat(valid_h, M), horizon_index=np.repeat(np.arange(n_horizons), M),
+            step_in_horizon=np.tile(np.arange(1, M + 1), n_horizons),
+            reports={k: np.asarray(v) for k, v in rep._asdict().items()},
+            diverged_at=diverged_at, compile_s=compile_s, run_s=run_s)
+
+
+@eqx.filter_jit
+def _run_chunk(loop: RecedingHorizon, carry, h_start, y_nom_full, size: int):
+    """``size`` horizons from ``h_start``; loops of equal structure share one executable."""
+    return jax.lax.scan(lambda c, h: loop.horizon_step(c, h, y_nom_full), carry,
+                        h_start + jnp.arange(size))

@@ -1,0 +1,156 @@
+"""Solvers for the horizon problem (SPEC §4.3). Every solver has the same interface:
+``solver.solve(problem, ctx, z0) -> (z, SolverReport)``.
+
+:class:`ReferenceNLP` is the reference solver that really reaches the optimum (the thesis used
+Excel's GRG): *single shooting with a modified Newton method*. The positions are eliminated by
+simulating the approximate model, q = shoot(v), so every iterate is feasible, and Newton's
+method runs on the reduced objective Ĵ(v) = objective(shoot(v), v) with its exact autodiff
+Hessian. A Hessian that is not positive definite is repaired by taking the absolute values of its
+eigenvalues (floored at ``rel_floor``·max|eig|), and an Armijo backtracking line search makes
+every step descend. At the end the multipliers come from the adjoint equations ∂Φ/∂q = 0, so the
+reported ‖∇Φ‖ is the full gradient of the auxiliary function — equal to the reduced gradient
+‖∇Ĵ‖ up to round-off, because ∂Φ/∂λ (the constraints) and ∂Φ/∂q vanish there.
+
+Kinks: the cost terms are smooth by construction (:class:`banach.costs.Power` smooths |s| to
+√(s² + ε²), so the α = 1 term of the LTI cost has curvature 1/(A²ε) at zero error instead of a
+kink); the solver solves that smoothed problem.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .horizon import HorizonContext, HorizonProblem
+
+#: SolverReport.status codes
+CONVERGED, MAX_ITER, STALLED, DIVERGED = 0, 1, 2, 3
+STATUS_NAMES = {CONVERGED: "converged", MAX_ITER: "max_iter", STALLED: "stalled", DIVERGED: "diverged"}
+
+
+class SolverReport(NamedTuple):
+    """What every horizon solver reports (SPEC §4.3)."""
+
+    iterations: jax.Array
+    grad_norm_first: jax.Array  # ‖∇Φ‖ at the start point
+    grad_norm: jax.Array  # ‖∇Φ‖ at the end point
+    grad_norm_history: jax.Array  # per iteration (max_iter + 1,), NaN after the last
+    objective: jax.Array  # cost without the λ terms
+    constraint_residual: jax.Array  # max |Δ^k q − Δt^k f̌| (state units)
+    status: jax.Array  # CONVERGED | MAX_ITER | STALLED | DIVERGED
+
+
+def report_point(problem: HorizonProblem, ctx: HorizonContext, z):
+    """(‖∇Φ‖, objective, largest constraint residual) at z."""
+    return (jnp.linalg.norm(problem.grad(z, ctx)), problem.objective(z, ctx),
+            jnp.max(jnp.abs(problem.position_residual(z, ctx))))
+
+
+def reduced_derivatives(problem: HorizonProblem, ctx: HorizonContext, v):
+    """Value, gradient and Hessian of the reduced objective Ĵ(v) = objective(shoot(v), v).
+
+    From the full-space derivatives of Φ (vectorised code, no differentiation through the
+    shooting scan): with C = ∂c/∂(q, v) = [C_q C_v], the adjoint multipliers λ = −C_q⁻ᵀ ∂J/∂q,
+    the sensitivity S = dq/dv = −C_q⁻¹ C_v and Z = [S; I]:  ∇Ĵ = ∂J/∂v + C_vᵀλ  and
+    ∇²Ĵ = Zᵀ ∇²_{(q,v)}Φ(q, v, λ) Z — the exact second-order reduced Hessian.
+    """
+    a, b, _ = problem.sizes
+    q = problem.shoot(v, ctx)
+    lam0 = jnp.zeros((problem.horizon, problem.n))
+    z = problem.join(q, v, lam0)
+    C = jax.jacfwd(lambda zz: jnp.ravel(problem.constraints(zz, ctx)))(z)
+    C_q, C_v = C[:, :a], C[:, a:a + b]
+    f, g = jax.value_and_grad(problem.objective)(z, ctx)
+    lam = jnp.linalg.solve(C_q.T, -g[:a])
+    z = problem.join(q, v, lam.reshape(lam0.shape))
+    H = jax.hessian(problem.lagrangian)(z, ctx)[: a + b, : a + b]
+    Z = jnp.concatenate([-jnp.linalg.solve(C_q, C_v), jnp.eye(b)])
+    return f, g[a:a + b] + C_v.T @ lam, Z.T @ H @ Z
+
+
+class ReferenceNLP(eqx.Module):
+    """Single shooting + eigenvalue-modified Newton with Armijo backtracking.
+
+    Stops when ‖∇Ĵ(v)‖ ≤ ``gtol`` (converged), when no step along the Newton direction lowers Ĵ
+    any more (stalled: Ĵ has reached its round-off floor, ≈ 1e-16·|Ĵ| — the attainable optimum
+    in float64, which for large objectives can leave ‖∇Ĵ‖ above an absolute ``gtol``), after ``max_iter`` iterations,
+    or when a non-finite value appears (diverged).
+    """
+
+    max_iter: int = eqx.field(static=True, default=50)
+    gtol: float = eqx.field(static=True, default=1e-10)
+    rel_floor: float = eqx.field(static=True, default=1e-12)
+    max_halvings: int = eqx.field(static=True, default=40)
+
+    def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
+        _, v0, _ = problem.split(z0)
+        shape = v0.shape
+
+        def reduced(vflat):
+            v = vflat.reshape(shape)
+            z = problem.join(problem.shoot(v, ctx), v, jnp.zeros((problem.horizon, problem.n)))
+            return problem.objective(z, ctx)
+
+        def derivatives(vflat):
+            return reduced_derivatives(problem, ctx, vflat.reshape(shape))
+
+        def newton_direction(g, H):
+            w, Q = jnp.linalg.eigh(H)
+            a = jnp.abs(w)
+            a = jnp.maximum(a, self.rel_floor * jnp.max(a) + 1e-300)
+            return -Q @ ((Q.T @ g) / a)
+
+        def line_search(v, f, g, d):
+            slope = g @ d
+
+            def cond(c):
+                s, f_new, k = c
+                return jnp.logical_and(k < self.max_halvings,
+                                       ~(f_new <= f + 1e-4 * s * slope))
+
+            def body(c):
+                s, _, k = c
+                s = s / 2
+                return s, reduced(v + s * d), k + 1
+
+            s, f_new, k = jax.lax.while_loop(cond, body, (1.0, reduced(v + d), 0))
+            ok = f_new <= f + 1e-4 * s * slope
+            return s, f_new, ok
+
+        hist0 = jnp.full(self.max_iter + 1, jnp.nan)
+
+        def cond(c):
+            return c[5] < 0
+
+        def body(c):
+            v, f, g, H, it, status, hist = c
+            d = newton_direction(g, H)
+            s, f_new, ok = line_search(v, f, g, d)
+            v_new = jnp.where(ok, v + s * d, v)
+            f_new, g_new, H_new = derivatives(v_new)
+            gn = jnp.linalg.norm(g_new)
+            it = it + 1
+            hist = hist.at[it].set(gn)
+            stalled = ~ok | ~(f_new < f)
+            status = jnp.where(~jnp.isfinite(f_new) | ~jnp.isfinite(gn), DIVERGED,
+                     jnp.where(gn <= self.gtol, CONVERGED,
+                     jnp.where(stalled, STALLED,
+                     jnp.where(it >= self.max_iter, MAX_ITER, -1))))
+            return v_new, f_new, g_new, H_new, it, status, hist
+
+        v = v0.ravel()
+        f, g, H = derivatives(v)
+        gn0 = jnp.linalg.norm(g)
+        status0 = jnp.where(~jnp.isfinite(f) | ~jnp.isfinite(gn0), DIVERGED,
+                            jnp.where(gn0 <= self.gtol, CONVERGED, -1))
+        hist0 = hist0.at[0].set(gn0)
+        v, f, g, H, it, status, hist = jax.lax.while_loop(
+            cond, body, (v, f, g, H, jnp.array(0), status0, hist0))
+        v = v.reshape(shape)
+        z = problem.feasible_point(v, ctx)
+        gn, obj, res = report_point(problem, ctx, z)
+        gn_first = jnp.linalg.norm(problem.grad(problem.feasible_point(v0, ctx), ctx))
+        return z, SolverReport(it, gn_first, gn, hist, obj, res, status)

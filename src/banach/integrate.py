@@ -1,0 +1,54 @@
+"""One-step integrators with the input held over the step (zero-order hold).
+
+The thesis integrates with explicit Euler at its Δt (its "reliability check" halves Δt,
+§1.3); RK4 is offered as an option. Both take ``(plant, t, x, u, dt)``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax.numpy as jnp
+
+
+def euler_step(plant, t, x, u, dt):
+    """Explicit Euler: x_{n+1} = x_n + Δt·ẋ(t_n, x_n, u_n).
+
+    For a second-order plant this gives q_{n+2} − 2q_{n+1} + q_n = Δt²·f(q_n, (q_{n+1} − q_n)/Δt, u_n),
+    the discretisation of the horizon constraint (3.5).
+    """
+    return x + dt * plant.dynamics(t, x, u)
+
+
+def rk4_step(plant, t, x, u, dt):
+    """Classical fourth-order Runge–Kutta with u constant over the step."""
+    k1 = plant.dynamics(t, x, u)
+    k2 = plant.dynamics(t + dt / 2, x + dt / 2 * k1, u)
+    k3 = plant.dynamics(t + dt / 2, x + dt / 2 * k2, u)
+    k4 = plant.dynamics(t + dt, x + dt * k3, u)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+INTEGRATORS: dict[str, Callable] = {"euler": euler_step, "rk4": rk4_step}
+
+
+def get_integrator(name: str) -> Callable:
+    """The step function called ``name`` ("euler" or "rk4")."""
+    try:
+        return INTEGRATORS[name]
+    except KeyError:
+        raise ValueError(f"integrator={name!r}: must be one of {sorted(INTEGRATORS)}") from None
+
+
+def simulate_open_loop(plant, x0, u_seq, dt, t0=0.0, step=euler_step):
+    """States x_0 … x_N under the inputs u_0 … u_{N-1} (shape (N, n_u)); a plain helper."""
+    import jax
+
+    def body(x, tu):
+        t, u = tu
+        x_next = step(plant, t, x, u, dt)
+        return x_next, x_next
+
+    ts = t0 + dt * jnp.arange(u_seq.shape[0])
+    _, xs = jax.lax.scan(body, x0, (ts, u_seq))
+    return jnp.concatenate([x0[None], xs])

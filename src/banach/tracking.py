@@ -1,0 +1,57 @@
+"""Kinematic tracking laws (SPEC §3; SPEC-NOTES §1.5): the *desired* highest derivative.
+
+With the tracking error e = x_N − x (nominal minus realised), a law of order r prescribes
+the error dynamics (d/dt + Λ)^r e = 0 (PD type) or (d/dt + Λ)^(r+1) ∫e = 0 (PID type):
+
+    PD:   x_des^(r) = x_N^(r) + Σ_{k=0}^{r-1} C(r, k)   Λ^(r-k)   e^(k)
+    PID:  x_des^(r) = x_N^(r) + Σ_{k=0}^{r}   C(r+1, k) Λ^(r+1-k) e^(k-1),   e^(-1) = ∫e dt
+
+Order 1: P  ẋ_des = ẋ_N + Λ e;   PI  ẋ_des = ẋ_N + 2Λ e + Λ² ∫e.
+Order 2: PD ẍ_des = ẍ_N + 2Λ ė + Λ² e (thesis §3.7);  PID ẍ_des = ẍ_N + 3Λ ė + 3Λ² e + Λ³ ∫e.
+"""
+
+from __future__ import annotations
+
+from math import comb
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .models.base import as_f64
+
+
+class TrackingLaw(eqx.Module):
+    """A PD- or PID-type kinematic tracking law of order ``order`` with rate Λ (1/s).
+
+    State in, state out: :meth:`init` gives the integral of the error (zeros), :meth:`desired`
+    returns the desired highest derivative and the updated integral.
+    """
+
+    Lambda: float = eqx.field(converter=as_f64)
+    order: int = eqx.field(static=True, default=1)
+    integral: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        if self.order < 1:
+            raise ValueError(f"order={self.order}: must be an integer >= 1")
+
+    def init(self, n_dof: int):
+        """The error integral ∫e dt at the start (zeros)."""
+        return jnp.zeros(n_dof, dtype=jnp.float64)
+
+    def desired(self, nominal, x, integ, dt):
+        """Desired highest derivative.
+
+        ``nominal`` holds x_N, ẋ_N, …, x_N^(r) stacked as shape (r + 1, n_dof); ``x`` is the
+        measured state [q, …, q^(r-1)]; ``integ`` the running ∫e (updated by explicit Euler
+        with the current error *after* use). Returns ``(x_des^(r), integ_next)``.
+        """
+        r, lam = self.order, self.Lambda
+        n = nominal.shape[-1]
+        errors = nominal[:r] - x.reshape(r, n)  # e, ė, …, e^(r-1)
+        if self.integral:
+            terms = [comb(r + 1, 0) * lam ** (r + 1) * integ]
+            terms += [comb(r + 1, k + 1) * lam ** (r - k) * errors[k] for k in range(r)]
+        else:
+            terms = [comb(r, k) * lam ** (r - k) * errors[k] for k in range(r)]
+        return nominal[r] + sum(terms), integ + dt * errors[0]
