@@ -1,0 +1,37 @@
+# banach — two commands on a fresh machine with only python3:
+#   make run    creates .venv, installs banach, reproduces the thesis experiments into results/
+#   make test   creates .venv, installs banach with its test extras, runs the test suite
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+SOURCES := pyproject.toml $(shell find src -name '*.py' 2>/dev/null)
+
+.PHONY: install run test test-full bench clean
+
+$(STAMP): $(SOURCES)
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+run: $(STAMP)
+	@for name in $$($(BIN)/banach list --names); do \
+		$(BIN)/banach run $$name --out results/$$name --force || exit $$?; \
+	done
+
+# quick-mode reproduction tests and unit tests; the full-mode claims are `make test-full`
+test: $(STAMP)
+	$(BIN)/python -m pytest -q -n 2 -m "not slow"
+
+test-full: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet ".[test,bench]"
+	$(BIN)/python -m benchmarks
+
+clean:
+	rm -rf $(VENV) results

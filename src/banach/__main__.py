@@ -1,0 +1,5 @@
+"""``python -m banach``: the same as the ``banach`` command."""
+
+from .cli import main
+
+raise SystemExit(main())

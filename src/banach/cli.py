@@ -1,0 +1,361 @@
+"""The ``banach`` command line (``docs/output.md``): ``banach list``, ``banach run NAME``.
+
+The CLI is thin: it parses, validates (:meth:`Experiment.resolve`), checks the output directory,
+calls the experiment with a progress bar, and writes the output atomically
+(:func:`banach.results.write_experiment`).
+
+Exit status: 0 the run finished (claims that do not hold and diverged runs are results);
+2 bad input (one line on stderr: ``banach: error: <message>``, nothing written); 3 an internal
+failure (traceback on stderr, nothing half-written); 130 interrupted (Ctrl-C), 143 terminated
+(SIGTERM) — in both cases a previous output directory is left untouched.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written headless
+
+import contextlib
+import io
+import shutil
+import re
+import signal
+import sys
+import textwrap
+import threading
+import tomllib
+import traceback
+from collections.abc import Iterator, Sequence
+
+import click
+
+from . import __version__
+from .experiments import get, registry
+from .experiments.base import BadInput, Experiment, NullProgress, Progress
+from .results import check_output_dir, parameters_hash, provenance, write_experiment
+
+__all__ = ["cli", "main"]
+
+
+# ------------------------------------------------------------------------------ errors and exits
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that every cleanup path runs."""
+
+
+class _Interrupted(Exception):
+    """A KeyboardInterrupt carried past click (which would turn it into Abort + a blank line)."""
+
+    def __init__(self, code: int) -> None:
+        super().__init__(code)
+        self.code = code
+
+
+def _one_line(message: str) -> str:
+    return re.sub(r"\s*\n\s*", " ", str(message)).strip()
+
+
+def _error(message: str) -> None:
+    click.echo(f"banach: error: {_one_line(message)}", err=True)
+
+
+class BanachGroup(click.Group):
+    """A click group whose ``main`` maps every outcome to the exit status of docs/output.md."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as e:
+            raise _Interrupted(143 if isinstance(e, _Terminated) else 130) from e
+
+    def main(  # type: ignore[override]
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        **extra,
+    ) -> int:
+        code = self._exit_code(args, prog_name or "banach", complete_var, **extra)
+        if standalone_mode:
+            sys.exit(code)
+        return code
+
+    def _exit_code(self, args, prog_name, complete_var, **extra) -> int:
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+            return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
+        except BadInput as e:
+            _error(str(e))
+            return 2
+        except click.exceptions.NoArgsIsHelpError as e:  # bare `banach`: the help, on stdout
+            click.echo(e.ctx.get_help())
+            return 0
+        except click.exceptions.Exit as e:
+            return e.exit_code
+        except click.ClickException as e:  # usage errors: one line, with where to get help
+            hint = ""
+            ctx = getattr(e, "ctx", None)
+            if ctx is not None:
+                hint = f" (see '{ctx.command_path} --help')"
+            _error(e.format_message() + hint)
+            return 2
+        except (_Interrupted, click.exceptions.Abort, KeyboardInterrupt) as e:
+            code = e.code if isinstance(e, _Interrupted) else 130
+            click.echo(f"banach: {'terminated' if code == 143 else 'interrupted'}", err=True)
+            return code
+        except SystemExit as e:  # e.g. click's broken-pipe handling
+            return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except Exception as e:
+            traceback.print_exc()
+            click.echo(
+                f"banach: internal error: {type(e).__name__}: {_one_line(str(e))} "
+                "(nothing was written; please report it with the traceback above)",
+                err=True,
+            )
+            return 3
+
+
+@click.group("banach", cls=BanachGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="banach")
+def cli() -> None:
+    """Reproduce the thesis experiments: adaptive control by fixed point transformations.
+
+    `banach list` shows the experiments; `banach run NAME --help` shows one experiment's
+    parameters; `banach run NAME` writes results/NAME/ (summary.json, <run>.nc, figures).
+    """
+
+
+# ------------------------------------------------------------------------------ banach list
+@cli.command("list", short_help="List the experiments.")
+@click.option("--names", is_flag=True, help="Print only the experiment names, one per line.")
+def list_command(names: bool) -> None:
+    """List the experiments with their thesis section and a one-line summary."""
+    experiments = registry()
+    if names:
+        for name in experiments:
+            click.echo(name)
+        return
+    if not experiments:
+        click.echo("no experiments available")
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(box=None, header_style="bold", pad_edge=False)
+    table.add_column("name", no_wrap=True)
+    table.add_column("thesis", no_wrap=True)
+    table.add_column("summary")
+    for name, exp in experiments.items():
+        table.add_row(name, f"§{exp.thesis_section}", exp.summary)
+    Console(highlight=False, markup=False).print(table)
+
+
+# ------------------------------------------------------------------------------ banach run
+def _experiment_help(ctx: click.Context, exp: Experiment) -> str:
+    """The help of `banach run NAME --help`: the experiment, its parameters, the options."""
+    from rich.console import Console
+    from rich.table import Table
+
+    width = shutil.get_terminal_size((100, 24)).columns
+    console = Console(highlight=False, markup=False, record=True, file=io.StringIO(), width=width)
+    console.print(f"Usage: {ctx.command_path} {exp.name} [--set KEY=VALUE]... [OPTIONS]\n")
+    figs = ", ".join(exp.thesis_figures)
+    header = [f"{exp.name}: {exp.summary}",
+              f"thesis §{exp.thesis_section}" + (f", figures {figs}" if figs else "")]
+    if exp.quick_note:
+        header.append(f"--quick: {exp.quick_note}")
+    if exp.key_metrics:
+        header.append(f"key metrics: {', '.join(exp.key_metrics)}")
+    header.append(f"default output directory: results/{exp.name}")
+    for line in header:
+        console.print(textwrap.fill(line, width - 2, initial_indent="  ",
+                                    subsequent_indent="    ", break_on_hyphens=False))
+    console.print()
+    console.print("Parameters (--set KEY=VALUE, or KEY = VALUE in the --config TOML file):")
+    table = Table(box=None, header_style="bold", pad_edge=False, padding=(0, 2, 0, 2))
+    for col, wrap in (("key", False), ("default", False), ("unit", False),
+                      ("allowed", True), ("doc", True)):
+        table.add_column(col, no_wrap=not wrap)
+    for p in exp.params:
+        default = _show(p.default)
+        table.add_row(p.name, default, p.unit, p.allowed(), p.doc)
+    console.print(table)
+    formatter = ctx.make_formatter()
+    ctx.command.format_options(ctx, formatter)
+    text = "\n".join(line.rstrip() for line in console.export_text(styles=False).splitlines())
+    return text.rstrip() + "\n\n" + formatter.getvalue().rstrip()
+
+
+def _show(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return repr(value)
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def _read_config(path: str) -> dict:
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise BadInput(f"--config {path}: no such file") from None
+    except IsADirectoryError:
+        raise BadInput(f"--config {path}: is a directory, expected a TOML file") from None
+    except OSError as e:
+        raise BadInput(f"--config {path}: cannot read it ({e.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise BadInput(f"--config {path}: not valid TOML ({e})") from None
+    for key, value in data.items():
+        if isinstance(value, dict):
+            raise BadInput(
+                f"--config {path}: [{key}] is a table; expected a flat table of KEY = VALUE lines"
+            )
+    return data
+
+
+def _split_set(item: str) -> tuple[str, str]:
+    key, sep, value = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise BadInput(f"--set {item!r}: expected KEY=VALUE (e.g. --set dt=1e-3)")
+    return key, value
+
+
+def _overrides(exp: Experiment, sets: Sequence[str], config: str | None) -> dict:
+    """--config values, then --set values (which win), --set strings parsed by their Param."""
+    overrides: dict = dict(_read_config(config)) if config is not None else {}
+    for item in sets:
+        key, text = _split_set(item)
+        param = exp.param(key)
+        overrides.pop(key, None)  # --set wins, and takes the config's place in error messages
+        overrides[key] = param.parse(text) if param is not None else text
+    return overrides
+
+
+class _RichProgress:
+    """:class:`Progress` on a rich progress bar; each ``start`` begins a new task."""
+
+    def __init__(self, progress) -> None:
+        self._progress = progress
+        self._task = None
+
+    def start(self, total: int, description: str) -> None:
+        if self._task is not None:
+            self._progress.stop_task(self._task)
+        self._task = self._progress.add_task(str(description), total=total)
+
+    def advance(self, n: int = 1) -> None:
+        if self._task is None:
+            self.start(None, "running")
+        self._progress.advance(self._task, n)
+
+
+@contextlib.contextmanager
+def _progress(enabled: bool) -> Iterator[Progress]:
+    if not enabled:
+        yield NullProgress()
+        return
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress as RichProgress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    with RichProgress(
+        TextColumn("{task.description}", markup=False),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    ) as bar:
+        yield _RichProgress(bar)
+
+
+def _tally(outdir: str, summary: dict) -> str:
+    claims = summary["claims"]
+    hold = sum(c["holds"] is True for c in claims)
+    unknown = sum(c["holds"] is None for c in claims)
+    text = f"{outdir}: {hold}/{len(claims)} claims hold" if claims else f"{outdir}: no claims"
+    if unknown:
+        text += f" ({unknown} not evaluated)"
+    runs = summary["runs"]
+    diverged = sum(r["status"] == "diverged" for r in runs.values())
+    if diverged:
+        text += f"; {diverged}/{len(runs)} runs diverged"
+    return text
+
+
+@cli.command("run", add_help_option=False, short_help="Run one experiment.")
+@click.argument("name", required=False)
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Set a parameter (repeatable); see `banach run NAME --help` for the keys.")
+@click.option("--config", metavar="FILE.toml",
+              help="Read parameters from a flat TOML table (KEY = VALUE); --set wins.")
+@click.option("--out", metavar="DIR", help="Output directory.  [default: results/NAME]")
+@click.option("--quick", is_flag=True,
+              help="The same parameters, shorter simulated time (a CI smoke run).")
+@click.option("--force", is_flag=True,
+              help="Replace DIR even if it holds a run with different parameters.")
+@click.option("--no-progress", is_flag=True,
+              help="No progress bar (it is also off when stderr is not a terminal).")
+@click.option("-h", "--help", "show_help", is_flag=True,
+              help="Show this message and exit; with NAME, the experiment's parameters.")
+@click.pass_context
+def run_command(
+    ctx: click.Context,
+    name: str | None,
+    sets: tuple[str, ...],
+    config: str | None,
+    out: str | None,
+    quick: bool,
+    force: bool,
+    no_progress: bool,
+    show_help: bool,
+) -> None:
+    """Run experiment NAME and write DIR (summary.json, <run>.nc, figures) atomically."""
+    if name is None:
+        if show_help:
+            click.echo(ctx.get_help())
+            return
+        raise click.UsageError("missing argument NAME, the experiment to run", ctx=ctx)
+    exp = get(name)
+    if show_help:
+        click.echo(_experiment_help(ctx, exp))
+        return
+    params = exp.resolve(_overrides(exp, sets, config))
+    if out is not None and not out.strip():
+        raise BadInput(f"--out {out!r}: must be a directory path")
+    outdir = out if out is not None else os.path.join("results", exp.name)
+    check_output_dir(outdir, parameters_hash(params), force, experiment=exp.name)
+
+    prov = provenance()
+    show = not no_progress and sys.stderr.isatty()
+    with _progress(show) as progress:
+        result = exp.run(params, quick, progress)
+    summary = write_experiment(outdir, exp, params, quick, result, force=force, provenance=prov)
+    click.echo(_tally(outdir, summary))
+
+
+# ------------------------------------------------------------------------------ entry point
+def _on_sigterm(signum, frame):  # pragma: no cover - exercised by hand
+    raise _Terminated()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The console script: run the CLI and return its exit status (0, 2, 3, 130, 143)."""
+    if threading.current_thread() is threading.main_thread():
+        with contextlib.suppress(ValueError, OSError):
+            signal.signal(signal.SIGTERM, _on_sigterm)
+    return cli.main(args=argv, prog_name="banach", standalone_mode=False)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,465 @@
+"""Writing and reading an experiment's output directory (``docs/output.md``).
+
+:func:`write_experiment` is the whole atomic write: everything is built in a temporary directory
+beside ``DIR`` (same parent, named ``.DIR.tmp-XXXXXXXX``) and renamed into place at the end, so
+an interrupted or failed run leaves any previous ``DIR`` untouched and no half-written one:
+
+    DIR/summary.json   experiment, parameters and their hash, provenance, runs, claims, figures
+    DIR/<run>.nc       one netCDF file per run with data (NETCDF3 64-bit offset, scipy engine)
+    DIR/*.png          the figures
+
+:func:`check_output_dir` is the check made before a run starts (so a conflict costs nothing):
+an existing ``DIR`` holding a run with different parameters is only replaced with ``force``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import numbers
+import os
+import pathlib
+import platform
+import re
+import shutil
+import subprocess
+import tempfile
+from typing import Any
+
+from .experiments.base import BadInput, Experiment, ExperimentResult, RunResult
+
+__all__ = [
+    "OutputError",
+    "SUMMARY",
+    "parameters_hash",
+    "provenance",
+    "check_output_dir",
+    "write_experiment",
+    "load_summary",
+    "to_json",
+]
+
+SUMMARY = "summary.json"
+"""The file that marks a banach output directory."""
+
+NETCDF_ENGINE = "scipy"
+NETCDF_FORMAT = "NETCDF3_64BIT"
+
+_RUN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+=-]*")
+
+
+class OutputError(RuntimeError):
+    """An experiment produced output that breaks the contract (a bug: CLI exit status 3)."""
+
+
+# ------------------------------------------------------------------------------------- JSON
+def to_json(value: Any, where: str = "value") -> Any:
+    """``value`` as strict-JSON data: NaN/±inf -> None, numpy/jax scalars -> Python numbers.
+
+    Dicts (string keys), lists/tuples, str, bool, None, numbers and 0-d or small arrays are
+    accepted; anything else raises :class:`OutputError` naming ``where``.
+    """
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        x = float(value)
+        return x if math.isfinite(x) else None
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise OutputError(f"{where}: key {k!r} is not a string")
+            out[k] = to_json(v, f"{where}.{k}")
+        return out
+    if isinstance(value, (list, tuple)):
+        return [to_json(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if hasattr(value, "dtype") and hasattr(value, "tolist"):  # numpy / jax arrays and scalars
+        kind = value.dtype.kind
+        if kind == "b":
+            return to_json(value.tolist(), where)
+        if kind in "iuf":
+            return to_json(value.tolist(), where)
+    if isinstance(value, pathlib.PurePath):
+        return str(value)
+    raise OutputError(f"{where}: {type(value).__name__} {value!r} is not JSON data")
+
+
+def _metric(value: Any, where: str) -> float | int | bool | None:
+    out = to_json(value, where)
+    if isinstance(out, list) and len(out) == 1 and not isinstance(out[0], list):
+        out = out[0]
+    if out is not None and not isinstance(out, (int, float)):
+        raise OutputError(f"{where}: a metric must be a number, got {value!r}")
+    return out
+
+
+def _canonical(value: Any, where: str) -> Any:
+    """Parameter values for hashing: floats through their shortest round-trip repr."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        x = float(value)
+        if not math.isfinite(x):
+            raise ValueError(f"parameter {where}={value!r}: not finite, cannot be hashed")
+        return float(repr(x))
+    if isinstance(value, dict):
+        return {str(k): _canonical(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_canonical(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if hasattr(value, "tolist"):
+        return _canonical(value.tolist(), where)
+    raise TypeError(f"parameter {where}={value!r}: {type(value).__name__} cannot be hashed")
+
+
+def parameters_hash(params: dict) -> str:
+    """SHA-256 (hex) of the canonical JSON of ``params``.
+
+    Canonical: keys sorted, compact separators (``","``, ``":"``), ASCII, floats through their
+    shortest round-trip ``repr`` (so ``1e-3`` and ``0.001`` hash alike, ``20`` and ``20.0`` do
+    not: resolved parameters already have their declared types).
+    """
+    canon = {str(k): _canonical(v, str(k)) for k, v in params.items()}
+    text = json.dumps(canon, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    return hashlib.sha256(text.encode("ascii")).hexdigest()
+
+
+# ------------------------------------------------------------------------------------- provenance
+def _git_commit() -> str | None:
+    """The short commit of the checkout holding this source file, or None (never fails)."""
+    try:
+        here = pathlib.Path(__file__).resolve().parent
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+        commit = out.stdout.strip()
+        return commit if out.returncode == 0 and commit else None
+    except Exception:
+        return None
+
+
+def provenance() -> dict:
+    """Who/what/when produced a run: versions, git commit, x64, machine, start time (UTC)."""
+    import jax
+    import jaxlib
+
+    from . import __version__
+
+    try:
+        x64 = bool(jax.config.read("jax_enable_x64"))
+    except Exception:  # older/newer config API
+        x64 = bool(getattr(jax.config, "jax_enable_x64", False))
+    return {
+        "banach": __version__,
+        "git": _git_commit(),
+        "jax": jax.__version__,
+        "jaxlib": getattr(jaxlib, "__version__", None) or _dist_version("jaxlib"),
+        "x64": x64,
+        "python": platform.python_version(),
+        "machine": f"{platform.platform()}, {os.cpu_count()} CPUs",
+        "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+_make_provenance = provenance
+
+
+def _dist_version(name: str) -> str | None:
+    try:
+        from importlib.metadata import version
+
+        return version(name)
+    except Exception:
+        return None
+
+
+# ------------------------------------------------------------------------------------- checks
+def _paths(outdir: os.PathLike | str) -> pathlib.Path:
+    return pathlib.Path(os.path.abspath(os.fspath(outdir)))
+
+
+def _read_summary(path: pathlib.Path) -> dict | None:
+    try:
+        with open(path / SUMMARY, encoding="utf-8") as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return summary if isinstance(summary, dict) else None
+
+
+def check_output_dir(
+    outdir: os.PathLike | str,
+    params_hash: str,
+    force: bool,
+    *,
+    experiment: str | None = None,
+) -> None:
+    """Raise :class:`BadInput` if ``outdir`` cannot (or must not) receive this run.
+
+    - ``outdir`` exists and is not a directory; or it is (or contains) the current directory or
+      a git checkout: never replaced, even with ``force``;
+    - without ``force``: ``outdir`` holds a banach run (``summary.json``) with a different
+      ``parameters_hash`` (or, when ``experiment`` is given, of a different experiment); or it is
+      a non-empty directory without ``summary.json`` (not a banach output directory);
+    - the parent cannot be created or is not writable (the path is named).
+
+    The same parameters are replaced silently. Nothing is created.
+    """
+    out = _paths(outdir)
+    shown = os.fspath(outdir)
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise BadInput(f"output directory {shown}: exists and is not a directory")
+        cwd = pathlib.Path(os.path.abspath(os.getcwd()))
+        if out == cwd or out in cwd.parents or (out / ".git").exists():
+            raise BadInput(
+                f"output directory {shown}: refusing to replace the current directory, one of "
+                "its parents or a git checkout; choose another --out"
+            )
+        if not force:
+            summary = _read_summary(out)
+            if summary is None:
+                if any(out.iterdir()):
+                    raise BadInput(
+                        f"output directory {shown}: exists and is not a banach output directory "
+                        f"(no readable {SUMMARY}); choose another --out or pass --force to replace it"
+                    )
+            else:
+                old_exp = summary.get("experiment")
+                old_hash = summary.get("parameters_hash")
+                if experiment is not None and old_exp != experiment:
+                    raise BadInput(
+                        f"output directory {shown}: holds a run of experiment {old_exp!r}, not "
+                        f"{experiment!r}; choose another --out or pass --force to replace it"
+                    )
+                if old_hash != params_hash:
+                    raise BadInput(
+                        f"output directory {shown}: holds a run with different parameters "
+                        f"(parameters_hash {str(old_hash)[:12]}… != {params_hash[:12]}…); "
+                        "choose another --out or pass --force to replace it"
+                    )
+    # the nearest existing ancestor must be a writable directory
+    parent = out.parent
+    while not parent.exists():
+        if parent.is_symlink():  # dangling link
+            raise BadInput(f"output directory {shown}: cannot create {parent} (a broken link)")
+        parent = parent.parent
+    if not parent.is_dir():
+        raise BadInput(f"output directory {shown}: cannot create it, {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise BadInput(f"output directory {shown}: cannot create it, {parent} is not writable")
+
+
+# ------------------------------------------------------------------------------------- writing
+def _check_units(ds: Any, run: str) -> None:
+    missing = [
+        str(name)
+        for name, var in list(ds.data_vars.items()) + list(ds.coords.items())
+        if "units" not in var.attrs and "units" not in var.encoding
+    ]
+    if missing:
+        raise OutputError(
+            f"run {run!r}: variable(s) {', '.join(missing)} carry no 'units' attribute "
+            "(every variable in a .nc file must; use units='1' for dimensionless)"
+        )
+
+
+def _run_entry(name: str, run: RunResult, file: str | None) -> dict:
+    if not isinstance(run, RunResult):
+        raise OutputError(f"run {name!r}: expected a RunResult, got {type(run).__name__}")
+    if run.status not in ("ok", "diverged"):
+        raise OutputError(f"run {name!r}: status={run.status!r} must be 'ok' or 'diverged'")
+    if run.diverged_at is not None and not isinstance(run.diverged_at, dict):
+        raise OutputError(f"run {name!r}: diverged_at must be a dict or None")
+    metrics = {}
+    for k, v in (run.metrics or {}).items():
+        if not isinstance(k, str):
+            raise OutputError(f"run {name!r}: metric name {k!r} is not a string")
+        metrics[k] = _metric(v, f"runs.{name}.metrics.{k}")
+    return {
+        "status": run.status,
+        "diverged_at": to_json(run.diverged_at, f"runs.{name}.diverged_at"),
+        "metrics": metrics,
+        "file": file,
+    }
+
+
+def _figures(figs: Any, tmp: pathlib.Path, experiment: str) -> list[dict]:
+    if not isinstance(figs, (list, tuple)):
+        raise OutputError(f"{experiment}.figures() must return a list, got {type(figs).__name__}")
+    out = []
+    for i, fig in enumerate(figs):
+        if not isinstance(fig, dict) or not {"file", "thesis_figure", "caption"} <= set(fig):
+            raise OutputError(
+                f"{experiment}.figures()[{i}] must be a dict with file, thesis_figure, caption"
+            )
+        file = os.fspath(fig["file"])
+        path = pathlib.Path(file)
+        if path.is_absolute():  # the experiment may return tmp/<file>
+            try:
+                file = os.fspath(path.relative_to(tmp))
+            except ValueError:
+                raise OutputError(f"{experiment}: figure {file} is not inside the output directory")
+        if not (tmp / file).is_file():
+            raise OutputError(f"{experiment}: figure {file!r} is listed but was not written")
+        out.append(to_json({**fig, "file": file}, f"figures[{i}]"))
+    return out
+
+
+def _claims(claims: Any, experiment: str) -> list[dict]:
+    if not isinstance(claims, (list, tuple)):
+        raise OutputError(f"{experiment}.claims() must return a list, got {type(claims).__name__}")
+    seen = set()
+    out = []
+    for i, c in enumerate(claims):
+        if not isinstance(c, dict) or "id" not in c or "holds" not in c:
+            raise OutputError(f"{experiment}.claims()[{i}] is not a claim (use experiments.claim)")
+        if c["id"] in seen:
+            raise OutputError(f"{experiment}: two claims have the id {c['id']!r}")
+        if c["holds"] not in (True, False, None):
+            raise OutputError(f"{experiment}: claim {c['id']!r} has holds={c['holds']!r}")
+        seen.add(c["id"])
+        out.append(to_json(c, f"claims[{i}]"))
+    return out
+
+
+def _build(
+    tmp: pathlib.Path,
+    experiment: Experiment,
+    params: dict,
+    quick: bool,
+    result: ExperimentResult,
+    dt_check: dict | None,
+    prov: dict,
+) -> dict:
+    if not isinstance(result, ExperimentResult):
+        raise OutputError(
+            f"{experiment.name}.run() must return an ExperimentResult, got {type(result).__name__}"
+        )
+    runs = {}
+    for name, run in result.runs.items():
+        if not isinstance(name, str) or not _RUN_NAME.fullmatch(name) or name == "summary":
+            raise OutputError(f"{experiment.name}: run name {name!r} is not a usable file name")
+        file = None
+        if getattr(run, "data", None) is not None:
+            ds = run.data
+            _check_units(ds, name)
+            file = f"{name}.nc"
+            ds = ds.copy()
+            ds.attrs = {
+                **ds.attrs,
+                "banach_experiment": experiment.name,
+                "banach_run": name,
+                "banach_version": str(prov.get("banach")),
+            }
+            ds.to_netcdf(tmp / file, engine=NETCDF_ENGINE, format=NETCDF_FORMAT)
+        runs[name] = _run_entry(name, run, file)
+
+    figures = _figures(experiment.figures(result, params, tmp), tmp, experiment.name)
+    claims = _claims(experiment.claims(result, params), experiment.name)
+
+    summary = {
+        "experiment": experiment.name,
+        "thesis_section": experiment.thesis_section,
+        "thesis_figures": list(experiment.thesis_figures),
+        "quick": bool(quick),
+        "parameters": to_json(params, "parameters"),
+        "parameter_units": {p.name: p.unit for p in experiment.params if p.unit and p.name in params},
+        "parameters_hash": parameters_hash(params),
+        "provenance": to_json(prov, "provenance"),
+        "runs": runs,
+        "key_metrics": list(experiment.key_metrics),
+        "claims": claims,
+        "figures": figures,
+        "timing": {"compile_s": _metric(result.compile_s, "timing.compile_s"),
+                   "run_s": _metric(result.run_s, "timing.run_s")},
+        "dt_check": to_json(dt_check, "dt_check"),
+        "cohort": None,
+    }
+    text = json.dumps(summary, indent=2, allow_nan=False, ensure_ascii=False)
+    with open(tmp / SUMMARY, "w", encoding="utf-8") as f:
+        f.write(text + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    return summary
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _replace(tmp: pathlib.Path, out: pathlib.Path) -> None:
+    """Rename ``tmp`` to ``out``; an existing ``out`` is renamed away first, then deleted."""
+    old = None
+    if out.exists():
+        old = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        old.rmdir()
+        os.rename(out, old)
+    try:
+        os.rename(tmp, out)
+    except BaseException:
+        if old is not None and not out.exists():
+            os.rename(old, out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def write_experiment(
+    outdir: os.PathLike | str,
+    experiment: Experiment,
+    params: dict,
+    quick: bool,
+    result: ExperimentResult,
+    *,
+    force: bool,
+    dt_check: dict | None = None,
+    provenance: dict | None = None,
+) -> dict:
+    """Write ``outdir`` atomically: ``<run>.nc`` files, figures, ``summary.json``; return the summary.
+
+    Everything is written into a temporary directory beside ``outdir`` (same parent, name
+    ``"." + outdir.name + ".tmp-XXXXXXXX"``), then an existing ``outdir`` is renamed away, the
+    temporary directory renamed into place and the old one deleted. On any exception (or
+    ``KeyboardInterrupt``) the temporary directory is removed and the old ``outdir`` is left as
+    it was. ``outdir`` is checked again with :func:`check_output_dir` first. ``provenance``
+    defaults to :func:`provenance` now; pass the one taken when the run started.
+    """
+    out = _paths(outdir)
+    h = parameters_hash(params)
+    check_output_dir(outdir, h, force, experiment=experiment.name)
+    prov = provenance if provenance is not None else _make_provenance()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; DIR gets the usual mode
+        summary = _build(tmp, experiment, params, quick, result, dt_check, prov)
+        _replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary
+
+
+def load_summary(outdir: os.PathLike | str) -> dict:
+    """The ``summary.json`` of an output directory (:class:`BadInput` if there is none)."""
+    path = _paths(outdir) / SUMMARY
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise BadInput(f"{os.fspath(outdir)}: no {SUMMARY} (not a banach output directory)") from None
+    except ValueError as e:
+        raise BadInput(f"{path}: not valid JSON ({e})") from None
