@@ -60,7 +60,7 @@ class LtiRhc(Experiment):
         Param("tracking_law", "P", "", "first-order law: P (ẋ_opt + Λe) or PI (ẋ_opt + 2Λe + Λ²∫e)", choices=("P", "PI")),
         Param("K_c", 1e4, "m/s", "RFPT offset (Table 2.3)", low=0, low_inclusive=False),
         Param("A_c", 1.3e-4, "s/m", "RFPT gain (Table 2.3)", low=0, low_inclusive=False),
-        Param("B_c", -1.0, "", "RFPT sign, ±1 (Table 2.3)", low=-1, high=1),
+        Param("B_c", -1.0, "", "RFPT sign (Table 2.3)", choices=(-1.0, 1.0)),
         Param("A_1", 1.1, "m", "tracking-cost scale (Table 2.3)", low=0, low_inclusive=False),
         Param("alpha_1", 1.0, "", "tracking-cost exponent", low=0, low_inclusive=False),
         Param("A_2", 5e-3, "N", "control-cost scale", low=0, low_inclusive=False),
@@ -85,8 +85,6 @@ class LtiRhc(Experiment):
     )
 
     def check(self, params):
-        if params["B_c"] not in (-1.0, 1.0):
-            raise BadInput(f"parameter B_c={params['B_c']!r}: must be -1 or 1")
         _sweep(params["sweep_horizons"])
         steps = round(params["t_end"] / params["dt"])
         if steps < params["horizon"]:
