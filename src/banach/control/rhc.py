@@ -136,15 +136,16 @@ class RecedingHorizon(eqx.Module):
         xs = out[0]
         finite_steps = jnp.all(jnp.isfinite(xs), axis=1) & jnp.all(jnp.isfinite(out[2]), axis=1)
         solver_ok = (rep.status != DIVERGED) & jnp.all(jnp.isfinite(z))
-        ok = solver_ok & jnp.all(finite_steps)
-        newly_dead = ~carry.dead & ~ok
-        where = jnp.array([h, jnp.where(solver_ok, jnp.argmin(finite_steps), 0),
-                           jnp.where(solver_ok, -1, rep.iterations)])
-        dead = carry.dead | ~ok
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(dead, b, a), new, old)
-        new_carry = _Carry(keep(x_end, carry.x), keep(z[P.sizes[0]:P.sizes[0] + P.sizes[1]].reshape(P.horizon, P.n_u), carry.v_prev),
-                           keep(ad_end, carry.ad_state), dead,
-                           jnp.where(newly_dead, where, carry.diverged_at))
+        dead = carry.dead | ~(solver_ok & jnp.all(finite_steps))
+        location = jnp.array([h, jnp.where(solver_ok, jnp.argmin(finite_steps), 0),
+                              jnp.where(solver_ok, -1, rep.iterations)])
+        _, v_opt, _ = P.split(z)
+
+        def keep(new, old):
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(dead, b, a), new, old)
+
+        new_carry = _Carry(keep(x_end, carry.x), keep(v_opt, carry.v_prev), keep(ad_end, carry.ad_state),
+                           dead, jnp.where(dead & ~carry.dead, location, carry.diverged_at))
         return new_carry, (out, ~dead, rep)
 
 
