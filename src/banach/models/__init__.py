@@ -13,3 +13,6 @@ from .vanderpol import VDP_APPROX as VDP_APPROX
 from .vanderpol import VDP_EXACT as VDP_EXACT
 from .vanderpol import VDP_GENERATOR as VDP_GENERATOR
 from .vanderpol import VanDerPol as VanDerPol
+from .t1dm import T1DM as T1DM
+from .t1dm import T1DM_TABLE_2_1 as T1DM_TABLE_2_1
+from .t1dm import Meals as Meals
