@@ -17,6 +17,7 @@ import os
 os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written headless
 
 import contextlib
+import pathlib
 import io
 import shutil
 import re
@@ -349,8 +350,25 @@ def _on_sigterm(signum, frame):  # pragma: no cover - exercised by hand
     raise _Terminated()
 
 
+def _persistent_compilation_cache() -> None:
+    """Keep compiled executables between runs (JAX's persistent cache; docs/decisions.md).
+
+    ``BANACH_JAX_CACHE`` names the directory (default ``~/.cache/banach/jax``); ``off`` disables it.
+    """
+    where = os.environ.get("BANACH_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "banach" / "jax"))
+    if where.lower() in ("", "0", "off", "no", "false"):
+        return
+    import jax
+
+    with contextlib.suppress(Exception):  # a cache that cannot be used only costs time
+        pathlib.Path(where).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The console script: run the CLI and return its exit status (0, 2, 3, 130, 143)."""
+    _persistent_compilation_cache()
     if threading.current_thread() is threading.main_thread():
         with contextlib.suppress(ValueError, OSError):
             signal.signal(signal.SIGTERM, _on_sigterm)

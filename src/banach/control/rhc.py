@@ -190,7 +190,7 @@ class RecedingHorizon(eqx.Module):
         flat = lambda a: a.reshape((T,) + a.shape[2:])
         dv = np.asarray(carry.diverged_at)
         diverged_at = None
-        if bool(carry.dead):
+        if bool(carry.dead) and dv[0] < n_horizons:  # not in a padding horizon of the last chunk
             diverged_at = {"horizon": int(dv[0]), "step": int(dv[1]),
                            "iteration": None if dv[2] < 0 else int(dv[2])}
         return RHCResult(

@@ -5,8 +5,9 @@
 Excel's GRG): *single shooting with a modified Newton method*. The positions are eliminated by
 simulating the approximate model, q = shoot(v), so every iterate is feasible, and Newton's
 method runs on the reduced objective Ĵ(v) = objective(shoot(v), v) with its exact autodiff
-Hessian. A Hessian that is not positive definite is repaired by taking the absolute values of its
-eigenvalues (floored at ``rel_floor``·max|eig|), and an Armijo backtracking line search makes
+Hessian. A positive definite Hessian is factorised by Cholesky; one that is not (or is nearly
+singular) is repaired by taking the absolute values of its eigenvalues (floored at
+``rel_floor``·max|eig|), and an Armijo backtracking line search makes
 every step descend. At the end the multipliers come from the adjoint equations ∂Φ/∂q = 0, so the
 reported ‖∇Φ‖ is the full gradient of the auxiliary function — equal to the reduced gradient
 ‖∇Ĵ‖ up to round-off, because ∂Φ/∂λ (the constraints) and ∂Φ/∂q vanish there.
@@ -97,11 +98,18 @@ class ReferenceNLP(eqx.Module):
         def derivatives(vflat):
             return reduced_derivatives(problem, ctx, vflat.reshape(shape))
 
-        def newton_direction(g, H):
+        def modified_newton(g, H):
             w, Q = jnp.linalg.eigh(H)
             a = jnp.abs(w)
             a = jnp.maximum(a, self.rel_floor * jnp.max(a) + 1e-300)
             return -Q @ ((Q.T @ g) / a)
+
+        def newton_direction(g, H):
+            # Cholesky when H is positive definite (the usual case, ~10x cheaper than eigh)
+            L = jnp.linalg.cholesky(H)
+            pd = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diag(L)) > jnp.sqrt(self.rel_floor) * jnp.max(jnp.diag(L)))
+            return jax.lax.cond(pd, lambda: -jax.scipy.linalg.cho_solve((L, True), g),
+                                lambda: modified_newton(g, H))
 
         def line_search(v, f, g, d):
             slope = g @ d
@@ -152,5 +160,5 @@ class ReferenceNLP(eqx.Module):
         v = v.reshape(shape)
         z = problem.feasible_point(v, ctx)
         gn, obj, res = report_point(problem, ctx, z)
-        gn_first = jnp.linalg.norm(problem.grad(problem.feasible_point(v0, ctx), ctx))
-        return z, SolverReport(it, gn_first, gn, hist, obj, res, status)
+        # at the (feasible) start point ‖∇Φ‖ with adjoint multipliers equals ‖∇Ĵ(v0)‖
+        return z, SolverReport(it, gn0, gn, hist, obj, res, status)

@@ -1,0 +1,182 @@
+"""The reference NLP solver (SPEC §4.3) against an independent solver.
+
+The reference is scipy's SLSQP solving the SAME problem in FULL SPACE: the free positions and the
+controls are the variables, ``problem.constraints`` are equality constraints, objective gradient
+and constraint Jacobian are exact (jax), ftol 1e-15, from the same start (the controls v0 and
+the positions shot from them). ReferenceNLP eliminates the positions by shooting and runs Newton
+on the controls, so the two share only the problem definition.
+
+Measured (this machine, Δt = 1e-3): LTI objectives agree to ≤ 6e-14 relative, vdP to ≤ 2e-16;
+SLSQP needs 10–25 (LTI) and ~200 (vdP) iterations, ReferenceNLP 3–11.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+
+import banach  # noqa: F401  (float64)
+from banach.control.horizon import HorizonContext, HorizonProblem
+from banach.control.solvers import CONVERGED, DIVERGED, MAX_ITER, STALLED, STATUS_NAMES, ReferenceNLP, report_point
+from banach.costs import Power
+from banach.models import LTI_APPROX_UNDER, VDP_APPROX
+
+DT = 1e-3
+N_LTI, N_VDP = 20, 18  # vdP: G = N + 2 = 20 grid points
+REL_TOL = 1e-6
+
+
+class Setup:
+    """A problem, a counting jitted ReferenceNLP.solve, and jitted pieces for SLSQP."""
+
+    def __init__(self, problem, v0_value):
+        self.p = problem
+        self.v0 = jnp.full((problem.horizon, problem.n_u), v0_value)
+        self.traces = 0
+        solver = ReferenceNLP()
+
+        def solve(ctx, z0):
+            self.traces += 1  # Python side effect: counts traces (compilations)
+            return solver.solve(problem, ctx, z0)
+
+        self.solve = jax.jit(solve)
+        a = problem.sizes[0]
+        full = lambda y: jnp.concatenate([y, jnp.zeros(a)])  # λ = 0: Φ = objective
+        self.J = jax.jit(jax.value_and_grad(lambda y, ctx: problem.objective(full(y), ctx)))
+        self.C = jax.jit(lambda y, ctx: jnp.ravel(problem.constraints(full(y), ctx)))
+        self.CJ = jax.jit(jax.jacfwd(lambda y, ctx: jnp.ravel(problem.constraints(full(y), ctx))))
+        self.shoot = jax.jit(lambda v, ctx: problem.shoot(v, ctx))
+        self.report_point = jax.jit(lambda z, ctx: report_point(problem, ctx, z))
+
+    def z0(self):
+        P = self.p
+        return P.join(jnp.zeros((P.horizon, P.n)), self.v0, jnp.zeros((P.horizon, P.n)))
+
+    def ours(self, ctx):
+        z, rep = self.solve(ctx, self.z0())
+        return z, jax.tree_util.tree_map(np.asarray, rep)
+
+    def slsqp(self, ctx):
+        y0 = np.concatenate([np.ravel(self.shoot(self.v0, ctx)), np.ravel(self.v0)])
+        res = scipy.optimize.minimize(
+            lambda y: tuple(np.asarray(t) for t in self.J(jnp.asarray(y), ctx)), y0, jac=True,
+            method="SLSQP",
+            constraints=[{"type": "eq", "fun": lambda y: np.asarray(self.C(jnp.asarray(y), ctx)),
+                          "jac": lambda y: np.asarray(self.CJ(jnp.asarray(y), ctx))}],
+            options={"ftol": 1e-15, "maxiter": 500})
+        return res
+
+
+def lti_ctx(t0, x0):
+    t = t0 + DT * np.arange(N_LTI + 1)
+    return HorizonContext(jnp.asarray(t0), jnp.array([x0]), jnp.asarray(np.sin(np.pi * t))[:, None])
+
+
+def vdp_ctx(t0, x0, offset):
+    t = t0 + DT * np.arange(N_VDP + 2)
+    return HorizonContext(jnp.asarray(t0), jnp.asarray(x0), jnp.asarray(offset + 0.1 * np.sin(3 * t))[:, None])
+
+
+# The LTI thesis cost (Table 2.3), incl. the smoothed α = 1 kink (ε = 1e-6): measured states below
+# / near the nominal sin(πt) slices. vdP (§3.4 costs): nominal 0.5–0.8 away from the state, so the
+# flat α = 6.1 / α = 8 terms both act and the optimum is well defined (an interior balance).
+LTI_CONTEXTS = {"start": (0.0, 0.0), "mid": (0.5, 0.9), "on": (0.25, float(np.sin(np.pi * 0.25)))}
+VDP_CONTEXTS = {"rest": (0.0, [0.0, 0.0], 0.6), "moving": (0.3, [0.2, -1.0], 0.8)}
+
+
+@pytest.fixture(scope="module")
+def lti_setup():
+    p = HorizonProblem(model=LTI_APPROX_UNDER, dt=DT, horizon=N_LTI, tracking=Power(1.1, 1.0),
+                       control=Power(5e-3, 2.0), terminal=Power(2.5e-2, 8.0))
+    return Setup(p, 0.0)
+
+
+@pytest.fixture(scope="module")
+def vdp_setup():
+    p = HorizonProblem(model=VDP_APPROX, dt=DT, horizon=N_VDP, tracking=Power(0.5, 6.1),
+                       control=Power(100.0, 8.0), control_weight=100.0)
+    return Setup(p, 50.0)
+
+
+@pytest.fixture(scope="module")
+def results(lti_setup, vdp_setup):
+    """Both solvers on every context, computed once."""
+    out = {}
+    for name, (t0, x0) in LTI_CONTEXTS.items():
+        ctx = lti_ctx(t0, x0)
+        out["lti-" + name] = (lti_setup, ctx, *lti_setup.ours(ctx), lti_setup.slsqp(ctx))
+    for name, (t0, x0, off) in VDP_CONTEXTS.items():
+        ctx = vdp_ctx(t0, x0, off)
+        out["vdp-" + name] = (vdp_setup, ctx, *vdp_setup.ours(ctx), vdp_setup.slsqp(ctx))
+    return out
+
+
+CASES = ["lti-start", "lti-mid", "lti-on", "vdp-rest", "vdp-moving"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_objective_matches_slsqp(case, results):
+    setup, ctx, z, rep, res = results[case]
+    assert res.success, res.message
+    # SLSQP's point is feasible too (else its objective is not comparable)
+    assert np.max(np.abs(np.asarray(setup.C(jnp.asarray(res.x), ctx)))) <= 1e-10
+    ours, theirs = float(rep.objective), float(res.fun)
+    rel = abs(ours - theirs) / abs(theirs)
+    print(f"{case}: ReferenceNLP {ours!r} ({STATUS_NAMES[int(rep.status)]}, {int(rep.iterations)} it)"
+          f" vs SLSQP {theirs!r} ({res.nit} it): rel diff {rel:.2e}")
+    assert rel <= REL_TOL
+    # the reference really reaches the optimum: not worse than SLSQP
+    assert ours <= theirs + REL_TOL * abs(theirs)
+    # and the same minimiser (controls), on the scale of the controls
+    a, b, _ = setup.p.sizes
+    v_ours, v_theirs = np.asarray(z[a:a + b]), res.x[a:a + b]
+    assert np.max(np.abs(v_ours - v_theirs)) <= 1e-4 * np.max(np.abs(v_theirs))
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_report(case, results):
+    setup, ctx, z, rep, _ = results[case]
+    assert int(rep.status) in (CONVERGED, STALLED), STATUS_NAMES[int(rep.status)]
+    assert 1 <= int(rep.iterations) <= ReferenceNLP().max_iter
+    assert float(rep.grad_norm) <= 1e-6 * float(rep.grad_norm_first)  # measured ≤ 1e-8
+    assert float(rep.constraint_residual) <= 1e-10
+    # the history: its first entry is the start's gradient norm, NaN after the last iteration
+    hist = rep.grad_norm_history
+    it = int(rep.iterations)
+    assert hist.shape == (ReferenceNLP().max_iter + 1,)
+    np.testing.assert_allclose(hist[0], rep.grad_norm_first, rtol=1e-6)
+    assert np.all(np.isfinite(hist[: it + 1])) and np.all(np.isnan(hist[it + 1:]))
+    # the reported numbers are those of the returned point (‖∇Φ‖ there is round-off: compare it
+    # on the scale of the start's gradient)
+    gn, obj, res = (float(a) for a in setup.report_point(z, ctx))
+    np.testing.assert_allclose(obj, rep.objective, rtol=1e-13)
+    np.testing.assert_allclose(res, rep.constraint_residual, rtol=1e-6, atol=1e-18)
+    assert abs(gn - float(rep.grad_norm)) <= 1e-9 * float(rep.grad_norm_first)
+    # the returned multipliers are the adjoint ones: ‖∇Φ‖ (full space) is small too
+    assert gn <= 1e-6 * float(rep.grad_norm_first)
+
+
+def test_second_call_does_not_recompile(lti_setup, results):
+    before = lti_setup.traces  # the module fixture solved two LTI contexts with one trace
+    assert before == 1
+    z, rep = lti_setup.ours(lti_ctx(0.25, 0.5))  # a new context, same shapes/dtypes
+    assert lti_setup.traces == 1
+    assert lti_setup.solve._cache_size() == 1
+    assert int(rep.status) in (CONVERGED, STALLED)
+
+
+def test_nan_context_reports_diverged(lti_setup):
+    ctx = lti_ctx(0.0, np.nan)
+    z, rep = lti_setup.ours(ctx)  # no exception
+    assert int(rep.status) == DIVERGED == 3
+    assert lti_setup.traces == 1  # same executable
+    # NaN in the nominal too
+    bad = ctx._replace(x0=jnp.array([0.0]), y_nom=ctx.y_nom.at[3, 0].set(jnp.nan))
+    _, rep2 = lti_setup.ours(bad)
+    assert int(rep2.status) == DIVERGED
+
+
+def test_status_codes_are_distinct():
+    assert len({CONVERGED, MAX_ITER, STALLED, DIVERGED}) == 4
+    assert STATUS_NAMES[DIVERGED] == "diverged"
