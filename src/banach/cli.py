@@ -158,7 +158,7 @@ def _experiment_help(ctx: click.Context, exp: Experiment) -> str:
     from rich.console import Console
     from rich.table import Table
 
-    width = shutil.get_terminal_size((100, 24)).columns
+    width = max(shutil.get_terminal_size((100, 24)).columns, 100)
     console = Console(highlight=False, markup=False, record=True, file=io.StringIO(), width=width)
     console.print(f"Usage: {ctx.command_path} {exp.name} [--set KEY=VALUE]... [OPTIONS]\n")
     figs = ", ".join(exp.thesis_figures)
@@ -176,7 +176,7 @@ def _experiment_help(ctx: click.Context, exp: Experiment) -> str:
     console.print("Parameters (--set KEY=VALUE, or KEY = VALUE in the --config TOML file):")
     table = Table(box=None, header_style="bold", pad_edge=False, padding=(0, 2, 0, 2))
     for col, wrap in (("key", False), ("default", False), ("unit", False),
-                      ("allowed", True), ("doc", True)):
+                      ("allowed", False), ("doc", True)):
         table.add_column(col, no_wrap=not wrap)
     for p in exp.params:
         default = _show(p.default)
