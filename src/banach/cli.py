@@ -156,9 +156,8 @@ def list_command(names: bool) -> None:
 def _experiment_help(ctx: click.Context, exp: Experiment) -> str:
     """The help of `banach run NAME --help`: the experiment, its parameters, the options."""
     from rich.console import Console
-    from rich.table import Table
 
-    width = max(shutil.get_terminal_size((100, 24)).columns, 100)
+    width = max(shutil.get_terminal_size((100, 24)).columns, 60)
     console = Console(highlight=False, markup=False, record=True, file=io.StringIO(), width=width)
     console.print(f"Usage: {ctx.command_path} {exp.name} [--set KEY=VALUE]... [OPTIONS]\n")
     figs = ", ".join(exp.thesis_figures)
@@ -174,14 +173,12 @@ def _experiment_help(ctx: click.Context, exp: Experiment) -> str:
                                     subsequent_indent="    ", break_on_hyphens=False))
     console.print()
     console.print("Parameters (--set KEY=VALUE, or KEY = VALUE in the --config TOML file):")
-    table = Table(box=None, header_style="bold", pad_edge=False, padding=(0, 2, 0, 2))
-    for col, wrap in (("key", False), ("default", False), ("unit", False),
-                      ("allowed", False), ("doc", True)):
-        table.add_column(col, no_wrap=not wrap)
-    for p in exp.params:
-        default = _show(p.default)
-        table.add_row(p.name, default, p.unit, p.allowed(), p.doc)
-    console.print(table)
+    for p in exp.params:  # one line per key (never wrapped), then its doc
+        unit = f" {p.unit}" if p.unit else ""
+        console.print(f"  {p.name} = {_show(p.default)}{unit}    allowed: {p.allowed()}", soft_wrap=True)
+        if p.doc:
+            console.print(textwrap.fill(p.doc, width - 2, initial_indent="      ",
+                                        subsequent_indent="      "))
     formatter = ctx.make_formatter()
     ctx.command.format_options(ctx, formatter)
     text = "\n".join(line.rstrip() for line in console.export_text(styles=False).splitlines())
