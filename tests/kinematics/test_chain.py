@@ -1,0 +1,412 @@
+"""Tests for banach.kinematics.chain (SPEC §5.1–5.2, thesis (4.7)–(4.16), Table 4.1).
+
+References: a plain NumPy/scipy product of homogeneous matrices, autodiff (jax.jacfwd),
+central finite differences, closed forms of the planar arm, scipy rotations.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import banach  # noqa: F401  (float64)
+from banach.kinematics import (
+    EIGHT_AXIS_ANGLES,
+    EIGHT_AXIS_AXES,
+    SerialChain,
+    eight_axis_canonical,
+    eight_axis_exact,
+    eight_axis_shifts,
+    perturb,
+    perturbed,
+    planar_2dof,
+    planar_critical_distance,
+    planar_jacobian,
+    planar_position,
+    pose_output,
+    split_output,
+)
+
+N_SAMPLES = 16
+FD_STEP = 1e-6
+
+
+def _evaluate_one(chain, q):
+    """Everything the tests compare, for one q (compiled once per chain structure)."""
+    R, p = chain.forward(q)
+    Om, v = chain.tangents(q)
+    return dict(
+        R=R,
+        p=p,
+        x=chain.output(q),
+        J=chain.jacobian(q),
+        J_ad=chain.jacobian_autodiff(q),
+        Om=Om,
+        v=v,
+        J6=chain.jacobian6(q),
+    )
+
+
+evaluate = jax.jit(jax.vmap(_evaluate_one, in_axes=(None, 0)))
+
+
+def _task_one(chain, q, R_t, p_t):
+    e = chain.task6_error(q, R_t, p_t)
+    de_dq = jax.jacfwd(chain.task6_error)(q, R_t, p_t)
+    return e, de_dq, chain.pose_errors(q, R_t, p_t)
+
+
+task_eval = jax.jit(jax.vmap(_task_one, in_axes=(None, 0, 0, 0)))
+
+
+CANONICAL = eight_axis_canonical()
+EXACT = eight_axis_exact()
+
+
+def mixed_chain():
+    """A 4-joint chain with a prismatic joint, a tool rotation and a base transform."""
+    rng = np.random.default_rng(3)
+    axes = rng.standard_normal((4, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    return SerialChain(
+        axes,
+        rng.standard_normal((4, 3)),
+        [0.3, -0.2, 0.5],
+        ("revolute", "prismatic", "revolute", "revolute"),
+        tool_rotation=Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix(),
+        base_rotation=Rotation.from_rotvec([1.0, 0.4, -0.7]).as_matrix(),
+        base_position=[0.1, 0.2, -0.3],
+    )
+
+
+MIXED = mixed_chain()
+CHAINS = {"canonical": CANONICAL, "exact": EXACT, "mixed": MIXED}
+
+
+def random_q(chain, seed):
+    """N_SAMPLES joint vectors: row 0 is the home position q = 0, the rest uniform in ±π."""
+    qs = np.random.default_rng(seed).uniform(-np.pi, np.pi, (N_SAMPLES, chain.n_joints))
+    qs[0] = 0.0
+    return qs
+
+
+_RESULTS = {}
+
+
+def results(name):
+    """evaluate() on the chain's standard samples, computed once per test session."""
+    if name not in _RESULTS:
+        chain = CHAINS[name]
+        qs = random_q(chain, 1)
+        _RESULTS[name] = qs, {k: np.asarray(v) for k, v in evaluate(chain, qs).items()}
+    return _RESULTS[name]
+
+
+def fd_jacobian(chain, q, h=FD_STEP):
+    """Central differences of the 12-row output at q, evaluated with the same executable as
+    :func:`results` (the 2n shifted points padded to a batch of N_SAMPLES)."""
+    n = chain.n_joints
+    shifted = np.concatenate([q + h * np.eye(n), q - h * np.eye(n)])
+    batch = np.zeros((N_SAMPLES, n))
+    batch[: 2 * n] = shifted
+    x = np.asarray(evaluate(chain, batch)["x"])[: 2 * n]
+    return ((x[:n] - x[n:]) / (2 * h)).T
+
+
+def reference_pose(chain, q):
+    """Plain NumPy FK: B · Π H_i(q_i) · [[R̃, r̃], [0, 1]] with scipy rotations (4.7)."""
+    P = np.eye(4)
+    P[:3, :3] = np.asarray(chain.base_rotation)
+    P[:3, 3] = np.asarray(chain.base_position)
+    for i, kind in enumerate(chain.joint_types):
+        H = np.eye(4)
+        e, r = np.asarray(chain.axes[i]), np.asarray(chain.shifts[i])
+        if kind == "revolute":
+            H[:3, :3] = Rotation.from_rotvec(e * q[i]).as_matrix()
+            H[:3, 3] = r
+        else:
+            H[:3, 3] = r + q[i] * e
+        P = P @ H
+    tool = np.eye(4)
+    tool[:3, :3] = np.asarray(chain.tool_rotation)
+    tool[:3, 3] = np.asarray(chain.tool_point)
+    P = P @ tool
+    return P[:3, :3], P[:3, 3]
+
+
+def np_hat(w):
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+
+
+# ------------------------------------------------------------------------------------------
+# Forward kinematics
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(CHAINS))
+def test_forward_matches_numpy_reference(name):
+    chain = CHAINS[name]
+    qs, res = results(name)
+    R, p, x = res["R"], res["p"], res["x"]
+    for k in range(len(qs)):
+        R_ref, p_ref = reference_pose(chain, qs[k])
+        np.testing.assert_allclose(R[k], R_ref, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(p[k], p_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(R[k].T @ R[k], np.eye(3), rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(x[:, :9], R.reshape(-1, 9))  # row-major pose rows 1–9
+    np.testing.assert_array_equal(x[:, 9:], p)  # location rows 10–12
+    R0, p0 = split_output(x[1])
+    np.testing.assert_array_equal(pose_output(R0, p0), x[1])
+
+
+def test_eight_axis_home_position():
+    # q = 0: every O = I, so r = Σ r^(i) + r̃ and the pose is I (4.7).
+    for name, shifts, tool in (
+        ("canonical", eight_axis_shifts(1.0, 1.5, 2.0), [2.5, 2.5, 2.5]),
+        ("exact", eight_axis_shifts(1.2, 1.8, 2.2), [2.6, 2.4, 2.3]),
+    ):
+        _, res = results(name)
+        np.testing.assert_allclose(res["R"][0], np.eye(3), atol=0)
+        np.testing.assert_allclose(res["p"][0], shifts.sum(axis=1) + tool, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(
+        eight_axis_shifts(1.0, 1.5, 2.0)[1], [0, 0, 0, 0, 0, 2.0, -1.5, 1.5]
+    )  # the restored row of (4.9)
+
+
+def test_canonical_q1_motion_keeps_height():
+    # §4.2.1.1: moving q1 alone (axis ∥ X3) keeps X3 of the end point constant.
+    qs = np.zeros((N_SAMPLES, 8)) + np.array([0, 0.3, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6])
+    qs[:, 0] = np.linspace(-np.pi, np.pi, N_SAMPLES)
+    p = np.asarray(evaluate(CANONICAL, qs)["p"])  # same shapes: no new compilation
+    np.testing.assert_allclose(p[:, 2], p[0, 2], rtol=0, atol=1e-13)
+
+
+# ------------------------------------------------------------------------------------------
+# Jacobians: tangents (SPEC §5.1) vs autodiff vs finite differences
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(CHAINS))
+def test_jacobian_analytic_autodiff_fd(name):
+    chain = CHAINS[name]
+    qs, res = results(name)
+    J, J_ad = res["J"], res["J_ad"]
+    scale = max(1.0, np.abs(J).max())
+    assert J.shape == (N_SAMPLES, 12, chain.n_joints)
+    np.testing.assert_allclose(J, J_ad, rtol=0, atol=1e-13 * scale)
+    for k in range(1, 5):
+        J_fd = fd_jacobian(chain, qs[k])
+        np.testing.assert_allclose(J[k], J_fd, rtol=0, atol=1e-8 * scale)  # O(h²) + O(ε/h)
+
+
+@pytest.mark.parametrize("name", ["canonical", "mixed"])
+def test_tangents_match_literal_4x4_products(name):
+    # T_i = P_{i−1}·(dH_i/dq_i·H_i⁻¹)·P_{i−1}⁻¹ with literal 4×4 NumPy matrices (4.14)–(4.16).
+    chain = CHAINS[name]
+    qs, res = results(name)
+    for k in (1, 2):
+        P = np.eye(4)
+        P[:3, :3], P[:3, 3] = np.asarray(chain.base_rotation), np.asarray(chain.base_position)
+        for i, kind in enumerate(chain.joint_types):
+            e, r, qi = np.asarray(chain.axes[i]), np.asarray(chain.shifts[i]), qs[k, i]
+            H, dH = np.eye(4), np.zeros((4, 4))
+            if kind == "revolute":
+                O = Rotation.from_rotvec(e * qi).as_matrix()
+                H[:3, :3], H[:3, 3] = O, r
+                dH[:3, :3] = np_hat(e) @ O
+            else:
+                H[:3, 3] = r + qi * e
+                dH[:3, 3] = e
+            T = P @ dH @ np.linalg.inv(H) @ np.linalg.inv(P)
+            np.testing.assert_allclose(res["Om"][k, i], T[:3, :3], rtol=0, atol=1e-13)
+            np.testing.assert_allclose(res["v"][k, i], T[:3, 3], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(T[3], 0, atol=1e-15)
+            P = P @ H
+
+
+def test_raw_tangent_entries_are_not_the_jacobian():
+    # The literal reading "arrange the tangent's entries in 12 rows" (vec(Ω_i) and v_i) is
+    # wrong; the mapping vec(Ω_i·R), Ω_i·p + v_i is right (SPEC §5.1).
+    _, res = results("canonical")
+    Om, v, R, p, J_ad = res["Om"][1:], res["v"][1:], res["R"][1:], res["p"][1:], res["J_ad"][1:]
+    m = len(Om)
+    raw = np.concatenate([Om.reshape(m, 8, 9), v], axis=2).transpose(0, 2, 1)
+    assert np.abs(raw - J_ad).max() > 5.0  # off by O(10) (SPEC: up to 14)
+    assert np.all(np.abs(raw - J_ad).max(axis=(1, 2)) > 0.5)  # at every sample
+    # mapped by hand from the same blocks, it agrees with autodiff
+    mapped_R = np.einsum("kiab,kbc->kiac", Om, R).reshape(m, 8, 9)
+    mapped_p = np.einsum("kiab,kb->kia", Om, p) + v
+    mapped = np.concatenate([mapped_R, mapped_p], axis=2).transpose(0, 2, 1)
+    np.testing.assert_allclose(mapped, J_ad, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["canonical", "exact"])
+def test_rank_of_12_row_jacobian_is_6(name):
+    _, res = results(name)
+    s = np.linalg.svd(res["J"][1:], compute_uv=False)
+    assert np.all(s[:, 6:] <= 1e-13 * s[:, :1])  # 12 rows, 6 degrees of freedom
+    assert np.all(s[:, 5] > 1e-6 * s[:, 0])  # generic poses: rank exactly 6
+
+
+@pytest.mark.parametrize("name", ["canonical", "mixed"])
+def test_jacobian6_rows(name):
+    _, res = results(name)
+    J6, J12, R = res["J6"], res["J"], res["R"]
+    np.testing.assert_array_equal(J6[:, :3], J12[:, 9:])  # the same position rows
+    # angular rows: ω_i = vee(∂R/∂q_i · Rᵀ)
+    dR = J12[:, :9].reshape(len(R), 3, 3, -1)
+    W = np.einsum("kabi,kcb->kiac", dR, R)
+    omega = 0.5 * np.stack(
+        [W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]],
+        axis=1,
+    )
+    np.testing.assert_allclose(J6[:, 3:], omega, rtol=0, atol=1e-12)
+
+
+def test_task6_error_derivative_and_known_offsets():
+    # On the mixed chain (base transform, prismatic joint, tool rotation):
+    qs, res = results("mixed")
+    R, p = res["R"], res["p"]
+    # at zero error, ∂e/∂q is the 6×n geometric Jacobian (autodiff through so3_log)
+    e0, de_dq, _ = task_eval(MIXED, qs, R, p)
+    np.testing.assert_allclose(e0, 0.0, atol=1e-15)
+    np.testing.assert_allclose(de_dq, res["J6"], rtol=0, atol=1e-12)
+    # R_t = Rot(a, θ)ᵀ·R(q), p_t = p(q) − d  →  e = [d; θ·a], errors (|d|, θ)
+    rng = np.random.default_rng(11)
+    axes = rng.standard_normal((N_SAMPLES, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    theta = rng.uniform(0.01, 3.1, N_SAMPLES)
+    theta[:3] = [1e-9, np.pi - 1e-7, 1e-4]  # near 0 and near π
+    rotvec = axes * theta[:, None]
+    Rt = np.einsum("kba,kbc->kac", Rotation.from_rotvec(rotvec).as_matrix(), R)
+    d = rng.standard_normal((N_SAMPLES, 3))
+    e, _, (pos_err, ang_err) = task_eval(MIXED, qs, Rt, p - d)
+    np.testing.assert_allclose(e[:, :3], d, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(e[:, 3:], rotvec, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(pos_err, np.linalg.norm(d, axis=1), rtol=1e-13)
+    np.testing.assert_allclose(ang_err, theta, rtol=0, atol=1e-13)
+
+
+# ------------------------------------------------------------------------------------------
+# The thesis's 8-axis arm (§4.2)
+# ------------------------------------------------------------------------------------------
+
+
+def test_eight_axis_exact_axis_errors():
+    # e^(i) = O1(φ1)O2(φ2)O3(φ3)ě^(i), angles twice Table 4.1: errors 1.8°–15.4° (SPEC §5.2)
+    ref = np.stack(
+        [
+            Rotation.from_euler("XYZ", EIGHT_AXIS_ANGLES[i]).apply(EIGHT_AXIS_AXES[:, i])
+            for i in range(8)
+        ]
+    )
+    np.testing.assert_allclose(EXACT.axes, ref, rtol=0, atol=1e-15)
+    err = np.degrees(np.arccos(np.clip(np.sum(ref * EIGHT_AXIS_AXES.T, axis=1), -1, 1)))
+    assert round(err.min(), 1) == 1.8 and round(err.max(), 1) == 15.4, err
+    np.testing.assert_allclose(np.linalg.norm(EIGHT_AXIS_AXES, axis=0), 1.0, atol=1e-15)
+    # the same as perturbing the canonical axes deterministically
+    np.testing.assert_allclose(perturb(CANONICAL, EIGHT_AXIS_ANGLES).axes, EXACT.axes, atol=1e-15)
+    np.testing.assert_array_equal(EXACT.shifts, eight_axis_shifts(1.2, 1.8, 2.2).T)
+    np.testing.assert_array_equal(EXACT.tool_point, [2.6, 2.4, 2.3])
+
+
+# ------------------------------------------------------------------------------------------
+# Planar 2-DoF arm (§4.4–4.5)
+# ------------------------------------------------------------------------------------------
+
+planar_v = jax.jit(
+    jax.vmap(lambda c, q: (planar_position(c, q), planar_jacobian(c, q)), in_axes=(None, 0))
+)
+
+
+@pytest.mark.parametrize("L2", [0.5, 1.0, 1.5])
+def test_planar_arm_closed_form(L2):
+    L1 = 1.0
+    arm = planar_2dof(L1, L2)
+    qs = random_q(arm, 9)
+    qs[:2] = [[0.4, 0.0], [1.1, np.pi]]  # stretched and folded: critical points
+    x, J = (np.asarray(a) for a in planar_v(arm, qs))  # one executable for every L2
+    q1, q2 = qs[:, 0], qs[:, 1]
+    x_ref = np.stack(
+        [L1 * np.cos(q1) + L2 * np.cos(q1 + q2), L1 * np.sin(q1) + L2 * np.sin(q1 + q2)], 1
+    )
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-14)
+    J_ref = np.stack(
+        [
+            np.stack([-x_ref[:, 1], -L2 * np.sin(q1 + q2)], 1),
+            np.stack([x_ref[:, 0], L2 * np.cos(q1 + q2)], 1),
+        ],
+        1,
+    )
+    np.testing.assert_allclose(J, J_ref, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.linalg.det(J), L1 * L2 * np.sin(q2), rtol=0, atol=1e-14)
+    # distance from the critical circles, via the law of cosines
+    r = np.sqrt(L1**2 + L2**2 + 2 * L1 * L2 * np.cos(q2))
+    d_ref = np.minimum(np.abs(r - abs(L1 - L2)), np.abs(r - (L1 + L2)))
+    d = np.asarray(planar_critical_distance(x, L1, L2))
+    np.testing.assert_allclose(d, d_ref, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(d[:2], 0.0, atol=1e-14)
+
+
+# ------------------------------------------------------------------------------------------
+# Perturbations, pytree behaviour, bad input
+# ------------------------------------------------------------------------------------------
+
+
+perturbed_j = jax.jit(perturbed)
+perturb_batch = jax.jit(jax.vmap(lambda c, phi: perturb(c, phi).axes, in_axes=(None, 0)))
+
+
+def test_perturbed_chains():
+    key = jax.random.PRNGKey(0)
+    same = perturbed_j(CANONICAL, key, 0.0, 0.0, 0.0)
+    np.testing.assert_array_equal(same.axes, CANONICAL.axes)
+    np.testing.assert_array_equal(same.shifts, CANONICAL.shifts)
+    np.testing.assert_array_equal(same.tool_point, CANONICAL.tool_point)
+    a = perturbed_j(CANONICAL, key, 0.1, 0.1, 0.05)
+    b = perturbed_j(CANONICAL, key, 0.1, 0.1, 0.05)
+    np.testing.assert_array_equal(a.axes, b.axes)  # reproducible from the key
+    np.testing.assert_allclose(np.linalg.norm(a.axes, axis=1), 1.0, atol=1e-15)
+    assert np.abs(a.axes - CANONICAL.axes).max() > 1e-3
+    assert np.abs(a.shifts - CANONICAL.shifts).max() > 1e-3
+    np.testing.assert_allclose(perturb(CANONICAL, length_scales=2.0).shifts, 2 * CANONICAL.shifts)
+    # vmapped over calibration errors: a batch of arms
+    phis = 0.1 * np.random.default_rng(5).standard_normal((5, 8, 3))
+    axes = np.asarray(perturb_batch(CANONICAL, phis))
+    assert axes.shape == (5, 8, 3)
+    np.testing.assert_allclose(axes[2], perturb(CANONICAL, phis[2]).axes, rtol=0, atol=1e-15)
+
+
+def test_jit_reuses_executable_across_chains_of_one_structure():
+    # the canonical, exact and perturbed 8-axis arms share one pytree structure, so a compiled
+    # solver runs on all of them without recompiling
+    traces = []
+
+    @jax.jit
+    def f(chain, q):
+        traces.append(1)
+        return chain.axes @ q[:3] + chain.shifts.sum() + chain.tool_point.sum()
+
+    q = jnp.zeros(8)
+    f(CANONICAL, q)
+    f(EXACT, q + 0.1)
+    f(perturb(CANONICAL, 0.01 * EIGHT_AXIS_ANGLES, 1.1), q)
+    assert len(traces) == 1
+    structure = jax.tree_util.tree_structure(CANONICAL)
+    assert jax.tree_util.tree_structure(EXACT) == structure
+
+
+def test_bad_input_messages():
+    with pytest.raises(ValueError, match=r"q must have shape \(8,\)"):
+        CANONICAL.output(jnp.zeros(7))
+    with pytest.raises(ValueError, match=r"axes\[1\].*norm"):
+        SerialChain([[0, 0, 1], [0, 0, 2]], np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="shifts must have shape"):
+        SerialChain([[0, 0, 1]], np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"joint_types\[0\].*'spherical'"):
+        SerialChain([[0, 0, 1]], np.zeros((1, 3)), joint_types=("spherical",))
+    with pytest.raises(ValueError, match="tool_rotation must be a rotation"):
+        SerialChain([[0, 0, 1]], np.zeros((1, 3)), tool_rotation=2 * np.eye(3))
+    with pytest.raises(ValueError, match="lower <= upper"):
+        SerialChain([[0, 0, 1]], np.zeros((1, 3)), lower=[1.0], upper=[0.0])
