@@ -159,7 +159,10 @@ def run(repeat: int) -> list[Result]:
                                     RFPT(K_C, B_C, A_C))
     x0 = jnp.asarray(X0, dtype=jnp.float64)
 
-    sim = blocked(jax.jit(lambda nom, x0: simulate_tracking(controller, VDP_EXACT, x0, nom, DT)))
+    # the references return the states only, so banach does too (XLA then drops the unused
+    # per-step records); the run with every record is reported as an extra column
+    sim = blocked(jax.jit(lambda nom, x0: simulate_tracking(controller, VDP_EXACT, x0, nom, DT)[:1]))
+    sim_records = blocked(jax.jit(lambda nom, x0: simulate_tracking(controller, VDP_EXACT, x0, nom, DT)))
     sim_args = blocked(eqx.filter_jit(simulate_tracking))
 
     nom_np = np.ascontiguousarray(np.asarray(nominal)[:, :, 0])
@@ -170,6 +173,7 @@ def run(repeat: int) -> list[Result]:
 
     fns = {
         "banach": lambda: sim(nominal, x0),
+        "banach_records": lambda: sim_records(nominal, x0),
         "banach_args": lambda: sim_args(controller, VDP_EXACT, x0, nominal, DT),
         "python": lambda: python_loop(nom_list, *args),
     }
@@ -191,6 +195,7 @@ def run(repeat: int) -> list[Result]:
     common = {
         "banach_ms": ms(tb),
         "banach_spread_ms": [ms(times["banach"]["min_s"]), ms(times["banach"]["max_s"])],
+        "banach_with_records_ms": ms(times["banach_records"]["median_s"]),
         "banach_modules_as_args_ms": ms(times["banach_args"]["median_s"]),
         "diagnostic_scalar_scan_ms": ms(times["scalar_scan"]["median_s"]),
         "diagnostic_scalar_scan_max_abs_x_diff": float(np.max(np.abs(x_banach - np.asarray(scan(nom_scan, q0, qd0))))),
