@@ -1,0 +1,486 @@
+"""Tests of banach.kinematics.ik (SPEC §5.3; thesis Ch. 4; SPEC-NOTES §3).
+
+The arms are written inline here (planar 2-DoF, redundant planar 3-link, a small spatial 3-DoF arm
+with the 12-row output built with Rodrigues' formula), so these tests do not depend on
+banach.kinematics.chain. Independent references: scipy.optimize.least_squares, the closed-form
+local contraction rate, banach.fpt.sigma_iterate, the acos form of the geodesic angle.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+
+import banach  # noqa: F401  (float64)
+from banach.fpt import phi_atanh, phi_linear, sigma_iterate, spectral_radius
+from banach.kinematics import ik
+
+# --------------------------------------------------------------------------------------------
+# Inline arms
+# --------------------------------------------------------------------------------------------
+
+
+class Planar2(eqx.Module):
+    """f(q) = [L1 cos(q1+d1) + L2 cos(q1+q2+d1+d2), L1 sin(…) + L2 sin(…)]; d = angle offsets.
+
+    A module (its parameters are arrays), so arms that differ only in parameters share one
+    compiled solver.
+    """
+
+    L1: jax.Array
+    L2: jax.Array
+    d1: jax.Array
+    d2: jax.Array
+
+    def __call__(self, q):
+        a = q[0] + self.d1
+        b = a + q[1] + self.d2
+        return jnp.array([self.L1 * jnp.cos(a) + self.L2 * jnp.cos(b),
+                          self.L1 * jnp.sin(a) + self.L2 * jnp.sin(b)])
+
+
+def planar2(L1=1.0, L2=1.0, d1=0.0, d2=0.0):
+    return Planar2(*(jnp.asarray(v, dtype=float) for v in (L1, L2, d1, d2)))
+
+
+def planar3(L=(1.0, 0.8, 0.6)):
+    def f(q):
+        c = jnp.cumsum(q)
+        lengths = jnp.asarray(L)
+        return jnp.array([jnp.sum(lengths * jnp.cos(c)), jnp.sum(lengths * jnp.sin(c))])
+
+    return f
+
+
+def _skew(e):
+    return jnp.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
+
+
+def rodrigues(e, t):
+    K = _skew(e)
+    return jnp.eye(3) + jnp.sin(t) * K + (1.0 - jnp.cos(t)) * (K @ K)
+
+
+def spatial3(axis_angles=None, scale=1.0):
+    """A 3-DoF spatial arm (yaw, pitch, pitch); output: vec(R) row-major + tip position (12)."""
+    axes = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    if axis_angles is not None:
+        ex, ey, ez = np.eye(3)
+        for i, (a, b, c) in enumerate(axis_angles):
+            O = rodrigues(jnp.asarray(ex), a) @ rodrigues(jnp.asarray(ey), b) @ rodrigues(
+                jnp.asarray(ez), c
+            )
+            axes[i] = np.asarray(O @ axes[i])
+    shifts = scale * np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.0], [0.8, 0.0, 0.0]])
+    tip = scale * np.array([0.7, 0.0, 0.1])
+
+    def f(q):
+        R = jnp.eye(3)
+        p = jnp.zeros(3)
+        for i in range(3):
+            p = p + R @ shifts[i]
+            R = R @ rodrigues(jnp.asarray(axes[i]), q[i])
+        return jnp.concatenate([R.ravel(), p + R @ tip])
+
+    return f
+
+
+F2 = planar2()
+J2 = jax.jacfwd(F2)
+F3 = planar3()
+J3 = jax.jacfwd(F3)
+F12 = spatial3()
+J12 = jax.jacfwd(F12)
+
+Q_STAR2 = jnp.array([0.7, 1.1])
+Q0_2 = jnp.array([0.2, 0.4])
+
+
+# --------------------------------------------------------------------------------------------
+# Baselines: pinv, DLS, LM against scipy
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [ik.PseudoInverse(), ik.DampedLeastSquares(1e-4), ik.LevenbergMarquardt(tol=1e-12)],
+    ids=["pinv", "dls", "lm"],
+)
+def test_baselines_reach_target_and_agree_with_scipy(solver):
+    # square 2-DoF: unique local solution, so q must agree with scipy's
+    xt = F2(Q_STAR2)
+    q, rep = solver.solve(F2, J2, Q0_2, xt, 200)
+    ref = scipy.optimize.least_squares(
+        lambda q: np.asarray(F2(jnp.asarray(q)) - xt), np.asarray(Q0_2), method="lm",
+        xtol=1e-15, ftol=1e-15, gtol=1e-15,
+    )
+    assert float(rep.residual) < 1e-10
+    np.testing.assert_allclose(np.asarray(q), ref.x, atol=1e-8)
+    assert not bool(rep.diverged)
+
+    if isinstance(solver, ik.DampedLeastSquares):
+        return  # (time budget: the 12-row and redundant cases run for pinv and LM)
+
+    # 12-row output of the spatial 3-DoF arm (JJᵀ is 12 × 12 of rank ≤ 3): pose + position
+    qs = jnp.array([0.5, -0.4, 0.9])
+    xt12 = F12(qs)
+    q0 = jnp.array([0.3, -0.2, 0.6])
+    q12, rep12 = solver.solve(F12, J12, q0, xt12, 200)
+    ref12 = scipy.optimize.least_squares(
+        lambda q: np.asarray(F12(jnp.asarray(q)) - xt12), np.asarray(q0), method="lm",
+        xtol=1e-15, ftol=1e-15, gtol=1e-15,
+    )
+    assert float(rep12.residual) < 1e-10
+    assert float(rep12.pos_err) < 1e-10 and float(rep12.ori_err) < 1e-10
+    np.testing.assert_allclose(np.asarray(q12), ref12.x, atol=1e-8)
+
+    # redundant planar 3-link (n = 3 > m = 2): a solution manifold; both reach it
+    if not isinstance(solver, ik.LevenbergMarquardt):
+        return  # (time budget: the redundant case runs for LM)
+    q3s = jnp.array([0.4, 0.9, -0.6])
+    xt3 = F3(q3s)
+    _, rep3 = solver.solve(F3, J3, jnp.array([0.1, 0.5, 0.2]), xt3, 200)
+    ref3 = scipy.optimize.least_squares(
+        lambda q: np.asarray(F3(jnp.asarray(q)) - xt3), np.array([0.1, 0.5, 0.2]), method="trf",
+        xtol=1e-15, ftol=1e-15, gtol=1e-15,
+    )
+    assert float(rep3.residual) < 1e-10
+    assert np.linalg.norm(ref3.fun) < 1e-10
+
+
+def test_lm_tolerance_stops_early_and_never_increases_residual():
+    xt = F12(jnp.array([0.5, -0.4, 0.9]))
+    lm = ik.LevenbergMarquardt(tol=1e-10)
+    _, rep = lm.solve(F12, J12, jnp.array([0.0, 0.0, 0.0]), xt, 200)
+    assert float(rep.residual) <= 1e-10
+    assert int(rep.iterations) < 30  # measured: a handful
+    # monotone residual: the first k iterations for k = 0…15 (n_iter is an array: one compile)
+    res = [float(lm.solve(F12, J12, jnp.zeros(3), xt, k)[1].residual) for k in range(16)]
+    assert all(b <= a for a, b in itertools.pairwise(res))
+
+
+# --------------------------------------------------------------------------------------------
+# FPT-Jᵀ: the SPEC-NOTES §3.1 check, suggest_A, the linear rate, singular targets
+# --------------------------------------------------------------------------------------------
+
+
+def test_fpt_jt_spec_notes_31_and_suggest_A():
+    """2-DoF L1 = L2 = 1, φ_atanh, cold start q0 = (0.2, 0.4), target f(0.7, 1.1), 300 steps."""
+    xt = F2(Q_STAR2)
+
+    def final(A):
+        return float(ik.FPTJacobianTranspose(A=A).solve(F2, J2, Q0_2, xt, 300)[1].residual)
+
+    r_m3, r_m1, r_m03 = final(-3.0), final(-1.0), final(-0.3)
+    assert r_m3 > 0.1  # A = −3: no convergence (measured 0.69, bounded oscillation)
+    assert r_m1 < 1e-11  # A = −1: measured 7.0e-13 (SPEC-NOTES: 1.9e-12 from its start)
+    assert 1e-6 < r_m03 < 1e-3  # A = −0.3: slow, measured 1.2e-4 (SPEC-NOTES: 2.6e-5)
+    # the rule: A = −1/(φ'·λ_max(JᵀJ)) at the cold start converges where A = −3 does not
+    A = ik.suggest_A(J2(Q0_2), phi_atanh)
+    assert -1.0 < float(A) < -0.3  # λ_max = 4.81 at q0 → A = −0.524
+    assert final(A) < 1e-6  # measured 3.2e-7
+    with pytest.raises(ValueError, match="fraction"):
+        ik.suggest_A(J2(Q0_2), phi_atanh, fraction=2.0)
+
+
+@pytest.mark.parametrize("phi, A", [(phi_linear, None), (phi_atanh, -1.0)], ids=["linear", "atanh"])
+def test_fpt_jt_linear_rate_matches_prediction(phi, A):
+    xt = F2(Q_STAR2)
+    J = J2(Q_STAR2)
+    lam = np.linalg.eigvalsh(np.asarray(J.T @ J))
+    A = float(ik.suggest_A(J, phi)) if A is None else A
+    predicted = float(spectral_radius(A, J.T @ J, phi))  # max |eig(I + φ'·A·JᵀJ)|
+    assert predicted == pytest.approx(max(abs(1.0 + A * phi.slope * lam)), rel=1e-12)
+    slow = 1.0 - abs(A) * phi.slope * lam[0]  # 1 − |A|·φ'·σ_min²
+    assert predicted == pytest.approx(slow, rel=1e-12)  # the slow mode dominates here
+    solver = ik.FPTJacobianTranspose(A=A, phi=phi)
+    q0 = jnp.array([0.6, 1.2])
+    res = {k: float(solver.solve(F2, J2, q0, xt, k)[1].residual) for k in (60, 100)}
+    measured = (res[100] / res[60]) ** (1 / 40)
+    # measured 0.94164 vs 0.94173 (linear, A = suggest_A), 0.914635 vs 0.914652 (atanh, A = −1)
+    assert measured == pytest.approx(predicted, rel=2e-4)
+
+
+def test_fpt_jt_stagnates_at_singular_targets_with_bounded_steps():
+    A = ik.suggest_A(J2(jnp.zeros(2)), phi_atanh)  # λ_max = 5 at the outstretched arm
+    fpt = ik.FPTJacobianTranspose(A=A)
+    q0 = jnp.array([0.3, 0.8])
+    # outstretched (reachable, singular): sublinear creep, no blow-up
+    xt = jnp.array([2.0, 0.0])
+    _, r1 = fpt.solve(F2, J2, q0, xt, 100)
+    q, r2 = fpt.solve(F2, J2, q0, xt, 3000)
+    assert np.all(np.isfinite(np.asarray(q))) and not bool(r2.diverged)
+    assert float(r2.inner_step_max) < 0.81
+    assert float(r2.residual) < float(r1.residual)  # still creeping (measured 0.034 → 0.0020)
+    assert float(r2.residual) > 1e-4  # but not converged: stagnation, not linear convergence
+    # unreachable along the singular direction: FPT settles at the best reachable point (0.5 off)
+    xt = jnp.array([2.5, 0.0])
+    q, r = fpt.solve(F2, J2, q0, xt, 1000)
+    assert float(r.residual) == pytest.approx(0.5, abs=1e-9)
+    assert float(r.inner_step_max) < 0.81
+    # ... where the undamped pseudo-inverse takes huge joint steps (measured > 1e3 rad)
+    _, rp = ik.PseudoInverse().solve(F2, J2, q0, xt, 300)
+    assert float(rp.inner_step_max) > 100.0
+
+
+# --------------------------------------------------------------------------------------------
+# Adaptive FPT with an approximate Jacobian (our reconstruction of (4.3)/(4.11))
+# --------------------------------------------------------------------------------------------
+
+
+def test_adaptive_reduces_to_plain_and_keeps_the_exact_fixed_point():
+    xt = F2(Q_STAR2)
+    plain = ik.FPTJacobianTranspose(A=-1.0)
+    frozen = ik.AdaptiveAbstractRotation(A=-1.0, lam_a=0.0)
+    qp, _ = plain.solve(F2, J2, Q0_2, xt, 80)
+    qa, ra = frozen.solve(F2, J2, Q0_2, xt, 80)
+    np.testing.assert_allclose(np.asarray(qa), np.asarray(qp), atol=1e-14)
+    assert float(ra.rotation) == 0.0 and float(ra.xi) == 0.0
+    # learning on: T_N(0) = 0, so the exact solution is still reached to round-off
+    qa, ra = ik.AdaptiveAbstractRotation(A=-1.0, R_a=3.0, lam_a=1.0).solve(F2, J2, Q0_2, xt, 300)
+    assert float(ra.residual) < 1e-12
+    assert float(ra.rotation) > 1e-3  # it did rotate
+
+
+def test_adaptive_learning_step_matches_the_model_prediction():
+    """With λ_a = 1 the corrected observation of the step just taken equals the model's."""
+    f_true = planar2(1.1, 0.9, 0.6, 0.4)
+    xt = f_true(Q_STAR2)
+    solver = ik.AdaptiveAbstractRotation(A=-0.5, R_a=3.0, lam_a=1.0)
+    s0 = solver.init(f_true, J2, Q0_2, xt)
+    s1, info = eqx.filter_jit(solver.step)(f_true, J2, xt, s0)
+    Jm = J2(Q0_2)
+    b_raw = Jm.T @ (s1.x - s0.x)
+    a_raw = Jm.T @ (Jm @ (s1.q - s0.q))
+    np.testing.assert_allclose(np.asarray(solver._T(s1.aux, b_raw)), np.asarray(a_raw), atol=1e-12)
+    N = np.asarray(s1.aux)
+    np.testing.assert_allclose(N.T @ N, np.eye(3), atol=1e-13)
+    assert float(info.xi) > 0.0
+
+
+def _batch(f_true, n=24, seed=0):
+    rng = np.random.default_rng(seed)
+    qs = rng.uniform([-1.5, 0.4], [1.5, 2.6], size=(n, 2))
+    q0 = qs + rng.normal(0.0, 0.3, qs.shape)
+    return jnp.asarray(q0), jax.vmap(f_true)(jnp.asarray(qs))
+
+
+def _success(solver, f_true, jac, q0, xt, n_iter, tol=1e-8):
+    run = jax.vmap(lambda a, b: solver.solve(f_true, jac, a, b, n_iter)[1])
+    rep = run(q0, xt)
+    assert np.all(np.isfinite(np.asarray(rep.q)))
+    return float(np.mean(np.asarray(rep.residual) < tol))
+
+
+def test_adaptive_vs_plain_with_an_approximate_jacobian():
+    """Model: L1 = L2 = 1, no offsets. Exact arms: a small and a large calibration error.
+
+    Measured (24 targets, cold starts 0.3 rad off, A = −0.5, φ_atanh, 1000 inner steps,
+    success = residual < 1e-8): small error (L 1.05/0.97, offsets 0.05/0.03 rad; Re λ(J̌ᵀJ) > 0):
+    plain 0.83, adaptive 0.83 (both 0.96 after 2000 steps: the rest are slow, near-outstretched
+    targets); large error (L 1.1/0.9, offsets 80°/60°; J̌ᵀJ has eigenvalues with negative real
+    parts): plain 0.00, adaptive with R_a = 3, λ_a = 1: 1.00, the thesis values R_a = 100,
+    λ_a = 5e-4: 0.00.
+    """
+    small = planar2(1.05, 0.97, 0.05, 0.03)
+    large = planar2(1.1, 0.9, np.deg2rad(80), np.deg2rad(60))
+    plain = ik.FPTJacobianTranspose(A=-0.5)
+    adaptive = ik.AdaptiveAbstractRotation(A=-0.5, R_a=3.0, lam_a=1.0)
+    thesis = ik.AdaptiveAbstractRotation(A=-0.5)  # R_a = 100, λ_a = 5e-4
+    q_sol = jnp.array([0.3, 1.4])
+
+    def min_re_eig(f_true):
+        M = J2(q_sol).T @ jax.jacfwd(f_true)(q_sol)
+        return np.min(np.linalg.eigvals(np.asarray(M)).real)
+
+    assert min_re_eig(small) > 0
+    q0, xt = _batch(small)
+    s_plain = _success(plain, small, J2, q0, xt, 1000)
+    s_adaptive = _success(adaptive, small, J2, q0, xt, 1000)
+    assert s_plain >= 0.8 and abs(s_adaptive - s_plain) <= 1 / 24
+
+    assert min_re_eig(large) < 0  # the plain local map I + Aφ'J̌ᵀJ expands a direction
+    q0, xt = _batch(large)
+    assert _success(plain, large, J2, q0, xt, 1000) == 0.0
+    assert _success(thesis, large, J2, q0, xt, 1000) <= 0.1
+    assert _success(adaptive, large, J2, q0, xt, 1000) >= 0.9
+
+
+def test_adaptive_bad_input():
+    with pytest.raises(ValueError, match="R_a"):
+        ik.AdaptiveAbstractRotation(R_a=1.0)
+    with pytest.raises(ValueError, match=r"F\[1\]"):
+        ik.AdaptiveAbstractRotation(F=[1.0, 0.0])
+    with pytest.raises(ValueError, match=r"W\[0\]"):
+        ik.AdaptiveAbstractRotation(W=[1.5, 1.0])
+    with pytest.raises(ValueError, match="F must hold the 2"):
+        ik.AdaptiveAbstractRotation(F=[1.0, 1.0, 1.0]).solve(F2, J2, Q0_2, F2(Q_STAR2), 5)
+
+
+def test_adaptive_weights_block_joints():
+    """𝓦_ii small freezes joint i (the thesis's q7, q8 run), here on the redundant 3-link arm."""
+    xt = F3(jnp.array([0.4, 0.9, -0.6]))
+    q0 = jnp.array([0.1, 0.5, 0.2])
+    free = ik.AdaptiveAbstractRotation(A=-0.5, W=[1.0, 1.0, 1.0])
+    blocked = ik.AdaptiveAbstractRotation(A=-0.5, W=[1.0, 1.0, 0.01])
+    qf, rf = free.solve(F3, J3, q0, xt, 1000)
+    qb, rb = blocked.solve(F3, J3, q0, xt, 1000)
+    assert float(rf.residual) < 1e-8 and float(rb.residual) < 1e-8
+    assert abs(float(qb[2] - q0[2])) <= 0.1 * abs(float(qf[2] - q0[2]))
+
+
+# --------------------------------------------------------------------------------------------
+# Jacobian-free σ solver
+# --------------------------------------------------------------------------------------------
+
+
+def nominal_2dof(n_points):
+    s = jnp.linspace(0.0, 1.0, n_points)
+    w = jnp.sin(2 * jnp.pi * s)
+    q = jnp.stack([(jnp.pi / 2) * w, jnp.pi * w**3], 1)  # SPEC §5.3's fixed nominal
+    return q, jax.vmap(F2)(q)
+
+
+def test_sigma_square_only():
+    sig = ik.SigmaJacobianFree()
+    with pytest.raises(ValueError, match=r"dim q = 3 but dim x = 2"):
+        sig.solve(F3, None, jnp.zeros(3), jnp.array([1.0, 1.0]), 10)
+    with pytest.raises(ValueError, match="smoothing"):
+        ik.SigmaJacobianFree(smoothing="sometimes")
+
+
+def test_sigma_resets_per_point_and_matches_sigma_iterate():
+    """Unsmoothed track == one banach.fpt.sigma_iterate call per point (σ = +1 at each start)."""
+    q_nom, x_nom = nominal_2dof(401)  # 400 targets: the same shapes as the next test (one compile)
+    sig = ik.SigmaJacobianFree(smoothing=None)
+    q_ini = q_nom[0] + 0.05
+    qs, rep = sig.track(F2, None, q_ini, x_nom[1:], 15)
+    reference = jax.jit(lambda q, t: sigma_iterate(F2, q, t, -3.0, 15, phi_atanh))
+    q = q_ini
+    for k in range(40):
+        q, info = reference(q, x_nom[k + 1])
+        np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(q), atol=1e-12)
+        assert int(rep.sigma_changes[k]) == int(info["sigma_changes"])
+    assert int(jnp.max(rep.sigma_changes)) > 0
+    # without smoothing every inner step is bounded by the φ_atanh step bound
+    assert float(jnp.max(rep.inner_step_max)) < 0.81
+
+
+def test_sigma_smoothing_bounds_joint_steps():
+    q_nom, x_nom = nominal_2dof(400)  # a coarse grid: the unsmoothed increments are larger
+    raw = ik.SigmaJacobianFree(smoothing=None)
+    per_point = ik.SigmaJacobianFree()
+    per_step = ik.SigmaJacobianFree(smoothing="per_step")
+    _, r_raw = raw.track(F2, None, q_nom[0], x_nom, 15)
+    _, r_pp = per_point.track(F2, None, q_nom[0], x_nom, 15)
+    _, r_ps = per_step.track(F2, None, q_nom[0], x_nom, 15)
+    dq_max = 8e-3
+    assert float(jnp.max(r_raw.joint_step)) > dq_max  # the bound is active
+    assert float(jnp.max(r_raw.inner_step_max)) < 0.81
+    # every per-point joint step (≤: tanh rounds to 1 for increments ≳ 19·Δq_max)
+    assert float(jnp.max(r_pp.joint_step)) <= dq_max * (1 + 1e-12)  # (+ round-off of q)
+    assert float(jnp.max(r_ps.inner_step_max)) <= dq_max * (1 + 1e-12)  # every inner step
+    assert float(jnp.max(r_ps.joint_step)) <= 15 * dq_max * (1 + 1e-12)
+    # point 0 is the start pose itself (residual 0 ≤ tol = 0: no iterations), then 15 each
+    np.testing.assert_array_equal(np.asarray(r_pp.iterations), [0] + [15] * 399)
+
+
+# --------------------------------------------------------------------------------------------
+# Trajectories, batches, divergence, reports
+# --------------------------------------------------------------------------------------------
+
+
+def test_track_warm_start_and_iteration_schedule():
+    s = jnp.linspace(0.0, 1.0, 30)
+    angle = 2 * jnp.pi * s
+    x_path = jnp.stack([1.2 + 0.3 * jnp.cos(angle), 0.5 + 0.3 * jnp.sin(angle)], 1)
+    q_ini = jnp.array([0.0, 1.0])
+    fpt = ik.FPTJacobianTranspose(A=-1.0)
+    qs, rep = fpt.track(F2, J2, q_ini, x_path, 10, n_iter_first=60, n_first=5)
+    np.testing.assert_array_equal(np.asarray(rep.iterations), [60] * 5 + [10] * 25)
+    # warm start: the same as chaining single solves from the previous q
+    q = q_ini
+    for k in range(30):
+        q, _ = fpt.solve(F2, J2, q, x_path[k], 60 if k < 5 else 10)
+        np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(q), atol=1e-13)
+    np.testing.assert_allclose(
+        np.asarray(rep.joint_step[1:]),
+        np.max(np.abs(np.diff(np.asarray(qs), axis=0)), 1),
+        atol=1e-15,
+    )
+    # 10 inner steps leave a lag well below the point spacing 2π·0.3/29 = 0.065 (measured 0.015)
+    assert float(jnp.max(rep.pos_err)) < 0.02
+    # LM with a tolerance: every point to 1e-10 in a few iterations
+    _, rl = ik.LevenbergMarquardt(tol=1e-10).track(F2, J2, q_ini, x_path, 50)
+    assert float(jnp.max(rl.residual)) <= 1e-10
+    assert int(jnp.max(rl.iterations[1:])) <= 10
+
+
+def test_vmap_batch_equals_per_element_solves():
+    q0, xt = _batch(F2)  # 24 targets (the shapes of the adaptive test: shared compiles)
+    for solver in [ik.LevenbergMarquardt(tol=1e-12), ik.FPTJacobianTranspose(A=-1.0)]:
+        rb = jax.vmap(lambda a, t, solver=solver: solver.solve(F2, J2, a, t, 40)[1])(q0, xt)
+        for i in range(0, 24, 4):
+            qi, ri = solver.solve(F2, J2, q0[i], xt[i], 40)
+            np.testing.assert_allclose(np.asarray(rb.q[i]), np.asarray(qi), atol=1e-13)
+            assert int(rb.iterations[i]) == int(ri.iterations)
+
+
+def test_divergence_is_flagged_never_nan():
+    def f_bad(q):  # an arm model that is undefined for q1 > 1
+        return jnp.where(q[0] < 1.0, F2(q), jnp.nan)
+
+    x_path = jnp.stack([F2(jnp.array([0.2 + 0.1 * k, 0.8])) for k in range(12)])
+    def errors(x, x_target):  # a user-defined error split
+        return jnp.abs(x[0] - x_target[0]), jnp.abs(x[1] - x_target[1])
+
+    qs, rep = ik.PseudoInverse().track(f_bad, J2, jnp.array([0.2, 0.8]), x_path, 5, errors=errors)
+    np.testing.assert_allclose(
+        np.asarray(rep.pos_err), np.abs(np.asarray(rep.x[:, 0] - x_path[:, 0]))
+    )
+    d = np.asarray(rep.diverged)
+    assert d.any() and not d[0]
+    first = int(np.argmax(d))
+    assert d[first:].all()
+    for field in rep:
+        assert np.all(np.isfinite(np.asarray(field, dtype=float)))
+    assert np.all(np.asarray(rep.iterations[first + 1:]) == 0)
+    np.testing.assert_allclose(
+        np.asarray(qs[first:]), np.repeat(np.asarray(qs[first])[None], 12 - first, 0)
+    )
+
+
+def test_orientation_error_against_acos_and_small_angles():
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        e1, e2 = rng.normal(size=3), rng.normal(size=3)
+        R1 = rodrigues(jnp.asarray(e1 / np.linalg.norm(e1)), rng.uniform(-3, 3))
+        R2 = rodrigues(jnp.asarray(e2 / np.linalg.norm(e2)), rng.uniform(-3, 3))
+        ref = np.arccos(np.clip((np.trace(np.asarray(R1.T @ R2)) - 1) / 2, -1, 1))
+        assert float(ik.orientation_error(R1.ravel(), R2.ravel())) == pytest.approx(ref, abs=1e-10)
+    ez = jnp.array([0.0, 0.0, 1.0])
+    tiny = float(ik.orientation_error(rodrigues(ez, 1e-9).ravel(), jnp.eye(3).ravel()))
+    assert tiny == pytest.approx(1e-9, rel=1e-6)  # the acos form gives 0 here
+    # the 12-row report: position rows and orientation rows separated
+    x = F12(jnp.array([0.5, -0.4, 0.9]))
+    xt = F12(jnp.array([0.5, -0.4, 0.95]))
+    pos, ori = ik.pose_errors(x, xt)
+    assert float(ori) == pytest.approx(0.05, rel=1e-10)  # joints 2, 3 share the y axis
+    assert float(pos) == pytest.approx(float(jnp.linalg.norm(x[9:] - xt[9:])), rel=1e-14)
+
+
+def test_bad_input_messages():
+    with pytest.raises(ValueError, match="x_target must have 2 entries"):
+        ik.PseudoInverse().solve(F2, J2, Q0_2, jnp.zeros(3), 5)
+    with pytest.raises(ValueError, match="needs jac_model"):
+        ik.FPTJacobianTranspose().solve(F2, None, Q0_2, jnp.zeros(2), 5)
+    with pytest.raises(ValueError, match=r"x_targets must have shape \(S, m\)"):
+        ik.LevenbergMarquardt().track(F2, J2, Q0_2, jnp.zeros(2), 5)
+    with pytest.raises(ValueError, match="damping > 0"):
+        ik.DampedLeastSquares(0.0)
