@@ -56,6 +56,7 @@ __all__ = [
     "rotation_matrix",
     "rotate",
     "apply_abstract_rotation",
+    "safe_norm",
 ]
 
 
@@ -64,7 +65,7 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 
 
-def _safe_norm(v):
+def safe_norm(v):
     """Frobenius/2-norm with a finite gradient (0) at v = 0 (double-``where`` guard)."""
     s = jnp.sum(v * v)
     pos = s > 0
@@ -302,7 +303,7 @@ def dineva_step(q, h, A, phi: Phi = phi_linear):
         q_{i+1}, same shape as ``q``.
     """
     h = jnp.asarray(h)
-    return q + _psi(_safe_norm(h), A, phi) * h
+    return q + _psi(safe_norm(h), A, phi) * h
 
 
 def dineva_jt_step(q, residual, J, A, phi: Phi = phi_linear):
@@ -370,11 +371,11 @@ def sigma_iterate(response, q0, target, A, n_iter: int, phi: Phi = phi_linear):
         q_new = dineva_step(q, sigma * (x - target), A, phi)
         x_new = response(q_new)
         sigma_new = sigma_rule(q_new - q, x_new - x)
-        return (q_new, x_new, sigma_new), (_safe_norm(x_new - target), sigma)
+        return (q_new, x_new, sigma_new), (safe_norm(x_new - target), sigma)
 
     (q, _, _), (res, sig) = jax.lax.scan(body, (q0, x0, jnp.asarray(1.0)), None, length=n_iter)
     info = {
-        "residual_norm": jnp.concatenate([_safe_norm(x0 - target)[None], res]),
+        "residual_norm": jnp.concatenate([safe_norm(x0 - target)[None], res]),
         "sigma": sig,
         "sigma_changes": jnp.sum(sig[1:] != sig[:-1]),
     }
@@ -481,7 +482,7 @@ class RFPTMIMO(Deformation):
 
     def __call__(self, r_def_prev, r_real_prev, r_des):
         h = r_real_prev - r_des
-        norm = _safe_norm(h)
+        norm = safe_norm(h)
         active = norm > self.eps
         e = h / jnp.where(active, norm, 1.0)
         b = self.B_c * _SIGMOIDS[self.sigmoid](self.A_c * norm)
@@ -564,9 +565,9 @@ def abstract_rotation(a, b, R_a):
     D = jnp.concatenate([a - b, d_buf[None]])  # A − B
     e_b = B / jnp.linalg.norm(B)
     D_perp = D - jnp.vdot(e_b, D) * e_b
-    n_perp = _safe_norm(D_perp)
+    n_perp = safe_norm(D_perp)
     e_a = D_perp / jnp.where(n_perp > 0, n_perp, 1.0)
-    xi = 2 * jnp.arcsin(jnp.minimum(_safe_norm(D) / (2 * R_a), 1.0))
+    xi = 2 * jnp.arcsin(jnp.minimum(safe_norm(D) / (2 * R_a), 1.0))
     return e_a, e_b, xi
 
 

@@ -27,7 +27,7 @@ Both solvers have the interface of :class:`banach.control.solvers.ReferenceNLP`,
 non-finite iterate is caught: the iteration stops at the last finite iterate and reports
 ``status = DIVERGED`` with the iteration at which it happened — no NaN leaves the solver.
 
-The initial iterate of a horizon (``init``) is a stated choice (docs/pending/fpi-decisions.md):
+The initial iterate of a horizon (``init``) is a stated choice (docs/decisions.md):
 ``"shoot"`` (default) keeps the controls of ``z0`` (the receding-horizon loop passes the previous
 horizon's controls, starting from u_ini), shoots the positions from them with the approximate
 model — the feasible start point the reference solver uses too — and sets λ = 0; ``"nominal"``
@@ -43,6 +43,7 @@ together with it (:func:`compare_with_reference`, :class:`WithReference`).
 from __future__ import annotations
 
 import abc
+from math import comb
 from typing import ClassVar, NamedTuple
 
 import equinox as eqx
@@ -56,20 +57,20 @@ from .solvers import CONVERGED, DIVERGED, MAX_ITER, ReferenceNLP, report_point
 
 __all__ = [
     "INITS",
-    "FPIReport",
-    "FPISolver",
-    "FPIJacobianTranspose",
-    "FPISigma",
-    "nominal_controls",
-    "hessian_spectrum",
-    "stagnation_floor",
-    "Comparison",
-    "compare_with_reference",
     "ComparedReport",
-    "WithReference",
-    "RecordedReport",
-    "Recorded",
+    "Comparison",
     "DifferenceTracking",
+    "FPIJacobianTranspose",
+    "FPIReport",
+    "FPISigma",
+    "FPISolver",
+    "Recorded",
+    "RecordedReport",
+    "WithReference",
+    "compare_with_reference",
+    "hessian_spectrum",
+    "nominal_controls",
+    "stagnation_floor",
 ]
 
 #: the initial-iterate choices of the FPI solvers
@@ -129,9 +130,13 @@ def stagnation_floor(problem: HorizonProblem, ctx: HorizonContext, z0, A, n_iter
     """
     if form not in ("jt", "sigma"):
         raise ValueError(f"form={form!r}: must be 'jt' or 'sigma'")
-    g0 = problem.grad(z0, ctx)
-    w, Q = jnp.linalg.eigh(problem.hessian(z0, ctx))
-    rate = w * w if form == "jt" else jnp.abs(w)
+    return _floor(problem.grad(z0, ctx), problem.hessian(z0, ctx), A, n_iter, phi, form == "sigma")
+
+
+def _floor(g0, H0, A, n_iter, phi: Phi, sigma):
+    """‖P g₀‖ from the gradient and the dense Hessian at z₀; ``sigma`` may be a traced bool."""
+    w, Q = jnp.linalg.eigh(H0)
+    rate = jnp.where(sigma, jnp.abs(w), w * w)
     slow = n_iter * jnp.abs(A) * phi.slope * rate < 1.0
     return jnp.linalg.norm(jnp.where(slow, Q.T @ g0, 0.0))
 
@@ -146,16 +151,10 @@ def nominal_controls(problem: HorizonProblem, ctx: HorizonContext):
     k, N = problem.order, problem.horizon
     y = jnp.asarray(ctx.y_nom, dtype=jnp.float64).reshape(N + k, problem.n)
     states = problem.grid_states(y)[:N]
-    acc = sum((-1) ** (k - i) * _comb(k, i) * y[i: i + N] for i in range(k + 1)) / problem.dt**k
+    acc = sum((-1) ** (k - i) * comb(k, i) * y[i: i + N] for i in range(k + 1)) / problem.dt**k
     ts = ctx.t0 + problem.dt * jnp.arange(N)
     u = jax.vmap(problem.model.inverse)(ts, states, acc)
     return problem.control_map.inverse(u.reshape(N, problem.n_u))
-
-
-def _comb(n, k):
-    from math import comb
-
-    return comb(n, k)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -194,7 +193,8 @@ class FPISolver(eqx.Module):
         if not isinstance(self.A_opt, jax.core.Tracer):
             a = jnp.asarray(self.A_opt)
             if a.shape != () or not bool(jnp.isfinite(a)):
-                raise ValueError(f"A_opt={self.A_opt!r}: must be a finite scalar")
+                shown = float(a) if a.shape == () else self.A_opt
+                raise ValueError(f"A_opt={shown!r}: must be a finite scalar")
 
     @property
     def form(self) -> str:
@@ -260,7 +260,7 @@ class FPISolver(eqx.Module):
                      jnp.where(done, CONVERGED,
                      jnp.where(it >= n, MAX_ITER, -1)))
             hist = hist.at[it].set(jnp.where(finite, gn, jnp.nan))
-            keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+            keep = lambda new, old: jnp.where(finite, new, old)
             return keep(z_new, z), keep(g_new, g), keep(sigma_new, sigma), it, status, hist, flips
 
         carry = (z, g, jnp.asarray(1.0), jnp.array(0), status0, hist, jnp.array(0))
@@ -351,33 +351,39 @@ class Comparison(NamedTuple):
     control_distance: jax.Array
 
 
-def _nominal_distance(problem: HorizonProblem, ctx: HorizonContext, z):
-    q, _, _ = problem.split(z)
-    y = problem.outputs(problem.grid(q, ctx))[problem.order:]
-    return jnp.max(jnp.abs(ctx.y_nom[problem.order:] - y))
-
-
-def compare_with_reference(problem: HorizonProblem, ctx: HorizonContext, z_start, z,
-                           solver: FPISolver, reference: ReferenceNLP = ReferenceNLP()) -> Comparison:
+def compare_with_reference(problem: HorizonProblem, ctx: HorizonContext, z_start, z, A, n_iter: int,
+                           phi: Phi = phi_linear, sigma_form=False,
+                           reference: ReferenceNLP | None = None) -> Comparison:
     """Solve the horizon with ``reference`` from ``z_start`` and compare with the FPI point ``z``.
 
     ``z_start`` is the FPI's initial iterate (``solver.start(problem, ctx, z0)``): with
-    ``init="shoot"`` its controls are those the reference starts from, so both solvers start at
-    the same point. The objective gap, the FPI's constraint residual (in its report)
-    and the distance between the points go together (SPEC §4.3). vmap it over horizons.
+    ``init="shoot"`` its controls are the ones the reference starts from and its positions the
+    ones the reference shoots, so both solvers start at the same point. ``A``, ``n_iter``,
+    ``phi`` and ``sigma_form`` are the FPI solver's (A_opt, budget, φ, σ variant — a bool that
+    may be an array, so the σ and Jᵀ runs of one horizon length share one compiled comparison);
+    they define the stagnation floor. The objective gap, the FPI point's constraint residual
+    (in its report) and the distance between the two points go together (SPEC §4.3). Two dense
+    Hessians (at z_start and z, in one vmapped trace) and a reference solve (``reference``,
+    default ``ReferenceNLP()``): a diagnostic, to be mapped over the horizons of a run after it.
     """
-    floor = stagnation_floor(problem, ctx, z_start, solver.A_opt, solver.n_iter, solver.phi, solver.form)
-    spec = hessian_spectrum(problem, ctx, z)
+    zs = jnp.stack([z_start, z])
+    g0 = problem.grad(z_start, ctx)
+    H = jax.vmap(lambda zz: problem.hessian(zz, ctx))(zs)
+    floor = _floor(g0, H[0], A, n_iter, phi, sigma_form)
+    w = jnp.linalg.eigvalsh(H[1])
+    spec = (w[0], w[-1], jnp.min(w * w), jnp.max(w * w))
+    reference = ReferenceNLP() if reference is None else reference
     z_ref, ref = reference.solve(problem, ctx, z_start)
     q, v, _ = problem.split(z)
     q_ref, v_ref, _ = problem.split(z_ref)
     obj = problem.objective(z, ctx)
     gap = (obj - ref.objective) / jnp.maximum(jnp.abs(ref.objective), 1e-300)
+    y, y_ref = problem.outputs(problem.grid(q, ctx)), problem.outputs(problem.grid(q_ref, ctx))
+    k = problem.order
     return Comparison(
-        floor, *spec, _nominal_distance(problem, ctx, z),
+        floor, *spec, jnp.max(jnp.abs(ctx.y_nom[k:] - y[k:])),
         ref.objective, ref.grad_norm, ref.constraint_residual, ref.status, ref.iterations,
-        _nominal_distance(problem, ctx, z_ref), gap,
-        jnp.max(jnp.abs(problem.outputs(problem.grid(q, ctx)) - problem.outputs(problem.grid(q_ref, ctx)))),
+        jnp.max(jnp.abs(ctx.y_nom[k:] - y_ref[k:])), gap, jnp.max(jnp.abs(y - y_ref)),
         jnp.max(jnp.abs(problem.control_map(v) - problem.control_map(v_ref))))
 
 
@@ -428,9 +434,11 @@ class WithReference(eqx.Module):
     reference: ReferenceNLP = ReferenceNLP()
 
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
-        start = self.solver.start(problem, ctx, z0)
-        z, rep = self.solver.solve(problem, ctx, z0)
-        return z, ComparedReport(*rep, *compare_with_reference(problem, ctx, start, z, self.solver, self.reference))
+        s = self.solver
+        start = s.start(problem, ctx, z0)
+        z, rep = s.solve(problem, ctx, z0)
+        cmp = compare_with_reference(problem, ctx, start, z, s.A_opt, s.n_iter, s.phi, s.uses_sigma, self.reference)
+        return z, ComparedReport(*rep, *cmp)
 
 
 class RecordedReport(NamedTuple):
@@ -485,7 +493,7 @@ class DifferenceTracking(HorizonProblem):
     positions. With ``differences=True`` (a bool array: both settings share one executable)
     this class gives the k-th difference of the optimised positions instead; ``False`` is the
     SPEC convention. States and controls are unchanged. (A candidate option for
-    :class:`HorizonProblem` itself; see docs/pending/fpi-decisions.md.)
+    :class:`HorizonProblem` itself; see docs/decisions.md.)
     """
 
     differences: jax.Array = eqx.field(converter=lambda d: jnp.asarray(d, dtype=bool), default=True)
@@ -495,5 +503,5 @@ class DifferenceTracking(HorizonProblem):
         q_free, _, _ = self.split(z)
         q = self.grid(q_free, ctx)
         k = self.order
-        d = sum((-1) ** (k - i) * _comb(k, i) * q[i: i + self.horizon] for i in range(k + 1)) / self.dt**k
+        d = sum((-1) ** (k - i) * comb(k, i) * q[i: i + self.horizon] for i in range(k + 1)) / self.dt**k
         return states, u, nominal.at[:, -1, :].set(jnp.where(self.differences, d, nominal[:, -1, :]))

@@ -64,6 +64,7 @@ from ..fpt import (
     rotate,
     sigma_rule,
 )
+from ..fpt import safe_norm as _norm
 
 __all__ = [
     "AdaptiveAbstractRotation",
@@ -86,13 +87,6 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # Small helpers
 # --------------------------------------------------------------------------------------------
-
-
-def _norm(v):
-    """2-norm with a finite gradient (0) at v = 0."""
-    s = jnp.sum(v * v)
-    pos = s > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
 def _all_finite(*trees) -> jax.Array:
@@ -646,7 +640,7 @@ class AdaptiveAbstractRotation(IKSolver):
     shifts the unit vectors (T_𝒩(v) ≈ v + λ_a‖v‖(a − b), accumulated): a non-odd bias that can
     drift over thousands of steps; R_a of a few units gives rotations within ℝⁿ. The thesis's
     R_a = 100, λ_a = 5e-4 are the defaults. Measured (tests/kinematics/test_ik.py,
-    docs/pending/ik-solver-decisions.md): where J̌ᵀJ has eigenvalues with negative real parts
+    docs/decisions.md): where J̌ᵀJ has eigenvalues with negative real parts
     and the plain iteration fails, R_a = 3, λ_a = 1 converges (planar 2-DoF, 80°/60° offsets:
     0 → 24 of 24 targets); the thesis values change nothing there, and on a 12-row arm at a
     large mismatch they do harm (0.85 → 0.19 success), while R_a = 3, λ_a = 1 stays close to

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ..fpt import safe_norm as _safe_norm
+
 __all__ = [
     "JOINT_TYPES",
     "hat",
@@ -56,12 +58,6 @@ def _check_joint_type(joint_type: str) -> None:
     if joint_type not in JOINT_TYPES:
         raise ValueError(f"joint_type must be one of {JOINT_TYPES}, got {joint_type!r}")
 
-
-def _safe_norm(v):
-    """2-norm with a finite gradient (0) at v = 0 (double-``where`` guard)."""
-    s = jnp.sum(v * v)
-    pos = s > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
 # --------------------------------------------------------------------------------------------
