@@ -27,7 +27,6 @@ import pytest
 import banach  # noqa: F401  (float64)
 from banach.control.adaptive import AdaptiveController
 from banach.control.fpi import (
-    DifferenceTracking,
     FPIJacobianTranspose,
     FPISigma,
     Recorded,
@@ -388,11 +387,11 @@ def test_difference_tracking(vdp):
               "control_weight": 100.0}
     zs = FPISigma(-1e-2).start(P, ctx, z0)  # feasible: both conventions agree
     base = P.trajectory(zs, ctx)[2]
-    diff = DifferenceTracking(**kw, differences=True).trajectory(zs, ctx)[2]
+    diff = HorizonProblem(**kw, difference_tracking=True).trajectory(zs, ctx)[2]
     np.testing.assert_allclose(np.asarray(diff), np.asarray(base), rtol=1e-6, atol=1e-4)
     z = zs.at[0].add(0.01)  # infeasible: the second difference moves by 0.01/Δt² at node 0
-    d = np.asarray(DifferenceTracking(**kw, differences=True).trajectory(z, ctx)[2])
-    m = np.asarray(DifferenceTracking(**kw, differences=False).trajectory(z, ctx)[2])
+    d = np.asarray(HorizonProblem(**kw, difference_tracking=True).trajectory(z, ctx)[2])
+    m = np.asarray(HorizonProblem(**kw, difference_tracking=False).trajectory(z, ctx)[2])
     np.testing.assert_array_equal(m, np.asarray(P.trajectory(z, ctx)[2]))
     assert d[0, -1, 0] - np.asarray(P.trajectory(zs, ctx)[2])[0, -1, 0] == pytest.approx(0.01 / DT**2, rel=1e-6)
     np.testing.assert_array_equal(d[:, :2], m[:, :2])

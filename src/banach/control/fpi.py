@@ -59,7 +59,6 @@ __all__ = [
     "INITS",
     "ComparedReport",
     "Comparison",
-    "DifferenceTracking",
     "FPIJacobianTranspose",
     "FPIReport",
     "FPISigma",
@@ -478,30 +477,3 @@ class Recorded(eqx.Module):
         start = self.solver.start(problem, ctx, z0)
         z, rep = self.solver.solve(problem, ctx, z0)
         return z, RecordedReport(*rep, jnp.asarray(ctx.t0, dtype=jnp.float64), ctx.x0, ctx.y_nom, start, z)
-
-
-# ------------------------------------------------------------------------------------------------
-# what the adaptive layer tracks from an FPI point
-# ------------------------------------------------------------------------------------------------
-class DifferenceTracking(HorizonProblem):
-    """A horizon problem whose tracking nominal takes x_opt's highest derivative from the grid.
-
-    :meth:`HorizonProblem.trajectory` gives the adaptive layer ẍ_opt,j = f̌(x_j, Δx_j/Δt, u_j)
-    (SPEC §4.1a), which equals the grid's k-th difference Δ^k q_j/Δt^k only at a feasible point.
-    An FPI point is not feasible, and its controls hardly move from their initial guess (their
-    JᵀJ eigenvalue is ~1e-4): f̌ then describes the model under u_ini, not the optimised
-    positions. With ``differences=True`` (a bool array: both settings share one executable)
-    this class gives the k-th difference of the optimised positions instead; ``False`` is the
-    SPEC convention. States and controls are unchanged. (A candidate option for
-    :class:`HorizonProblem` itself; see docs/decisions.md.)
-    """
-
-    differences: jax.Array = eqx.field(converter=lambda d: jnp.asarray(d, dtype=bool), default=True)
-
-    def trajectory(self, z, ctx: HorizonContext):
-        states, u, nominal = super().trajectory(z, ctx)
-        q_free, _, _ = self.split(z)
-        q = self.grid(q_free, ctx)
-        k = self.order
-        d = sum((-1) ** (k - i) * comb(k, i) * q[i: i + self.horizon] for i in range(k + 1)) / self.dt**k
-        return states, u, nominal.at[:, -1, :].set(jnp.where(self.differences, d, nominal[:, -1, :]))

@@ -77,7 +77,9 @@ class HorizonProblem(eqx.Module):
 
     Parameters: ``model`` (approximate plant), ``dt``, ``horizon`` (N control steps),
     ``tracking`` (h_x), ``control`` (h_u) with weight ``control_weight`` (B), ``terminal``
-    (h_T or None), ``control_map``, ``constraint_form`` ("position" or "derivative").
+    (h_T or None), ``control_map``, ``constraint_form`` ("position" or "derivative"), and
+    ``difference_tracking`` (data, default False): what :meth:`trajectory` gives the adaptive
+    layer as x_opt's highest derivative (see there).
     """
 
     model: Plant
@@ -89,6 +91,7 @@ class HorizonProblem(eqx.Module):
     terminal: CostTerm | None = None
     control_map: eqx.Module = IdentityMap()
     constraint_form: str = eqx.field(static=True, default="position")
+    difference_tracking: jax.Array = eqx.field(converter=lambda d: jnp.asarray(d, dtype=bool), default=False)
 
     def __check_init__(self):
         if self.horizon < 1:
@@ -251,13 +254,18 @@ class HorizonProblem(eqx.Module):
         """(x_opt at steps 0 … N (N + 1, k·n), u_opt (N, n_u), nominal for tracking (N, k + 1, n)).
 
         The tracking nominal holds x_opt, its forward-difference derivatives and, as the
-        highest derivative, ẍ_opt,j = f̌(x_j, (x_{j+1} − x_j)/Δt, u_j) (SPEC §4.1a).
+        highest derivative, ẍ_opt,j = f̌(x_j, (x_{j+1} − x_j)/Δt, u_j) (SPEC §4.1a) — or, with
+        ``difference_tracking``, the grid's k-th difference Δ^k q_j/Δt^k. The two agree at a
+        feasible point; an FPI point is not feasible and its controls hardly leave their start,
+        so f̌ then describes the model under the initial controls, not the optimised positions
+        (docs/decisions.md, "What the adaptive layer tracks from an FPI point").
         """
         q_free, v, _ = self.split(z)
         q = self.grid(q_free, ctx)
         u = self.control_map(v)
         states = self.grid_states(q)
         f = self.responses(q, u, ctx)
+        f = jnp.where(self.difference_tracking, self._kth_difference(q) / self.dt**self.order, f)
         nominal = jnp.concatenate([states[: self.horizon].reshape(self.horizon, self.order, self.n),
                                    f[:, None, :]], axis=1)
         return states, u, nominal

@@ -74,8 +74,9 @@ class RecedingHorizon(eqx.Module):
     """A receding-horizon loop: classic RHC when ``controller`` is None or ``adaptive`` is False,
     else adaptive RHC.
 
-    ``adaptive`` is data, not structure: a classic and an adaptive loop that share a controller
-    type compile to one executable (the classic one still runs the controller, unused).
+    ``adaptive`` and ``adaptive_from`` are data, not structure: a classic, an adaptive and a
+    non-adaptive loop (``adaptive_from`` beyond the last horizon) that share a controller type
+    compile to one executable (the classic one still runs the controller, unused).
     """
 
     plant: Plant  # the exact (simulated) system
@@ -84,7 +85,7 @@ class RecedingHorizon(eqx.Module):
     controller: AdaptiveController | None = None
     adaptive: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=bool), default=True)
     apply_steps: int | None = eqx.field(static=True, default=None)
-    adaptive_from: int = eqx.field(static=True, default=1)
+    adaptive_from: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.int64), default=1)
     step: Callable = eqx.field(static=True, default=euler_step)
 
     @property

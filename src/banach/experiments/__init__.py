@@ -46,7 +46,7 @@ __all__ = [
     "claim",
 ]
 
-BUILTIN: tuple[str, ...] = ("lti_rhc", "vdp_fpi_rhc", "vdp_sigma_rhc")
+BUILTIN: tuple[str, ...] = ("lti_rhc", "vdp_fpi_rhc", "vdp_sigma_rhc", "ik_8axis", "ik_2dof_jacobian_free")
 """Module names under ``banach.experiments``, each defining ``EXPERIMENT``."""
 
 EXTRA_ENV = "BANACH_EXTRA_EXPERIMENTS"

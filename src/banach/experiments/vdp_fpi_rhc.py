@@ -37,12 +37,11 @@ from .. import plotting
 from ..control.adaptive import AdaptiveController
 from ..control.fpi import (
     INITS,
-    DifferenceTracking,
     FPIJacobianTranspose,
     Recorded,
     compare_with_reference,
 )
-from ..control.horizon import HorizonContext
+from ..control.horizon import HorizonContext, HorizonProblem
 from ..control.rhc import RecedingHorizon, RHCResult
 from ..control.solvers import STATUS_NAMES, ReferenceNLP
 from ..costs import Power
@@ -60,19 +59,6 @@ DERIVATIVES = ("differences", "model")
 # ------------------------------------------------------------------------------------------------
 # pieces shared with vdp-sigma-rhc
 # ------------------------------------------------------------------------------------------------
-class GatedController(AdaptiveController):
-    """The adaptive controller with a data switch ``gate``: False gives the non-adaptive law.
-
-    :class:`RecedingHorizon` takes the start of adaptivity as a static ``adaptive_from``; a gate
-    that is data lets the adaptive and the non-adaptive run share one compiled executable.
-    """
-
-    gate: jax.Array = eqx.field(converter=lambda g: jnp.asarray(g, dtype=bool), default=True)
-
-    def control(self, t, x, nominal, state, dt, adaptive=True):
-        return super().control(t, x, nominal, state, dt, jnp.logical_and(adaptive, self.gate))
-
-
 def generator_nominal(p: dict, n_steps: int) -> np.ndarray:
     """The nominal: Table 3.1's trajectory generator under the constant force F_gen (Euler, Δt).
 
@@ -421,16 +407,16 @@ class VdpFpiRhc(Experiment):
 
     # ------------------------------------------------------------------------------------
     def problem(self, p):
-        return DifferenceTracking(
+        return HorizonProblem(
             model=VDP_APPROX, dt=p["dt"], horizon=p["horizon"],
             tracking=Power(p["A_x"], p["alpha_x"], eps=p["cost_eps"]),
             control=Power(p["A_u"], p["alpha_u"], eps=p["cost_eps"]), control_weight=p["B_u"],
-            differences=p["opt_derivative"] == "differences")
+            difference_tracking=p["opt_derivative"] == "differences")
 
     def plans(self, p):
         other = "model" if p["opt_derivative"] == "differences" else "difference"
         base = p["opt_derivative"] == "differences"
-        return {  # name: (A_opt, adaptive gate, differences)
+        return {  # name: (A_opt, adaptive, differences)
             "aopt-1e-5": (p["A_opt_small"], True, base),
             "aopt-1e-2": (p["A_opt"], True, base),
             "aopt-1e-2-nonadaptive": (p["A_opt"], False, base),
@@ -450,13 +436,15 @@ class VdpFpiRhc(Experiment):
         runs, raw, cmps, datasets = {}, {}, {}, {}
         compile_s = run_s = 0.0
         progress.start(len(plans), "vdp-fpi-rhc runs")
-        for name, (A, gate, diff) in plans.items():
-            problem = eqx.tree_at(lambda q: q.differences, self.problem(p), jnp.asarray(diff))
+        for name, (A, adaptive, diff) in plans.items():
+            problem = eqx.tree_at(lambda q: q.difference_tracking, self.problem(p), jnp.asarray(diff))
             solver = FPIJacobianTranspose(f64(A), phi=PHIS[p["phi"]], n_iter=p["n_iter"], tol=tol, init=p["init"])
             law = TrackingLaw(p["Lambda"], order=2)
-            ctrl = GatedController(VDP_APPROX, law, Dineva(f64(p["A_dc"]), PHIS[p["phi"]]), gate=gate)
+            ctrl = AdaptiveController(VDP_APPROX, law, Dineva(f64(p["A_dc"]), PHIS[p["phi"]]))
+            # the non-adaptive run: the same law with the deformation never switched on
             loop = RecedingHorizon(VDP_EXACT, problem, Recorded(solver), ctrl, adaptive=True,
-                                   adaptive_from=p["adaptive_from"], step=get_integrator(p["integrator"]))
+                                   adaptive_from=p["adaptive_from"] if adaptive else n_h,
+                                   step=get_integrator(p["integrator"]))
             r = loop.run(x0, nominal[:, :1], n_h, u_init=p["u_ini"])
             vh = valid_horizons(r)
             t0 = time.perf_counter()

@@ -31,11 +31,12 @@ import numpy as np
 from .. import plotting
 from ..control.fpi import (
     INITS,
-    DifferenceTracking,
     FPIJacobianTranspose,
     FPISigma,
     Recorded,
 )
+from ..control.adaptive import AdaptiveController
+from ..control.horizon import HorizonProblem
 from ..control.rhc import RecedingHorizon
 from ..control.solvers import ReferenceNLP
 from ..costs import Power, Tamed
@@ -47,7 +48,6 @@ from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, clai
 from .vdp_fpi_rhc import (
     DERIVATIVES,
     PHIS,
-    GatedController,
     _ratio,
     comparison_batch,
     diverged_summary,
@@ -120,10 +120,10 @@ class VdpSigmaRhc(Experiment):
     def problem(self, p, horizon, alpha, differences):
         tracking = Tamed(f64(p["A_x"]), f64(alpha), f64(p["M"]), f64(p["W"]),
                          soft_sign_derivative=p["soft_sign_derivative"])
-        return DifferenceTracking(
+        return HorizonProblem(
             model=VDP_APPROX, dt=p["dt"], horizon=horizon, tracking=tracking,
             control=Power(p["A_u"], p["alpha_u"], eps=p["cost_eps"]), control_weight=p["B_u"],
-            differences=differences)
+            difference_tracking=differences)
 
     def plans(self, p):
         base = p["opt_derivative"] == "differences"
@@ -152,7 +152,7 @@ class VdpSigmaRhc(Experiment):
             problem = self.problem(p, N, alpha, diff)
             cls = FPISigma if form == "sigma" else FPIJacobianTranspose
             solver = cls(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, init=p["init"])
-            ctrl = GatedController(VDP_APPROX, TrackingLaw(p["Lambda"], order=2), Dineva(f64(p["A_track"]), phi))
+            ctrl = AdaptiveController(VDP_APPROX, TrackingLaw(p["Lambda"], order=2), Dineva(f64(p["A_track"]), phi))
             loop = RecedingHorizon(VDP_EXACT, problem, Recorded(solver), ctrl, adaptive=True,
                                    adaptive_from=p["adaptive_from"], step=get_integrator(p["integrator"]))
             r = loop.run(x0, nominal[:, :1], max(steps // N, 1), u_init=p["u_ini"])
