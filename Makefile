@@ -24,7 +24,7 @@ run: $(STAMP)
 
 # quick-mode reproduction tests and unit tests; the full-mode claims are `make test-full`
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 -m "not slow"
+	$(BIN)/python -m pytest -q -n 2 -m "not slow" --durations=15
 
 test-full: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
