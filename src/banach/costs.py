@@ -110,7 +110,6 @@ class CostTerm(eqx.Module):
     @abc.abstractmethod
     def __call__(self, e):
         """Elementwise penalty of the error ``e``; same shape as ``e``."""
-        raise NotImplementedError
 
 
 # ------------------------------------------------------------------------------------------------
