@@ -1,7 +1,7 @@
 """Writing and reading an experiment's output directory (``docs/output.md``).
 
 :func:`write_experiment` is the whole atomic write: everything is built in a temporary directory
-beside ``DIR`` (same parent, named ``.DIR.tmp-XXXXXXXX``) and renamed into place at the end, so
+beside ``DIR`` (same parent, named ``.DIR.tmp-<random>``) and renamed into place at the end, so
 an interrupted or failed run leaves any previous ``DIR`` untouched and no half-written one:
 
     DIR/summary.json   experiment, parameters and their hash, provenance, runs, claims, figures
@@ -431,7 +431,7 @@ def write_experiment(
     """Write ``outdir`` atomically: ``<run>.nc`` files, figures, ``summary.json``; return the summary.
 
     Everything is written into a temporary directory beside ``outdir`` (same parent, name
-    ``"." + outdir.name + ".tmp-XXXXXXXX"``), then an existing ``outdir`` is renamed away, the
+    ``"." + outdir.name + ".tmp-<random>"``), then an existing ``outdir`` is renamed away, the
     temporary directory renamed into place and the old one deleted. On any exception (or
     ``KeyboardInterrupt``) the temporary directory is removed and the old ``outdir`` is left as
     it was. ``outdir`` is checked again with :func:`check_output_dir` first. ``provenance``
