@@ -245,6 +245,22 @@ def run_dataset(r: RHCResult, cmp: dict | None, valid_h: np.ndarray, problem) ->
     })
 
 
+def evaluate_run(r: RHCResult, problem, solver, reference: ReferenceNLP):
+    """Compare every horizon with the reference solver and build the run's result.
+
+    Returns ``(RunResult, comparison, seconds of the comparison)``; the metric ``reference_s``
+    holds the time of the comparison and of the metrics.
+    """
+    t0 = time.perf_counter()
+    vh = valid_horizons(r)
+    cmp, cmp_s = comparison_batch(problem, solver, r.reports, reference)
+    status, where = diverged_summary(r, r.reports["status"])
+    metrics = run_metrics(r, cmp, vh)
+    metrics["reference_s"] = time.perf_counter() - t0
+    ds = run_dataset(r, cmp, vh, problem)
+    return RunResult(status=status, diverged_at=where, metrics=metrics, data=ds), cmp, cmp_s
+
+
 def diverged_summary(r: RHCResult, rep_status: np.ndarray) -> tuple[str, dict | None]:
     if r.diverged_at is None:
         return "ok", None
@@ -446,17 +462,10 @@ class VdpFpiRhc(Experiment):
                                    adaptive_from=p["adaptive_from"] if adaptive else n_h,
                                    step=get_integrator(p["integrator"]))
             r = loop.run(x0, nominal[:, :1], n_h, u_init=p["u_ini"])
-            vh = valid_horizons(r)
-            t0 = time.perf_counter()
-            cmp, cmp_s = comparison_batch(problem, solver, r.reports, reference)
+            runs[name], cmp, cmp_s = evaluate_run(r, problem, solver, reference)
             compile_s += r.compile_s
             run_s += r.run_s + cmp_s
-            status, where = diverged_summary(r, r.reports["status"])
-            metrics = run_metrics(r, cmp, vh)
-            metrics["reference_s"] = time.perf_counter() - t0
-            ds = run_dataset(r, cmp, vh, problem)
-            raw[name], cmps[name], datasets[name] = r, cmp, ds
-            runs[name] = RunResult(status=status, diverged_at=where, metrics=metrics, data=ds)
+            raw[name], cmps[name], datasets[name] = r, cmp, runs[name].data
             progress.advance(1)
         return ExperimentResult(runs=runs, extra={"raw": raw, "cmp": cmps, "datasets": datasets, "plans": plans},
                                 compile_s=compile_s, run_s=run_s)

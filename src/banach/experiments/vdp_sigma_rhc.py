@@ -24,7 +24,6 @@ x; the control term stays the power term of (3.5)); the cost's derivative is the
 from __future__ import annotations
 
 import itertools
-import time
 
 import numpy as np
 
@@ -44,22 +43,18 @@ from ..fpt import Dineva
 from ..integrate import get_integrator
 from ..models.vanderpol import VDP_APPROX, VDP_EXACT
 from ..tracking import TrackingLaw
-from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
+from .base import BadInput, Experiment, ExperimentResult, Param, claim
 from .vdp_fpi_rhc import (
     DERIVATIVES,
     PHIS,
     _ratio,
-    comparison_batch,
-    diverged_summary,
+    evaluate_run,
     f64,
     fig_derivatives,
     fig_reference,
     fig_tracking,
     generator_nominal,
     generator_params,
-    run_dataset,
-    run_metrics,
-    valid_horizons,
 )
 
 #: α_x of the σ runs (thesis §3.7; run names carry them)
@@ -156,18 +151,11 @@ class VdpSigmaRhc(Experiment):
             loop = RecedingHorizon(VDP_EXACT, problem, Recorded(solver), ctrl, adaptive=True,
                                    adaptive_from=p["adaptive_from"], step=get_integrator(p["integrator"]))
             r = loop.run(x0, nominal[:, :1], max(steps // N, 1), u_init=p["u_ini"])
-            vh = valid_horizons(r)
-            t0 = time.perf_counter()
-            cmp, cmp_s = comparison_batch(problem, solver, r.reports, reference)
+            runs[name], cmp, cmp_s = evaluate_run(r, problem, solver, reference)
+            runs[name].metrics["alpha_x"] = alpha
             compile_s += r.compile_s
             run_s += r.run_s + cmp_s
-            status, where = diverged_summary(r, r.reports["status"])
-            metrics = run_metrics(r, cmp, vh)
-            metrics["reference_s"] = time.perf_counter() - t0
-            metrics["alpha_x"] = alpha
-            ds = run_dataset(r, cmp, vh, problem)
-            raw[name], cmps[name], datasets[name] = r, cmp, ds
-            runs[name] = RunResult(status=status, diverged_at=where, metrics=metrics, data=ds)
+            raw[name], cmps[name], datasets[name] = r, cmp, runs[name].data
             progress.advance(1)
         return ExperimentResult(runs=runs, extra={"raw": raw, "cmp": cmps, "datasets": datasets, "plans": plans},
                                 compile_s=compile_s, run_s=run_s)
