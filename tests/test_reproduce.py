@@ -554,3 +554,127 @@ def test_every_experiment_has_a_dt_check():
 
 
 DT_CHECK_PENDING: dict[str, str] = {}
+
+
+# ------------------------------------------------------------------------------ --jobs
+def _extra_modules(tmp_path, monkeypatch, **modules) -> None:
+    """Experiment modules ``name -> source`` importable by `banach run` children
+    (PYTHONPATH, BANACH_EXTRA_EXPERIMENTS); the built-ins are left out in this process."""
+    from banach import experiments
+
+    pkg = tmp_path / "mods"
+    pkg.mkdir()
+    for name, source in modules.items():
+        (pkg / f"{name}.py").write_text(source)
+    monkeypatch.setattr(experiments, "BUILTIN", ())
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(pkg), str(HERE), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv("BANACH_EXTRA_EXPERIMENTS", ",".join(modules))
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    monkeypatch.syspath_prepend(str(pkg))
+
+
+TINY_MODULE = "from test_reproduce import Tiny\nEXPERIMENT = Tiny({name!r}, amplitude={a})\n"
+BROKEN_MODULE = """from test_reproduce import Tiny
+
+
+class Broken(Tiny):
+    def run(self, params, quick, progress):
+        raise RuntimeError("broken on purpose")
+
+
+EXPERIMENT = Broken("tiny-broken")
+"""
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "two", "1.5"])
+def test_reproduce_bad_jobs(dummies, tmp_path, value):
+    r = invoke("reproduce", "--out", str(tmp_path / "res"), "--jobs", value)
+    assert r.exit_code == 2
+    assert r.stderr.strip() == f"banach: error: --jobs {value}: expected a positive integer or 'auto'"
+    assert not (tmp_path / "res").exists()
+
+
+def test_reproduce_jobs_runs_children_side_by_side(tmp_path, monkeypatch):
+    """`--jobs 2`: two `banach run` children write the same directories as `--jobs 1` does."""
+    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
+    par, seq = tmp_path / "par", tmp_path / "seq"
+    r = invoke("reproduce", "--out", str(par), "--quick", "--jobs", "2")
+    assert r.exit_code == 0, r.output
+    assert invoke("reproduce", "--out", str(seq), "--quick", "--jobs", "1").exit_code == 0
+    for name in ("tiny-one", "tiny-two"):
+        assert f"{par / name}: 1/3 claims hold" in r.stdout
+        a, b = (json.loads((d / name / "summary.json").read_text()) for d in (par, seq))
+        assert a["claims"] == b["claims"] and a["runs"] == b["runs"] and a["quick"] is True
+    check_report(par, ["tiny-one", "tiny-two"])
+    assert r.stdout.strip().splitlines()[-1].startswith(f"{par / 'report.html'}: 6 claims")
+    assert not [p for p in par.rglob(".*")]
+
+
+def test_reproduce_jobs_child_failure(tmp_path, monkeypatch):
+    """A child that fails (exit 3): the other experiment is written, the failed one's previous
+    results stay, reproduce exits with the child's status and its message."""
+    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+                   tiny_broken=BROKEN_MODULE)
+    out = tmp_path / "res"
+    r = invoke("reproduce", "--out", str(out), "--jobs", "2")
+    assert r.exit_code == 3
+    assert "banach: internal error: RuntimeError: broken on purpose" in r.stderr
+    assert (out / "tiny-one" / "summary.json").is_file()
+    assert not (out / "tiny-broken").exists()
+    assert "tiny-one" in parse_report(out / "report.html").sections
+    assert not [p for p in out.rglob(".*")]
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
+@pytest.mark.parametrize("sig, code, word", [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated")])
+def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word):
+    """A real Ctrl-C (or SIGTERM) to `banach reproduce --jobs 2` while its children run: each
+    child cleans up, the parent exits 130 (143) with one line, DIR exactly as before."""
+    import signal
+    import subprocess
+
+    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    marker = tmp_path / "started"
+    cmd = [sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force", "--jobs", "2",
+           "--only", "tiny-one,tiny-two"]  # the built-ins are visible to this process
+    if sig == "SIGINT":
+        returncode, stderr = sigint_when_started(cmd, marker, cwd=tmp_path,
+                                                 env=dict(os.environ, **{SLEEP_MARKER: str(marker)}))
+    else:
+        p = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, **{SLEEP_MARKER: str(marker)}),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 180
+            while not marker.exists():
+                assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+                time.sleep(0.02)
+            p.send_signal(signal.SIGTERM)
+            stderr = p.communicate(timeout=120)[1]
+        finally:
+            if p.poll() is None:
+                p.kill()
+        returncode = p.returncode
+    assert returncode == code, stderr
+    assert stderr.splitlines() == [f"banach: {word}"]
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+    assert sorted(q.name for q in out.iterdir()) == ["report.html", "tiny-one", "tiny-two"]
+    assert not _processes_mentioning(str(out)), "a `banach run` child outlived reproduce"
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    """Command lines of the live processes that contain ``text`` (Linux /proc; [] elsewhere)."""
+    found = []
+    for cmdline in pathlib.Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if any(text.encode() in a for a in args):
+            found.append(b" ".join(args).decode(errors="replace"))
+    return found

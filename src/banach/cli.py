@@ -33,8 +33,9 @@ from collections.abc import Iterator, Sequence
 import click
 
 from . import __version__
-from .experiments import get, registry
+from .experiments import get, in_process_only, registry
 from .experiments.base import BadInput, Experiment, NullProgress, Progress
+from .jobs import Finished, Job, PipeProgress, cpu_count, run_jobs
 from .results import (
     check_creatable,
     check_output_dir,
@@ -247,11 +248,24 @@ class _RichProgress:
     def __init__(self, progress) -> None:
         self._progress = progress
         self._task = None
+        self._tasks: list = []
 
     def start(self, total: int, description: str) -> None:
         if self._task is not None:
-            self._progress.stop_task(self._task)
+            task = self._progress.tasks[self._progress.task_ids.index(self._task)]
+            if task.total is None and not task.completed:  # a placeholder ("starting")
+                self._progress.remove_task(self._task)
+                self._tasks.remove(self._task)
+            else:
+                self._progress.stop_task(self._task)
         self._task = self._progress.add_task(str(description), total=total)
+        self._tasks.append(self._task)
+
+    def close(self) -> None:
+        """Remove every bar this progress has shown."""
+        for task in self._tasks:
+            self._progress.remove_task(task)
+        self._tasks, self._task = [], None
 
     def advance(self, n: int = 1) -> None:
         if self._task is None:
@@ -270,6 +284,9 @@ class _Prefixed:
 
     def advance(self, n: int = 1) -> None:
         self._progress.advance(n)
+
+    def close(self) -> None:
+        self._progress.close()
 
 
 def _rich_bar():
@@ -341,6 +358,8 @@ def _tally(outdir: str, summary: dict) -> str:
 @click.option("--seed", metavar="S", help="Random seed (sets the experiment's `seed` parameter).")
 @click.option("--no-progress", is_flag=True,
               help="No progress bar (it is also off when stderr is not a terminal).")
+@click.option("--progress-fd", type=int, hidden=True,
+              help="Send progress as JSON lines to this file descriptor (banach reproduce --jobs).")
 @click.option("-h", "--help", "show_help", is_flag=True,
               help="Show this message and exit; with NAME, the experiment's parameters.")
 @click.pass_context
@@ -356,6 +375,7 @@ def run_command(
     cohort: str | None,
     seed: str | None,
     no_progress: bool,
+    progress_fd: int | None,
     show_help: bool,
 ) -> None:
     """Run experiment NAME and write DIR (summary.json, <run>.nc, figures) atomically."""
@@ -387,10 +407,23 @@ def run_command(
     outdir = out if out is not None else os.path.join("results", exp.name)
     check_output_dir(outdir, parameters_hash(params), force, experiment=exp.name)
 
-    show = not no_progress and sys.stderr.isatty()
-    with _progress(show) as progress:
-        summary = _run_one(exp, params, half, quick, outdir, force, progress)
+    if progress_fd is not None:
+        if progress_fd < 0 or not _is_open(progress_fd):
+            raise BadInput(f"--progress-fd {progress_fd}: not an open file descriptor")
+        summary = _run_one(exp, params, half, quick, outdir, force, PipeProgress(progress_fd))
+    else:
+        show = not no_progress and sys.stderr.isatty()
+        with _progress(show) as progress:
+            summary = _run_one(exp, params, half, quick, outdir, force, progress)
     click.echo(_tally(outdir, summary))
+
+
+def _is_open(fd: int) -> bool:
+    try:
+        os.fstat(fd)
+    except OSError:
+        return False
+    return True
 
 
 def _run_one(exp: Experiment, params: dict, half: dict | None, quick: bool, outdir: str,
@@ -440,6 +473,21 @@ def _check_reproduce_out(out: str) -> None:
     check_creatable(path, f"--out {out}")
 
 
+def _jobs(value: str, n_plans: int) -> int:
+    """``--jobs``: a positive integer, or ``auto`` (one per core, at most 4), capped by the number
+    of experiments to run."""
+    if value.strip().lower() == "auto":
+        n = min(cpu_count(), 4) if os.name == "posix" else 1
+    else:
+        try:
+            n = int(value)
+        except ValueError:
+            n = 0
+        if n < 1 or str(n) != value.strip():
+            raise BadInput(f"--jobs {value}: expected a positive integer or 'auto'")
+    return max(1, min(n, n_plans))
+
+
 @cli.command("reproduce", short_help="Run every experiment and write DIR/report.html.")
 @click.option("--out", "out", default="results", show_default=True, metavar="DIR",
               help="Output directory: DIR/<experiment>/ for each experiment, and DIR/report.html.")
@@ -450,23 +498,32 @@ def _check_reproduce_out(out: str) -> None:
 @click.option("--force", is_flag=True,
               help="Replace DIR/<experiment> even if it holds a run with different parameters.")
 @click.option("--dt-check", is_flag=True, help="Also rerun each experiment at dt/2 (see `banach run --help`).")
+@click.option("--jobs", "-j", "jobs", default="auto", show_default=True, metavar="N",
+              help="Experiments run at once, each in its own `banach run` process; 'auto': one "
+                   "per core, at most 4. 1 runs them one after another in this process.")
 @click.option("--no-progress", is_flag=True,
               help="No progress bars (they are also off when stderr is not a terminal).")
-def reproduce_command(out: str, quick: bool, only: tuple[str, ...], force: bool, dt_check: bool,
-                      no_progress: bool) -> None:
+@click.pass_context
+def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str, ...], force: bool,
+                      dt_check: bool, jobs: str, no_progress: bool) -> None:
     """Run every registered experiment with its thesis parameters into DIR/<experiment>/, then
     write DIR/report.html (one self-contained file: every claim, figure, parameter, timing).
 
     Everything is checked before anything runs (unknown --only names, an unwritable DIR, a
-    DIR/<experiment> holding a run with different parameters without --force: exit 2). Each
-    experiment's directory is written atomically as it finishes, and the report is rewritten
-    after each one (atomically too), so an interruption (Ctrl-C) leaves every previous complete
-    result, and a report that matches the directories, in place.
+    DIR/<experiment> holding a run with different parameters without --force, a bad --jobs:
+    exit 2). Each experiment's directory is written atomically as it finishes, and the report is
+    rewritten after each one (atomically too), so an interruption (Ctrl-C) leaves every previous
+    complete result, and a report that matches the directories, in place. With --jobs N > 1
+    the experiments run side by side as `banach run` processes; experiments added in-process
+    with `banach.experiments.register` (invisible to another process) run one after another.
     """
-    from .report import write_report
+    from .report import REPORT, write_report
 
     experiments = registry()
     names = _only(only, experiments)
+    parallel = _jobs(jobs, len(names))
+    if in_process_only() & set(names):  # a child could not see them
+        parallel = 1
     _check_reproduce_out(out)
     plans = []
     for n in names:
@@ -479,28 +536,66 @@ def reproduce_command(out: str, quick: bool, only: tuple[str, ...], force: bool,
 
     show = not no_progress and sys.stderr.isatty()
     lines = []
+    failure = None
     with contextlib.ExitStack() as stack:
         bar = stack.enter_context(_rich_bar()) if show else None
         overall = bar.add_task("reproduce", total=len(plans)) if bar is not None else None
-        for exp, params, half, outdir in plans:
-            if bar is not None:
-                bar.update(overall, description=f"reproduce: {exp.name}")
-            progress = _Prefixed(_RichProgress(bar), f"{exp.name}: ") if bar is not None else NullProgress()
-            summary = _run_one(exp, params, half, quick, outdir, force, progress)
-            report = write_report(out, experiments)
+
+        def finished(tally: str) -> None:
+            write_report(out, experiments)
             if bar is None:  # the tally as each experiment finishes (a log of `make run`)
-                click.echo(_tally(outdir, summary))
-                continue
-            lines.append(_tally(outdir, summary))  # after the (transient) bars are gone
+                click.echo(tally)
+                return
+            lines.append(tally)  # printed after the (transient) bars are gone
             bar.advance(overall)
-            for task in list(bar.task_ids):  # one experiment's bars leave with it
-                if task != overall:
-                    bar.remove_task(task)
-    if not plans:
-        report = write_report(out, experiments)
+
+        if parallel == 1:
+            for exp, params, half, outdir in plans:
+                if bar is not None:
+                    bar.update(overall, description=f"reproduce: {exp.name}")
+                progress = _Prefixed(_RichProgress(bar), f"{exp.name}: ") if bar is not None else NullProgress()
+                summary = _run_one(exp, params, half, quick, outdir, force, progress)
+                if bar is not None:
+                    progress.close()
+                finished(_tally(outdir, summary))
+        else:
+            failure = _reproduce_parallel(plans, parallel, quick, force, dt_check, bar, finished)
+    report = write_report(out, experiments) if not plans else pathlib.Path(out) / REPORT
     for line in lines:
         click.echo(line)
+    if failure is not None:
+        click.echo(failure.stderr.rstrip("\n"), err=True)
+        ctx.exit(failure.code)
     click.echo(f"{report}: {_report_tally(out, experiments)}")
+
+
+def _reproduce_parallel(plans, parallel: int, quick: bool, force: bool, dt_check: bool, bar,
+                        finished) -> Finished | None:
+    """``banach reproduce --jobs`` > 1: each plan as a ``banach run`` child (banach.jobs)."""
+    flags = [f for f, on in (("--quick", quick), ("--force", force), ("--dt-check", dt_check)) if on]
+    jobs = [Job(exp.name, ["run", exp.name, "--out", outdir, "--no-progress", *flags])
+            for exp, _, _, outdir in plans]
+    bars: dict[str, _Prefixed] = {}
+
+    def progress_for(job: Job) -> Progress:
+        if bar is None:
+            return NullProgress()
+        bars[job.name] = _Prefixed(_RichProgress(bar), f"{job.name}: ")
+        bars[job.name].start(None, "starting")
+        return bars[job.name]
+
+    def on_finish(done: Finished) -> None:
+        if done.name in bars:
+            bars.pop(done.name).close()
+        if done.code != 0:
+            return
+        if done.stderr.strip() and bar is not None:  # warnings: above the bars
+            bar.console.print(done.stderr.rstrip("\n"), markup=False, highlight=False)
+        elif done.stderr.strip():
+            click.echo(done.stderr.rstrip("\n"), err=True)
+        finished(done.stdout.strip())
+
+    return run_jobs(jobs, parallel, progress_for, on_finish)
 
 
 def _report_tally(out: str, experiments: dict[str, Experiment]) -> str:

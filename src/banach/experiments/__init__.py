@@ -35,6 +35,7 @@ __all__ = [
     "registry",
     "register",
     "unregister",
+    "in_process_only",
     "get",
     "BadInput",
     "Experiment",
@@ -135,6 +136,13 @@ def register(experiment: Experiment) -> None:
 def unregister(name: str) -> None:
     """Remove an experiment added with :func:`register` (no error if there is none)."""
     _registered.pop(name, None)
+
+
+def in_process_only() -> frozenset[str]:
+    """Names added with :func:`register`: another process (a ``banach run`` child of
+    ``banach reproduce --jobs``) cannot see them, unlike built-in and ``BANACH_EXTRA_EXPERIMENTS``
+    ones."""
+    return frozenset(_registered)
 
 
 def get(name: str) -> Experiment:
