@@ -10,14 +10,17 @@ Settings per solver:
 
 - ``lm``, ``pinv``, ``dls``: at most 100 inner iterations per waypoint, stop at
   ‖f(q) − x‖ ≤ tol for tol = 1e-2 … 1e-8 (the 12-row residual bounds the position error);
+- ``lm-linear``: ``lm`` with ``track(..., warm_start="linear")``: each waypoint starts from the
+  first-order prediction q_{s−1} + (q_{s−1} − q_{s−2}) instead of q_{s−1} (an explicit option of
+  ``track``; the default, and the thesis experiments, warm-start from the previous waypoint);
 - ``fpt-jt``, ``adaptive``: fixed counts of 1, 3, 10, 30, 100 inner steps per waypoint (their tol
   is not reached in a sensible budget: the rate is 1 − |A|·φ'·σ_min² with
   |A| = 1/(φ'·λ_max(JᵀJ)) — ``suggest_A`` — so ≈ 1 − σ_min²/σ_max² per step).
 
-Each row reports the time per waypoint [µs] at the loosest setting whose *largest* position
+Each row reports the time per waypoint [µs] at the fastest setting whose *largest* position
 error over the trajectory is ≤ 1e-6 m (None if none), and the whole curve (setting, µs per
-waypoint, max and median position error) in ``curve``. Target for LM on the Panda: ≤ 10 µs per
-waypoint at 1e-6 m; peer number (not measured here): roboticstoolbox's C++ ``ik_LM`` seeded along
+waypoint, max and median position error, mean inner iterations per waypoint) in ``curve``.
+Target for LM on the Panda (rows ``lm`` and ``lm-linear``): ≤ 10 µs per waypoint at 1e-6 m; peer number (not measured here): roboticstoolbox's C++ ``ik_LM`` seeded along
 a dense trajectory, 9.6 µs per waypoint on a Panda on this kind of machine
 (shared/PERFORMANCE-NOTES.md) — ``ratio`` = 9.6 µs / banach's.
 
@@ -89,12 +92,13 @@ def _solvers(chain, q0):
     A = float(ik.suggest_A(chain.jacobian(jnp.asarray(q0)), phi_atanh))
     out = {}
     for tol in TOLS:
-        out["lm", tol] = (ik.LevenbergMarquardt(tol=tol), MAX_ITER)
-        out["pinv", tol] = (ik.PseudoInverse(tol=tol), MAX_ITER)
-        out["dls", tol] = (ik.DampedLeastSquares(damping=1e-6, tol=tol), MAX_ITER)
+        out["lm", tol] = (ik.LevenbergMarquardt(tol=tol), MAX_ITER, "previous")
+        out["lm-linear", tol] = (ik.LevenbergMarquardt(tol=tol), MAX_ITER, "linear")
+        out["pinv", tol] = (ik.PseudoInverse(tol=tol), MAX_ITER, "previous")
+        out["dls", tol] = (ik.DampedLeastSquares(damping=1e-6, tol=tol), MAX_ITER, "previous")
     for k in COUNTS:
-        out["fpt-jt", k] = (ik.FPTJacobianTranspose(A=A, phi=phi_atanh), k)
-        out["adaptive", k] = (ik.AdaptiveAbstractRotation(A=A, phi=phi_atanh), k)
+        out["fpt-jt", k] = (ik.FPTJacobianTranspose(A=A, phi=phi_atanh), k, "previous")
+        out["adaptive", k] = (ik.AdaptiveAbstractRotation(A=A, phi=phi_atanh), k, "previous")
     return out, A
 
 
@@ -103,12 +107,14 @@ def work_precision(arm, chain, q0, repeat):
     xs = jnp.asarray(x)
     f, jac = chain.output, chain.jacobian
     solvers, A = _solvers(chain, q0)
-    fns, errs = {}, {}
-    for key, (solver, n_iter) in solvers.items():
-        def run(solver=solver, n_iter=n_iter):
-            return solver.track(f, jac, q_ref[0], xs, n_iter)[1].pos_err
-        err = np.asarray(jax.block_until_ready(run()))  # compile + accuracy
+    fns, errs, iters = {}, {}, {}
+    for key, (solver, n_iter, warm_start) in solvers.items():
+        def run(solver=solver, n_iter=n_iter, warm_start=warm_start):
+            return solver.track(f, jac, q_ref[0], xs, n_iter, warm_start=warm_start)[1].pos_err
+        rep = solver.track(f, jac, q_ref[0], xs, n_iter, warm_start=warm_start)[1]
+        err = np.asarray(rep.pos_err)  # compile + accuracy
         errs[key] = (float(np.max(err)), float(np.median(err)))
+        iters[key] = float(np.mean(np.asarray(rep.iterations)))
         fns[key] = blocked(run)
     times = measure(fns, repeat, min_sample_s=0.02)
     cpu = {key: cpu_seconds(fn, repeat) for key, fn in fns.items()}
@@ -118,7 +124,7 @@ def work_precision(arm, chain, q0, repeat):
     lam_max, sig_min = sv[0] ** 2, sv[k - 1]
     rate = 1 - abs(A) * phi_atanh.slope * sig_min**2
     rows = []
-    for name in ("lm", "pinv", "dls", "fpt-jt", "adaptive"):
+    for name in ("lm", "lm-linear", "pinv", "dls", "fpt-jt", "adaptive"):
         curve = []
         for key in solvers:
             if key[0] != name:
@@ -126,19 +132,24 @@ def work_precision(arm, chain, q0, repeat):
             us = times[key]["median_s"] / WAYPOINTS * 1e6
             curve.append({"setting": key[1], "us_per_waypoint": us,
                           "cpu_us_per_waypoint": cpu[key] / WAYPOINTS * 1e6,
-                          "max_pos_err_m": errs[key][0], "median_pos_err_m": errs[key][1]})
+                          "max_pos_err_m": errs[key][0], "median_pos_err_m": errs[key][1],
+                          "mean_iterations": iters[key]})
         ok = [c for c in curve if c["max_pos_err_m"] <= PRECISION]
         best = min(ok, key=lambda c: c["us_per_waypoint"]) if ok else None
         value = best["us_per_waypoint"] if best else None
-        setting = "tol" if name in ("lm", "pinv", "dls") else "inner steps"
+        setting = "tol" if name in ("lm", "lm-linear", "pinv", "dls") else "inner steps"
         text = ", ".join(f"{c['setting']:g}: {c['us_per_waypoint']:.3g} us (cpu "
-                         f"{c['cpu_us_per_waypoint']:.3g}), max {c['max_pos_err_m']:.1e} m"
+                         f"{c['cpu_us_per_waypoint']:.3g}), max {c['max_pos_err_m']:.1e} m, "
+                         f"{c['mean_iterations']:.2f} it"
                          for c in curve)
         note = f"{setting} -> {text}"
+        if name == "lm-linear":
+            note = ("warm_start='linear' (first-order predictor q_{s-1} + (q_{s-1} - q_{s-2}), "
+                    "an explicit track option; 'lm' is the default warm start); " + note)
         if name in ("fpt-jt", "adaptive"):
             note += (f"; A = {A:.4g} = -1/(phi'·lambda_max), lambda_max(JtJ) = {lam_max:.4g}, "
                      f"sigma_min = {sig_min:.3g} at q0: predicted rate {rate:.6f} per step")
-        is_lm_panda = name == "lm" and arm == "panda"
+        is_lm_panda = name in ("lm", "lm-linear") and arm == "panda"
         rows.append(Result(
             f"{NAME}-{arm}-{name}", value, "us/waypoint",
             f"rtb C++ ik_LM, trajectory-seeded ({RTB_US} us, not measured here)" if is_lm_panda else None,
@@ -149,7 +160,8 @@ def work_precision(arm, chain, q0, repeat):
                   + ("" if best else " (none reaches it)") + "; " + note),
             extra={"curve": curve, "cpu_us_per_waypoint": best["cpu_us_per_waypoint"] if best else None, "A": A if name in ("fpt-jt", "adaptive") else None,
                    "lambda_max_JtJ": lam_max, "sigma_min": sig_min,
-                   "setting": best["setting"] if best else None},
+                   "setting": best["setting"] if best else None,
+                   "mean_iterations": best["mean_iterations"] if best else None},
         ))
     return rows
 

@@ -45,6 +45,8 @@ def _evaluate_one(chain, q):
         Om=Om,
         v=v,
         J6=chain.jacobian6(q),
+        x_f=chain.output_and_jacobian(q)[0],
+        J_f=chain.output_and_jacobian(q)[1],
     )
 
 
@@ -198,6 +200,37 @@ def test_jacobian_analytic_autodiff_fd(name):
     for k in range(1, 5):
         J_fd = fd_jacobian(chain, qs[k])
         np.testing.assert_allclose(J[k], J_fd, rtol=0, atol=1e-8 * scale)  # O(h²) + O(ε/h)
+
+
+@pytest.mark.parametrize("name", list(CHAINS))
+def test_output_and_jacobian_in_one_pass(name):
+    # the same values as the two separate calls, hence as autodiff and central differences
+    chain = CHAINS[name]
+    qs, res = results(name)
+    x_f, J_f = res["x_f"], res["J_f"]
+    np.testing.assert_array_equal(x_f, res["x"])
+    np.testing.assert_array_equal(J_f, res["J"])
+    scale = max(1.0, np.abs(J_f).max())
+    np.testing.assert_allclose(J_f, res["J_ad"], rtol=0, atol=1e-13 * scale)
+    np.testing.assert_allclose(J_f[2], fd_jacobian(chain, qs[2]), rtol=0, atol=1e-8 * scale)
+
+
+def test_ik_uses_the_one_pass_path_of_a_chain():
+    from banach.kinematics import ik
+
+    assert isinstance(ik._fuse(CANONICAL.output, CANONICAL.jacobian), ik._WithValue)
+    assert not isinstance(ik._fuse(CANONICAL.output, EXACT.jacobian), ik._WithValue)
+    # a non-redundant chain (4 joints), so q is determined by the pose: the one-pass and the
+    # two-call paths agree to the tolerance (they differ in round-off only; on a redundant
+    # arm that round-off moves q along the null space of J)
+    chain = MIXED
+    q0 = jnp.asarray(random_q(chain, 4)[1])
+    xs = jax.vmap(chain.output)(q0[None] + jnp.linspace(0.0, 0.05, 20)[:, None])
+    lm = ik.LevenbergMarquardt(tol=1e-12)
+    qs, rep = lm.track(chain.output, chain.jacobian, q0, xs, 30)
+    qs2, rep2 = lm.track(lambda q: chain.output(q), lambda q: chain.jacobian(q), q0, xs, 30)
+    assert float(jnp.max(rep.residual)) <= 1e-12 and float(jnp.max(rep2.residual)) <= 1e-12
+    np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("name", ["canonical", "mixed"])

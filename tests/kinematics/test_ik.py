@@ -484,3 +484,166 @@ def test_bad_input_messages():
         ik.LevenbergMarquardt().track(F2, J2, Q0_2, jnp.zeros(2), 5)
     with pytest.raises(ValueError, match="damping > 0"):
         ik.DampedLeastSquares(0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The fast paths of the Levenberg–Marquardt solver (docs/pending/ik-speed.md)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 7, 8, 13, 17])
+def test_spd_solve_against_numpy(n):
+    rng = np.random.default_rng(n)
+    # well conditioned: the same solution as LAPACK to round-off
+    J = rng.standard_normal((n + 4, n))
+    A = J.T @ J + 1e-3 * np.eye(n)
+    b = rng.standard_normal(n)
+    x = np.asarray(ik._spd_solve(jnp.asarray(A), jnp.asarray(b)))
+    ref = np.linalg.solve(A, b)
+    np.testing.assert_allclose(x, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    # the LM matrix of a rank-deficient J (12 × n with rank < n, as for the 12-row output)
+    # and a tiny μ: condition up to 1e12. Gauss–Jordan is forward stable: the error against a
+    # solution refined in extended precision stays within a small multiple of κ·ε (measured:
+    # the median equals LAPACK's, the worst ≈ 10× LAPACK's)
+    r = max(1, n - 1)
+    J = rng.standard_normal((12, r)) @ rng.standard_normal((r, n))
+    JtJ = J.T @ J
+    for mu in (1e-3, 1e-8, 1e-12):
+        A = JtJ + mu * np.max(np.diag(JtJ)) * np.eye(n)
+        b = J.T @ rng.standard_normal(12)
+        x = np.asarray(ik._spd_solve(jnp.asarray(A), jnp.asarray(b)))
+        ref = np.linalg.solve(A, b)
+        for _ in range(3):  # iterative refinement, residuals in long double
+            res = b.astype(np.longdouble) - A.astype(np.longdouble) @ ref.astype(np.longdouble)
+            ref = ref + np.linalg.solve(A, res.astype(float))
+        cond = np.linalg.cond(A)
+        assert np.abs(x - ref).max() <= 1e-14 * cond * np.abs(ref).max()
+
+
+def test_spd_solve_singular_pivot_is_not_finite_and_normal_equations():
+    x = ik._spd_solve(jnp.zeros((4, 4)), jnp.ones(4))
+    assert not np.all(np.isfinite(np.asarray(x)))
+    J = np.random.default_rng(0).standard_normal((12, 7))
+    r = np.random.default_rng(1).standard_normal(12)
+    JtJ, g = ik._normal_equations(jnp.asarray(J), jnp.asarray(r))
+    np.testing.assert_allclose(np.asarray(JtJ), J.T @ J, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(g), J.T @ r, rtol=1e-14, atol=1e-14)
+    # DLS in the smaller dimension, both shapes, against the closed forms
+    for Jm in (J, J[:2]):
+        d = np.asarray(ik._dls_direction(jnp.asarray(Jm), jnp.asarray(r[: Jm.shape[0]]), 1e-2))
+        ref = -np.linalg.solve(Jm.T @ Jm + 1e-2 * np.eye(7), Jm.T @ r[: Jm.shape[0]])
+        np.testing.assert_allclose(d, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+_FUSED_TRACES = []
+
+
+class _Arm(eqx.Module):
+    """An arm object in the shape of a SerialChain: output, jacobian, output_and_jacobian."""
+
+    f: Planar2
+
+    def output(self, q):
+        return self.f(q)
+
+    def jacobian(self, q):
+        return jax.jacfwd(self.f)(q)
+
+    def output_and_jacobian(self, q):
+        _FUSED_TRACES.append(1)  # trace-time marker: the solver took the one-pass path
+        return self.f(q), jax.jacfwd(self.f)(q)
+
+
+def test_lm_uses_output_and_jacobian_of_one_object_and_agrees():
+    arm = _Arm(planar2(1.0, 0.8, 0.1, -0.2))
+    other = _Arm(planar2(1.0, 0.8, 0.1, -0.2))
+    assert isinstance(ik._fuse(arm.output, arm.jacobian), ik._WithValue)
+    assert ik._fuse(arm.output, other.jacobian) is not None
+    assert not isinstance(ik._fuse(arm.output, other.jacobian), ik._WithValue)
+    assert not isinstance(ik._fuse(arm.f, J2), ik._WithValue)
+    s = jnp.linspace(0.0, 1.0, 40)
+    x_path = jnp.stack([1.2 + 0.3 * jnp.cos(2 * jnp.pi * s), 0.5 + 0.3 * jnp.sin(2 * jnp.pi * s)], 1)
+    lm = ik.LevenbergMarquardt(tol=1e-11)
+    _FUSED_TRACES.clear()
+    qs, rep = lm.track(arm.output, arm.jacobian, jnp.array([0.0, 1.0]), x_path, 30)
+    assert _FUSED_TRACES  # the fused path was traced
+    _FUSED_TRACES.clear()
+    qs2, rep2 = lm.track(lambda q: arm.output(q), lambda q: arm.jacobian(q),
+                         jnp.array([0.0, 1.0]), x_path, 30)
+    assert not _FUSED_TRACES
+    np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(np.asarray(rep.iterations), np.asarray(rep2.iterations))
+    assert float(jnp.max(rep.residual)) <= 1e-11
+
+
+def _circle(S=60):
+    s = jnp.linspace(0.0, 1.0, S)
+    return jnp.stack([1.2 + 0.3 * jnp.cos(2 * jnp.pi * s), 0.5 + 0.3 * jnp.sin(2 * jnp.pi * s)], 1)
+
+
+def test_linear_warm_start_is_the_first_order_prediction():
+    x_path = _circle()
+    q_ini = jnp.array([0.0, 1.0])
+    # FPT-Jᵀ carries no state: point s of the linear warm start is a solve from the prediction
+    fpt = ik.FPTJacobianTranspose(A=-1.0)
+    qs, rep = fpt.track(F2, J2, q_ini, x_path, 10, warm_start="linear")
+    qs_prev, _ = fpt.track(F2, J2, q_ini, x_path, 10)
+    np.testing.assert_allclose(np.asarray(qs[:2]), np.asarray(qs_prev[:2]), atol=1e-15)
+    for k in range(2, 60, 7):
+        q, _ = fpt.solve(F2, J2, 2 * qs[k - 1] - qs[k - 2], x_path[k], 10)
+        np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(q), atol=1e-13)
+    # joint_step is still the increment from the previous point
+    np.testing.assert_allclose(np.asarray(rep.joint_step[1:]),
+                               np.max(np.abs(np.diff(np.asarray(qs), axis=0)), 1), atol=1e-15)
+    with pytest.raises(ValueError, match="warm_start"):
+        fpt.track(F2, J2, q_ini, x_path, 10, warm_start="quadratic")
+
+
+def test_linear_warm_start_saves_lm_iterations_at_the_same_tolerance():
+    x_path = _circle(200)
+    q_ini = jnp.array([0.0, 1.0])
+    lm = ik.LevenbergMarquardt(tol=1e-9)
+    _, prev = lm.track(F2, J2, q_ini, x_path, 50)
+    _, lin = lm.track(F2, J2, q_ini, x_path, 50, warm_start="linear")
+    _, default = lm.track(F2, J2, q_ini, x_path, 50, warm_start="previous")
+    np.testing.assert_array_equal(np.asarray(prev.q), np.asarray(default.q))  # the default
+    assert float(jnp.max(lin.residual)) <= 1e-9 and float(jnp.max(prev.residual)) <= 1e-9
+    assert float(jnp.mean(lin.iterations[2:])) < float(jnp.mean(prev.iterations[2:]))
+    assert not bool(jnp.any(lin.diverged))
+    # the σ solver's per-point smoothing still bounds the increment from the previous point
+    sig = ik.SigmaJacobianFree(A=-0.5, dq_max=0.05)
+    qs, rep = sig.track(F2, None, q_ini, _circle(), 20, warm_start="linear")
+    assert float(jnp.max(rep.joint_step)) < 0.05
+
+
+def test_linear_warm_start_drops_a_prediction_where_f_is_undefined():
+    def f_bad(q):  # undefined for q1 > 1
+        return jnp.where(q[0] < 1.0, F2(q), jnp.nan)
+
+    # the path ends at q1 = 0.98: the prediction after it (q1 ≈ 1.04) is undefined
+    path_q = [jnp.array([0.2 + 0.06 * k, 0.8]) for k in range(14)] + [jnp.array([0.98, 0.8])] * 3
+    x_path = jnp.stack([F2(q) for q in path_q])
+    for solver in (ik.LevenbergMarquardt(tol=1e-10), ik.PseudoInverse(tol=1e-10)):
+        qs, rep = solver.track(f_bad, J2, path_q[0], x_path, 20, warm_start="linear")
+        for field in rep:
+            assert np.all(np.isfinite(np.asarray(field, dtype=float)))
+        assert not bool(jnp.any(rep.diverged))
+        assert float(jnp.max(rep.residual)) <= 1e-10
+
+
+def test_lm_checks_its_whole_state_at_the_start():
+    # f finite but the model Jacobian undefined at q0: flagged at once, q0 kept, no NaN
+    def jac_bad(q):
+        return jnp.where(q[0] < 0.5, J2(q), jnp.nan)
+
+    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(F2, jac_bad, jnp.array([0.6, 0.8]),
+                                                    F2(Q_STAR2), 20)
+    assert bool(rep.diverged) and int(rep.iterations) == 0
+    np.testing.assert_array_equal(np.asarray(q), [0.6, 0.8])
+    # the LM step never accepts a non-finite trial: a model undefined beyond q1 = 1 only slows it
+    def f_bad(q):
+        return jnp.where(q[0] < 1.0, F2(q), jnp.nan)
+
+    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(f_bad, J2, Q0_2, F2(Q_STAR2), 60)
+    assert np.all(np.isfinite(np.asarray(q))) and not bool(rep.diverged)
+    assert float(rep.residual) <= 1e-10

@@ -103,6 +103,61 @@ def _tree_where(pred, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
 
 
+def _normal_equations(J, r):
+    """(JᵀJ, Jᵀr) as broadcast products and sums, not ``dot``: on CPU, XLA fuses these into the
+    surrounding kernels, where tiny ``dot`` calls cost ≈ 1.7 µs each for a 12 × 7 J (measured,
+    docs/pending/ik-speed.md)."""
+    return jnp.sum(J[:, :, None] * J[:, None, :], axis=0), jnp.sum(J * r[:, None], axis=0)
+
+
+#: largest system :func:`_spd_solve` eliminates in unrolled steps (code size grows like n)
+_UNROLL_MAX = 16
+
+
+def _spd_solve(A, b):
+    """x = A⁻¹b for a symmetric positive definite A (n × n), e.g. JᵀJ + μI with μ > 0.
+
+    For n ≤ ``_UNROLL_MAX``: block Gauss–Jordan elimination of the augmented matrix [A | b]
+    with 2 × 2 pivot blocks and no pivoting — for symmetric positive definite A every pivot
+    block is itself positive definite (a Schur complement), as in a block Cholesky — unrolled,
+    one rank-two update per block. Each update reads only the previous matrix, so XLA makes it
+    a few small fused kernels: on CPU, for n = 7, ≈ 0.9 µs where the LAPACK calls behind
+    ``jnp.linalg.solve`` cost ≈ 2.4 µs, ``cho_factor``/``cho_solve`` ≈ 1.9 µs, and Gaussian
+    elimination plus back substitution written the same way ≈ 2.1 µs (measured inside a
+    ``lax.scan``; problems this small are dominated by the number of kernels, not by
+    arithmetic — docs/pending/ik-speed.md).
+
+    Accuracy: Gauss–Jordan is forward stable, not backward stable. The error of x is of the
+    order κ(A)·ε like LAPACK's (measured at κ up to 1e12: median equal, worst ≈ 10×), but the
+    residual ‖Ax − b‖ is not at round-off when A is ill conditioned. That suits a trial step
+    that is accepted on the *measured* decrease of the residual (LM, DLS); it is not a
+    general-purpose solver. A singular pivot block gives a non-finite result, which the
+    solvers treat as a failed trial step. Larger n: ``jnp.linalg.solve``.
+    """
+    n = A.shape[-1]
+    if n > _UNROLL_MAX:
+        return jnp.linalg.solve(A, b)
+    M = jnp.concatenate([A, b[:, None]], axis=1)  # (n, n + 1)
+    eye = np.eye(n)
+    for k in range(0, n, 2):
+        if k + 1 < n:  # pivot block P = M[k:k+2, k:k+2]; rows k, k+1 become P⁻¹·M[k:k+2]
+            # P⁻¹ through the Schur complement s = d − c·c2/a (two 1 × 1 eliminations in
+            # one: backward stable where the determinant a·d − c·c2 would cancel)
+            a, c = M[k, k], M[k, k + 1]
+            c2, d = M[k + 1, k], M[k + 1, k + 1]
+            ia = 1.0 / a
+            u, v = c * ia, c2 * ia
+            i_s = 1.0 / (d - c2 * u)
+            P_inv = jnp.stack([jnp.stack([ia + u * v * i_s, -u * i_s]),
+                               jnp.stack([-v * i_s, i_s])])
+            rows = jnp.sum(P_inv[:, :, None] * M[None, k : k + 2], axis=1)  # (2, n + 1)
+            C = M[:, k : k + 2] - eye[:, k : k + 2]
+            M = M - jnp.sum(C[:, :, None] * rows[None], axis=1)
+        else:  # a last 1 × 1 pivot
+            M = M - (M[:, k : k + 1] - eye[:, k : k + 1]) * (M[k] / M[k, k])[None, :]
+    return M[:, n]
+
+
 def _as_float(x):
     """Parameters are float64 arrays (docs/decisions.md): sweeps then share one executable."""
     return jnp.asarray(x, dtype=jnp.result_type(float))
@@ -110,6 +165,44 @@ def _as_float(x):
 
 def _as_float_or_none(x):
     return None if x is None else _as_float(x)
+
+
+class _WithValue(eqx.Module):
+    """A ``jac_model`` that can also give the pose at the same q in one pass.
+
+    :func:`_fuse` builds it when ``f_measured`` and ``jac_model`` are the ``output`` and
+    ``jacobian`` methods of one object that has ``output_and_jacobian`` (a
+    :class:`banach.kinematics.SerialChain`): one forward-kinematics pass then serves both,
+    where the two separate calls each run it. Called as ``jac_model(q)`` it is the Jacobian.
+    """
+
+    jacobian: Any
+    both: Any
+
+    def __call__(self, q):
+        return self.jacobian(q)
+
+
+def _fuse(f_measured, jac_model):
+    """``jac_model``, wrapped in :class:`_WithValue` where both functions come from one object
+    that evaluates them together (checked by identity, so outside jit)."""
+    obj = getattr(f_measured, "__self__", None)
+    both = getattr(obj, "output_and_jacobian", None)
+    if (
+        both is None
+        or obj is not getattr(jac_model, "__self__", None)
+        or getattr(f_measured, "__func__", None) is not getattr(type(obj), "output", None)
+        or getattr(jac_model, "__func__", None) is not getattr(type(obj), "jacobian", None)
+    ):
+        return jac_model
+    return _WithValue(jac_model, both)
+
+
+def _value_and_jacobian(f_measured, jac_model, q):
+    """(f_measured(q), jac_model(q)), in one pass where ``jac_model`` is a :class:`_WithValue`."""
+    if isinstance(jac_model, _WithValue):
+        return jac_model.both(q)
+    return f_measured(q), jac_model(q)
 
 
 def _is_concrete(*xs) -> bool:
@@ -248,6 +341,9 @@ class IKSolver(eqx.Module):
 
     #: whether ``jac_model`` is used (checked at the boundary)
     needs_jacobian: ClassVar[bool] = True
+    #: whether :meth:`step` maps a finite state to a finite one by itself; then the shared
+    #: loop checks the whole state once at the start of a point instead of after every step
+    keeps_finite: ClassVar[bool] = False
 
     # -- the per-method part --------------------------------------------------------------
 
@@ -267,16 +363,24 @@ class IKSolver(eqx.Module):
         """Post-process the result of a point started at ``q_start``. Default: nothing."""
         return state
 
+    def move_to(self, f_measured, jac_model, state: IKState, q) -> IKState:
+        """The state moved to joint values ``q`` (a predicted start, see :meth:`track`).
+        Default: q and its measured pose, the rest of the state kept."""
+        return state._replace(q=q, x=f_measured(q))
+
     def check(self, f_measured, jac_model, q0, x_target):
         """Boundary checks; raise ``ValueError`` naming the problem."""
         return _check_problem(f_measured, jac_model, q0, x_target, self.needs_jacobian)
 
     # -- shared loops ----------------------------------------------------------------------
 
-    def _point(self, f_measured, jac_model, state, x_target, n_iter, errors):
-        """Inner while-loop for one point; returns (state, report fields)."""
+    def _point(self, f_measured, jac_model, state, x_target, n_iter, errors, q_start=None):
+        """Inner while-loop for one point; returns (state, report fields).
+
+        ``q_start``: the point's reference for ``joint_step`` and :meth:`finish` (the previous
+        point's result; default: where the state starts)."""
         tol = getattr(self, "tol", 0.0)
-        q_start = state.q
+        q_start = state.q if q_start is None else q_start
         zero = jnp.zeros((), state.q.dtype)
 
         def residual(s):
@@ -289,8 +393,11 @@ class IKSolver(eqx.Module):
         def body(c):
             s, k, _, flips, xi_sum, step_max, norm_max, _ = c
             new, info = self.step(f_measured, jac_model, x_target, s)
-            ok = _all_finite(new.q, new.x, new.aux)
-            new = _tree_where(ok, new, s)
+            if self.keeps_finite:
+                ok = jnp.array(True)
+            else:
+                ok = _all_finite(new.q, new.x, new.aux)
+                new = _tree_where(ok, new, s)
             dq = jnp.max(jnp.abs(new.q - s.q))
             flips = flips + jnp.where(ok, info.sigma_flip, False).astype(flips.dtype)
             xi_sum = xi_sum + jnp.where(ok, info.xi, 0.0)
@@ -299,7 +406,8 @@ class IKSolver(eqx.Module):
             done = ~ok | (residual(new) <= tol)
             return new, k + 1, done, flips, xi_sum, step_max, norm_max, ~ok
 
-        bad_start = ~_all_finite(state.q, state.x)  # f is undefined at the start itself
+        # f is undefined at the start itself (or, for keeps_finite, any part of the state)
+        bad_start = ~(_all_finite(state) if self.keeps_finite else _all_finite(state.q, state.x))
         init_done = bad_start | (residual(state) <= tol)
         carry = (state, jnp.array(0), init_done, jnp.array(0), zero, zero, zero, bad_start)
         state, k, _, flips, xi_sum, step_max, norm_max, diverged = jax.lax.while_loop(
@@ -337,10 +445,11 @@ class IKSolver(eqx.Module):
         :class:`IKReport` of scalars. ``vmap`` over ``x_target`` (or ``q0``) solves a batch.
         ``n_iter`` is passed as an array, so changing it does not recompile.
         """
-        return _solve(self, f_measured, jac_model, q0, x_target, _as_int(n_iter), errors)
+        return _solve(self, f_measured, _fuse(f_measured, jac_model), q0, x_target,
+                      _as_int(n_iter), errors)
 
     def track(self, f_measured, jac_model, q_ini, x_targets, n_iter, n_iter_first=None,
-              n_first=0, errors=None):
+              n_first=0, errors=None, warm_start="previous"):
         """Follow a trajectory ``x_targets`` (S, m), warm-starting each point from the previous.
 
         The first ``n_first`` points get ``n_iter_first`` inner iterations, the rest ``n_iter``
@@ -349,13 +458,32 @@ class IKSolver(eqx.Module):
         divergence the remaining points take no iterations and keep the last finite q, flagged
         ``diverged``.
 
+        ``warm_start`` (static) says where point s starts:
+
+        - ``"previous"`` (the default, the thesis's scheme): from the previous point's result
+          q_{s−1}, with the solver state as it left that point;
+        - ``"linear"``: from the first-order prediction q_{s−1} + (q_{s−1} − q_{s−2}) (from s = 2
+          on; points 0 and 1 start as with ``"previous"``), through :meth:`move_to` (the pose and
+          the solver's q-dependent data are re-evaluated there; one extra f evaluation per point).
+          On a smooth, densely sampled path the start error drops from first to second order in
+          the point spacing, so a tolerance is reached in fewer inner iterations. A prediction
+          where f (or the solver state) is not finite is dropped (the point starts from q_{s−1}).
+
+        Either way the report's ``joint_step`` is q_s − q_{s−1}, and the per-point smoothing of
+        :class:`SigmaJacobianFree` bounds that increment.
+
         Returns ``(qs, report)``: the joint values (S, n) and an :class:`IKReport` of arrays
         with leading axis S.
         """
+        if warm_start not in _WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {_WARM_STARTS}, got {warm_start!r}")
         n_iter = _as_int(n_iter)
         n_iter_first = n_iter if n_iter_first is None else _as_int(n_iter_first)
-        return _track(self, f_measured, jac_model, q_ini, x_targets, n_iter, n_iter_first,
-                      _as_int(n_first), errors)
+        return _track(self, f_measured, _fuse(f_measured, jac_model), q_ini, x_targets, n_iter,
+                      n_iter_first, _as_int(n_first), errors, warm_start)
+
+
+_WARM_STARTS = ("previous", "linear")
 
 
 def _as_int(n):
@@ -374,7 +502,8 @@ def _solve(solver, f_measured, jac_model, q0, x_target, n_iter, errors):
 
 
 @eqx.filter_jit
-def _track(solver, f_measured, jac_model, q_ini, x_targets, n_iter, n_iter_first, n_first, errors):
+def _track(solver, f_measured, jac_model, q_ini, x_targets, n_iter, n_iter_first, n_first, errors,
+           warm_start):
     q_ini = jnp.asarray(q_ini, dtype=jnp.result_type(float))
     x_targets = jnp.asarray(x_targets, dtype=q_ini.dtype)
     if x_targets.ndim != 2:
@@ -384,18 +513,24 @@ def _track(solver, f_measured, jac_model, q_ini, x_targets, n_iter, n_iter_first
     state = solver.init(f_measured, jac_model, q_ini, x_targets[0])
 
     def point(carry, inp):
-        state, dead = carry
+        state, dead, q_back = carry  # q_back: the result two points back (linear warm start)
         idx, x_target = inp
+        q_last = state.q
         state = solver.retarget(f_measured, jac_model, state, x_target)
+        if warm_start == "linear":
+            moved = solver.move_to(f_measured, jac_model, state, 2.0 * q_last - q_back)
+            use = (idx >= 2) & ~dead & _all_finite(moved)
+            state = _tree_where(use, moved, state)
         n = jnp.where(idx < n_first, n_iter_first, n_iter)
         n = jnp.where(dead, 0, n)
-        state, fields = solver._point(f_measured, jac_model, state, x_target, n, errors)
+        state, fields = solver._point(f_measured, jac_model, state, x_target, n, errors,
+                                      q_last)
         dead = dead | fields["diverged"]
         fields["diverged"] = dead
-        return (state, dead), IKReport(**fields)
+        return (state, dead, q_last), IKReport(**fields)
 
     idx = jnp.arange(x_targets.shape[0])
-    _, report = jax.lax.scan(point, (state, jnp.array(False)), (idx, x_targets))
+    _, report = jax.lax.scan(point, (state, jnp.array(False), q_ini), (idx, x_targets))
     return report.q, report
 
 
@@ -444,8 +579,10 @@ def _dls_direction(J, r, mu):
     """−Jᵀ(JJᵀ + μI)⁻¹r = −(JᵀJ + μI)⁻¹Jᵀr, solved in the smaller dimension (static choice)."""
     m, n = J.shape
     if m < n:
-        return -(J.T @ jnp.linalg.solve(J @ J.T + mu * jnp.eye(m, dtype=J.dtype), r))
-    return -jnp.linalg.solve(J.T @ J + mu * jnp.eye(n, dtype=J.dtype), J.T @ r)
+        JJt = jnp.sum(J[:, None, :] * J[None, :, :], axis=2)
+        return -jnp.sum(J * _spd_solve(JJt + mu * jnp.eye(m, dtype=J.dtype), r)[:, None], axis=0)
+    JtJ, g = _normal_equations(J, r)
+    return -_spd_solve(JtJ + mu * jnp.eye(n, dtype=J.dtype), g)
 
 
 class DampedLeastSquares(IKSolver):
@@ -492,31 +629,37 @@ class LevenbergMarquardt(IKSolver):
 
     tau: jax.Array = eqx.field(converter=_as_float, default=1e-3)
     tol: jax.Array = eqx.field(converter=_as_float, default=0.0)
+    # a trial step is accepted only where q_new, x_new and J_new are finite, and μ, ν stay
+    # clipped: a finite state stays finite (no second check per iteration)
+    keeps_finite: ClassVar[bool] = True
 
     def init(self, f_measured, jac_model, q0, x_target):
-        J = jac_model(q0)
+        x, J = _value_and_jacobian(f_measured, jac_model, q0)
         mu = self.tau * jnp.max(jnp.sum(J * J, axis=0))
-        return IKState(q0, f_measured(q0), (mu, jnp.asarray(2.0, q0.dtype), J))
+        return IKState(q0, x, (mu, jnp.asarray(2.0, q0.dtype), J))
 
     def retarget(self, f_measured, jac_model, state, x_target):
         mu, _, J = state.aux
         return state._replace(aux=(mu, jnp.asarray(2.0, mu.dtype), J))
 
+    def move_to(self, f_measured, jac_model, state, q):
+        mu, nu, _ = state.aux
+        x, J = _value_and_jacobian(f_measured, jac_model, q)
+        return IKState(q, x, (mu, nu, J))
+
     def step(self, f_measured, jac_model, x_target, state):
         mu, nu, J = state.aux
         r = state.x - x_target
-        g = J.T @ r
+        JtJ, g = _normal_equations(J, r)
         n = J.shape[1]
-        dq = -jnp.linalg.solve(J.T @ J + mu * jnp.eye(n, dtype=J.dtype), g)
+        dq = -_spd_solve(JtJ + mu * jnp.eye(n, dtype=J.dtype), g)
         q_new = state.q + dq
-        x_new = f_measured(q_new)
+        x_new, J_new = _value_and_jacobian(f_measured, jac_model, q_new)
         r_new = x_new - x_target
         actual = jnp.sum(r * r) - jnp.sum(r_new * r_new)
-        pred = dq @ (mu * dq - g)  # = ‖r‖² − ‖r + JΔq‖² ≥ 0
+        pred = jnp.sum(dq * (mu * dq - g))  # = ‖r‖² − ‖r + JΔq‖² ≥ 0
         rho = actual / jnp.where(pred > 0, pred, 1.0)
-        accept = (pred > 0) & (rho > 0) & _all_finite(x_new)
-        J_new = jac_model(q_new)
-        accept = accept & _all_finite(J_new)
+        accept = (pred > 0) & (rho > 0) & _all_finite(q_new, x_new, J_new)
         scale = jnp.max(jnp.sum(J * J, axis=0))
         mu_acc = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         mu_new = jnp.where(accept, mu_acc, mu * nu)
