@@ -38,7 +38,7 @@ from banach.control.fpi import (
 from banach.control.horizon import HorizonContext, HorizonProblem
 from banach.control.rhc import RecedingHorizon
 from banach.control.solvers import CONVERGED, DIVERGED, MAX_ITER
-from banach.costs import Power
+from banach.costs import Power, Tamed
 from banach.fpt import Dineva, phi_atanh, phi_linear, sigma_iterate
 from banach.integrate import simulate_open_loop
 from banach.models import VDP_APPROX, VDP_EXACT, VDP_GENERATOR
@@ -395,3 +395,50 @@ def test_difference_tracking(vdp):
     np.testing.assert_array_equal(m, np.asarray(P.trajectory(z, ctx)[2]))
     assert d[0, -1, 0] - np.asarray(P.trajectory(zs, ctx)[2])[0, -1, 0] == pytest.approx(0.01 / DT**2, rel=1e-6)
     np.testing.assert_array_equal(d[:, :2], m[:, :2])
+
+
+# ------------------------------------------------------------------------------------------------
+# the batched solve (issue 4, "Performance": fpi-solve/batch)
+# ------------------------------------------------------------------------------------------------
+def test_batched_solve_equals_the_solves_one_by_one(vdp):
+    """``vmap`` over horizons that stop at different iterations (A_opt = −1e-1 diverges, the
+    others run the budget): every report field, the NaN tail of the history included, and the
+    point equal the unbatched solves; the Jᵀ form's shared linearisation gives ∇Φ and the
+    Hessian-vector product of :meth:`HorizonProblem.hvp`."""
+    P, ctx, z0 = vdp
+    As = jnp.array([-1e-2, -1e-1, -5e-3])
+    solve = lambda A: FPIJacobianTranspose(A, n_iter=60).solve(P, ctx, z0)  # noqa: E731
+    zb, rb = jax.jit(jax.vmap(solve))(As)
+    one = jax.jit(solve)
+    assert int(rb.status[1]) == DIVERGED and int(rb.status[0]) == int(rb.status[2]) == MAX_ITER
+    for i, A in enumerate(As):
+        z, r = one(A)
+        np.testing.assert_allclose(np.asarray(zb[i]), np.asarray(z), rtol=1e-12, atol=1e-13)
+        for f in r._fields:
+            a, b = np.asarray(getattr(rb, f)[i]), np.asarray(getattr(r, f))
+            assert np.array_equal(np.isnan(a), np.isnan(b)), f
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14, err_msg=f)
+    s = FPIJacobianTranspose(-1e-2)
+    start = s.start(P, ctx, z0)
+    g, h = jax.jit(lambda z: s.grad_and_direction(P, ctx, z, 1.0))(start)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(P.grad(start, ctx)), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(h), np.asarray(P.hvp(start, ctx, P.grad(start, ctx))), rtol=1e-12,
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("term", [Power(0.5, a) for a in (2.0, 3.0, 3.9, 6.0, 6.1, 8.0)]
+                         + [Power(0.5, 6.1, eps=1e-3), Tamed(0.6, 6.0), Tamed(0.6, 1.0), Tamed(0.6, 2.0)],
+                         ids=repr)
+def test_cost_forms_known_at_trace_time_equal_the_general_ones(term):
+    """The forms the cost terms take when alpha (and eps) are known at trace time — Power's split
+    of alpha/2 into an integer part by multiplications and one expm1/log1p, Tamed's
+    ``integer_pow`` — equal the general (traced-parameter) forms in value, gradient and Hessian,
+    in the smoothed region |e| <= eps·A too and at e = 0."""
+    e = jnp.array([0.0, 3e-7, -4e-7, 2e-6, 0.01, -0.2, 0.5, 1.3, -4.0])
+    f = lambda t, x: jnp.sum(t(x))  # noqa: E731
+    known = jax.jit(lambda x: (term(x), jax.grad(lambda y: f(term, y))(x), jax.hessian(lambda y: f(term, y))(x)))(e)
+    general = jax.jit(lambda t, x: (t(x), jax.grad(lambda y: f(t, y))(x), jax.hessian(lambda y: f(t, y))(x)))(term, e)
+    for a, b in zip(known, general):
+        assert np.all(np.isfinite(np.asarray(a)))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
+    assert float(known[0][0]) == 0.0 and float(known[1][0]) == 0.0

@@ -35,6 +35,7 @@ thesis's experiment tables.
 from __future__ import annotations
 
 import abc
+from math import comb
 
 import equinox as eqx
 import jax
@@ -181,6 +182,12 @@ class Power(CostTerm):
     def __call__(self, e):
         s = jnp.asarray(e) / self.A
         s2 = s * s
+        alpha, eps = _static_scalar(self.alpha), _static_scalar(self.eps)
+        if alpha is not None and eps is not None and eps > 0 and 2 <= alpha < 2 * (_SPLIT_MAX_N + 1):
+            # known at trace time, alpha >= 2: the split form, integer part by multiplications
+            # (below 2 there is no integer part to split off; the general form keeps its
+            # correctly rounded pow, which the deviation bound's tests need to the ulp)
+            return _split_smoothed_power(s2, eps * eps, alpha / 2)
         q = jnp.asarray(self.alpha, dtype=s.dtype) / 2
         if isinstance(self.eps, (int, float)) and self.eps > 0:  # known smoothed: one branch
             return _smoothed_power(s2, self.eps * self.eps, q)
@@ -205,6 +212,56 @@ def _smoothed_power(s2, eps2, q):
     near = eps2**q * jnp.expm1(q * jnp.log1p(r))
     far = (s2 + eps2) ** q - eps2**q
     return jnp.where(r <= 1, near, far)
+
+
+#: the largest integer part n of alpha/2 that :func:`_split_smoothed_power` expands into n
+#: multiplications (above it the general form, one ``pow``)
+_SPLIT_MAX_N = 16
+
+
+def _static_scalar(value):
+    """``value`` as a Python float when it is known at trace time and a scalar (a Python or
+    NumPy number, or a concrete 0-d array), else None (a tracer, or an array of parameters)."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    v = np.asarray(value)
+    if v.ndim != 0 or not np.issubdtype(v.dtype, np.number):
+        return None
+    return float(v)
+
+
+def _split_smoothed_power(s2, eps2, q):
+    r"""``(s² + eps²)^q − eps^{2q}`` for Python floats ``q >= 1``, ``eps2 > 0``: the same value as
+    :func:`_smoothed_power` (to a few ulp), with far fewer transcendental functions.
+
+    With ``q = n + f`` (n = ⌊q⌋, 0 <= f < 1) and ``r = s²/eps²``,
+
+    .. math::
+
+        (s^2+\varepsilon^2)^q - \varepsilon^{2q} = \varepsilon^{2f}\left[P_n\,(1 + m) +
+        \varepsilon^{2n} m\right], \quad P_n = \sum_{k=1}^{n} \binom{n}{k}\varepsilon^{2(n-k)} s^{2k},
+        \quad m = \operatorname{expm1}(f\operatorname{log1p}(r)),
+
+    where ``P_n = (s² + eps²)^n − eps^{2n}`` is a polynomial in ``s²`` (Horner; for integer q,
+    e.g. alpha = 8, the whole term) and ``m = (1 + r)^f − 1``. Every term is ``>= 0``: no
+    cancellation anywhere (``P_n``, ``m`` and the value are exactly 0 at ``s = 0``), one ``log1p``
+    and one ``expm1`` for non-integer q and none for integer q, against a ``pow`` of each branch
+    (value, first and second derivative: three more) in the general form. XLA:CPU compiles a
+    float64 ``pow`` and ``log`` (also inside ``log1p``) to one scalar C-library call per element
+    (≈ 14 and 6–8 ns measured here; ``exp``, ``expm1``, ``tanh`` are inline polynomials, a
+    multiplication < 0.5 ns): they dominated the batched FPI solves (docs/pending/fpi-batch.md).
+    Overflow sets in where ``(s² + eps²)^q`` itself overflows (``P_n`` has no ``r^n``).
+    """
+    n = int(np.floor(q))
+    f = q - n
+    acc = jnp.ones_like(s2)  # C(n, n)
+    for k in range(n - 1, 0, -1):
+        acc = comb(n, k) * eps2 ** (n - k) + s2 * acc
+    pn = s2 * acc
+    if f == 0:
+        return pn
+    m = jnp.expm1(f * jnp.log1p(s2 / eps2))
+    return eps2**f * (pn * (m + 1.0) + eps2**n * m)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -317,4 +374,11 @@ class Tamed(CostTerm):
         if self.soft_sign_derivative:
             e_b, *params_b = jnp.broadcast_arrays(e, *params)
             return _tamed_soft(e_b, *params_b)
+        alpha = _static_scalar(self.alpha)
+        if alpha is not None and alpha.is_integer() and alpha <= _SPLIT_MAX_N:
+            # known integer alpha: xi^alpha by multiplications (``integer_pow``), no ``pow``
+            # call; its derivatives at xi = 0 are the exact ones without a guard
+            A, _, M, W = params
+            xi = _xi(e, A, W)
+            return jnp.log1p(M * jax.lax.integer_pow(xi, int(alpha)))
         return _tamed_exact(e, *params)

@@ -227,6 +227,15 @@ class FPISolver(eqx.Module):
     def _done(self, gn):
         return jnp.asarray(False) if self.tol is None else gn <= self.tol
 
+    def grad_and_direction(self, problem: HorizonProblem, ctx: HorizonContext, z, sigma):
+        """(∇Φ(z), h) at z: the gradient and the error of the step from z (see :meth:`direction`).
+
+        One call per iteration, both at the same point, so a direction that differentiates ∇Φ
+        can share its evaluation (:class:`FPIJacobianTranspose`).
+        """
+        g = problem.grad(z, ctx)
+        return g, self.direction(problem, ctx, z, g, sigma)
+
     def iterate(self, problem: HorizonProblem, ctx: HorizonContext, z):
         """Inner iterations from z: ``(z, g, iterations, status, history, σ flips)``.
 
@@ -234,46 +243,63 @@ class FPISolver(eqx.Module):
         rejected and stops the iteration with status DIVERGED (``iterations`` is then the index
         of the failed step). With ``tol`` a ``while_loop`` stops early; without, a ``scan`` of
         exactly ``n_iter`` steps.
+
+        The carry holds the direction h of the *next* step besides z and ∇Φ(z): each iteration
+        takes the step, then evaluates ∇Φ and h at the new point together
+        (:meth:`grad_and_direction`: for FPI-Jᵀ one linearisation of ∇Φ, where a Hessian-vector
+        product at the old point would evaluate ∇Φ a second time). The same steps in the same
+        order; the last iteration's h goes unused. Without ``tol`` the history is the scan's
+        per-iteration output (NaN for the iterations a stopped horizon skips), not a carried
+        array updated at a traced index — under ``vmap`` that was a scatter and a select of the
+        whole (batch, n_iter + 1) array every iteration.
         """
         n = self.n_iter
-        g = problem.grad(z, ctx)
+        g, h = self.grad_and_direction(problem, ctx, z, jnp.asarray(1.0))
         gn0 = jnp.linalg.norm(g)
-        hist = jnp.full(n + 1, jnp.nan).at[0].set(gn0)
         finite0 = jnp.all(jnp.isfinite(z)) & jnp.isfinite(gn0)
         status0 = jnp.where(~finite0, DIVERGED, jnp.where(self._done(gn0), CONVERGED, -1))
 
         def step(c):
-            z, g, sigma, it, status, hist, flips = c
-            h = self.direction(problem, ctx, z, g, sigma)
+            z, g, h, sigma, it, status, flips = c
             z_new = dineva_step(z, h, self.A_opt, self.phi)
-            g_new = problem.grad(z_new, ctx)
+            if self.uses_sigma:
+                g_new = problem.grad(z_new, ctx)
+                sigma_new = sigma_rule(z_new - z, g_new - g)
+                h_new = self.direction(problem, ctx, z_new, g_new, sigma_new)
+            else:
+                sigma_new = sigma
+                g_new, h_new = self.grad_and_direction(problem, ctx, z_new, sigma)
             gn = jnp.linalg.norm(g_new)
             finite = jnp.all(jnp.isfinite(z_new)) & jnp.isfinite(gn)
             it = it + 1
             done = self._done(gn)
             if self.uses_sigma:
-                sigma_new = sigma_rule(z_new - z, g_new - g)
                 # a flip counts when the next step is taken with the other sign
                 flips = flips + jnp.where(finite & (it < n) & ~done & (sigma_new != sigma), 1, 0)
-            else:
-                sigma_new = sigma
             status = jnp.where(~finite, DIVERGED,
                      jnp.where(done, CONVERGED,
                      jnp.where(it >= n, MAX_ITER, -1)))
-            hist = hist.at[it].set(jnp.where(finite, gn, jnp.nan))
             keep = lambda new, old: jnp.where(finite, new, old)
-            return keep(z_new, z), keep(g_new, g), keep(sigma_new, sigma), it, status, hist, flips
+            c = (keep(z_new, z), keep(g_new, g), keep(h_new, h), keep(sigma_new, sigma), it, status, flips)
+            return c, jnp.where(finite, gn, jnp.nan)
 
-        carry = (z, g, jnp.asarray(1.0), jnp.array(0), status0, hist, jnp.array(0))
+        carry = (z, g, h, jnp.asarray(1.0), jnp.array(0), status0, jnp.array(0))
         if self.tol is None:
             def body(c, _):
                 # after a rejected step (or a non-finite start) the carry stays as it is
-                return jax.lax.cond(c[4] < 0, step, lambda c: c, c), None
+                return jax.lax.cond(c[5] < 0, step, lambda c: (c, jnp.asarray(jnp.nan)), c)
 
-            carry, _ = jax.lax.scan(body, carry, None, length=n)
+            carry, recorded = jax.lax.scan(body, carry, None, length=n)
+            hist = jnp.concatenate([gn0[None], recorded])
         else:
-            carry = jax.lax.while_loop(lambda c: c[4] < 0, step, carry)
-        z, g, _, it, status, hist, flips = carry
+            def body_tol(ch):
+                c, hist = ch
+                c, gn = step(c)
+                return c, hist.at[c[4]].set(gn)
+
+            hist0 = jnp.full(n + 1, jnp.nan).at[0].set(gn0)
+            carry, hist = jax.lax.while_loop(lambda ch: ch[0][5] < 0, body_tol, (carry, hist0))
+        z, g, _, _, it, status, flips = carry
         return z, g, it, status, hist, flips
 
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
@@ -300,6 +326,18 @@ class FPIJacobianTranspose(FPISolver):
 
     def direction(self, problem, ctx, z, g, sigma):
         return problem.hvp(z, ctx, g)
+
+    def grad_and_direction(self, problem, ctx, z, sigma):
+        """∇Φ(z) and h = ∇∇Φ(z)·∇Φ(z) from one linearisation of ∇Φ at z (``jax.linearize``:
+        the gradient is its primal output, the Hessian-vector product its tangent map) — what
+        :meth:`direction` gives, without evaluating ∇Φ twice (:meth:`HorizonProblem.hvp` is this
+        forward-over-reverse product). A subclass that overrides :meth:`direction`, or a problem
+        with its own ``hvp``, gets the generic gradient, then :meth:`direction`."""
+        if type(self).direction is not FPIJacobianTranspose.direction or \
+                getattr(type(problem), "hvp", None) is not HorizonProblem.hvp:
+            return super().grad_and_direction(problem, ctx, z, sigma)
+        g, hvp = jax.linearize(lambda zz: problem.grad(zz, ctx), z)
+        return g, hvp(g)
 
 
 class FPISigma(FPISolver):
