@@ -280,3 +280,68 @@ def test_without_multipliers_the_report_is_the_reduced_gradient():
     assert float(rb.grad_norm) > 1e-6
     assert float(rb.objective) == pytest.approx(float(ra.objective), rel=1e-14)
     assert float(rb.constraint_residual) == pytest.approx(float(ra.constraint_residual), abs=1e-12)
+
+
+@pytest.mark.parametrize("block,form,bounded", [(1, "position", False), (4, "derivative", True)])
+def test_sensitivity_derivatives_are_exact(block, form, bounded):
+    """derivatives="sensitivity" (first-order sensitivities + the scan-free Hessian of Φ) gives
+    Ĵ, ∇Ĵ and ∇²Ĵ of the Hessian through the scan to round-off, and its Hessian matches central
+    differences of the jitted gradient; the multipliers it uses (−dĴ/d residual) equal the
+    triangular-solve adjoint of HorizonProblem.multipliers."""
+    import dataclasses
+
+    from banach.control.horizon import BoundedMap
+    from banach.control.solvers import sensitivity_derivatives
+
+    P = dataclasses.replace(_t1dm_problem(12, block), constraint_form=form,
+                            control_map=BoundedMap(10.0, 10.0) if bounded else _t1dm_problem(12).control_map)
+    ctx = _t1dm_ctx(P)
+    nb = P.n_controls
+    v = jnp.linspace(0.5, 1.5 if bounded else 30.0, nb)[:, None]
+
+    def red(vf):
+        vv = vf.reshape(nb, 1)
+        return P.objective(P.join(P.shoot(vv, ctx), vv, jnp.zeros((12, 7))), ctx)
+
+    f, g, H = jax.jit(lambda v: sensitivity_derivatives(P, ctx, v))(v)
+    assert float(f) == pytest.approx(float(red(v.ravel())), rel=1e-14)
+    g0 = jax.jit(jax.grad(red))(v.ravel())
+    np.testing.assert_allclose(g, g0, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(g0))))
+    H0 = jax.jit(jax.hessian(red))(v.ravel())
+    np.testing.assert_allclose(H, H0, rtol=1e-9, atol=1e-11 * float(jnp.max(jnp.abs(H0))))
+    np.testing.assert_allclose(H, H.T, atol=1e-12 * float(jnp.max(jnp.abs(H))))
+    # independent: central differences of the gradient
+    gf = jax.jit(jax.grad(red))
+    h = 1e-5 * (1.0 + jnp.abs(v.ravel()))
+    Hfd = jnp.stack([(gf(v.ravel().at[i].add(h[i])) - gf(v.ravel().at[i].add(-h[i]))) / (2 * h[i]) for i in range(nb)])
+    np.testing.assert_allclose(H, Hfd, rtol=1e-5, atol=1e-6 * float(jnp.max(jnp.abs(H))))
+    # the multipliers from the residual gradient = the adjoint solve
+    q = P.shoot(v, ctx)
+    lam = -jax.grad(lambda r: P.objective(P.join(P.shoot(v, ctx, r), v, jnp.zeros((12, 7))), ctx))(jnp.zeros((12, 7)))
+    np.testing.assert_allclose(lam, P.multipliers(q, v, ctx), rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(lam))))
+    # shoot with a residual solves c = residual
+    r = 1e-3 * jnp.arange(84.0).reshape(12, 7)
+    c = P.constraints(P.join(P.shoot(v, ctx, r), v, jnp.zeros((12, 7))), ctx)
+    np.testing.assert_allclose(c, r, atol=1e-10)
+
+
+def test_sensitivity_solver_equals_shooting_and_unroll_is_the_same_scan():
+    """ReferenceNLP(derivatives="sensitivity") reaches the shooting solver's solution to
+    round-off; shoot_unroll changes only how the scan is compiled."""
+    import dataclasses
+
+    P = _t1dm_problem(16, 4)
+    ctx = _t1dm_ctx(P, G0=75.0)
+    z0 = P.join(jnp.zeros((16, 7)), jnp.full((4, 1), 20.0), jnp.zeros((16, 7)))
+    sols = {}
+    for d in ("shooting", "sensitivity", "forward"):
+        solver = ReferenceNLP(max_iter=100, derivatives=d, lower=0.0, upper=100.0, multipliers=False)
+        sols[d] = jax.jit(lambda z0: solver.solve(P, ctx, z0))(z0)
+        assert int(sols[d][1].status) in (CONVERGED, STALLED)
+    for d in ("sensitivity", "forward"):
+        np.testing.assert_allclose(sols[d][0], sols["shooting"][0], rtol=1e-8, atol=1e-9)
+        assert float(sols[d][1].objective) == pytest.approx(float(sols["shooting"][1].objective), rel=1e-10)
+    v = jnp.linspace(1.0, 9.0, 4)[:, None]
+    for unroll in (4, True):
+        Pu = dataclasses.replace(P, shoot_unroll=unroll)
+        np.testing.assert_allclose(Pu.shoot(v, ctx), P.shoot(v, ctx), rtol=1e-13, atol=1e-12)

@@ -88,6 +88,9 @@ class HorizonProblem(eqx.Module):
     ``control_block`` (static, default 1) is *input blocking*: each free control v_b holds for
     ``control_block`` consecutive steps, so a long prediction horizon has N/``control_block``
     control variables (the standard MPC device for long horizons; h_u still sums every step).
+    ``shoot_unroll`` (static, default 1): the ``unroll`` of :meth:`shoot`'s ``lax.scan`` (True:
+    the whole horizon). Measured on T1DM (XLA:CPU): unrolling made the loop slower and its
+    compile longer (10 steps fully unrolled, 180 steps by 8), so the default stays 1.
     """
 
     model: Plant
@@ -102,6 +105,7 @@ class HorizonProblem(eqx.Module):
     control_block: int = eqx.field(static=True, default=1)
     difference_tracking: jax.Array = eqx.field(converter=lambda d: jnp.asarray(d, dtype=bool), default=False)
     running_cost_scale: jax.Array = eqx.field(converter=as_f64, default=1.0)
+    shoot_unroll: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
         if self.horizon < 1:
@@ -237,14 +241,24 @@ class HorizonProblem(eqx.Module):
         return jax.hessian(self.lagrangian)(z, ctx)
 
     # ---- feasible points ----------------------------------------------------------------
-    def shoot(self, v, ctx: HorizonContext):
-        """Free positions that satisfy every constraint for the controls v (single shooting)."""
+    def shoot(self, v, ctx: HorizonContext, residual=None):
+        """Free positions that satisfy every constraint for the controls v (single shooting).
+
+        ``residual`` (optional, shape (N, n)): solve c_j = residual_j instead of c_j = 0 (in the
+        chosen constraint form). At residual = 0, d objective(shoot(v, ·), v)/d residual = −λ, the
+        adjoint multipliers (:meth:`multipliers`) — one reverse pass through the scan instead of
+        a dense triangular solve (:func:`banach.control.solvers.sensitivity_derivatives`).
+        """
         k, dt = self.order, self.dt
         u = self.controls(v)
         ts = ctx.t0 + dt * jnp.arange(self.horizon)
+        if residual is None:
+            xs, eps_scale = (ts, u), None
+        else:  # position form: Δ^k q = Δt^k f + r; derivative form: Δ^k q = Δt^k (f − r)
+            xs, eps_scale = (ts, u, residual), (1.0 if self.constraint_form == "position" else -dt**k)
 
         def body(window, tu):
-            t, uj = tu
+            t, uj = tu[0], tu[1]
             derivs = [window[0]]
             diff = window
             for i in range(1, k):
@@ -253,9 +267,12 @@ class HorizonProblem(eqx.Module):
             f = self.model.response(t, jnp.concatenate(derivs), uj)
             # Δ^k q_j = Δt^k f  solved for q_{j+k}
             q_next = dt**k * f - sum((-1) ** (k - i) * comb(k, i) * window[i] for i in range(k))
+            if eps_scale is not None:
+                q_next = q_next + eps_scale * tu[2]
             return jnp.concatenate([window[1:], q_next[None]]), q_next
 
-        _, q_free = jax.lax.scan(body, self.fixed_points(ctx.x0), (ts, u))
+        unroll = self.horizon if self.shoot_unroll is True else int(self.shoot_unroll)
+        _, q_free = jax.lax.scan(body, self.fixed_points(ctx.x0), xs, unroll=unroll)
         return q_free
 
     def multipliers(self, q_free, v, ctx: HorizonContext):

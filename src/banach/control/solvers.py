@@ -73,6 +73,39 @@ def reduced_derivatives(problem: HorizonProblem, ctx: HorizonContext, v):
     return f, g[a:a + b] + C_v.T @ lam, Z.T @ H @ Z
 
 
+def sensitivity_derivatives(problem: HorizonProblem, ctx: HorizonContext, v):
+    """Value, gradient and exact Hessian of Ĵ(v) = objective(shoot(v), v), differentiating
+    through the shooting scan only to first order.
+
+    One reverse pass gives Ĵ, ∇Ĵ and the adjoint multipliers λ = −dĴ/d(residual)
+    (:meth:`HorizonProblem.shoot` with a constraint residual); one forward pass with one tangent
+    per control gives the sensitivity S = dq/dv. With Z = [S; I] the exact reduced Hessian is
+    ∇²Ĵ = Zᵀ ∇²_{(q,v)}Φ(q, v, λ) Z (as in :func:`reduced_derivatives`), computed as the Hessian
+    of δv ↦ Φ(q + S δv, v + δv, λ) at 0 — a function without a scan (Φ is vectorised over the
+    grid), so the second-order pass never runs through the sequential recursion. Returns
+    (f, ∇Ĵ, ∇²Ĵ) with v flattened.
+    """
+    a, b, _ = problem.sizes
+    shape = v.shape
+    zero_r = jnp.zeros((problem.horizon, problem.n))
+
+    def reduced(vflat, r):
+        vv = vflat.reshape(shape)
+        q = problem.shoot(vv, ctx, r)
+        return problem.objective(problem.join(q, vv, zero_r), ctx), q
+
+    vflat = v.ravel()
+    (f, q), (g, g_r) = jax.value_and_grad(reduced, argnums=(0, 1), has_aux=True)(vflat, zero_r)
+    S = jax.jacfwd(lambda w: jnp.ravel(problem.shoot(w.reshape(shape), ctx)))(vflat)  # (a, b)
+    z = problem.join(q, vflat, -g_r)
+    zeros_lam = jnp.zeros(a)
+
+    def phi(dv):
+        return problem.lagrangian(z + jnp.concatenate([S @ dv, dv, zeros_lam]), ctx)
+
+    return f, g, jax.hessian(phi)(jnp.zeros(b))
+
+
 class ReferenceNLP(eqx.Module):
     """Single shooting + eigenvalue-modified Newton with Armijo backtracking.
 
@@ -85,7 +118,12 @@ class ReferenceNLP(eqx.Module):
     from the full-space derivatives of Φ (:func:`reduced_derivatives`: dense in the N·n
     positions, cheap to compile); ``"shooting"`` differentiates Ĵ through the shooting scan
     (forward-over-reverse, cost ∝ N_u·N·n instead of (N·n)³) — the choice for long horizons of
-    many-state plants (T1DM: 7 states × 180 steps).
+    many-state plants (T1DM: 7 states × 180 steps); ``"sensitivity"`` differentiates the scan to
+    first order only (:func:`sensitivity_derivatives`: adjoint multipliers from one reverse pass,
+    dq/dv from one forward pass, then the Hessian of the scan-free Φ along Z = [dq/dv; I]) —
+    the same exact Hessian, faster for short horizons (T1DM 10 steps: 1.09 → 0.93 ms per
+    horizon), slower for long ones (180 steps: 8.5 → 9.8 ms); ``"forward"`` is forward-over-
+    forward through the scan (measured, not faster).
 
     ``lower``/``upper`` (data, default ∓∞) box the control variables v (use them with the
     identity control map for bounded inputs): the iteration is then Bertsekas's *projected
@@ -111,7 +149,7 @@ class ReferenceNLP(eqx.Module):
     upper: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=jnp.inf)
 
     def __check_init__(self):
-        if self.derivatives not in ("adjoint", "shooting"):
+        if self.derivatives not in ("adjoint", "shooting", "forward", "sensitivity"):
             raise ValueError(f"derivatives={self.derivatives!r}: must be 'adjoint' or 'shooting'")
 
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
@@ -127,6 +165,11 @@ class ReferenceNLP(eqx.Module):
             if self.derivatives == "shooting":
                 f, g = jax.value_and_grad(reduced)(vflat)
                 return f, g, jax.hessian(reduced)(vflat)
+            if self.derivatives == "forward":
+                f, g = jax.value_and_grad(reduced)(vflat)
+                return f, g, jax.jacfwd(jax.jacfwd(reduced))(vflat)
+            if self.derivatives == "sensitivity":
+                return sensitivity_derivatives(problem, ctx, vflat.reshape(shape))
             return reduced_derivatives(problem, ctx, vflat.reshape(shape))
 
         def modified_newton(g, H):

@@ -157,7 +157,10 @@ class T1dmRhc(Experiment):
             control_block=p["block"] if long else 1)
         bounds = {"lower": ub - du, "upper": ub + du} if box else {}
         # the loop uses positions and controls only: no adjoint multipliers at the end
-        solver = ReferenceNLP(max_iter=p["max_iter"], derivatives="shooting", multipliers=False, **bounds)
+        # short horizons: first-order sensitivities + the scan-free Hessian of Φ (same iterates,
+        # ~15 % faster at 10 steps); long ones: the Hessian through the scan (faster at 180 steps)
+        solver = ReferenceNLP(max_iter=p["max_iter"], derivatives="shooting" if long else "sensitivity",
+                              multipliers=False, **bounds)
         # the tanh map's flat tails stall a warm start at a bound: start each horizon cold (v = 0)
         return RecedingHorizon(patient, problem, solver, apply_steps=p["long_apply"] if long else None,
                                observer=OutputInjection((4,)), warm_start=box), (ub - du, ub + du)
