@@ -586,6 +586,27 @@ EXPERIMENT = Broken("tiny-broken")
 """
 
 
+def test_parallel_schedule_is_longest_first():
+    from banach.cli import _longest_first
+
+    class Timed(Tiny):
+        def __init__(self, name, seconds):
+            super().__init__(name)
+            self.typical_seconds = seconds
+
+    plans = [(Timed(n, t), None, None, n) for n, t in
+             (("a", 5.0), ("b", None), ("c", 50.0), ("d", 5.0), ("e", 20.0))]
+    assert [p[3] for p in _longest_first(plans)] == ["b", "c", "e", "a", "d"]
+
+
+def test_builtin_experiments_have_a_typical_time():
+    from banach.experiments import BUILTIN, _builtin
+
+    for module in BUILTIN:
+        t = _builtin(module).typical_seconds
+        assert t is not None and t > 0, module
+
+
 @pytest.mark.parametrize("value", ["0", "-1", "two", "1.5"])
 def test_reproduce_bad_jobs(dummies, tmp_path, value):
     r = invoke("reproduce", "--out", str(tmp_path / "res"), "--jobs", value)

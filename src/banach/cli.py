@@ -569,12 +569,22 @@ def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str
     click.echo(f"{report}: {_report_tally(out, experiments)}")
 
 
+def _longest_first(plans):
+    """The plans by ``Experiment.typical_seconds``, longest first (unknown first; ties keep the
+    registry order): the last experiment to start is then a short one, so the run ends with
+    every core busy."""
+    def key(plan):
+        t = plan[0].typical_seconds
+        return (t is not None, -(t or 0.0))
+    return sorted(plans, key=key)
+
+
 def _reproduce_parallel(plans, parallel: int, quick: bool, force: bool, dt_check: bool, bar,
                         finished) -> Finished | None:
     """``banach reproduce --jobs`` > 1: each plan as a ``banach run`` child (banach.jobs)."""
     flags = [f for f, on in (("--quick", quick), ("--force", force), ("--dt-check", dt_check)) if on]
     jobs = [Job(exp.name, ["run", exp.name, "--out", outdir, "--no-progress", *flags])
-            for exp, _, _, outdir in plans]
+            for exp, _, _, outdir in _longest_first(plans)]
     bars: dict[str, _Prefixed] = {}
 
     def progress_for(job: Job) -> Progress:

@@ -370,6 +370,10 @@ class Experiment(abc.ABC):
     """The parameter holding the time step Δt (None: no time step; then override :meth:`halve_dt`)."""
     dt_steps: tuple[str, ...] = ()
     """Integer parameters that count time steps (a horizon length): :meth:`halve_dt` doubles them."""
+    typical_seconds: float | None = None
+    """Rough compile + run time of the full mode on a 2-core machine (measured). Only the order in
+    which ``banach reproduce --jobs`` starts experiments depends on it: longest first, unknown
+    (None) before all."""
 
     # ---------------------------------------------------------------- parameters
     def param(self, key: str) -> Param | None:

@@ -69,6 +69,7 @@ class Ik2DofJacobianFree(Experiment):
     summary = "Jacobian-free FPT-σ IK of planar 2-DoF arms, with and without joint-step smoothing"
     quick_note = ("s in [0, 0.1] on the full grid step 1e-4 (1001 instead of 10001 points); every "
                   "other parameter unchanged")
+    typical_seconds = 13  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("pos_err_median", "frac_err_gt_1cm")
     params = (
         Param("points", 10001, "", "grid points on s in [0, s_end] (thesis 10^4)", low=2, high=10_000_000),

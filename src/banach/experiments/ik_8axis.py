@@ -51,6 +51,7 @@ class Ik8Axis(Experiment):
     summary = "Adaptive IK (approximate Jacobian + abstract rotations) of the 8-axis arm"
     quick_note = ("s in [0, 0.25] instead of [0, 1] (251 instead of 1001 points, same step); "
                   "every other parameter unchanged")
+    typical_seconds = 7  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("pos_err_median", "ori_err_median")
     params = (
         Param("s_step", 1e-3, "1", "step of the path parameter s", low=0, low_inclusive=False, high=0.1),

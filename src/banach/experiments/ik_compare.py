@@ -355,6 +355,7 @@ class IkCompare(Experiment):
     quick_note = ("the URDF arm (Panda) only, (points - 1)/4 + 1 points (101 instead of 401) on "
                   "the same path, mismatch sweep 1, 5, 20 instead of 1, 2, 3, 5, 10, 20; every "
                   "other parameter unchanged (the 8-axis arm adds five compilations)")
+    typical_seconds = 88  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("pos_err_median", "ori_err_median")
     decisions = ("ik-compare: the two arms and the size of the calibration error",
                  "ik-compare: the path ends at a singular configuration found by a fixed rule",

@@ -77,6 +77,7 @@ class T1dmRhc(Experiment):
     thesis_figures = tuple(f"2.{i}" for i in range(1, 11))
     summary = "Receding-horizon insulin control of a type 1 diabetic patient (modified minimal model)"
     quick_note = "simulated time 600 min instead of 2000 (60 horizons instead of 200: meals 1-3); every other parameter unchanged"
+    typical_seconds = 62  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("mean_G_scenario1_long", "mean_G_scenario2_long", "min_G_scenario1_long",
                    "min_G_scenario2_long", "mean_G_scenario1", "mean_G_scenario2")
     dt_steps = ("horizon", "long_horizon", "long_apply", "block")

@@ -399,6 +399,7 @@ class VdpFpiRhc(Experiment):
     thesis_figures = ("3.1", "3.2", "3.3", "3.4", "3.5")
     summary = "Adaptive RHC of van der Pol with the horizon solved by the fixed point iteration on grad Phi (J^T form)"
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
+    typical_seconds = 23  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("grad_norm_last", "opt_tracking_rms", "nominal_opt_max", "constraint_residual_max")
     params = (
         Param("dt", 1e-3, "s", "time step (Euler)", low=0, low_inclusive=False, high=0.1),

@@ -69,6 +69,7 @@ class VdpSigmaRhc(Experiment):
     thesis_figures = ("3.14", "3.15", "3.16", "3.17", "3.18", "3.19")
     summary = "Adaptive RHC of van der Pol with the Jacobian-free sigma-switching FPI on grad Phi (tamed costs)"
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
+    typical_seconds = 46  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("nominal_opt_max", "grad_norm_last", "opt_tracking_rms")
     params = (
         Param("dt", 1e-3, "s", "time step (Euler)", low=0, low_inclusive=False, high=0.1),
