@@ -37,7 +37,7 @@ against N sequential single-patient runs (one jitted unbatched run, timed on a f
 median multiplied by N — stated in the row). Targets: ratio ≥ 10× at N = 1000 and N = 1000 in
 under 60 s. The simulated time (``COHORT_T_END``: 30 min = 3 horizons, including the controller's
 response to the first announced meal — not the experiment's 2000 min: N = 1000 at 2000 min would
-take about two hours on this machine, see docs/pending/t1dm-performance.md; the very first
+take about two hours on this machine, see docs/performance.md, t1dm; the very first
 horizon alone is ~6× cheaper per patient than the later ones, so 10 min would flatter) is stated
 in each row; the run time is linear in the number of horizons, so a 2000-min estimate (× 2000 /
 t_end) is given too — an estimate, as the Newton iterations per horizon vary with the meals.

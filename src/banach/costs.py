@@ -249,7 +249,7 @@ def _split_smoothed_power(s2, eps2, q):
     (value, first and second derivative: three more) in the general form. XLA:CPU compiles a
     float64 ``pow`` and ``log`` (also inside ``log1p``) to one scalar C-library call per element
     (≈ 14 and 6–8 ns measured here; ``exp``, ``expm1``, ``tanh`` are inline polynomials, a
-    multiplication < 0.5 ns): they dominated the batched FPI solves (docs/pending/fpi-batch.md).
+    multiplication < 0.5 ns): they dominated the batched FPI solves (docs/performance.md, fpi-solve).
     Overflow sets in where ``(s² + eps²)^q`` itself overflows (``P_n`` has no ``r^n``).
     """
     n = int(np.floor(q))

@@ -487,7 +487,7 @@ def test_bad_input_messages():
 
 
 # --------------------------------------------------------------------------------------------
-# The fast paths of the Levenberg–Marquardt solver (docs/pending/ik-speed.md)
+# The fast paths of the Levenberg–Marquardt solver (docs/performance.md, inverse kinematics)
 # --------------------------------------------------------------------------------------------
 
 

@@ -111,7 +111,7 @@ class CoupledVdpRhc(Experiment):
     typical_seconds = 28  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("grad_norm_last", "nominal_opt_max", "opt_tracking_rms")
     dt_steps = ("horizon",)
-    #: headings of docs/decisions.md; the "coupled-vdp-rhc: ..." ones join when docs/pending/fpi2-decisions.md is merged
+    #: headings of docs/decisions.md
     decisions = ("σ rule: the step just taken, reset per horizon, flips counted between steps taken",
                  "§3.7: tamed tracking term only, exact derivative, the Jᵀ comparison with the same budget",
                  "The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init=\"shoot\"`)",

@@ -94,7 +94,7 @@ class DuffingFpiRhc(Experiment):
     typical_seconds = 47  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = ("grad_norm_last", "opt_tracking_rms", "tracking_rms", "nominal_opt_max")
     dt_steps = ("horizon",)
-    #: headings of docs/decisions.md; the "duffing-fpi-rhc: ..." ones join when docs/pending/fpi2-decisions.md is merged
+    #: headings of docs/decisions.md
     decisions = ("One loop, two small solver classes", "Jᵀ step by a Hessian-vector product",
                  "The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init=\"shoot\"`)",
                  "Stagnation floor and spectrum: a diagnostic after the run",

@@ -106,7 +106,7 @@ def _tree_where(pred, a, b):
 def _normal_equations(J, r):
     """(JᵀJ, Jᵀr) as broadcast products and sums, not ``dot``: on CPU, XLA fuses these into the
     surrounding kernels, where tiny ``dot`` calls cost ≈ 1.7 µs each for a 12 × 7 J (measured,
-    docs/pending/ik-speed.md)."""
+    docs/performance.md, inverse kinematics)."""
     return jnp.sum(J[:, :, None] * J[:, None, :], axis=0), jnp.sum(J * r[:, None], axis=0)
 
 
@@ -125,7 +125,7 @@ def _spd_solve(A, b):
     ``jnp.linalg.solve`` cost ≈ 2.4 µs, ``cho_factor``/``cho_solve`` ≈ 1.9 µs, and Gaussian
     elimination plus back substitution written the same way ≈ 2.1 µs (measured inside a
     ``lax.scan``; problems this small are dominated by the number of kernels, not by
-    arithmetic — docs/pending/ik-speed.md).
+    arithmetic — docs/performance.md, inverse kinematics).
 
     Accuracy: Gauss–Jordan is forward stable, not backward stable. The error of x is of the
     order κ(A)·ε like LAPACK's (measured at κ up to 1e12: median equal, worst ≈ 10×), but the
