@@ -6,14 +6,14 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-SOURCES := pyproject.toml $(shell find src -name '*.py' 2>/dev/null)
+SOURCES := pyproject.toml constraints.txt $(shell find src -name '*.py' 2>/dev/null)
 
 .PHONY: install run test test-full bench clean
 
 $(STAMP): $(SOURCES)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet ".[test]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt ".[test]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -30,7 +30,7 @@ test-full: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 bench: $(STAMP)
-	$(BIN)/python -m pip install --quiet ".[test,bench]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt ".[test,bench]"
 	$(BIN)/python -m benchmarks
 
 clean:

@@ -40,7 +40,10 @@ every ratio = reference time / banach time from the same process):
 3. ``fpi-solve/batch/<case>``: FPI-Jᵀ on ``batch`` horizons in one ``jax.vmap`` against the
    same solves one after another from Python (each a call of the jitted solver, blocked) —
    target ≥ 10×; ``…/lax-map``: against a ``lax.map`` over them inside one jit (the loop without
-   Python's dispatch; no target). The contexts are ``batch`` consecutive horizons of the nominal
+   Python's dispatch; no target); ``…/sharded`` (when JAX has several CPU devices, as the
+   runner's default ``--cpu-devices`` gives it): the same vmap with the batch split over the
+   devices by :func:`banach.batch.sharded_vmap`, one core each — against the same sequential
+   solves, target ≥ 10×. The contexts are ``batch`` consecutive horizons of the nominal
    (every N steps from t₀) with random offsets of the measured state.
 4. ``fpi-solve/hvp/<case>``: FPI-Jᵀ with the Hessian-vector product (the library) against the
    same loop with the dense autodiff Hessian times ∇Φ (PERFORMANCE-NOTES: ≈ 12×).
@@ -60,6 +63,7 @@ import scipy
 import scipy.optimize
 
 import banach  # noqa: F401  (float64)
+from banach.batch import sharded_vmap
 from banach.control.fpi import FPIJacobianTranspose, FPISigma
 from banach.control.horizon import HorizonContext, HorizonProblem
 from banach.control.solvers import CONVERGED, DIVERGED, STATUS_NAMES, ReferenceNLP
@@ -357,6 +361,8 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
     z0s = jax.vmap(case.start)(ctxs)
     one = case.jitted("jt", solver)
     batched = blocked(jax.jit(jax.vmap(lambda ctx, z0: solver.solve(problem, ctx, z0))))
+    n_dev = jax.local_device_count()
+    sharded = blocked(sharded_vmap(lambda ctx, z0: solver.solve(problem, ctx, z0))) if n_dev > 1 else None
     mapped = blocked(jax.jit(lambda c, z: jax.lax.map(lambda a: solver.solve(problem, *a), (c, z))))
     items = [(jax.tree_util.tree_map(lambda a, i=i: a[i], ctxs), z0s[i]) for i in range(batch)]
 
@@ -373,6 +379,10 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
     scale = max(float(np.max(np.abs(zs[fine]))) if fine.any() else 1.0, 1.0)
     outs = [(np.asarray(zb), np.asarray(rb.status))]
     fns = {"vmap": lambda: batched(ctxs, z0s), "sequential": sequential}
+    if sharded is not None:
+        zh, rh = sharded(ctxs, z0s)
+        outs.append((np.asarray(zh), np.asarray(rh.status)))
+        fns["sharded"] = lambda: sharded(ctxs, z0s)
     if lax_map:
         zm, rm = mapped(ctxs, z0s)
         outs.append((np.asarray(zm), np.asarray(rm.status)))
@@ -404,6 +414,16 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
                target_met=target_met(r1, TARGET_BATCH, ok), note=note,
                extra=common | {"reference_ms": ms(t["sequential"]),
                                "reference_us_per_horizon": ms(t["sequential"]) * 1e3 / batch})]
+    if sharded is not None:
+        r2 = t["sequential"] / t["sharded"]
+        out.append(Result(f"{NAME}/batch/{case.name}/sharded", ms(t["sharded"]), "ms",
+                          f"{batch} sequential jitted FPI-Jt solves from Python (the batch split over "
+                          f"{n_dev} CPU devices, banach.batch)", r2, target=f">= {TARGET_BATCH:g}",
+                          target_met=target_met(r2, TARGET_BATCH, ok), note=note,
+                          extra=common | {"devices": n_dev, "banach_ms": ms(t["sharded"]),
+                                          "banach_us_per_horizon": ms(t["sharded"]) * 1e3 / batch,
+                                          "reference_ms": ms(t["sequential"]),
+                                          "reference_us_per_horizon": ms(t["sequential"]) * 1e3 / batch}))
     if lax_map:
         out.append(Result(f"{NAME}/batch/{case.name}/lax-map", ms(t["vmap"]), "ms",
                           f"lax.map over the {batch} solves in one jit", t["lax_map"] / t["vmap"], note=note,

@@ -57,7 +57,8 @@ def environment() -> dict:
     env = {"cpu": cpu, "nproc": os.cpu_count(), "mem_gib": mem, "python": platform.python_version(),
            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": numpy.__version__,
            "scipy": scipy.__version__, "backend": jax.default_backend(),
-           "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
+           "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
+           "jax_devices": jax.local_device_count()}
     for name in ("numba", "casadi"):
         try:
             env[name] = importlib.import_module(name).__version__
@@ -117,12 +118,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=7, metavar="K",
                     help="timed samples per function (median reported; default 7)")
     ap.add_argument("--list", action="store_true", help="list the benchmark names and exit")
+    ap.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1, metavar="N",
+                    help="CPU devices JAX gets (banach.batch.use_cpu_cores; default one per core): "
+                         "batched rows with a '/sharded' suffix split their batch over them, every "
+                         "other row runs on device 0 as with one device")
     args = ap.parse_args(argv)
     if args.list:
         print("\n".join(BENCHMARKS))
         return 0
     if args.repeat < 1:
         ap.error(f"--repeat={args.repeat}: must be >= 1")
+    if args.cpu_devices < 1:
+        ap.error(f"--cpu-devices={args.cpu_devices}: must be >= 1")
+    from banach.batch import use_cpu_cores
+
+    use_cpu_cores(args.cpu_devices)  # before the first JAX operation (environment() is one)
     names = args.only or list(BENCHMARKS)
     if not args.json:
         env = environment()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -75,6 +76,19 @@ def test_batch_rows(case):
         assert _finite(r.value) and _finite(r.ratio)
         assert r.extra["accuracy_ok"] and r.extra["batch"] == 4 and 0 <= r.extra["diverged"] <= 4
     assert rows[0].target == ">= 10" and rows[0].target_met in (True, False)
+
+
+@pytest.mark.slow
+def test_batch_rows_sharded():
+    """With two CPU devices (a fresh interpreter), the ``/sharded`` row: the batch split over
+    them gives the sequential solves' results (``accuracy_ok``; an odd batch, padded)."""
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import banach.batch as b; b.use_cpu_cores(2); "
+            "import benchmarks.fpi_solve as F; rows = F.batch_rows(F.build_case('vdp-G10'), 1, batch=5, lax_map=False); "
+            "print([(r.name, r.extra['accuracy_ok'], r.extra.get('devices'), r.ratio > 0) for r in rows])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == str([(f"{F.NAME}/batch/vdp-G10", True, None, True),
+                                       (f"{F.NAME}/batch/vdp-G10/sharded", True, 2, True)])
 
 
 def test_hvp_rows(case):

@@ -267,7 +267,8 @@ class DuffingFpiRhc(Experiment):
 
     def _fig_approach(self, result, path):
         m = {k: r.metrics for k, r in result.runs.items()}
-        fig, ax = plotting.grid(1, 2, "Approach to the nominal: first tenth vs last half of each run", size=(12.0, 4.5))
+        fig, ax = plotting.grid(1, 2, "Approach to the nominal: first tenth vs last half of each run", size=(12.0, 5.0),
+                                margins={"bottom": 1.3})  # the runs' names, rotated
         names = list(m)
         xs = np.arange(len(names))
         for a, key, what in ((ax[0, 0], "opt", "nominal - optimised"), (ax[0, 1], "real", "nominal - realised")):

@@ -189,7 +189,8 @@ class Ik2DofJacobianFree(Experiment):
             r = raw[name]
             path = outdir / f"run_{name}.png"
             fig, ax = plotting.grid(2, 2, f"Run {name}: L1 = {params['L1']:g} m, L2 = {r['L2']:g} m, "
-                                    f"{r['n_iter']} inner steps" + (f" (cf. thesis Fig {fig_no[name]})" if fig_no[name] else ""))
+                                    f"{r['n_iter']} inner steps" + (f" (cf. thesis Fig {fig_no[name]})" if fig_no[name] else ""),
+                                    twin=True)
             for j in range(2):
                 ax[0, 0].plot(s, q_nom[:, j], color=plotting.COLORS["nominal"], lw=1,
                               label="nominal" if j == 0 else None)

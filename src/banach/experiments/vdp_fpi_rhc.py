@@ -294,7 +294,8 @@ def diverged_summary(r: RHCResult, rep_status: np.ndarray) -> tuple[str, dict | 
 def fig_tracking(name: str, r: RHCResult, ds: xr.Dataset, path, title: str, thesis_fig: str | None,
                  eig: str = "jtj") -> dict:
     """Trajectories, differences, ‖∇Φ‖ over the inner iterations, and eigenvalues / σ changes."""
-    fig, ax = plotting.grid(2, 2, title)
+    jtj = eig == "jtj" and "jtj_eig_min" in ds
+    fig, ax = plotting.grid(2, 2, title, twin=not jtj and "eig_min" in ds)  # σ changes on a twin axis
     t = ds["t"].values
     a = ax[0, 0]
     a.plot(t, ds["x_ref"], color=plotting.COLORS["nominal"], label="nominal")
@@ -322,7 +323,7 @@ def fig_tracking(name: str, r: RHCResult, ds: xr.Dataset, path, title: str, thes
     a.legend(fontsize=8)
     a = ax[1, 1]
     th = ds["horizon_t0"].values
-    if eig == "jtj" and "jtj_eig_min" in ds:
+    if jtj:
         a.semilogy(th, ds["jtj_eig_max"], color="tab:red", label="max eig J^T J")
         a.semilogy(th, ds["jtj_eig_min"], color="tab:blue", label="min eig J^T J")
         a.set(xlabel="t [s]", ylabel="eigenvalue", title="eigenvalues of J^T J at the FPI point")
