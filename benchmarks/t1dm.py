@@ -6,13 +6,15 @@ Scenario rows (``t1dm/<run>/...``, runs ``scenario1`` — the thesis's 10-step h
 2000 min = 200 horizons, default parameters (box bounds [0, 2·u_bias], projected Newton):
 
 - banach: the experiment's own loop (``T1dmRhc._loop``: :class:`RecedingHorizon` with
-  :class:`ReferenceNLP` ``derivatives="shooting"``, the output-injection observer, warm start),
-  all 200 horizons as one jitted :func:`scan_horizons`; compile excluded (one call compiles,
-  the timed calls follow), ``block_until_ready``.
+  :class:`ReferenceNLP` — ``derivatives="sensitivity"`` on 10-step horizons, ``"shooting"`` on
+  180-step ones, ``stall_rtol`` = 1e-15 — the output-injection observer, warm start: the
+  previous controls shifted, on the thesis horizon rotated, ``warm_roll``), all 200 horizons as
+  one jitted :func:`scan_horizons`; compile excluded (one call compiles, the timed calls
+  follow), ``block_until_ready``.
 - reference (the controller built the way the thesis built it): a Python loop over horizons that
   calls ``scipy.optimize.minimize(method="SLSQP")`` on the *same* horizon problem — the reduced
   objective Ĵ(v) = objective(shoot(v), v) over the same free insulin values, the same bounds, the
-  same observer and the same warm start (previous controls shifted) — then steps the patient
+  same observer and the same warm start (the loop's: shifted, or rotated) — then steps the patient
   (and the observer's model) in NumPy with explicit Euler between horizons. ``/slsqp`` gives
   SLSQP the same jitted value-and-gradient of Ĵ (target ≥ 10×); ``/slsqp-fd`` gives it only the
   jitted Ĵ, so SciPy takes forward differences, as the thesis's Excel Solver did (target ≥ 100×).
@@ -158,7 +160,7 @@ def reference_loop(case: Case, n: int, exact: bool, functions=None) -> dict:
     Mb = M // blk
     G_index = loop.observer.index if loop.observer is not None else None
     y = np.asarray(case.y_nom)
-    warm = bool(loop.warm_start)
+    warm, roll = bool(loop.warm_start), bool(loop.warm_roll)
     x = np.asarray(case.x0, dtype=float).copy()
     x_hat = x.copy()
     v = np.full(P.n_controls, case.u_init)
@@ -177,7 +179,7 @@ def reference_loop(case: Case, n: int, exact: bool, functions=None) -> dict:
         if G_index is not None:
             x_meas[list(G_index)] = x[list(G_index)]
         args = (jnp.float64(i0 * dt), jnp.asarray(x_meas), jnp.asarray(y[i0:i0 + N1]))
-        v0 = np.concatenate([v[Mb:], np.repeat(v[-1:], Mb)]) if warm else v_cold
+        v0 = np.concatenate([v[Mb:], v[:Mb] if roll else np.repeat(v[-1:], Mb)]) if warm else v_cold
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if exact:

@@ -239,3 +239,23 @@ def test_output_injection_observer():
     np.testing.assert_allclose(obs_p.x[:10], full_p.x[:10], rtol=1e-12)  # the first horizon: x̂ = x
     assert np.max(np.abs(obs_p.u - full_p.u)) > 1e-3
     assert np.max(np.abs(obs_p.x[:, 4] - full_p.x[:, 4])) > 1e-4  # measured 5.3e-4 mg/dL in 60 min
+
+
+@pytest.mark.parametrize("apply_steps", [None, 4])
+def test_warm_roll_rotates_the_previous_controls(apply_steps):
+    """warm_start shifts the previous controls by apply_steps; the vacated tail repeats the last
+    one (default) or, with warm_roll, holds the previous horizon's first controls (a rotation).
+    ShootOnly exerts its start, so the exerted inputs show the guesses."""
+    p = HorizonProblem(model=FirstOrderLTI(c=1.0, d=1.0), dt=DT, horizon=8,
+                       tracking=Power(1.0, 2.0), control=Power(1.0, 2.0))
+    u0 = np.arange(1.0, 9.0)[:, None]
+    M = 8 if apply_steps is None else apply_steps
+    shift = RecedingHorizon(FirstOrderLTI(c=1.0, d=1.0), p, ShootOnly(), apply_steps=apply_steps)
+    roll = RecedingHorizon(FirstOrderLTI(c=1.0, d=1.0), p, ShootOnly(), apply_steps=apply_steps, warm_roll=True)
+    a, b = (loop.run(X0, Y_NOM, 3, u_init=u0).u[:, 0] for loop in (shift, roll))
+    shifted, rolled = [u0[:, 0]], [u0[:, 0]]  # the guesses; the first horizon's is u_init's
+    for _ in range(3):
+        shifted.append(np.concatenate([shifted[-1][M:], np.repeat(shifted[-1][-1], M)]))
+        rolled.append(np.roll(rolled[-1], -M))
+    np.testing.assert_array_equal(a, np.concatenate([g[:M] for g in shifted[1:]]))
+    np.testing.assert_array_equal(b, np.concatenate([g[:M] for g in rolled[1:]]))

@@ -248,6 +248,34 @@ def test_projected_newton_matches_lbfgsb(block):
     assert u.shape == (16, 1) and np.all(np.asarray(u).reshape(nb, block) == np.asarray(v))
 
 
+@pytest.mark.parametrize("G0", [75.0, 120.0])
+def test_stall_rtol_stops_at_the_round_off_floor(G0):
+    """stall_rtol = 1e-15 stops (stalled) when the Newton decrement on the free variables is
+    below 1e-15·|Ĵ|: fewer iterations, the same objective to round-off (Ĵ ≈ 6e5 / 1.5e7 here, where the
+    absolute gtol is out of reach) and the same controls except the last block, on which Ĵ is
+    flat (it acts on G only after the horizon); both objectives at most scipy's L-BFGS-B's."""
+    P = _t1dm_problem(16, 4)
+    ctx = _t1dm_ctx(P, G0=G0)
+    z0 = P.join(jnp.zeros((16, 7)), jnp.full((4, 1), 20.0), jnp.zeros((16, 7)))
+    out = {}
+    for rtol in (0.0, 1e-15):
+        solver = ReferenceNLP(max_iter=100, derivatives="sensitivity", lower=0.0, upper=100.0,
+                              multipliers=False, stall_rtol=rtol)
+        out[rtol] = jax.jit(lambda z0: solver.solve(P, ctx, z0))(z0)
+    (za, ra), (zb, rb) = out[0.0], out[1e-15]
+    assert int(ra.status) == int(rb.status) == STALLED
+    assert int(rb.iterations) < int(ra.iterations)
+    assert float(rb.objective) == pytest.approx(float(ra.objective), rel=1e-14)
+    va, vb = np.ravel(P.split(za)[1]), np.ravel(P.split(zb)[1])
+    np.testing.assert_allclose(vb[:-1], va[:-1], rtol=1e-7, atol=1e-9)
+    red = jax.jit(jax.value_and_grad(lambda vf: P.objective(
+        P.join(P.shoot(vf.reshape(4, 1), ctx), vf.reshape(4, 1), jnp.zeros((16, 7))), ctx)))
+    res = scipy.optimize.minimize(lambda x: tuple(np.asarray(t) for t in red(jnp.asarray(x))),
+                                  np.full(4, 20.0), jac=True, method="L-BFGS-B", bounds=[(0.0, 100.0)] * 4,
+                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 2000})
+    assert float(rb.objective) <= res.fun * (1 + 1e-9)
+
+
 def test_infinite_bounds_are_the_plain_method():
     P = _t1dm_problem(8)
     ctx = _t1dm_ctx(P)

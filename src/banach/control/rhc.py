@@ -102,6 +102,12 @@ class RecedingHorizon(eqx.Module):
     ``warm_start`` (data, default True): each horizon's solver starts from the previous
     horizon's controls shifted by ``apply_steps``; False starts every horizon cold from
     ``u_init`` (needed with the tanh map, whose flat tails stall a warm start at a bound).
+    ``warm_roll`` (data, default False): fill the controls the shift vacates with the previous
+    horizon's first ones (a rotation by ``apply_steps``) instead of repeating its last one. With
+    ``apply_steps`` = horizon (the thesis's scheme) the shift keeps nothing, so the default
+    starts every horizon from a constant (T1DM: mostly insulin 0, where the quartic control cost
+    has no curvature: 3.6× the Newton iterations of `scenario1`); the rotation starts it from the
+    previous horizon's optimal profile (the cells Excel's Solver would start from).
     """
 
     plant: Plant  # the exact (simulated) system
@@ -114,6 +120,7 @@ class RecedingHorizon(eqx.Module):
     step: Callable = eqx.field(static=True, default=euler_step)
     observer: eqx.Module | None = None
     warm_start: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=bool), default=True)
+    warm_roll: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=bool), default=False)
 
     @property
     def M(self) -> int:
@@ -152,9 +159,8 @@ class RecedingHorizon(eqx.Module):
         x_meas = self.measured_state(carry)
         ctx = HorizonContext(i0 * dt, x_meas, jax.lax.dynamic_slice_in_dim(y_nom_full, i0, P.horizon + k))
         Mb = M // P.control_block  # whole control blocks applied
-        v_guess = jnp.where(self.warm_start,
-                            jnp.concatenate([carry.v_prev[Mb:], jnp.repeat(carry.v_prev[-1:], Mb, axis=0)]),
-                            carry.v_init)
+        fill = jnp.where(self.warm_roll, carry.v_prev[:Mb], jnp.repeat(carry.v_prev[-1:], Mb, axis=0))
+        v_guess = jnp.where(self.warm_start, jnp.concatenate([carry.v_prev[Mb:], fill]), carry.v_init)
         z0 = P.join(jnp.zeros((P.horizon, P.n)), v_guess, jnp.zeros((P.horizon, P.n)))
         z, rep = self.solver.solve(P, ctx, z0)
         states, u_opt, nominal = P.trajectory(z, ctx)

@@ -112,7 +112,15 @@ class ReferenceNLP(eqx.Module):
     Stops when ‖∇Ĵ(v)‖ ≤ ``gtol`` (converged), when no step along the Newton direction lowers Ĵ
     any more (stalled: Ĵ has reached its round-off floor, ≈ 1e-16·|Ĵ| — the attainable optimum
     in float64, which for large objectives can leave ‖∇Ĵ‖ above an absolute ``gtol``), after ``max_iter`` iterations,
-    or when a non-finite value appears (diverged).
+    or when a non-finite value appears (diverged). With ``stall_rtol`` > 0 (default 0: off) it
+    also stops as stalled, without searching, when the Newton decrement on the free variables,
+    −Σ_free g_i d_i = g_Fᵀ H_F⁻¹ g_F (twice the decrease the repaired quadratic model predicts),
+    is ≤ ``stall_rtol``·|Ĵ|: no step in the free variables can then gain more than a few ulps of
+    Ĵ, so ``stall_rtol`` ≈ 1e-15 saves the last iterations and the futile ``max_halvings``
+    evaluations at the floor. (The decrease of the *projected* step, −∇Ĵᵀ(P(v + d) − v), is not
+    a safe test: a free variable at a bound whose Newton step points outwards is clipped, the
+    projected step can then be no descent at all, and T1DM `scenario2-long` stopped far from
+    its optimum with it.)
 
     ``derivatives`` chooses how ∇Ĵ and ∇²Ĵ are computed: ``"adjoint"`` (default) assembles them
     from the full-space derivatives of Φ (:func:`reduced_derivatives`: dense in the N·n
@@ -143,6 +151,7 @@ class ReferenceNLP(eqx.Module):
     gtol: float = eqx.field(static=True, default=1e-10)
     rel_floor: float = eqx.field(static=True, default=1e-12)
     max_halvings: int = eqx.field(static=True, default=40)
+    stall_rtol: float = eqx.field(static=True, default=0.0)
     derivatives: str = eqx.field(static=True, default="adjoint")
     multipliers: bool = eqx.field(static=True, default=True)
     lower: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=-jnp.inf)
@@ -187,10 +196,13 @@ class ReferenceNLP(eqx.Module):
         def projected_gradient_norm(v, g):
             return jnp.linalg.norm(project(v - g) - v)
 
+        def active_set(v, g):
+            return ((v <= lo) & (g > 0)) | ((v >= hi) & (g < 0))
+
         def newton_direction(v, g, H):
             # projected Newton: the active bounds leave the Newton system (identity rows), so
             # their step is −g (pointing outwards, undone by the projection)
-            active = ((v <= lo) & (g > 0)) | ((v >= hi) & (g < 0))
+            active = active_set(v, g)
             both = active[:, None] | active[None, :]
             H = jnp.where(both, jnp.where(jnp.eye(g.size, dtype=bool), 1.0, 0.0), H)
             # Cholesky when H is positive definite (the usual case, ~10x cheaper than eigh)
@@ -220,30 +232,39 @@ class ReferenceNLP(eqx.Module):
         def cond(c):
             return c[5] < 0
 
+        def at_floor(v, f, g, d):
+            # the Newton decrement on the free variables, g_Fᵀ H_FF⁻¹ g_F (≥ 0: H is positive
+            # definite after the repair), below stall_rtol·|Ĵ|
+            return -jnp.sum(jnp.where(active_set(v, g), 0.0, g * d)) <= self.stall_rtol * jnp.abs(f)
+
         def body(c):
-            v, f, g, H, it, status, hist = c
-            d = newton_direction(v, g, H)
+            v, f, g, d, it, status, hist = c
             s, f_new, ok = line_search(v, f, g, d)
             v_new = jnp.where(ok, project(v + s * d), v)
             f_new, g_new, H_new = derivatives(v_new)
+            d_new = newton_direction(v_new, g_new, H_new)
             gn = projected_gradient_norm(v_new, g_new)
             it = it + 1
             hist = hist.at[it].set(gn)
             stalled = ~ok | ~(f_new < f)
+            if self.stall_rtol > 0:
+                stalled = stalled | at_floor(v_new, f_new, g_new, d_new)
             status = jnp.where(~jnp.isfinite(f_new) | ~jnp.isfinite(gn), DIVERGED,
                      jnp.where(gn <= self.gtol, CONVERGED,
                      jnp.where(stalled, STALLED,
                      jnp.where(it >= self.max_iter, MAX_ITER, -1))))
-            return v_new, f_new, g_new, H_new, it, status, hist
+            return v_new, f_new, g_new, d_new, it, status, hist
 
         v = project(v0.ravel())
         f, g, H = derivatives(v)
+        d = newton_direction(v, g, H)
         gn0 = projected_gradient_norm(v, g)
+        floor0 = at_floor(v, f, g, d) if self.stall_rtol > 0 else False
         status0 = jnp.where(~jnp.isfinite(f) | ~jnp.isfinite(gn0), DIVERGED,
-                            jnp.where(gn0 <= self.gtol, CONVERGED, -1))
+                            jnp.where(gn0 <= self.gtol, CONVERGED, jnp.where(floor0, STALLED, -1)))
         hist0 = hist0.at[0].set(gn0)
-        v, f, g, H, it, status, hist = jax.lax.while_loop(
-            cond, body, (v, f, g, H, jnp.array(0), status0, hist0))
+        v, f, g, d, it, status, hist = jax.lax.while_loop(
+            cond, body, (v, f, g, d, jnp.array(0), status0, hist0))
         v = v.reshape(shape)
         if self.multipliers:
             z = problem.feasible_point(v, ctx)

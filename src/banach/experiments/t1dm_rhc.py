@@ -54,6 +54,9 @@ _HIGHER_IS_BETTER = ("time_in_range_pct", "min_G")
 _MAX_COHORT_GIB = 8  # memory the batched cohort run may use (this machine has 24 GiB)
 COHORT_CHUNK = 100  # patients per batched call (1000 in one call hung XLA's CPU runtime here)
 _MEAL_KEYS = ("start", "duration", "rate")
+#: ReferenceNLP.stall_rtol of every run: stop when the Newton decrement on the free controls is
+#: below 1e-15·|Ĵ| (≈ 4.5 ulps; objectives reach 1e5 and more here, where gtol = 1e-10 is out of reach)
+STALL_RTOL = 1e-15
 
 
 def _scenario_params(k: int, rate, A1, a1, A2, a2, A3, a3, u_bias) -> tuple[Param, ...]:
@@ -159,12 +162,15 @@ class T1dmRhc(Experiment):
         bounds = {"lower": ub - du, "upper": ub + du} if box else {}
         # the loop uses positions and controls only: no adjoint multipliers at the end
         # short horizons: first-order sensitivities + the scan-free Hessian of Φ (same iterates,
-        # ~15 % faster at 10 steps); long ones: the Hessian through the scan (faster at 180 steps)
+        # ~15 % faster at 10 steps); long ones: the Hessian through the scan (faster at 180 steps);
+        # stop at Ĵ's round-off floor without searching it (docs/decisions.md, "t1dm-rhc: solver speed —
+        # rotated warm start and a relative stall test")
         solver = ReferenceNLP(max_iter=p["max_iter"], derivatives="shooting" if long else "sensitivity",
-                              multipliers=False, **bounds)
-        # the tanh map's flat tails stall a warm start at a bound: start each horizon cold (v = 0)
+                              multipliers=False, stall_rtol=STALL_RTOL, **bounds)
+        # the tanh map's flat tails stall a warm start at a bound: start each horizon cold (v = 0);
+        # the thesis horizon is applied whole: start from the previous horizon's profile (warm_roll)
         return RecedingHorizon(patient, problem, solver, apply_steps=p["long_apply"] if long else None,
-                               observer=OutputInjection((4,)), warm_start=box), (ub - du, ub + du)
+                               observer=OutputInjection((4,)), warm_start=box, warm_roll=not long), (ub - du, ub + du)
 
     def _start(self, p, patient: T1DM):
         """The resting state at G_0 and the insulin u_ss that holds it."""
