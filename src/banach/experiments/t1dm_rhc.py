@@ -88,6 +88,8 @@ class T1dmRhc(Experiment):
                  "t1dm-rhc: insulin bounds as box constraints (projected Newton)",
                  "t1dm-rhc: what the controller knows (announced meals, output-injection observer)",
                  "t1dm-rhc: the literal map and the V_I-in-dL hypothesis",
+                 "t1dm-rhc: exact Hessian from first-order sensitivities on short horizons",
+                 "t1dm-rhc: solver speed — rotated warm start and a relative stall test",
                  "t1dm-rhc: the virtual cohort",
                  "Which grid points carry the running tracking term")
     params = (
