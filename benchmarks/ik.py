@@ -5,7 +5,7 @@ Jacobian: this measures the solvers, not the model error) and on the Panda
 (:func:`banach.kinematics.robots.panda`), the target is the arm's own 12-row output along
 q(s) = q_0 + 0.3·sin(2π·f_j·s) (f_j = 1 + (j − 1)/(n − 1) ∈ [1, 2] per joint; s ∈ [0, 1], 1000
 waypoints, joint steps ≤ 3.8e-3 rad per waypoint), each solver warm-started from the previous waypoint, the
-whole trajectory in one jitted ``track`` (one ``lax.scan``; compile excluded, ``block_until_ready``).
+whole trajectory in one jitted ``track`` (compile excluded, ``block_until_ready``).
 Settings per solver:
 
 - ``lm``, ``pinv``, ``dls``: at most 100 inner iterations per waypoint, stop at

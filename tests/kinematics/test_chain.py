@@ -162,6 +162,30 @@ def test_forward_matches_numpy_reference(name):
     np.testing.assert_array_equal(pose_output(R0, p0), x[1])
 
 
+@pytest.mark.parametrize("types", [("revolute",), ("prismatic",), ("revolute", "prismatic"),
+                                   ("prismatic",) + ("revolute",) * 4 + ("prismatic",),
+                                   ("revolute",) * 9])
+def test_forward_kinematics_on_other_structures(types):
+    # one joint, a prismatic last joint (its q·ω enters p, not the last origin), a longer
+    # chain: against the NumPy product (4.7) and, for the Jacobian, forward-mode autodiff
+    n = len(types)
+    rng = np.random.default_rng(n)
+    axes = rng.standard_normal((n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    chain = SerialChain(axes, rng.standard_normal((n, 3)), rng.standard_normal(3), types,
+                        base_rotation=Rotation.from_rotvec([0.2, -0.4, 0.9]).as_matrix(),
+                        base_position=[0.3, -0.1, 0.2])
+    run = jax.jit(lambda q: (chain.forward(q), chain.joint_points(q), chain.jacobian(q),
+                             chain.jacobian_autodiff(q)))
+    for q in rng.uniform(-np.pi, np.pi, (4, n)):
+        (R, p), pts, J, J_ad = run(jnp.asarray(q))
+        R_ref, p_ref = reference_pose(chain, q)
+        np.testing.assert_allclose(np.asarray(R), R_ref, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(np.asarray(p), p_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(pts[-1]), p_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(J), np.asarray(J_ad), rtol=0, atol=1e-12)
+
+
 def test_eight_axis_home_position():
     # q = 0: every O = I, so r = Σ r^(i) + r̃ and the pose is I (4.7).
     for name, shifts, tool in (

@@ -647,3 +647,60 @@ def test_lm_checks_its_whole_state_at_the_start():
     q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(f_bad, J2, Q0_2, F2(Q_STAR2), 60)
     assert np.all(np.isfinite(np.asarray(q))) and not bool(rep.diverged)
     assert float(rep.residual) <= 1e-10
+
+
+def test_all_finite_is_one_test_of_every_float_leaf():
+    ok = {"a": jnp.ones(3), "b": (jnp.zeros((2, 2)), jnp.asarray(7)), "c": 2.0}
+    assert bool(ik._all_finite(ok)) and bool(ik._all_finite())
+    assert bool(ik._all_finite(jnp.asarray([1, 2])))  # integers are not tested
+    for bad in (jnp.nan, jnp.inf, -jnp.inf):
+        assert not bool(ik._all_finite(ok, {"d": jnp.ones((2, 3)).at[1, 2].set(bad)}))
+        assert not bool(jax.jit(ik._all_finite)(jnp.ones(4), jnp.asarray(bad)))
+
+
+@pytest.mark.parametrize("shape", [(12, 7), (12, 8), (12, 2), (2, 2), (12, 70), (3, 1)])
+def test_row_blocks_are_small_and_stack_to_the_jacobian(shape):
+    J = jnp.asarray(np.random.default_rng(0).standard_normal(shape))
+    blocks = ik._row_blocks(J)
+    np.testing.assert_array_equal(np.concatenate([np.asarray(b) for b in blocks]), np.asarray(J))
+    # ≤ _SMALL_BYTES each, unless a single row is larger (then one row per block)
+    limit = max(ik._SMALL_BYTES, shape[1] * J.dtype.itemsize)
+    assert all(b.size * b.dtype.itemsize <= limit for b in blocks)
+    r = jnp.asarray(np.random.default_rng(1).standard_normal(shape[0]))
+    JtJ, g = ik._normal_equations_blocks(blocks, r)
+    np.testing.assert_allclose(np.asarray(JtJ), np.asarray(J.T @ J), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(J.T @ r), rtol=1e-13, atol=1e-13)
+
+
+@eqx.filter_jit
+def _lm_point(lm, state, x_target, q_last):
+    """One trajectory point of ``track`` by hand: retarget, then the inner loop."""
+    state = lm.retarget(F2, J2, state, x_target)
+    return lm._point(F2, J2, state, x_target, ik._as_int(30), q_last)
+
+
+@pytest.mark.parametrize("S", [1, 31, 32, 33, 70])
+def test_track_in_chunks_equals_chained_solves(S):
+    # track runs the points in chunks of K = 512 B / (8 B · max(m, n)) = 32 for this arm
+    # (padded at the end): the same as chaining single solves from the previous result
+    x_path = _circle(70)[:S]
+    q_ini = jnp.array([0.0, 1.0])
+    lm = ik.LevenbergMarquardt(tol=1e-10)
+    qs, rep = lm.track(F2, J2, q_ini, x_path, 30)
+    assert qs.shape == (S, 2) and all(np.shape(f)[0] == S for f in rep)
+    q = q_ini
+    state = lm.init(F2, J2, q_ini, x_path[0])
+    for k in range(S):
+        state, fields = _lm_point(lm, state, x_path[k], q)
+        np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(state.q), atol=1e-13)
+        assert int(rep.iterations[k]) == int(fields["iterations"])
+        q = state.q
+    # the fields computed after the loop, against their definitions
+    x = np.asarray(rep.x)
+    np.testing.assert_allclose(x, np.asarray(jax.vmap(F2)(qs)), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(rep.residual),
+                               np.linalg.norm(x - np.asarray(x_path), axis=1), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(rep.pos_err), np.asarray(rep.residual), atol=0)
+    q_prev = np.concatenate([np.asarray(q_ini)[None], np.asarray(qs)[:-1]])
+    np.testing.assert_allclose(np.asarray(rep.joint_step),
+                               np.max(np.abs(np.asarray(qs) - q_prev), axis=1), atol=0)

@@ -91,12 +91,13 @@ __all__ = [
 
 
 def _all_finite(*trees) -> jax.Array:
-    leaves = [x for x in jax.tree_util.tree_leaves(trees) if eqx.is_array(x)]
-    ok = jnp.array(True)
-    for x in leaves:
-        if jnp.issubdtype(x.dtype, jnp.inexact):
-            ok = ok & jnp.all(jnp.isfinite(x))
-    return ok
+    """Whether every floating-point entry of the trees is finite, as one scalar test:
+    Σ 0·x is 0 when every x is finite and NaN as soon as one is ±inf or NaN. One small
+    reduction per array leaf (where ``jnp.all(jnp.isfinite(x))`` per leaf costs more kernels
+    on CPU); not over the leaves concatenated, which would be a buffer above ``_SMALL_BYTES``."""
+    leaves = [x for x in jax.tree_util.tree_leaves(trees)
+              if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.isfinite(sum((jnp.sum(0.0 * x) for x in leaves), jnp.zeros(())))
 
 
 def _tree_where(pred, a, b):
@@ -108,6 +109,31 @@ def _normal_equations(J, r):
     surrounding kernels, where tiny ``dot`` calls cost ≈ 1.7 µs each for a 12 × 7 J (measured,
     docs/performance.md, inverse kinematics)."""
     return jnp.sum(J[:, :, None] * J[:, None, :], axis=0), jnp.sum(J * r[:, None], axis=0)
+
+
+#: XLA:CPU (jaxlib 0.10) runs the kernels of a compiled loop body one after the other only when
+#: every buffer they touch has at most this many bytes (its thunk executor's
+#: ``execute_sequential_buffer_threshold``, fixed, no flag); otherwise it runs them as a dataflow
+#: graph over its thread pool, whose hand-offs cost more than these tiny kernels (measured:
+#: the LM body with a 12 × 7 J in its state ran ≈ 1.4× slower; docs/performance.md)
+_SMALL_BYTES = 512
+
+
+def _row_blocks(J):
+    """J (m × n) as a tuple of row blocks of at most ``_SMALL_BYTES`` each (one row per block
+    where a single row is larger), so that a loop carrying J keeps its buffers small."""
+    m, n = J.shape
+    rows = max(1, _SMALL_BYTES // (J.dtype.itemsize * n))
+    return tuple(J[i : i + rows] for i in range(0, m, rows))
+
+
+def _normal_equations_blocks(Js, r):
+    """(JᵀJ, Jᵀr) of J given by :func:`_row_blocks`: Σ_b (J_bᵀJ_b, J_bᵀr_b)."""
+    JtJ, g, k = 0.0, 0.0, 0
+    for B in Js:
+        a, b = _normal_equations(B, r[k : k + B.shape[0]])
+        JtJ, g, k = JtJ + a, g + b, k + B.shape[0]
+    return JtJ, g
 
 
 #: largest system :func:`_spd_solve` eliminates in unrolled steps (code size grows like n)
@@ -275,7 +301,7 @@ class IKState(NamedTuple):
 
     q: jax.Array  # (n,)
     x: jax.Array  # (m,) f_measured(q)
-    aux: Any  # per solver: () | (μ, ν, J) | 𝒩 | (σ, σ_last_used)
+    aux: Any  # per solver: () | (μ, ν, J as _row_blocks) | 𝒩 | (σ, σ_last_used)
 
 
 class StepInfo(NamedTuple):
@@ -374,8 +400,9 @@ class IKSolver(eqx.Module):
 
     # -- shared loops ----------------------------------------------------------------------
 
-    def _point(self, f_measured, jac_model, state, x_target, n_iter, errors, q_start=None):
-        """Inner while-loop for one point; returns (state, report fields).
+    def _point(self, f_measured, jac_model, state, x_target, n_iter, q_start=None):
+        """Inner while-loop for one point; returns (state, the report fields that need the
+        loop — :func:`_report` adds those that follow from q and x).
 
         ``q_start``: the point's reference for ``joint_step`` and :meth:`finish` (the previous
         point's result; default: where the state starts)."""
@@ -412,25 +439,20 @@ class IKSolver(eqx.Module):
         carry = (state, jnp.array(0), init_done, jnp.array(0), zero, zero, zero, bad_start)
         state, k, _, flips, xi_sum, step_max, norm_max, diverged = jax.lax.while_loop(
             cond, body, carry)
-        finished = self.finish(f_measured, q_start, state)
-        ok = _all_finite(finished.q, finished.x)
-        state = _tree_where(ok | bad_start, finished, state)
-        diverged = diverged | ~ok
-        pos, ori = errors(state.x, x_target)
-        rot = self._rotation(state)
+        if type(self).finish is not IKSolver.finish:  # post-processing that may fail
+            finished = self.finish(f_measured, q_start, state)
+            ok = _all_finite(finished.q, finished.x)
+            state = _tree_where(ok | bad_start, finished, state)
+            diverged = diverged | ~ok
         fields = {
             "q": state.q,
             "x": state.x,
-            "pos_err": pos,
-            "ori_err": ori,
-            "residual": residual(state),
-            "joint_step": jnp.max(jnp.abs(state.q - q_start)),
             "inner_step_max": step_max,
             "inner_step_norm_max": norm_max,
             "iterations": k,
             "sigma_changes": flips,
             "xi": xi_sum,
-            "rotation": rot,
+            "rotation": self._rotation(state),
             "diverged": diverged,
         }
         return state, fields
@@ -454,7 +476,8 @@ class IKSolver(eqx.Module):
 
         The first ``n_first`` points get ``n_iter_first`` inner iterations, the rest ``n_iter``
         (the thesis: 60 for the first 10 points, then 10 — ``n_iter=10, n_iter_first=60,
-        n_first=10``). Runs as one ``lax.scan`` over the points inside one jit. After a
+        n_first=10``). Runs inside one jit, as ``lax.scan`` over the points (in chunks of a few
+        points, which keeps XLA:CPU's loop buffers small; the same arithmetic). After a
         divergence the remaining points take no iterations and keep the last finite q, flagged
         ``diverged``.
 
@@ -497,8 +520,8 @@ def _solve(solver, f_measured, jac_model, q0, x_target, n_iter, errors):
     solver.check(f_measured, jac_model, q0, x_target)
     errors = pose_errors if errors is None else errors
     state = solver.init(f_measured, jac_model, q0, x_target)
-    state, fields = solver._point(f_measured, jac_model, state, x_target, n_iter, errors)
-    return state.q, IKReport(**fields)
+    state, fields = solver._point(f_measured, jac_model, state, x_target, n_iter)
+    return state.q, _report(fields, x_target, q0, errors)
 
 
 @eqx.filter_jit
@@ -522,16 +545,40 @@ def _track(solver, f_measured, jac_model, q_ini, x_targets, n_iter, n_iter_first
             use = (idx >= 2) & ~dead & _all_finite(moved)
             state = _tree_where(use, moved, state)
         n = jnp.where(idx < n_first, n_iter_first, n_iter)
-        n = jnp.where(dead, 0, n)
-        state, fields = solver._point(f_measured, jac_model, state, x_target, n, errors,
-                                      q_last)
+        n = jnp.where(dead | (idx >= S), 0, n)
+        state, fields = solver._point(f_measured, jac_model, state, x_target, n, q_last)
         dead = dead | fields["diverged"]
         fields["diverged"] = dead
-        return (state, dead, q_last), IKReport(**fields)
+        return (state, dead, q_last), fields
 
-    idx = jnp.arange(x_targets.shape[0])
-    _, report = jax.lax.scan(point, (state, jnp.array(False), q_ini), (idx, x_targets))
+    # Points run in chunks of K: a scan over chunks of a scan over K points, so that every
+    # buffer of the per-point body (the chunk's targets and results) stays small enough for
+    # XLA:CPU to run its kernels sequentially (see _SMALL_BYTES). The padded points after
+    # the last target take no iterations and are dropped.
+    S, m = x_targets.shape
+    K = max(1, _SMALL_BYTES // (x_targets.dtype.itemsize * max(m, q_ini.shape[0])))
+    C = -(-S // K)
+    xt = jnp.concatenate([x_targets, jnp.broadcast_to(x_targets[-1:], (C * K - S, m))])
+    idx = jnp.arange(C * K)
+
+    def chunk(carry, inp):
+        return jax.lax.scan(point, carry, inp)
+
+    _, fields = jax.lax.scan(chunk, (state, jnp.array(False), q_ini),
+                             (idx.reshape(C, K), xt.reshape(C, K, m)))
+    fields = jax.tree_util.tree_map(lambda a: a.reshape((C * K,) + a.shape[2:])[:S], fields)
+    q_prev = jnp.concatenate([q_ini[None], fields["q"][:-1]])
+    report = jax.vmap(lambda f, x, q: _report(f, x, q, errors))(fields, x_targets, q_prev)
     return report.q, report
+
+
+def _report(fields, x_target, q_start, errors):
+    """The :class:`IKReport` of a point from :meth:`IKSolver._point`'s fields: adds the pose
+    errors, the residual and the joint step, which follow from q and x (computed after the
+    loops, vectorised over the points, where they cost no kernels per point)."""
+    pos, ori = errors(fields["x"], x_target)
+    return IKReport(pos_err=pos, ori_err=ori, residual=_norm(fields["x"] - x_target),
+                    joint_step=jnp.max(jnp.abs(fields["q"] - q_start)), **fields)
 
 
 # --------------------------------------------------------------------------------------------
@@ -636,7 +683,7 @@ class LevenbergMarquardt(IKSolver):
     def init(self, f_measured, jac_model, q0, x_target):
         x, J = _value_and_jacobian(f_measured, jac_model, q0)
         mu = self.tau * jnp.max(jnp.sum(J * J, axis=0))
-        return IKState(q0, x, (mu, jnp.asarray(2.0, q0.dtype), J))
+        return IKState(q0, x, (mu, jnp.asarray(2.0, q0.dtype), _row_blocks(J)))
 
     def retarget(self, f_measured, jac_model, state, x_target):
         mu, _, J = state.aux
@@ -645,22 +692,26 @@ class LevenbergMarquardt(IKSolver):
     def move_to(self, f_measured, jac_model, state, q):
         mu, nu, _ = state.aux
         x, J = _value_and_jacobian(f_measured, jac_model, q)
-        return IKState(q, x, (mu, nu, J))
+        return IKState(q, x, (mu, nu, _row_blocks(J)))
 
     def step(self, f_measured, jac_model, x_target, state):
         mu, nu, J = state.aux
         r = state.x - x_target
-        JtJ, g = _normal_equations(J, r)
-        n = J.shape[1]
-        dq = -_spd_solve(JtJ + mu * jnp.eye(n, dtype=J.dtype), g)
+        JtJ, g = _normal_equations_blocks(J, r)
+        n = state.q.shape[0]
+        dq = -_spd_solve(JtJ + mu * jnp.eye(n, dtype=r.dtype), g)
         q_new = state.q + dq
         x_new, J_new = _value_and_jacobian(f_measured, jac_model, q_new)
+        J_new = _row_blocks(J_new)
         r_new = x_new - x_target
         actual = jnp.sum(r * r) - jnp.sum(r_new * r_new)
         pred = jnp.sum(dq * (mu * dq - g))  # = ‖r‖² − ‖r + JΔq‖² ≥ 0
         rho = actual / jnp.where(pred > 0, pred, 1.0)
-        accept = (pred > 0) & (rho > 0) & _all_finite(q_new, x_new, J_new)
-        scale = jnp.max(jnp.sum(J * J, axis=0))
+        # ρ > 0 (not NaN, not −inf) needs a finite ``actual``, hence a finite x_new (it holds
+        # ‖x_new − x_target‖²), and pred > 0 with ρ > 0 a finite ``pred``, hence a finite Δq:
+        # only the new Jacobian needs its own test
+        accept = (pred > 0) & (rho > 0) & _all_finite(J_new)
+        scale = jnp.max(jnp.diagonal(JtJ))
         mu_acc = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         mu_new = jnp.where(accept, mu_acc, mu * nu)
         mu_new = jnp.clip(mu_new, 1e-12 * scale, 1e12 * scale)
@@ -668,7 +719,7 @@ class LevenbergMarquardt(IKSolver):
         new = IKState(
             jnp.where(accept, q_new, state.q),
             jnp.where(accept, x_new, state.x),
-            (mu_new, nu_new, jnp.where(accept, J_new, J)),
+            (mu_new, nu_new, _tree_where(accept, J_new, J)),
         )
         return new, _no_info(q_new.dtype)
 
