@@ -1,4 +1,5 @@
-"""Every figure an experiment saves in the test suite is checked for a readable layout.
+"""Every figure an experiment saves in the test suite is checked for a readable layout; JAX's
+backend is created first.
 
 ``banach.plotting.grid`` lays figures out with fixed margins (docs/decisions.md, "Figures with
 fixed margins"), so nothing but this check keeps a long tick label, a twin axis or a wide title
@@ -9,10 +10,16 @@ from __future__ import annotations
 
 import itertools
 
+import jax
 import pytest
 from matplotlib.transforms import Bbox
 
 import banach.plotting
+
+# JAX's backend exists before any test runs, so an in-process `banach ... --quick` never adds
+# its XLA flag to this process's environment (banach.cli, "_quick_compilation"), which the
+# subprocess tests would inherit.
+jax.devices()
 
 #: tolerance in pixels (antialiasing, rounding of text extents)
 SLACK = 1.0

@@ -137,7 +137,8 @@ def test_parameters_hash_is_canonical_json_sha256():
 
 def test_provenance_fields(monkeypatch):
     p = provenance()
-    assert set(p) == {"banach", "git", "jax", "jaxlib", "x64", "python", "machine", "started"}
+    assert set(p) == {"banach", "git", "jax", "jaxlib", "x64", "python", "machine", "xla_flags", "started"}
+    assert p["xla_flags"] == os.environ.get("XLA_FLAGS", "")
     assert p["x64"] is True and p["banach"] == "0.1.0"
     assert p["git"] is None or isinstance(p["git"], str)
     assert p["started"].endswith("+00:00")

@@ -126,6 +126,33 @@ class BanachGroup(click.Group):
             return 3
 
 
+#: what ``--quick`` adds to XLA_FLAGS (docs/decisions.md, "Quick mode compiles at XLA's backend
+#: optimisation level 0")
+QUICK_XLA_FLAG = "--xla_backend_optimization_level=0"
+
+
+def _quick_option(ctx, param, quick: bool) -> bool:
+    """``--quick``'s callback (it runs while the options are parsed, before the command)."""
+    if quick:
+        _quick_compilation()
+    return quick
+
+
+def _quick_compilation() -> None:
+    """Quick runs are short, so their executables are compiled at XLA's backend (LLVM)
+    optimisation level 0: measured, a third less compile time, the same run time at quick length.
+
+    Only before JAX's backend exists (the flag is read once, when it is created), and never over
+    an optimisation level the user's XLA_FLAGS set.
+    """
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" in flags or xla_bridge.backends_are_initialized():
+        return
+    os.environ["XLA_FLAGS"] = f"{flags} {QUICK_XLA_FLAG}".strip()
+
+
 @click.group("banach", cls=BanachGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="banach")
 def cli() -> None:
@@ -347,7 +374,7 @@ def _tally(outdir: str, summary: dict) -> str:
 @click.option("--config", metavar="FILE.toml",
               help="Read parameters from a flat TOML table (KEY = VALUE); --set wins.")
 @click.option("--out", metavar="DIR", help="Output directory.  [default: results/NAME]")
-@click.option("--quick", is_flag=True,
+@click.option("--quick", is_flag=True, callback=_quick_option,
               help="The same parameters, shorter simulated time (a CI smoke run).")
 @click.option("--force", is_flag=True,
               help="Replace DIR even if it holds a run with different parameters.")
@@ -491,7 +518,7 @@ def _jobs(value: str, n_plans: int) -> int:
 @cli.command("reproduce", short_help="Run every experiment and write DIR/report.html.")
 @click.option("--out", "out", default="results", show_default=True, metavar="DIR",
               help="Output directory: DIR/<experiment>/ for each experiment, and DIR/report.html.")
-@click.option("--quick", is_flag=True,
+@click.option("--quick", is_flag=True, callback=_quick_option,
               help="The same parameters, shorter simulated time (each experiment says how much).")
 @click.option("--only", "only", multiple=True, metavar="NAME",
               help="Run only these experiments (repeatable, or comma-separated).")

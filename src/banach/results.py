@@ -153,7 +153,7 @@ def _git_commit() -> str | None:
 
 
 def provenance() -> dict:
-    """Who/what/when produced a run: versions, git commit, x64, machine, start time (UTC)."""
+    """Who/what/when produced a run: versions, git commit, x64, machine, XLA_FLAGS, start time (UTC)."""
     import jax
     import jaxlib
 
@@ -171,6 +171,7 @@ def provenance() -> dict:
         "x64": x64,
         "python": platform.python_version(),
         "machine": f"{platform.platform()}, {os.cpu_count()} CPUs",
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
 
