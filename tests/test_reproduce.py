@@ -9,6 +9,7 @@ value nor the "not evaluated" mark, or if a listed figure is not embedded.
 from __future__ import annotations
 
 import base64
+import contextlib
 import html.parser
 import json
 import math
@@ -293,6 +294,28 @@ def test_interrupted_reproduce_leaves_previous_results(dummies, tmp_path):
     assert not [p for p in out.rglob(".*")]
     rep = check_report(out, dummies)
     assert ("tiny-b", "x.png") in rep.images  # tiny-b's figure is still in the report
+
+
+def test_a_lost_sigterm_still_writes_nothing(dummies, tmp_path, monkeypatch):
+    """SIGTERM's exception can be dropped (raised inside a ``__del__``, the interpreter prints
+    "Exception ignored" and goes on): the run still ends as terminated before it writes."""
+    import banach.cli as cli
+
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out), "--only", "tiny-b").exit_code == 0
+    snap = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    monkeypatch.setattr(cli, "_sigterm_received", [])
+    run = dummies["tiny-b"].run
+
+    def swallowed_sigterm(params, quick, progress):
+        with contextlib.suppress(KeyboardInterrupt):  # what "Exception ignored" amounts to
+            cli._on_sigterm(15, None)
+        return run(params, quick, progress)
+
+    monkeypatch.setattr(dummies["tiny-b"], "run", swallowed_sigterm)
+    r = invoke("reproduce", "--out", str(out), "--only", "tiny-b", "--force", "--jobs", "1")
+    assert r.exit_code == 143 and r.stderr.strip() == "banach: terminated"
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == snap
 
 
 @pytest.mark.skipif(os.name != "posix", reason="POSIX signals")

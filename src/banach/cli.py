@@ -462,6 +462,8 @@ def _run_one(exp: Experiment, params: dict, half: dict | None, quick: bool, outd
     if half is not None:
         half_result = exp.run(half, quick, _Prefixed(progress, "dt/2: "))
         block = dt_check_block(exp, params, half, result.runs, half_result.runs)
+    if _sigterm_received:  # terminated, the exception lost on the way: write nothing
+        raise _Terminated()
     return write_experiment(outdir, exp, params, quick, result, force=force, dt_check=block,
                             provenance=prov)
 
@@ -659,7 +661,14 @@ def report_command(out: str) -> None:
 
 
 # ------------------------------------------------------------------------------ entry point
-def _on_sigterm(signum, frame):  # pragma: no cover - exercised by hand
+#: SIGTERM has arrived. Its exception can be lost — raised while the interpreter runs a
+#: ``__del__`` or a callback, it is printed as "Exception ignored" and dropped — so a run checks
+#: this before it writes anything (:func:`_run_one`).
+_sigterm_received: list[int] = []
+
+
+def _on_sigterm(signum, frame):
+    _sigterm_received.append(signum)
     raise _Terminated()
 
 
