@@ -257,6 +257,108 @@ def test_ik_uses_the_one_pass_path_of_a_chain():
     np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-10)
 
 
+# The prefix-product forward kinematics that IKSolver.track evaluates
+# (SerialChain._kinematics_prefix): the same pose, origins and Jacobian as the joint-by-joint
+# product of _kinematics, up to the association of the 3×3 products
+
+_PREFIX_STRUCTURES = [("revolute",), ("prismatic",), ("revolute", "prismatic"),
+                      ("prismatic", "revolute", "revolute"),
+                      ("prismatic",) + ("revolute",) * 4 + ("prismatic",),
+                      ("revolute",) * 7, ("revolute",) * 9,
+                      # a prismatic joint last in the first group of 7, and first in the second
+                      ("revolute",) * 6 + ("prismatic",) + ("revolute",) * 2,
+                      ("revolute",) * 7 + ("prismatic", "revolute")]
+
+
+def _prefix_chains():
+    from banach.kinematics import panda
+
+    out = dict(CHAINS, panda=panda())
+    for types in _PREFIX_STRUCTURES:
+        n = len(types)
+        rng = np.random.default_rng(10 + n + 20 * types.count("prismatic"))
+        axes = rng.standard_normal((n, 3))
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        out["-".join(t[0] for t in types)] = SerialChain(
+            axes, rng.standard_normal((n, 3)), rng.standard_normal(3), types,
+            tool_rotation=Rotation.from_rotvec([-0.3, 0.1, 0.6]).as_matrix(),
+            base_rotation=Rotation.from_rotvec([0.2, -0.4, 0.9]).as_matrix(),
+            base_position=[0.3, -0.1, 0.2])
+    return out
+
+
+PREFIX_CHAINS = _prefix_chains()
+
+
+def _prefix_one(chain, q):
+    x0, J0 = chain.output_and_jacobian(q)
+    x1, J1 = chain._output_and_jacobian_prefix(q)
+    kin0, kin1 = chain._kinematics(q), chain._kinematics_prefix(q)
+    J_ad = jax.jacfwd(lambda q: chain._output_and_jacobian_prefix(q)[0])(q)
+    return x0, J0, x1, J1, kin0[2:], kin1[2:], J_ad
+
+
+_prefix_eval = jax.jit(jax.vmap(_prefix_one, in_axes=(None, 0)))
+_prefix_output = jax.jit(jax.vmap(lambda c, q: c._output_and_jacobian_prefix(q)[0],
+                                  in_axes=(None, 0)))
+
+
+@pytest.mark.parametrize("name", list(PREFIX_CHAINS))
+def test_prefix_product_kinematics_equals_the_joint_by_joint_product(name):
+    chain = PREFIX_CHAINS[name]
+    n = chain.n_joints
+    qs = random_q(chain, 5)
+    res = jax.tree_util.tree_map(np.asarray, _prefix_eval(chain, qs))
+    x0, J0, x1, J1, (W0, O0), (W1, O1), J_ad = res
+    scale = max(1.0, np.abs(x0).max())
+    np.testing.assert_allclose(x1, x0, rtol=0, atol=2e-15 * 8 * scale)  # pose, ≈ round-off
+    np.testing.assert_allclose(W1, W0, rtol=0, atol=1e-14)  # joint axes in the base frame
+    np.testing.assert_allclose(O1, O0, rtol=0, atol=1e-14 * scale)  # origins
+    scale_J = max(1.0, np.abs(J0).max())
+    np.testing.assert_allclose(J1, J0, rtol=0, atol=1e-14 * scale_J)
+    np.testing.assert_allclose(J1, J_ad, rtol=0, atol=1e-13 * scale_J)  # its own autodiff
+    for k in (1, 2):  # and against the NumPy product (4.7) and central differences
+        R_ref, p_ref = reference_pose(chain, qs[k])
+        np.testing.assert_allclose(x1[k, :9], R_ref.reshape(9), rtol=0, atol=1e-13)
+        np.testing.assert_allclose(x1[k, 9:], p_ref, rtol=0, atol=1e-12 * scale)
+        h = FD_STEP
+        shifted = np.concatenate([qs[k] + h * np.eye(n), qs[k] - h * np.eye(n)])
+        x = np.asarray(_prefix_output(chain, shifted))
+        J_fd = ((x[:n] - x[n:]) / (2 * h)).T
+        np.testing.assert_allclose(J1[k], J_fd, rtol=0, atol=1e-8 * scale_J)
+
+
+def test_track_uses_the_prefix_kinematics_and_equals_the_solve_path():
+    from banach.kinematics import ik, panda
+    from banach.kinematics.robots import PANDA_READY
+
+    # track picks the prefix-product variant, solve the joint-by-joint one
+    fused = ik._fuse(CANONICAL.output, CANONICAL.jacobian, sequential=True)
+    assert fused.both.__func__ is SerialChain._output_and_jacobian_prefix
+    assert ik._fuse(CANONICAL.output, CANONICAL.jacobian).both.__func__ is (
+        SerialChain.output_and_jacobian)
+    # the same trajectory through _track with each variant: a non-redundant arm (q follows from
+    # the pose) agrees to round-off; the redundant Panda in its poses and iteration counts
+    # (its q may move along the null space of J by round-off, see docs/pending/ik-speed.md)
+    for chain, atol_q in ((MIXED, 1e-10), (panda(), None)):
+        f, jac = chain.output, chain.jacobian
+        n = chain.n_joints
+        q0 = jnp.asarray(random_q(chain, 4)[1] if atol_q else PANDA_READY)
+        s = jnp.linspace(0.0, 1.0, 60)[:, None]
+        q_path = q0[None] + 0.2 * jnp.sin(2 * jnp.pi * s * (1 + jnp.arange(n) / n))
+        xs = jax.vmap(chain.output)(q_path)
+        for warm in ("previous", "linear"):
+            lm = ik.LevenbergMarquardt(tol=1e-9)
+            args = (q0, xs, ik._as_int(30), ik._as_int(30), ik._as_int(0), ik.pose_errors, warm)
+            qa, ra = ik._track(lm, f, ik._fuse(f, jac), *args)
+            qb, rb = lm.track(f, jac, q0, xs, 30, warm_start=warm)
+            assert float(jnp.max(ra.residual)) <= 1e-9 and float(jnp.max(rb.residual)) <= 1e-9
+            np.testing.assert_array_equal(np.asarray(ra.iterations), np.asarray(rb.iterations))
+            np.testing.assert_allclose(np.asarray(rb.x), np.asarray(ra.x), rtol=0, atol=1e-12)
+            if atol_q:
+                np.testing.assert_allclose(np.asarray(qb), np.asarray(qa), rtol=0, atol=atol_q)
+
+
 @pytest.mark.parametrize("name", ["canonical", "mixed"])
 def test_tangents_match_literal_4x4_products(name):
     # T_i = P_{i−1}·(dH_i/dq_i·H_i⁻¹)·P_{i−1}⁻¹ with literal 4×4 NumPy matrices (4.14)–(4.16).

@@ -520,6 +520,20 @@ def test_spd_solve_against_numpy(n):
         assert np.abs(x - ref).max() <= 1e-14 * cond * np.abs(ref).max()
 
 
+@pytest.mark.parametrize("n", [8, 13])
+def test_spd_solve_with_a_and_b_apart_is_the_augmented_elimination(n, monkeypatch):
+    # n ≥ 8: [A | b] would exceed _SMALL_BYTES, so A and b are eliminated apart with the same
+    # row operations; the result equals the augmented-matrix elimination to round-off
+    rng = np.random.default_rng(n)
+    J = rng.standard_normal((12, n))
+    A = jnp.asarray(J.T @ J + 1e-6 * np.eye(n))
+    b = jnp.asarray(rng.standard_normal(n))
+    apart = np.asarray(ik._spd_solve(A, b))
+    monkeypatch.setattr(ik, "_SMALL_BYTES", 10**6)
+    together = np.asarray(ik._spd_solve(A, b))
+    np.testing.assert_allclose(apart, together, rtol=0, atol=1e-15 * np.abs(together).max())
+
+
 def test_spd_solve_singular_pivot_is_not_finite_and_normal_equations():
     x = ik._spd_solve(jnp.zeros((4, 4)), jnp.ones(4))
     assert not np.all(np.isfinite(np.asarray(x)))

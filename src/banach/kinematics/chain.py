@@ -67,6 +67,12 @@ def _f64(x):
     return jnp.asarray(x, dtype=jnp.float64)
 
 
+#: joints per group of :meth:`SerialChain._kinematics_prefix`: a group's (g, 3, 3) float64
+#: rotations stay ≤ 512 B, the size up to which XLA:CPU runs a loop body's kernels in sequence
+#: (``banach.kinematics.ik._SMALL_BYTES``)
+_PREFIX_GROUP = 7
+
+
 def _is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
@@ -247,6 +253,63 @@ class SerialChain(eqx.Module):
         R_end = mat3(R, self.tool_rotation)
         return R_end, p_end, jnp.stack(omegas, axis=1), jnp.stack(points, axis=1)
 
+    def _kinematics_prefix(self, q):
+        """The same as :meth:`_kinematics`, with the product (4.7) as prefix products.
+
+        All joint rotations at once, B folded into the first, then the partial products
+        P_i = B·O_1⋯O_i by ⌈log₂ n⌉ batched 3×3 products (Hillis–Steele: P_i ← P_{i−d}·P_i for
+        i ≥ d, d = 1, 2, 4, …), and the origins o_i as masked sums of the shifts P_{i−1}·r^(i)
+        (and q_j·ω_j of the prismatic joints j < i). Joints go in groups of at most
+        ``_PREFIX_GROUP`` (each (g, 3, 3) array ≤ 512 B, see ``ik._SMALL_BYTES``), a group
+        starting from the last product of the one before. About half the kernels of the
+        joint-by-joint product, the same values up to the association of the products
+        (≈ 1e-15). Faster in a sequential loop on CPU (``IKSolver.track``, the trajectory points
+        one after the other), slower under ``vmap`` (B × (n, 3, 3) broadcast products): so
+        ``track`` evaluates :meth:`_output_and_jacobian_prefix`, while ``solve`` (vmapped over
+        targets by users) and every public method keep :meth:`_kinematics`.
+        """
+        q = self._check_q(q)
+        rev_all = np.asarray([t == "revolute" for t in self.joint_types])
+        eye = np.eye(3)
+        Ws, Os = [], []
+        R, o_last = self.base_rotation, None  # P before the group; the origin before it
+        for i0 in range(0, self.n_joints, _PREFIX_GROUP):
+            sl = slice(i0, i0 + _PREFIX_GROUP)
+            a, r, qg, rev = self.axes[sl], self.shifts[sl], q[sl], rev_all[sl]
+            g = a.shape[0]
+            # joint rotations O(e_i, q_i) (Rodrigues, as lie.rodrigues), I for prismatic joints
+            s = jnp.where(rev, jnp.sin(qg), 0.0)[:, None, None]
+            v = jnp.where(rev, 2 * jnp.sin(qg / 2) ** 2, 0.0)[:, None, None]
+            z = jnp.zeros(g, a.dtype)
+            G = jnp.stack([jnp.stack([z, -a[:, 2], a[:, 1]], -1),
+                           jnp.stack([a[:, 2], z, -a[:, 0]], -1),
+                           jnp.stack([-a[:, 1], a[:, 0], z], -1)], 1)  # hat(e_i) (g, 3, 3)
+            P = (1 - v) * eye + s * G + v * (a[:, :, None] * a[:, None, :])
+            P = jnp.concatenate([mat3(R, P[0])[None], P[1:]])
+            d = 1
+            while d < g:  # inclusive prefix products P_i = B·O_1⋯O_i
+                left = jnp.concatenate([jnp.broadcast_to(eye, (d, 3, 3)), P[:-d]])
+                P = jnp.sum(left[:, :, :, None] * P[:, None, :, :], axis=2)
+                d *= 2
+            P_prev = jnp.concatenate([R[None], P[:-1]])  # P_{i−1} (g, 3, 3)
+            W = jnp.sum(P_prev * a[:, None, :], axis=2)  # axes in the base frame (g, 3)
+            U = jnp.sum(P_prev * r[:, None, :], axis=2)  # rotated shifts (g, 3)
+            if not rev.all():  # a prismatic joint j moves every later origin by q_j·ω_j
+                U = U + jnp.concatenate([jnp.zeros_like(W[:1]),
+                                         (jnp.where(rev, 0.0, qg)[:, None] * W)[:-1]])
+            if i0 == 0:
+                start = self.base_position
+            else:  # the last origin of the group before (moved by its joint if prismatic)
+                start = o_last if rev_all[i0 - 1] else o_last + q[i0 - 1] * Ws[-1][-1]
+            O = start + jnp.sum(np.tril(np.ones((g, g)))[:, :, None] * U[None], axis=1)  # (g, 3)
+            Ws.append(W)
+            Os.append(O)
+            R, o_last = P[-1], O[-1]
+        p = o_last if rev_all[-1] else o_last + q[-1] * Ws[-1][-1]
+        p_end = p + matvec3(R, self.tool_point)
+        R_end = mat3(R, self.tool_rotation)
+        return R_end, p_end, jnp.concatenate(Ws).T, jnp.concatenate(Os).T
+
     def forward(self, q):
         """Forward kinematics (4.7): the end link's rotation R (3, 3) and location p (3,)."""
         R, p, _, _ = self._kinematics(q)
@@ -311,6 +374,24 @@ class SerialChain(eqx.Module):
         kin = self._kinematics(q)
         dR, dp, _ = self._columns(q, kin)
         return pose_output(kin[0], kin[1]), jnp.concatenate([dR, dp], axis=0)
+
+    def _output_and_jacobian_prefix(self, q):
+        """:meth:`output_and_jacobian` from :meth:`_kinematics_prefix` (equal to round-off):
+        the variant ``IKSolver.track`` uses, where the points run one after the other.
+
+        For n > 7 joints the rotation columns vec(Ω_i·R) are formed as nine (n,) rows, not as
+        one (3, 3, n) cross product: that array would exceed 512 B and keep XLA:CPU from
+        running the solver's loop body in sequence (the same products either way)."""
+        R, p, W, O = kin = self._kinematics_prefix(q)
+        if self.n_joints <= _PREFIX_GROUP:
+            dR, dp, _ = self._columns(q, kin)
+        else:
+            w = jnp.where(self._revolute_mask(), W, 0.0)
+            dp = jnp.where(self._revolute_mask(), _cross(W, p[:, None] - O), W)
+            # row 3a + b: (ω × R[:, b])_a
+            dR = jnp.stack([w[(a + 1) % 3] * R[(a + 2) % 3, b] - w[(a + 2) % 3] * R[(a + 1) % 3, b]
+                            for a in range(3) for b in range(3)])
+        return pose_output(R, p), jnp.concatenate([dR, dp], axis=0)
 
     def jacobian_autodiff(self, q):
         """The 12×n Jacobian of :meth:`output` by forward-mode autodiff (``jax.jacfwd``)."""

@@ -163,9 +163,16 @@ def _spd_solve(A, b):
     n = A.shape[-1]
     if n > _UNROLL_MAX:
         return jnp.linalg.solve(A, b)
-    M = jnp.concatenate([A, b[:, None]], axis=1)  # (n, n + 1)
+    # the augmented matrix [A | b] (n, n + 1), or A and b apart where [A | b] would be a
+    # buffer above _SMALL_BYTES (n ≥ 8): every column gets the same row operations, so the
+    # arithmetic is the same either way
+    if n * (n + 1) * A.dtype.itemsize <= _SMALL_BYTES:
+        Ms = [jnp.concatenate([A, b[:, None]], axis=1)]
+    else:
+        Ms = [A, b[:, None]]
     eye = np.eye(n)
     for k in range(0, n, 2):
+        M = Ms[0]  # holds columns 0 … n − 1 (the pivots)
         if k + 1 < n:  # pivot block P = M[k:k+2, k:k+2]; rows k, k+1 become P⁻¹·M[k:k+2]
             # P⁻¹ through the Schur complement s = d − c·c2/a (two 1 × 1 eliminations in
             # one: backward stable where the determinant a·d − c·c2 would cancel)
@@ -176,12 +183,15 @@ def _spd_solve(A, b):
             i_s = 1.0 / (d - c2 * u)
             P_inv = jnp.stack([jnp.stack([ia + u * v * i_s, -u * i_s]),
                                jnp.stack([-v * i_s, i_s])])
-            rows = jnp.sum(P_inv[:, :, None] * M[None, k : k + 2], axis=1)  # (2, n + 1)
             C = M[:, k : k + 2] - eye[:, k : k + 2]
-            M = M - jnp.sum(C[:, :, None] * rows[None], axis=1)
+            Ms = [B - jnp.sum(C[:, :, None]
+                              * jnp.sum(P_inv[:, :, None] * B[None, k : k + 2], axis=1)[None],
+                              axis=1)
+                  for B in Ms]  # rows P⁻¹·B[k:k+2] (2, ·), then the rank-two update
         else:  # a last 1 × 1 pivot
-            M = M - (M[:, k : k + 1] - eye[:, k : k + 1]) * (M[k] / M[k, k])[None, :]
-    return M[:, n]
+            C, pivot = M[:, k : k + 1] - eye[:, k : k + 1], M[k, k]
+            Ms = [B - C * (B[k] / pivot)[None, :] for B in Ms]
+    return Ms[-1][:, -1]
 
 
 def _as_float(x):
@@ -209,9 +219,17 @@ class _WithValue(eqx.Module):
         return self.jacobian(q)
 
 
-def _fuse(f_measured, jac_model):
+#: the one-pass method :func:`_fuse` prefers for sequential use (``track``), where an object
+#: has it: :meth:`banach.kinematics.SerialChain._output_and_jacobian_prefix`, forward
+#: kinematics as prefix products — fewer kernels, faster when the points run one after the
+#: other, but slower under ``vmap``, so ``solve`` (vmapped over targets) does not use it
+_SEQUENTIAL_BOTH = "_output_and_jacobian_prefix"
+
+
+def _fuse(f_measured, jac_model, sequential=False):
     """``jac_model``, wrapped in :class:`_WithValue` where both functions come from one object
-    that evaluates them together (checked by identity, so outside jit)."""
+    that evaluates them together (checked by identity, so outside jit). ``sequential``
+    (``track``): use the object's ``_SEQUENTIAL_BOTH`` variant where it has one."""
     obj = getattr(f_measured, "__self__", None)
     both = getattr(obj, "output_and_jacobian", None)
     if (
@@ -221,6 +239,8 @@ def _fuse(f_measured, jac_model):
         or getattr(jac_model, "__func__", None) is not getattr(type(obj), "jacobian", None)
     ):
         return jac_model
+    if sequential:
+        both = getattr(obj, _SEQUENTIAL_BOTH, both)
     return _WithValue(jac_model, both)
 
 
@@ -495,6 +515,12 @@ class IKSolver(eqx.Module):
         Either way the report's ``joint_step`` is q_s − q_{s−1}, and the per-point smoothing of
         :class:`SigmaJacobianFree` bounds that increment.
 
+        Given a :class:`banach.kinematics.SerialChain`'s ``output`` and ``jacobian``, the points
+        evaluate both in one pass of forward kinematics written as prefix products
+        (``SerialChain._output_and_jacobian_prefix``; equal to the joint-by-joint product of
+        :meth:`solve` to round-off): fewer kernels, faster when the points run one after the
+        other, slower under ``vmap`` — vmap :meth:`solve`, not ``track``, over many targets.
+
         Returns ``(qs, report)``: the joint values (S, n) and an :class:`IKReport` of arrays
         with leading axis S.
         """
@@ -502,8 +528,8 @@ class IKSolver(eqx.Module):
             raise ValueError(f"warm_start must be one of {_WARM_STARTS}, got {warm_start!r}")
         n_iter = _as_int(n_iter)
         n_iter_first = n_iter if n_iter_first is None else _as_int(n_iter_first)
-        return _track(self, f_measured, _fuse(f_measured, jac_model), q_ini, x_targets, n_iter,
-                      n_iter_first, _as_int(n_first), errors, warm_start)
+        return _track(self, f_measured, _fuse(f_measured, jac_model, sequential=True), q_ini,
+                      x_targets, n_iter, n_iter_first, _as_int(n_first), errors, warm_start)
 
 
 _WARM_STARTS = ("previous", "linear")
