@@ -339,7 +339,7 @@ def test_track_uses_the_prefix_kinematics_and_equals_the_solve_path():
         SerialChain.output_and_jacobian)
     # the same trajectory through _track with each variant: a non-redundant arm (q follows from
     # the pose) agrees to round-off; the redundant Panda in its poses and iteration counts
-    # (its q may move along the null space of J by round-off, see docs/pending/ik-speed.md)
+    # (its q may move along the null space of J by round-off, see docs/performance.md, IK)
     for chain, atol_q in ((MIXED, 1e-10), (panda(), None)):
         f, jac = chain.output, chain.jacobian
         n = chain.n_joints
