@@ -140,7 +140,9 @@ def _quick_option(ctx, param, quick: bool) -> bool:
 
 def _quick_compilation() -> None:
     """Quick runs are short, so their executables are compiled at XLA's backend (LLVM)
-    optimisation level 0: measured, a third less compile time, the same run time at quick length.
+    optimisation level 0: measured, a third less compile time for every experiment's quick run
+    together; the long T1DM horizons run ≈ 2× slower, the other loops about as fast
+    (docs/decisions.md).
 
     Only before JAX's backend exists (the flag is read once, when it is created), and never over
     an optimisation level the user's XLA_FLAGS set.

@@ -106,6 +106,10 @@ def sensitivity_derivatives(problem: HorizonProblem, ctx: HorizonContext, v):
     return f, g, jax.hessian(phi)(jnp.zeros(b))
 
 
+#: how :class:`ReferenceNLP` computes ∇Ĵ and ∇²Ĵ (its ``derivatives``)
+_DERIVATIVES = ("adjoint", "shooting", "sensitivity", "forward")
+
+
 class ReferenceNLP(eqx.Module):
     """Single shooting + eigenvalue-modified Newton with Armijo backtracking.
 
@@ -158,8 +162,9 @@ class ReferenceNLP(eqx.Module):
     upper: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=jnp.inf)
 
     def __check_init__(self):
-        if self.derivatives not in ("adjoint", "shooting", "forward", "sensitivity"):
-            raise ValueError(f"derivatives={self.derivatives!r}: must be 'adjoint' or 'shooting'")
+        if self.derivatives not in _DERIVATIVES:
+            allowed = ", ".join(map(repr, _DERIVATIVES))
+            raise ValueError(f"derivatives={self.derivatives!r}: must be one of {allowed}")
 
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
         _, v0, _ = problem.split(z0)
