@@ -36,9 +36,10 @@ the batched vmap of the cohort run (the same per-patient function as
 ``halving_rtol``; batched here as the experiment batches it), compiled by one call, then timed
 on new factors of the same shape (above 50 patients the vmap runs in chunks of
 ``COHORT_CHUNK`` = 50, one jitted call per chunk as in the experiment: the plain vmap of 1000 patients hung in
-XLA:CPU here, see ``COHORT_CHUNK``; the experiment chunks the same way); against N sequential
-single-patient runs (one jitted unbatched run of the same function, timed on a few patients, the
-median multiplied by N — stated in the row). Targets: ratio ≥ 10× at N = 1000 and N = 1000 in
+XLA:CPU here, see ``COHORT_CHUNK``; the chunks run by one thread per core, ``t1dm_rhc.cohort_runs``,
+as in the experiment); against N sequential single-patient runs (one jitted unbatched run of the
+same function in one thread, timed on a few patients, the median multiplied by N — stated in the
+row). Targets: ratio ≥ 10× at N = 1000 and N = 1000 in
 under 60 s. The simulated time is the experiment's 2000 min (``COHORT_T_END``: N = 1000 takes
 about 2 minutes per call here since the cohort loop has its structured derivatives; before, 30 min
 stood in for it, scaled ×66.7), stated in each row with a 2000-min figure (× 2000 / t_end: the
@@ -47,6 +48,7 @@ measured time itself at 2000 min).
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 import warnings
@@ -62,7 +64,7 @@ import banach  # noqa: F401  (float64)
 from banach.control.horizon import HorizonContext
 from banach.control.rhc import scan_horizons
 from banach.control.solvers import CONVERGED, STALLED
-from banach.experiments.t1dm_rhc import COHORT_CHUNK, EXPERIMENT, _cohort_run, cohort_patient
+from banach.experiments.t1dm_rhc import COHORT_CHUNK, EXPERIMENT, cohort_patient, cohort_runs
 
 from .common import Result, ms, target_met
 
@@ -295,17 +297,12 @@ def _one_patient(c: Case, f):
     return cohort_patient(c.loop, f, c.x0, c.y_nom, c.n_h, c.u_init)
 
 
-def cohort_batched(c: Case, factors, chunk: int | None = None):
-    """All patients as the experiment's cohort run batches them: one jitted vmap
-    (``t1dm_rhc._cohort_run``) per ``chunk`` patients, the chunks called in sequence (the last one
-    padded with nominal patients, one executable). A ``lax.map(batch_size=50)`` inside one call
-    measured slower: 103.4 against 96.7 s for N = 1000 × 2000 min, the same factors, load 0.5–1."""
-    n = factors.shape[0]
-    size = n if chunk is None else min(n, chunk)
-    padded = jnp.concatenate([factors, jnp.ones((-n % size, factors.shape[1]))])
-    parts = [_cohort_run(c.loop, padded[i:i + size], c.x0, c.y_nom, c.n_h, c.u_init)
-             for i in range(0, padded.shape[0], size)]
-    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[:n], *parts)
+def cohort_batched(c: Case, factors, chunk: int | None = None, workers: int | None = None):
+    """All patients as the experiment's cohort run batches them (``t1dm_rhc.cohort_runs``: one
+    jitted vmap per ``chunk`` patients, default all in one, the chunks run by ``workers`` threads,
+    default one per core). A ``lax.map(batch_size=50)`` inside one call measured slower: 103.4
+    against 96.7 s for N = 1000 × 2000 min with the chunks in sequence, the same factors, load 0.5–1."""
+    return cohort_runs(c.loop, factors, c.x0, c.y_nom, c.n_h, c.u_init, chunk=chunk or len(factors), workers=workers)
 
 
 @eqx.filter_jit
@@ -316,8 +313,9 @@ def cohort_single(c: Case, f):
 
 def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_END,
                 single_runs: int = COHORT_SINGLE_RUNS, overrides: dict | None = None, seed: int = 1,
-                chunk_size: int = COHORT_CHUNK) -> list[Result]:
-    """One row per cohort size N (``t_end``: minutes, or {N: minutes})."""
+                chunk_size: int = COHORT_CHUNK, workers: int | None = None) -> list[Result]:
+    """One row per cohort size N (``t_end``: minutes, or {N: minutes}; ``workers``: threads
+    running the chunks, default one per core; the sequential reference runs in one thread)."""
     t_ends = {n: float(t_end[n] if isinstance(t_end, dict) else t_end) for n in sizes}
     cohorts, singles = {}, {}
     for te in sorted(set(t_ends.values())):
@@ -337,13 +335,13 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
         t_single = statistics.median(single)
         t0 = time.perf_counter()
         chunk = chunk_size if n > chunk_size else None
-        jax.block_until_ready(cohort_batched(c, jnp.asarray(EXPERIMENT.cohort_factors(n, seed)), chunk))
+        cohort_batched(c, EXPERIMENT.cohort_factors(n, seed), chunk, workers)
         first_s = time.perf_counter() - t0
         samples, iters, dead = [], None, None
         for r in range(1 if n >= 100 else max(1, min(repeat, 3))):
-            factors = jnp.asarray(EXPERIMENT.cohort_factors(n, seed + 1 + r))  # new factors, same shape
+            factors = EXPERIMENT.cohort_factors(n, seed + 1 + r)  # new factors, same shape
             t0 = time.perf_counter()
-            out = jax.block_until_ready(cohort_batched(c, factors, chunk))
+            out = cohort_batched(c, factors, chunk, workers)  # NumPy arrays: finished
             samples.append(time.perf_counter() - t0)
             iters, dead = np.asarray(out[4]), np.asarray(out[3])
         tb = statistics.median(samples)
@@ -356,7 +354,8 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
         notes = [f"t_end {minutes:g} min ({c.n_h} horizons)" + ("" if minutes == 2000 else ", not 2000"),
                  f"reference = N x median of {len(single)} single-patient runs"]
         if chunk:
-            notes.append(f"vmap over {chunk} patients at a time, {-(-n // chunk)} chunks in sequence (one call each)")
+            notes.append(f"vmap over {chunk} patients at a time, {-(-n // chunk)} chunks (one call each) "
+                         f"run by {min(-(-n // chunk), workers or os.cpu_count() or 1)} threads")
         if n == 1000:
             notes.append(f"N = 1000 in {tb:.1f} s at this t_end, ~{tb * scale_full:.0f} s estimated for 2000 min "
                          f"({'under' if tb * scale_full < COHORT_LIMIT_S else 'NOT under'} {COHORT_LIMIT_S:g} s)")
@@ -366,7 +365,7 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
             extra={"banach_ms": ms(tb), "banach_spread_ms": [ms(min(samples)), ms(max(samples))],
                    "reference_ms": ms(t_seq), "single_patient_ms": ms(t_single),
                    "single_patient_samples_ms": [ms(s) for s in single], "first_call_s": first_s,
-                   "n": n, "chunk": chunk, "t_end": c.n_h * c.loop.M * float(c.loop.problem.dt), "horizons": c.n_h,
+                   "n": n, "chunk": chunk, "workers": min(-(-n // (chunk or n)), workers or os.cpu_count() or 1), "t_end": c.n_h * c.loop.M * float(c.loop.problem.dt), "horizons": c.n_h,
                    "estimated_2000min_s": tb * scale_full, "under_60s_2000min": tb * scale_full < COHORT_LIMIT_S,
                    "diverged": int(np.sum(dead)), "finite": finite,
                    "iterations_mean": float(np.mean(iters)), "iterations_max_mean_over_horizons":

@@ -149,6 +149,28 @@ def test_cohort_batch_equals_a_single_run(quick):
     np.testing.assert_allclose(data["G"][1:], result.extra["cohort"]["G"][1:], rtol=1e-12)
 
 
+def test_cohort_runs_do_not_depend_on_chunks_or_threads():
+    """cohort_runs: chunks of 2 (the last padded) run by 1 or 2 threads give the same patients,
+    bitwise, and the same as one chunk of all 5 (another executable: to round-off)."""
+    import jax.numpy as jnp
+
+    from banach.experiments.t1dm_rhc import cohort_runs
+
+    exp = get("t1dm-rhc")
+    p = exp.resolve({})
+    loop, bounds = exp._loop(p, 1, True, True, cohort=True)
+    x0, u_ss = exp._start(p, loop.plant)
+    y = jnp.full((3 * loop.M + loop.problem.horizon + 3, 1), 90.0)
+    factors = exp.cohort_factors(5, 4)
+    runs = [cohort_runs(loop, factors, x0, y, 3, float(np.clip(u_ss, *bounds)), chunk=chunk, workers=workers)
+            for chunk, workers in ((2, 1), (2, 2), (5, 1))]
+    for a, b, c in zip(*runs):
+        assert a.shape[0] == 5
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, c, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(runs[0][0][0], runs[0][0][1])  # the patients differ
+
+
 def _cohort_horizon(announced=True):
     """The cohort's horizon problem and a context after a meal (D1, D2 > 0, G = 130 mg/dL)."""
     import jax.numpy as jnp

@@ -26,6 +26,8 @@ exp(U(ln 0.7, ln 1.3)) (seeded), all simulated in one batched run under the nomi
 
 from __future__ import annotations
 
+import concurrent.futures
+import os
 import time
 
 import equinox as eqx
@@ -249,8 +251,8 @@ class T1dmRhc(Experiment):
         return self._cohort_with_factors(p, t_end, self.cohort_factors(p["cohort"], p["seed"]), progress)
 
     def _cohort_with_factors(self, p, t_end, factors, progress=None):
-        """The batched run of patients with the given (n, 6) factors on COHORT_PARAMS, in chunks
-        of at most COHORT_CHUNK patients (one executable: the last chunk is padded)."""
+        """The batched run of patients with the given (n, 6) factors on COHORT_PARAMS
+        (:func:`cohort_runs`: chunks of COHORT_CHUNK patients, one thread per core)."""
         k = p["cohort_scenario"]
         loop, bounds = self._loop(p, k, True, True, cohort=True)
         nominal = loop.plant
@@ -259,22 +261,13 @@ class T1dmRhc(Experiment):
         y_nom = jnp.full((n_h * loop.M + loop.problem.horizon + 3, 1), p["G_N"])
 
         n = len(factors)
-        size = min(n, COHORT_CHUNK)
-        padded = np.concatenate([factors, np.ones((-n % size, factors.shape[1]))])
-        if progress is not None:
-            progress.start(len(padded) // size, f"cohort of {n} (chunks of {size})")
         t0 = time.perf_counter()
-        parts = []
-        for i in range(0, len(padded), size):
-            parts.append(jax.block_until_ready(_cohort_run(loop, jnp.asarray(padded[i:i + size]), x0, y_nom,
-                                                           n_h, float(np.clip(u_ss, *bounds)))))
-            if progress is not None:
-                progress.advance(1)
-        xs, us, dead = (np.concatenate([np.asarray(part[j]) for part in parts])[:n] for j in (0, 1, 3))
+        xs, us, _, dead, _ = cohort_runs(loop, factors, x0, y_nom, n_h, float(np.clip(u_ss, *bounds)),
+                                         progress=progress)
         seconds = time.perf_counter() - t0
-        xs = np.asarray(xs).reshape(n, -1, 7)
-        us = np.asarray(us).reshape(n, -1)
-        ok = ~np.asarray(dead)
+        xs = xs.reshape(n, -1, 7)
+        us = us.reshape(n, -1)
+        ok = ~dead
         G = xs[..., 4]
         metrics = clinical.glucose_metrics(G) | clinical.insulin_metrics(us, p["dt"], *bounds)
         metrics["premeal_max_dev"] = _premeal_dev(G, p, t_end, p["dt"])
@@ -537,6 +530,36 @@ def _cohort_run(loop: RecedingHorizon, factors, x0, y_nom, n_horizons: int, u_in
     return jax.vmap(lambda f: cohort_patient(loop, f, x0, y_nom, n_horizons, u_init))(factors)
 
 
+def cohort_runs(loop: RecedingHorizon, factors, x0, y_nom, n_horizons: int, u_init: float, *,
+                chunk: int = COHORT_CHUNK, workers: int | None = None, progress=None):
+    """Every patient's run (:func:`cohort_patient`, ``factors`` (n, 6)) as NumPy arrays: one
+    jitted ``vmap`` (:func:`_cohort_run`) per ``chunk`` patients (the last chunk padded with
+    nominal patients: one executable), the chunks run by ``workers`` threads (default: one per
+    core; JAX releases the GIL while a chunk runs, and a chunk's own kernels keep about one core
+    busy). The patients are independent, so the result does not depend on ``chunk`` or
+    ``workers`` (bitwise). ``progress`` (optional) is advanced once per chunk."""
+    n = len(factors)
+    size = min(n, chunk)
+    padded = np.concatenate([np.asarray(factors, dtype=float), np.ones((-n % size, np.shape(factors)[1]))])
+    starts = range(0, len(padded), size)
+    workers = min(len(starts), workers or os.cpu_count() or 1)
+    if progress is not None:
+        progress.start(len(starts), f"cohort of {n} (chunks of {size}, {workers} thread{'s' * (workers > 1)})")
+
+    def run(i):
+        out = _cohort_run(loop, jnp.asarray(padded[i:i + size]), x0, y_nom, n_horizons, u_init)
+        return [np.asarray(a) for a in out]  # waits for the chunk
+
+    parts = {}
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        futures = {pool.submit(run, i): i for i in starts}
+        for done in concurrent.futures.as_completed(futures):
+            parts[futures[done]] = done.result()
+            if progress is not None:
+                progress.advance(1)
+    return tuple(np.concatenate([parts[i][j] for i in starts])[:n] for j in range(len(parts[0])))
+
+
 def _parse_meals(text: str) -> list[dict] | None:
     """The ``meals`` parameter: None (the thesis schedule) or a validated list of meals."""
     import json
@@ -567,12 +590,13 @@ def _parse_meals(text: str) -> list[dict] | None:
 
 def _cohort_bytes(p) -> float:
     """Memory of the cohort run: per patient the stacked outputs (≈ 40 numbers per step), per
-    patient of a chunk the working set of one long horizon's derivatives (:class:`T1dmShooting`:
-    ≈ 16 numbers per predicted step and the n_v × n_v Hessian sums, twice over)."""
+    patient of the chunks running at once (one per core) the working set of one long horizon's
+    derivatives (:class:`T1dmShooting`: ≈ 16 numbers per predicted step and the n_v × n_v
+    Hessian sums, twice over)."""
     steps = p["t_end"] / p["dt"] + p["long_horizon"]
     n_v = p["long_horizon"] // p["block"]
     horizon = 16 * p["long_horizon"] + 4 * n_v * n_v
-    return 8.0 * (p["cohort"] * 40 * steps + min(p["cohort"], COHORT_CHUNK) * horizon)
+    return 8.0 * (p["cohort"] * 40 * steps + min(p["cohort"], COHORT_CHUNK * (os.cpu_count() or 1)) * horizon)
 
 
 def _meal_starts(p, t_end):
