@@ -41,8 +41,8 @@ as in the experiment); against N sequential single-patient runs (one jitted unba
 same function in one thread, timed on a few patients, the median multiplied by N — stated in the
 row). Targets: ratio ≥ 10× at N = 1000 and N = 1000 in
 under 60 s. The simulated time is the experiment's 2000 min (``COHORT_T_END``: N = 1000 takes
-about 2 minutes per call here since the cohort loop has its structured derivatives; before, 30 min
-stood in for it, scaled ×66.7), stated in each row with a 2000-min figure (× 2000 / t_end: the
+about 45–50 s per call here with the cohort loop's structured derivatives and two threads; before,
+30 min stood in for it, scaled ×66.7), stated in each row with a 2000-min figure (× 2000 / t_end: the
 measured time itself at 2000 min).
 """
 

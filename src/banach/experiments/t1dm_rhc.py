@@ -54,9 +54,10 @@ COHORT_METRICS = ("time_in_range_pct", "time_below_70_pct", "time_above_180_pct"
 #: the metrics for which larger is better (the worst patient is the minimum)
 _HIGHER_IS_BETTER = ("time_in_range_pct", "min_G")
 _MAX_COHORT_GIB = 8  # memory the batched cohort run may use (this machine has 24 GiB)
-#: patients per batched call: 1000 in one call hung XLA's CPU runtime here; with the cohort loop
-#: 50 is the fastest (200 patients x 2000 min, alternating, load 2-3: 25 / 50 / 100 / 200 per
-#: chunk 20.9-25.8 / 16.5-21.4 / 23.5-32.1 / 23.0-28.2 s: the 18 x 18 x 50 Hessian sums stay in L2)
+#: patients per batched call: 1000 in one call hung XLA's CPU runtime here, and so did chunks of
+#: 200 run by two threads (3 of 3 tries; 100 by two threads and 50 by up to eight did not);
+#: chunks in sequence, 50 was the fastest (200 patients x 2000 min, alternating, load 2-3: 25 /
+#: 50 / 100 / 200 per chunk 20.9-25.8 / 16.5-21.4 / 23.5-32.1 / 23.0-28.2 s)
 COHORT_CHUNK = 50
 _MEAL_KEYS = ("start", "duration", "rate")
 #: ReferenceNLP.stall_rtol of every run: stop when the Newton decrement on the free controls is
@@ -97,6 +98,7 @@ class T1dmRhc(Experiment):
                  "t1dm-rhc: solver speed — rotated warm start and a relative stall test",
                  "t1dm-rhc: the virtual cohort",
                  "t1dm-rhc: the cohort's solver — derivatives from the model's structure, batch-major",
+                 "t1dm-rhc: the cohort's chunks run in one thread per core",
                  "Which grid points carry the running tracking term")
     params = (
         Param("dt", 1.0, "min", "time step (Euler)", low=0, low_inclusive=False, high=10),
@@ -536,8 +538,8 @@ def cohort_runs(loop: RecedingHorizon, factors, x0, y_nom, n_horizons: int, u_in
     jitted ``vmap`` (:func:`_cohort_run`) per ``chunk`` patients (the last chunk padded with
     nominal patients: one executable), the chunks run by ``workers`` threads (default: one per
     core; JAX releases the GIL while a chunk runs, and a chunk's own kernels keep about one core
-    busy). The patients are independent, so the result does not depend on ``chunk`` or
-    ``workers`` (bitwise). ``progress`` (optional) is advanced once per chunk."""
+    busy). The patients are independent: the result does not depend on ``workers`` (bitwise)
+    nor, to round-off, on ``chunk``. ``progress`` (optional) is advanced once per chunk."""
     n = len(factors)
     size = min(n, chunk)
     padded = np.concatenate([np.asarray(factors, dtype=float), np.ones((-n % size, np.shape(factors)[1]))])
