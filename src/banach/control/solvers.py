@@ -154,8 +154,9 @@ class ReferenceNLP(eqx.Module):
     a second Cholesky. Both make every step a descent direction and leave the optimum alone; they
     differ only on the iterations whose Hessian is indefinite. Under ``vmap`` (a batch of
     problems) the two branches of the test both run for every problem, so ``"eigh"`` costs a
-    batched ``eigh`` per iteration (T1DM cohort, 18 × 18: ≈ 60 µs per patient against ≈ 3 µs for
-    a Cholesky, measured); ``"shift"`` costs a second Cholesky.
+    batched ``eigh`` per iteration (T1DM cohort, 18 × 18: 28–37 µs per patient against ≈ 3 µs
+    for a Cholesky and its solve, measured at 50 and 100 patients); ``"shift"`` costs a second
+    Cholesky.
 
     ``lower``/``upper`` (data, default ∓∞) box the control variables v (use them with the
     identity control map for bounded inputs): the iteration is then Bertsekas's *projected
