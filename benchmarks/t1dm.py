@@ -335,6 +335,7 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
         t_single = statistics.median(single)
         t0 = time.perf_counter()
         chunk = chunk_size if n > chunk_size else None
+        threads = min(-(-n // (chunk or n)), workers or os.cpu_count() or 1)  # as cohort_runs picks them
         cohort_batched(c, EXPERIMENT.cohort_factors(n, seed), chunk, workers)
         first_s = time.perf_counter() - t0
         samples, iters, dead = [], None, None
@@ -355,7 +356,7 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
                  f"reference = N x median of {len(single)} single-patient runs"]
         if chunk:
             notes.append(f"vmap over {chunk} patients at a time, {-(-n // chunk)} chunks (one call each) "
-                         f"run by {min(-(-n // chunk), workers or os.cpu_count() or 1)} threads")
+                         f"run by {threads} threads")
         if n == 1000:
             notes.append(f"N = 1000 in {tb:.1f} s at this t_end, ~{tb * scale_full:.0f} s estimated for 2000 min "
                          f"({'under' if tb * scale_full < COHORT_LIMIT_S else 'NOT under'} {COHORT_LIMIT_S:g} s)")
@@ -365,7 +366,7 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
             extra={"banach_ms": ms(tb), "banach_spread_ms": [ms(min(samples)), ms(max(samples))],
                    "reference_ms": ms(t_seq), "single_patient_ms": ms(t_single),
                    "single_patient_samples_ms": [ms(s) for s in single], "first_call_s": first_s,
-                   "n": n, "chunk": chunk, "workers": min(-(-n // (chunk or n)), workers or os.cpu_count() or 1), "t_end": c.n_h * c.loop.M * float(c.loop.problem.dt), "horizons": c.n_h,
+                   "n": n, "chunk": chunk, "workers": threads, "t_end": c.n_h * c.loop.M * float(c.loop.problem.dt), "horizons": c.n_h,
                    "estimated_2000min_s": tb * scale_full, "under_60s_2000min": tb * scale_full < COHORT_LIMIT_S,
                    "diverged": int(np.sum(dead)), "finite": finite,
                    "iterations_mean": float(np.mean(iters)), "iterations_max_mean_over_horizons":
