@@ -256,11 +256,14 @@ class ReferenceNLP(eqx.Module):
             def armijo(s, f_new):
                 return f_new <= f + 1e-4 * (g @ (project(v + s * d) - v))
 
+            if self.halving_rtol > 0:  # the full step's predicted gain, and the floor it is held to
+                gain, floor = decrement(v, g, d), self.halving_rtol * jnp.abs(f)
+
             def cond(c):
                 s, f_new, k = c
                 go = jnp.logical_and(k < self.max_halvings, ~armijo(s, f_new))
                 if self.halving_rtol > 0:  # the step's predicted gain is at Ĵ's round-off floor
-                    go = go & (s * decrement(v, g, d) > self.halving_rtol * jnp.abs(f))
+                    go = go & (s * gain > floor)
                 return go
 
             def body(c):

@@ -367,8 +367,8 @@ class T1dmShooting(eqx.Module):
     forward pass with n_v tangents of G, O(N·n_v²) — no reverse pass through the 7-state scan,
     against forward-over-reverse through it for ``derivatives="shooting"``. (Skipping the
     exact zeros of the triangular s_G — v_k acts from step k·``control_block`` on — in 18
-    segments was measured no faster: 25.8 against 24.6 µs per patient at 100 patients.) Exact: equal to ``jax.hessian`` of Ĵ to round-off
-    (tests/experiments/test_t1dm_rhc.py).
+    segments was measured no faster: 25.8 against 24.6 µs per patient at 100 patients.) Exact:
+    equal to ``jax.hessian`` of Ĵ to round-off (tests/experiments/test_t1dm_rhc.py).
 
     Batching: the measured state, the start time, the nominal output and v may each be batched
     and run batch-major when the problem (the controller's nominal model) is the same for the
