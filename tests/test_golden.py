@@ -1,0 +1,86 @@
+"""The full-mode reproduction against the golden file (tests/golden/golden.py says what is held
+and how to rewrite it).
+
+``test_full_mode_matches_the_golden_file`` runs ``banach reproduce`` in full mode — the XLA flags
+of `make run`, not the suite's quick-mode flags — in a subprocess with a hard timeout, and
+compares every verdict, measured value, run status and metric.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from banach.cli import QUICK_XLA_FLAGS
+from golden.golden import GOLDEN, TIMING_METRICS, differences, extract
+
+#: a full reproduction takes 2–4 min here; the limit only keeps a hang from stalling CI
+TIMEOUT_S = 1500
+
+
+def _full_mode_env() -> dict:
+    """This process's environment without the quick-mode XLA flags the suite compiles with."""
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if f not in QUICK_XLA_FLAGS]
+    env["XLA_FLAGS"] = " ".join(flags)
+    env.pop("BANACH_EXTRA_EXPERIMENTS", None)
+    return env
+
+
+def test_full_mode_matches_the_golden_file(tmp_path):
+    out = tmp_path / "results"
+    proc = subprocess.run([sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--no-progress"],
+                          env=_full_mode_env(), capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    for summary in out.glob("*/summary.json"):
+        flags = json.loads(summary.read_text())["provenance"]["xla_flags"] or ""
+        assert not any(f in flags for f in QUICK_XLA_FLAGS), (summary, flags)
+    diffs = differences(extract(out), json.loads(GOLDEN.read_text()))
+    assert not diffs, f"{len(diffs)} difference(s) from {GOLDEN.name}:\n" + "\n".join(diffs[:60])
+
+
+# ---- the comparison itself -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def golden():
+    return json.loads(GOLDEN.read_text())
+
+
+def test_golden_file_covers_every_experiment(golden):
+    from banach.experiments import BUILTIN
+
+    assert len(golden) == len(BUILTIN)
+    for exp in golden.values():
+        assert exp["claims"] and exp["runs"]
+        for run in exp["runs"].values():
+            assert not TIMING_METRICS & set(run["metrics"])
+
+
+def test_golden_equals_itself(golden):
+    assert differences(golden, golden) == []
+
+
+def test_each_kind_of_change_is_a_difference(golden):
+    exp = "lti-rhc"
+    cid = next(iter(golden[exp]["claims"]))
+    run = next(iter(golden[exp]["runs"]))
+    metric = next(k for k, v in golden[exp]["runs"][run]["metrics"].items() if isinstance(v, float) and v)
+    cases = {
+        "holds": lambda g: g[exp]["claims"][cid].update(holds=not g[exp]["claims"][cid]["holds"]),
+        "measured": lambda g: g[exp]["claims"][cid].update(measured=g[exp]["claims"][cid]["measured"] * (1 + 1e-5)),
+        "status": lambda g: g[exp]["runs"][run].update(status="diverged"),
+        "metric": lambda g: g[exp]["runs"][run]["metrics"].update({metric: g[exp]["runs"][run]["metrics"][metric] * 1.001}),
+        "missing claim": lambda g: g[exp]["claims"].pop(cid),
+        "missing experiment": lambda g: g.pop(exp),
+    }
+    for name, change in cases.items():
+        m = copy.deepcopy(golden)
+        change(m)
+        assert len(differences(m, golden)) == 1, name
+    m = copy.deepcopy(golden)  # round-off is not a difference
+    m[exp]["runs"][run]["metrics"][metric] *= 1 + 1e-9
+    assert differences(m, golden) == []
