@@ -21,7 +21,7 @@ The context (documented choice, that of the issue's probe): the horizon starting
 of the experiment's generator nominal, the measured state ``OFFSET`` below the nominal's
 position (0.3 m for van der Pol; 0.05 m = A_x/2 for Duffing, whose nominal moves by ≈ 0.2 m)
 with the nominal's velocity; every solver starts from the experiment's u_ini on the whole
-horizon (50 N, 10 N), positions shot from it, λ = 0 (the FPI's ``init="shoot"``; the
+horizon (50 N, 10 N), positions shot from it, λ = 0 (the FPI's ``start_from="shoot"``; the
 reference solver starts from the same controls and positions, with adjoint multipliers).
 
 Rows (all times medians of warm, jitted calls, compile time excluded, ``block_until_ready``;
@@ -212,13 +212,6 @@ class Slsqp:
 # ------------------------------------------------------------------------------------------------
 # item 1 and 2: one horizon, every solver
 # ------------------------------------------------------------------------------------------------
-class TracedGtolNLP(ReferenceNLP):
-    """:class:`ReferenceNLP` with ``gtol`` an array field instead of a static one, so that runs
-    to different targets share one compiled solver (the algorithm is unchanged)."""
-
-    gtol: jax.Array = 1e-10
-
-
 def _reference(case: Case, gtol: float):
     """``solve(ctx, z0)`` of ReferenceNLP to ``gtol`` on the case's problem; every ``gtol``
     shares one executable (a traced argument of a closure, so a call costs no more dispatch than
@@ -226,7 +219,7 @@ def _reference(case: Case, gtol: float):
     if "reference" not in case._jitted:
         problem = case.problem
         case._jitted["reference"] = blocked(jax.jit(
-            lambda ctx, z0, g: TracedGtolNLP(max_iter=REF_MAX_ITER, gtol=g).solve(problem, ctx, z0)))
+            lambda ctx, z0, g: ReferenceNLP(max_iter=REF_MAX_ITER, gtol=g).solve(problem, ctx, z0)))
     f, g = case._jitted["reference"], jnp.float64(gtol)
     return lambda ctx, z0: f(ctx, z0, g)
 
@@ -244,7 +237,8 @@ def solver_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sig
     z0 = case.start(ctx)
     base = f"{NAME}/{case.name}"
     fpi = {k: v for k, v in (("jt", case.jt()), ("sigma", case.sigma())) if k in forms}
-    fpi_tol = {"jt": case.jt(n_iter=budget, tol=TOL), "sigma": case.sigma(n_iter=budget, tol=TOL)}
+    fpi_tol = {"jt": case.jt(n_iter=budget, tol=TOL, loop="while"),
+               "sigma": case.sigma(n_iter=budget, tol=TOL, loop="while")}
     fpi_tol = {k: fpi_tol[k] for k in fpi}
     fns, reps = {}, {}
     for key, s in fpi.items():
@@ -438,8 +432,9 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
 class DenseHessianJT(FPIJacobianTranspose):
     """FPI-Jᵀ with h = ∇∇Φ·∇Φ from the dense autodiff Hessian (what the library avoids)."""
 
-    def direction(self, problem, ctx, z, g, sigma):
-        return problem.hessian(z, ctx) @ g
+    def evaluate(self, problem, ctx, z, previous):
+        g = problem.grad(z, ctx)
+        return g, problem.hessian(z, ctx) @ g, jnp.asarray(1.0)
 
 
 def hvp_rows(case: Case, repeat: int) -> list[Result]:

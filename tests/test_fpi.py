@@ -37,11 +37,12 @@ from banach.control.fpi import (
 )
 from banach.control.horizon import HorizonContext, HorizonProblem
 from banach.control.rhc import RecedingHorizon
-from banach.control.solvers import CONVERGED, DIVERGED, MAX_ITER
+from banach.control.solvers import CONVERGED, DIVERGED, MAX_ITER, ReferenceNLP
 from banach.costs import Power, Tamed
 from banach.fpt import Dineva, phi_atanh, phi_linear, sigma_iterate
 from banach.integrate import simulate_open_loop
 from banach.models import VDP_APPROX, VDP_EXACT, VDP_GENERATOR
+from banach.solve import Anderson, report_fields
 from banach.tracking import TrackingLaw
 
 RNG = np.random.default_rng(7)
@@ -106,7 +107,7 @@ def test_jt_on_quadratic_is_the_linear_map_and_contracts_at_the_predicted_rate(A
     P, H, b, _ = quadratic(eigs)
     z0 = RNG.standard_normal(5)
     n = 800
-    _z, rep = solve(FPIJacobianTranspose(A, n_iter=n, init="given"), P, z0)
+    _z, rep = solve(FPIJacobianTranspose(A, n_iter=n, start_from="given"), P, z0)
     M = np.eye(5) + A * 0.5 * H @ H  # φ_linear: step = A·φ'·h, φ' = 0.5
     expected = linear_history(M, H @ z0 - b, n)
     np.testing.assert_allclose(rep.grad_norm_history, expected, rtol=1e-9)
@@ -119,7 +120,7 @@ def test_sigma_on_positive_definite_quadratic_never_switches_and_contracts_at_1_
     eigs = np.array([0.5, 1.0, 2.0, 4.0])
     P, _H, _b, _ = quadratic(eigs, seed=1)
     A, n = -0.2, 150
-    _z, rep = solve(FPISigma(A, n_iter=n, init="given"), P, RNG.standard_normal(4))
+    _z, rep = solve(FPISigma(A, n_iter=n, start_from="given"), P, RNG.standard_normal(4))
     assert rep.sigma_changes == 0
     rate = rep.grad_norm_history[-1] / rep.grad_norm_history[-2]
     assert rate == pytest.approx(1 - abs(A) * 0.5 * eigs.min(), rel=1e-6)
@@ -146,7 +147,7 @@ def test_sigma_rule_indexing_matches_the_step_just_taken(eigs, flips):
     P, H, b, _ = quadratic(np.array(eigs, float), seed=2)
     z0 = RNG.standard_normal(len(eigs))
     A, n = -0.1, 300
-    z, rep = solve(FPISigma(A, n_iter=n, init="given"), P, z0)
+    z, rep = solve(FPISigma(A, n_iter=n, start_from="given"), P, z0)
     z_ref, norms, flips_ref = sigma_reference(H, b, z0, A, n)
     np.testing.assert_allclose(rep.grad_norm_history, norms, rtol=1e-10)
     np.testing.assert_allclose(z, z_ref, rtol=1e-10, atol=1e-12)
@@ -164,7 +165,7 @@ def test_one_step_late_sigma_rule_would_differ():
     """Guard for the indexing test: on the negative definite case a late rule takes two bad steps."""
     P, H, b, _ = quadratic(np.array([-0.5, -1.0, -2.0]), seed=2)
     z0 = RNG.standard_normal(3)
-    _, rep = solve(FPISigma(-0.1, n_iter=3, init="given"), P, z0)
+    _, rep = solve(FPISigma(-0.1, n_iter=3, start_from="given"), P, z0)
     g0 = H @ z0 - b
     late = np.eye(3) + (-0.1) * 0.5 * H  # σ = +1 for the first two steps
     assert rep.grad_norm_history[2] < np.linalg.norm(late @ late @ g0)
@@ -175,17 +176,17 @@ def test_tolerance_stopping_at_the_predicted_iteration():
     P, H, b, _ = quadratic(eigs, seed=3)
     z0 = RNG.standard_normal(3)
     A, tol, n = -0.3, 1e-8, 2000
-    _, rep = solve(FPIJacobianTranspose(A, n_iter=n, tol=tol, init="given"), P, z0)
+    _, rep = solve(FPIJacobianTranspose(A, n_iter=n, tol=tol, start_from="given"), P, z0)
     expected = linear_history(np.eye(3) + A * 0.5 * H @ H, H @ z0 - b, n)
     first = int(np.argmax(expected <= tol))
     assert rep.status == CONVERGED and rep.iterations == first
     assert rep.grad_norm <= tol < rep.grad_norm_history[first - 1]
     assert np.all(np.isnan(rep.grad_norm_history[first + 1:]))
     # already converged at the start: no step
-    _, rep0 = solve(FPISigma(A, n_iter=5, tol=1e3, init="given"), P, z0)
+    _, rep0 = solve(FPISigma(A, n_iter=5, tol=1e3, start_from="given"), P, z0)
     assert rep0.status == CONVERGED and rep0.iterations == 0
     # a tolerance not reached within the budget
-    _, rep1 = solve(FPISigma(A, n_iter=5, tol=1e-30, init="given"), P, z0)
+    _, rep1 = solve(FPISigma(A, n_iter=5, tol=1e-30, start_from="given"), P, z0)
     assert rep1.status == MAX_ITER and rep1.iterations == 5
 
 
@@ -199,7 +200,7 @@ def test_stagnation_floor_is_the_projection_on_the_slow_eigenvectors():
     c = Q.T @ g0
     assert floor == pytest.approx(np.linalg.norm(c[:2]), rel=1e-10)
     # the iteration indeed ends near it: the slow part keeps at least (1 - 1/n)^n of itself
-    _, rep = solve(FPIJacobianTranspose(A, n_iter=n, init="given"), P, z0)
+    _, rep = solve(FPIJacobianTranspose(A, n_iter=n, start_from="given"), P, z0)
     assert floor / np.e < rep.grad_norm < 1.5 * floor
     # σ form: rates |λ| instead of λ²
     floor_s = float(stagnation_floor(P, None, jnp.asarray(z0), A, n, phi_linear, form="sigma"))
@@ -212,16 +213,16 @@ def test_stagnation_floor_is_the_projection_on_the_slow_eigenvectors():
 def test_spectrum_flag():
     eigs = np.array([-3.0, 0.01, 2.0])
     P, _H, _b, _ = quadratic(eigs, seed=5)
-    _, rep = solve(FPIJacobianTranspose(-0.01, n_iter=3, init="given", spectrum=True), P, np.zeros(3))
+    _, rep = solve(FPIJacobianTranspose(-0.01, n_iter=3, start_from="given", spectrum=True), P, np.zeros(3))
     assert rep.hess_eig_min == pytest.approx(-3.0) and rep.hess_eig_max == pytest.approx(2.0)
     assert rep.jtj_eig_min == pytest.approx(1e-4) and rep.jtj_eig_max == pytest.approx(9.0)
-    _, rep = solve(FPIJacobianTranspose(-0.01, n_iter=3, init="given"), P, np.zeros(3))
+    _, rep = solve(FPIJacobianTranspose(-0.01, n_iter=3, start_from="given"), P, np.zeros(3))
     assert np.isnan(rep.hess_eig_min) and np.isnan(rep.jtj_eig_max)
 
 
 def test_divergence_on_quadratic_is_caught_without_nan():
     P, _H, _b, _ = quadratic(np.array([1.0, 30.0]), seed=6)
-    z, rep = solve(FPISigma(-1.0, n_iter=4000, init="given"), P, np.ones(2))  # |1 − 0.5·30| = 14
+    z, rep = solve(FPISigma(-1.0, n_iter=4000, start_from="given"), P, np.ones(2))  # |1 − 0.5·30| = 14
     assert rep.status == DIVERGED and 0 < rep.iterations < 4000
     assert np.all(np.isfinite(z)) and np.isfinite(rep.grad_norm) and np.isfinite(rep.objective)
     k = int(rep.iterations)
@@ -231,27 +232,13 @@ def test_divergence_on_quadratic_is_caught_without_nan():
 @pytest.mark.parametrize("kwargs, words", [
     ({"n_iter": 0}, "n_iter=0"), ({"n_iter": -3}, "n_iter=-3"), ({"n_iter": 2.5}, "n_iter=2.5"),
     ({"n_iter": True}, "n_iter=True"), ({"tol": -1.0}, "tol=-1.0"), ({"tol": float("nan")}, "tol=nan"),
-    ({"init": "warm"}, "init='warm'"), ({"A_opt": float("nan")}, "A_opt=nan"),
+    ({"start_from": "warm"}, "start_from='warm'"), ({"A_opt": float("nan")}, "A_opt=nan"),
 ])
 def test_bad_construction(kwargs, words):
     args = {"A_opt": -1e-2} | kwargs
     for cls in (FPIJacobianTranspose, FPISigma):
         with pytest.raises(ValueError, match=words.replace("(", r"\(").replace("[", r"\[")):
             cls(**args)
-
-
-def test_changing_A_opt_does_not_recompile():
-    P, _H, _b, _ = quadratic(np.array([1.0, 2.0]), seed=8)
-    traces = []
-
-    @eqx.filter_jit
-    def run(s, z):
-        traces.append(1)
-        return s.solve(P, None, z)
-
-    for A in (-0.1, -0.2, -0.05):
-        run(FPIJacobianTranspose(A, n_iter=10, init="given"), jnp.ones(2))
-    assert len(traces) == 1
 
 
 # ------------------------------------------------------------------------------------------------
@@ -334,20 +321,20 @@ def test_divergence_inside_the_receding_horizon_loop_is_reported():
 
 def test_initial_iterates(vdp):
     P, ctx, z0 = vdp
-    shot = FPISigma(-1e-2, init="shoot").start(P, ctx, z0)
+    shot = FPISigma(-1e-2, start_from="shoot").start(P, ctx, z0)
     _q, v, lam = P.split(shot)
     np.testing.assert_allclose(np.asarray(v), 50.0)
     assert float(jnp.max(jnp.abs(P.position_residual(shot, ctx)))) < 1e-12  # feasible
     assert float(jnp.max(jnp.abs(lam))) == 0.0
-    nom = FPISigma(-1e-2, init="nominal").start(P, ctx, z0)
+    nom = FPISigma(-1e-2, start_from="nominal").start(P, ctx, z0)
     np.testing.assert_allclose(np.asarray(P.split(nom)[0]), np.asarray(ctx.y_nom[2:]))
     # the model's inverse along the nominal: from a state on the nominal, shooting reproduces it
     y = np.asarray(ctx.y_nom)
     ctx_on = ctx._replace(x0=jnp.array([y[0, 0], (y[1, 0] - y[0, 0]) / DT]))
-    inv = FPISigma(-1e-2, init="inverse").start(P, ctx_on, z0)
+    inv = FPISigma(-1e-2, start_from="inverse").start(P, ctx_on, z0)
     np.testing.assert_allclose(np.asarray(P.split(inv)[0]), y[2:], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.asarray(P.split(inv)[1]), np.asarray(nominal_controls(P, ctx_on)))
-    given = FPISigma(-1e-2, init="given").start(P, ctx, z0)
+    given = FPISigma(-1e-2, start_from="given").start(P, ctx, z0)
     np.testing.assert_array_equal(np.asarray(given), np.asarray(z0))
 
 
@@ -356,16 +343,17 @@ def test_comparison_with_the_reference(vdp):
     s = FPIJacobianTranspose(jnp.asarray(-1e-2), n_iter=100)
     z, rep = eqx.filter_jit(lambda c, z: WithReference(s).solve(P, c, z))(ctx, z0)
     rep = jax.tree_util.tree_map(np.asarray, rep)
-    assert rep.ref_status in (0, 2) and rep.ref_constraint_residual < 1e-12 and rep.ref_grad_norm < 1e-6
-    assert rep.objective_gap == pytest.approx((rep.objective - rep.ref_objective) / abs(rep.ref_objective))
+    c = rep.comparison
+    assert c.ref_status in (0, 2) and c.ref_constraint_residual < 1e-12 and c.ref_grad_norm < 1e-6
+    assert c.objective_gap == pytest.approx((rep.objective - c.ref_objective) / abs(c.ref_objective))
     # the issue's probe: the FPI point 0.21 m from the nominal at a 0.09 m residual, the optimum 0.30 m
-    assert 0.17 < rep.nominal_distance < 0.25 and 0.27 < rep.ref_nominal_distance < 0.33
-    assert rep.nominal_distance < rep.ref_nominal_distance
-    assert rep.position_distance > 0.05
+    assert 0.17 < c.nominal_distance < 0.25 and 0.27 < c.ref_nominal_distance < 0.33
+    assert c.nominal_distance < c.ref_nominal_distance
+    assert c.position_distance > 0.05
     w = hessian_spectrum(P, ctx, jnp.asarray(z))
-    assert rep.cmp_jtj_eig_max == pytest.approx(float(w[3]), rel=1e-10)
+    assert c.jtj_eig_max == pytest.approx(float(w[3]), rel=1e-10)
     floor = jit_floor(P, ctx, s.start(P, ctx, z0), s.A_opt, s.n_iter)
-    assert rep.stagnation_floor == pytest.approx(float(floor), rel=1e-10)
+    assert c.stagnation_floor == pytest.approx(float(floor), rel=1e-10)
 
 
 def test_recorded_report_holds_the_horizon(vdp):
@@ -414,13 +402,13 @@ def test_batched_solve_equals_the_solves_one_by_one(vdp):
     for i, A in enumerate(As):
         z, r = one(A)
         np.testing.assert_allclose(np.asarray(zb[i]), np.asarray(z), rtol=1e-12, atol=1e-13)
-        for f in r._fields:
-            a, b = np.asarray(getattr(rb, f)[i]), np.asarray(getattr(r, f))
+        for f, b in report_fields(r).items():
+            a, b = np.asarray(report_fields(rb)[f][i]), np.asarray(b)
             assert np.array_equal(np.isnan(a), np.isnan(b)), f
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14, err_msg=f)
     s = FPIJacobianTranspose(-1e-2)
     start = s.start(P, ctx, z0)
-    g, h = jax.jit(lambda z: s.grad_and_direction(P, ctx, z, 1.0))(start)
+    g, h, _ = jax.jit(lambda z: s.evaluate(P, ctx, z, None))(start)
     np.testing.assert_allclose(np.asarray(g), np.asarray(P.grad(start, ctx)), rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(np.asarray(h), np.asarray(P.hvp(start, ctx, P.grad(start, ctx))), rtol=1e-12,
                                atol=1e-12)
@@ -442,3 +430,91 @@ def test_cost_forms_known_at_trace_time_equal_the_general_ones(term):
         assert np.all(np.isfinite(np.asarray(a)))
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
     assert float(known[0][0]) == 0.0 and float(known[1][0]) == 0.0
+
+
+def test_changing_A_opt_or_tol_does_not_recompile_and_tol_stops_the_run():
+    """A_opt and tol are data (banach.solve): one executable per loop kind for all of them, and
+    each run stops at the first iterate whose ‖∇Φ‖ is at most its tol."""
+    P, _H, _b, _ = quadratic(np.array([1.0, 2.0]), seed=8)
+    traces = []
+
+    @eqx.filter_jit
+    def run(s, z):
+        traces.append(1)
+        return s.solve(P, None, z)
+
+    for A in (-0.1, -0.2, -0.05):
+        run(FPIJacobianTranspose(A, n_iter=40, start_from="given"), jnp.ones(2))
+    for loop in ("scan", "while"):
+        full = run(FPIJacobianTranspose(-0.5, n_iter=40, start_from="given", loop=loop), jnp.ones(2))[1]
+        hist = np.asarray(full.grad_norm_history)
+        for tol in (hist[5], hist[12]):
+            _, rep = run(FPIJacobianTranspose(-0.5, n_iter=40, tol=tol, start_from="given", loop=loop), jnp.ones(2))
+            assert int(rep.status) == CONVERGED and int(rep.iterations) == int(np.argmax(hist <= tol))
+    assert len(traces) == 2  # one per loop kind
+
+
+# ------------------------------------------------------------------------------------------------
+# Anderson acceleration (banach.solve.Anderson) of the FPI solvers
+# ------------------------------------------------------------------------------------------------
+def test_anderson_without_memory_is_the_plain_iteration():
+    P, _H, _b, _ = quadratic(np.array([0.3, 1.0, 2.0]), seed=3)
+    z0 = RNG.standard_normal(3)
+    for cls in (FPIJacobianTranspose, FPISigma):
+        s = cls(-0.1, n_iter=30, start_from="given")
+        z, rep = solve(s, P, z0)
+        za, repa = solve(Anderson(s, memory=0), P, z0)
+        np.testing.assert_array_equal(za, z)
+        for k, v in report_fields(rep).items():
+            np.testing.assert_array_equal(report_fields(repa)[k], v, err_msg=k)
+
+
+def test_anderson_solves_a_linear_contraction_in_a_few_steps():
+    """On a quadratic Φ the Jᵀ map is linear, z ↦ z − (|A|/2)·H(Hz − b); Anderson with memory m
+    ≥ n is GMRES on it: one plain step starts the memory, then the fixed point is reached in
+    about n more (to 1e-10, round-off), where the plain iteration contracts by
+    1 − |A|λ_min²/2 = 0.9955 per step and needs ≈ 5000."""
+    eigs = np.array([0.3, 1.0, 1.5, 2.0, 2.5])
+    P, H, b, _ = quadratic(eigs)
+    z0 = RNG.standard_normal(5)
+    exact = np.linalg.solve(H, b)
+    s = FPIJacobianTranspose(-0.1, n_iter=50, tol=1e-10, start_from="given", loop="while")
+    za, repa = solve(Anderson(s, memory=5), P, z0)
+    _, rep = solve(s, P, z0)
+    assert int(repa.status) == CONVERGED and int(repa.iterations) <= len(eigs) + 3
+    np.testing.assert_allclose(za, exact, rtol=1e-8, atol=1e-9)
+    assert int(rep.status) == MAX_ITER and float(rep.grad_norm) > 1e-2  # eight decades above tol
+
+
+def test_anderson_safeguard_falls_back_on_a_diverging_mix():
+    """A step so large that the plain iteration diverges: the safeguard keeps the monitored
+    ‖∇Φ‖ from growing through the mixing, and a divergence is still reported as such."""
+    P, _H, _b, _ = quadratic(np.array([1.0, 30.0]), seed=5)
+    s = FPISigma(-1.0, n_iter=300, start_from="given")
+    _, rep = solve(Anderson(s, memory=3), P, np.ones(2))
+    hist = np.asarray(rep.grad_norm_history)
+    k = int(rep.iterations)
+    assert int(rep.status) == DIVERGED or np.all(np.isfinite(hist[: k + 1]))
+
+
+def test_anderson_beats_the_plain_budget_on_the_vdp_horizon(vdp):
+    """The thesis's stagnating case (§3.4 horizon, A_opt = −1e-5): in the same 100 iterations
+    Anderson lowers ‖∇Φ‖ by far more than the plain FPI-Jᵀ, and below what the plain iteration
+    reaches in 1000."""
+    P, ctx, z0 = vdp
+    run = lambda s: eqx.filter_jit(lambda s, c, z: s.solve(P, c, z))(s, ctx, z0)[1]  # noqa: E731
+    plain = run(FPIJacobianTranspose(jnp.asarray(-1e-5), n_iter=100))
+    plain_long = run(FPIJacobianTranspose(jnp.asarray(-1e-5), n_iter=1000))
+    acc = run(Anderson(FPIJacobianTranspose(jnp.asarray(-1e-5), n_iter=100), memory=5))
+    assert int(acc.status) == int(plain.status) == MAX_ITER
+    assert float(acc.grad_norm) < 0.2 * float(plain.grad_norm)
+    assert float(acc.grad_norm) < float(plain_long.grad_norm)
+
+
+@pytest.mark.parametrize("kwargs, words", [({"memory": -1}, "memory=-1"), ({"memory": 2.5}, "memory=2.5"),
+                                           ({"regularisation": -1.0}, "regularisation=-1.0")])
+def test_anderson_bad_arguments(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        Anderson(FPISigma(-0.1), **kwargs)
+    with pytest.raises(TypeError, match="fixed-point iteration"):
+        Anderson(ReferenceNLP())

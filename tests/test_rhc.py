@@ -191,7 +191,8 @@ class ShootOnly(eqx.Module):
         z = problem.feasible_point(v, ctx)
         gn, obj, res = report_point(problem, ctx, z)
         status = jnp.where(jnp.isfinite(obj) & jnp.isfinite(gn), CONVERGED, DIVERGED)
-        return z, SolverReport(jnp.array(0), gn, gn, gn[None], obj, res, status)
+        return z, SolverReport(iterations=jnp.array(0), grad_norm_first=gn, grad_norm=gn, grad_norm_history=gn[None],
+                               objective=obj, constraint_residual=res, status=status)
 
 
 class FailsLater(Plant):

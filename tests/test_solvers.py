@@ -287,6 +287,37 @@ def test_infinite_bounds_are_the_plain_method():
     np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-12)
 
 
+def test_tolerances_are_data_and_steering_them_does_not_recompile(lti_setup):
+    """gtol, rel_floor, stall_rtol, halving_rtol are array fields (banach.solve): solvers that
+    differ only in them share one executable, and a looser gtol stops no later."""
+    traces = []
+
+    @eqx.filter_jit
+    def run(solver, ctx, z0):
+        traces.append(1)
+        return solver.solve(lti_setup.p, ctx, z0)[1]
+
+    ctx = lti_ctx(0.5, 0.9)
+    z0 = lti_setup.p.join(jnp.zeros((N_LTI, 1)), lti_setup.v0, jnp.zeros((N_LTI, 1)))
+    reps = [run(ReferenceNLP(gtol=g, stall_rtol=s, halving_rtol=s), ctx, z0)
+            for g, s in ((1e-2, 0.0), (1e-6, 0.0), (1e-10, 0.0), (1e-10, 1e-15))]
+    assert len(traces) == 1
+    its = [int(r.iterations) for r in reps]
+    assert its[0] <= its[1] <= its[2] and its[0] < its[2]
+    assert its[3] <= its[2] and int(reps[3].status) in (CONVERGED, STALLED)  # the floor test ends no later
+    assert float(reps[0].grad_norm) <= 1e-2 and int(reps[0].status) == CONVERGED
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"gtol": -1.0}, "gtol=-1.0"), ({"gtol": float("nan")}, "gtol=nan"), ({"stall_rtol": -1e-15}, "stall_rtol=-1e-15"),
+    ({"halving_rtol": float("inf")}, "halving_rtol=inf"), ({"rel_floor": -1.0}, "rel_floor=-1.0"),
+    ({"max_iter": 0}, "max_iter=0"), ({"max_iter": 2.5}, "max_iter=2.5"), ({"max_halvings": -1}, "max_halvings=-1"),
+])
+def test_bad_tolerances_and_budgets(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        ReferenceNLP(**kwargs)
+
+
 def test_solver_option_errors():
     with pytest.raises(ValueError, match="derivatives='exact'"):
         ReferenceNLP(derivatives="exact")

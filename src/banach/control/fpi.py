@@ -1,7 +1,7 @@
 """Fixed-point horizon optimisers: drive ∇Φ → 0 by Dineva's transformation (thesis Ch. 3).
 
 The thesis replaces the reduced-gradient (GRG) solution of the horizon problem by a fixed point
-iteration on the gradient of the auxiliary function Φ(z) (3.2)/(3.5) (SPEC §4.3):
+iteration on the gradient of the auxiliary function Φ(z) (3.2)/(3.5):
 
 - :class:`FPIJacobianTranspose` — the "original algorithm" of §3.4: Dineva's step (2.12) on the
   Jᵀ-modified problem (3.11) with response ∇Φ(z), target 0 and J = ∇∇Φ, i.e.
@@ -9,7 +9,7 @@ iteration on the gradient of the auxiliary function Φ(z) (3.2)/(3.5) (SPEC §4.
       h_i = (∇∇Φ)ᵀ∇Φ(z_i) = ∇∇Φ(z_i)·∇Φ(z_i)       (∇∇Φ is symmetric),
       z_{i+1} = z_i + [φ(A_opt‖h_i‖ + ξ*) − ξ*]·h_i/‖h_i‖.
 
-  h is one Hessian-vector product (:meth:`HorizonProblem.hvp`); the Hessian is never formed in
+  h is one Hessian-vector product (a linearisation of ∇Φ); the Hessian is never formed in
   the loop. Near a stationary point the error maps by I + φ'(ξ*)·A_opt·(∇∇Φ)², so A_opt < 0 (for
   φ' > 0) with |A_opt| < 2/(φ'(ξ*)·λ_max(JᵀJ)); directions with small eigenvalues μ of JᵀJ
   contract by only ≈ 1 − |A_opt|·φ'·μ per step ("stagnation", see :func:`stagnation_floor`).
@@ -18,16 +18,17 @@ iteration on the gradient of the auxiliary function Φ(z) (3.2)/(3.5) (SPEC §4.
       h_i = σ_i·∇Φ(z_i),  z_{i+1} = dineva_step(z_i, h_i),
       σ_1 = +1,  σ_{i+1} = +1 if (z_{i+1} − z_i)ᵀ(∇Φ(z_{i+1}) − ∇Φ(z_i)) ≥ 0 else −1
 
-  with the step *just taken* (SPEC §1.3); σ restarts at +1 in every horizon (every ``solve``).
+  with the step *just taken*; σ restarts at +1 in every horizon (every ``solve``).
   No Hessian in the loop: one gradient per iteration.
 
-Both solvers have the interface of :class:`banach.control.solvers.ReferenceNLP`,
-``solve(problem, ctx, z0) -> (z, FPIReport)``, with a fixed number of inner iterations
-``n_iter`` (the thesis: 100 and 12) or, with ``tol``, stopping as soon as ‖∇Φ‖ ≤ tol. A
-non-finite iterate is caught: the iteration stops at the last finite iterate and reports
-``status = DIVERGED`` with the iteration at which it happened — no NaN leaves the solver.
+Both solvers are iterations on the protocol of :mod:`banach.solve` and have the interface of
+:class:`banach.control.solvers.ReferenceNLP`, ``solve(problem, ctx, z0) -> (z, FPIReport)``,
+with a budget of ``n_iter`` inner iterations (the thesis: 100 and 12) and, with ``tol`` > 0,
+stopping as soon as ‖∇Φ‖ ≤ tol. A non-finite iterate is caught: the iteration stops at the last
+finite iterate and reports ``status = DIVERGED`` with the iteration at which it happened — no
+NaN leaves the solver.
 
-The initial iterate of a horizon (``init``) is a stated choice (docs/decisions.md):
+The initial iterate of a horizon (``start_from``) is a stated choice (docs/decisions.md):
 ``"shoot"`` (default) keeps the controls of ``z0`` (the receding-horizon loop passes the previous
 horizon's controls, starting from u_ini), shoots the positions from them with the approximate
 model — the feasible start point the reference solver uses too — and sets λ = 0; ``"nominal"``
@@ -35,7 +36,7 @@ puts the positions on the nominal instead; ``"inverse"`` takes the controls that
 approximate model follow the nominal (:func:`nominal_controls`) and shoots from them;
 ``"given"`` uses ``z0`` as it is.
 
-**An FPI point is an approximate stationary point and generally not feasible** (SPEC §4.3): every
+**An FPI point is an approximate stationary point and generally not feasible**: every
 report carries the largest constraint residual beside the objective; compare objectives only
 together with it (:func:`compare_with_reference`, :class:`WithReference`).
 """
@@ -43,8 +44,9 @@ together with it (:func:`compare_with_reference`, :class:`WithReference`).
 from __future__ import annotations
 
 import abc
+import dataclasses
 from math import comb
-from typing import ClassVar, NamedTuple
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -53,7 +55,8 @@ import jax.numpy as jnp
 from ..fpt import Phi, dineva_step, phi_linear, sigma_rule
 from ..models.base import as_f64
 from .horizon import HorizonContext, HorizonProblem
-from .solvers import CONVERGED, DIVERGED, MAX_ITER, ReferenceNLP, report_point
+from ..solve import RUNNING, AbstractFixedPointIteration, iterate
+from .solvers import CONVERGED, DIVERGED, ReferenceNLP, SolverReport, report_point
 
 __all__ = [
     "INITS",
@@ -76,30 +79,26 @@ __all__ = [
 INITS = ("shoot", "nominal", "inverse", "given")
 
 
-class FPIReport(NamedTuple):
-    """What an FPI solver reports per horizon (a superset of :class:`SolverReport`).
+class FPIReport(SolverReport):
+    """What an FPI solver reports per horizon: the :class:`SolverReport` fields, and
 
-    ``grad_norm_history[i]`` is ‖∇Φ(z_i)‖ for i = 0 … ``iterations`` (NaN after the last one);
-    ``grad_norm_first``/``grad_norm`` are ‖∇Φ‖ at the initial iterate and at the returned point.
-    ``objective`` is the cost without the λ terms and ``constraint_residual``
-    max|Δ^k q − Δt^k f̌| (state units) at the returned point. ``sigma_changes`` counts the flips
-    of σ between consecutive steps (always 0 for the Jᵀ form). The four spectrum fields are the
-    extreme eigenvalues of ∇∇Φ and of JᵀJ = (∇∇Φ)² at the returned point when the solver was
-    built with ``spectrum=True``, NaN otherwise.
+    ``sigma_changes`` (the flips of σ between consecutive steps; always 0 for the Jᵀ form) and
+    the extreme eigenvalues of ∇∇Φ and of JᵀJ = (∇∇Φ)² at the returned point
+    (``hess_eig_min/max``, ``jtj_eig_min/max``) when the solver was built with
+    ``spectrum=True``, NaN otherwise. ``status`` is CONVERGED (tol reached), MAX_ITER (budget
+    used) or DIVERGED (a rejected step; ``iterations`` is its index).
     """
 
-    iterations: jax.Array
-    grad_norm_first: jax.Array
-    grad_norm: jax.Array
-    grad_norm_history: jax.Array
-    objective: jax.Array
-    constraint_residual: jax.Array
-    status: jax.Array  # CONVERGED (tol reached) | MAX_ITER (budget used) | DIVERGED
     sigma_changes: jax.Array
     hess_eig_min: jax.Array
     hess_eig_max: jax.Array
     jtj_eig_min: jax.Array
     jtj_eig_max: jax.Array
+
+
+def _extend(report, cls, **fields):
+    """``report`` as the subclass ``cls`` with the added ``fields`` (by name)."""
+    return cls(**{f.name: getattr(report, f.name) for f in dataclasses.fields(report)}, **fields)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -108,7 +107,7 @@ class FPIReport(NamedTuple):
 def hessian_spectrum(problem: HorizonProblem, ctx: HorizonContext, z):
     """(λ_min, λ_max) of ∇∇Φ(z) and (μ_min, μ_max) of JᵀJ = (∇∇Φ)² — dense, diagnostics only.
 
-    ∇∇Φ is symmetric, so eig(JᵀJ) = eig(∇∇Φ)² (SPEC §4.3).
+    ∇∇Φ is symmetric, so eig(JᵀJ) = eig(∇∇Φ)².
     """
     w = jnp.linalg.eigvalsh(problem.hessian(z, ctx))
     mu = w * w
@@ -161,22 +160,52 @@ def nominal_controls(problem: HorizonProblem, ctx: HorizonContext):
 # ------------------------------------------------------------------------------------------------
 # the solvers
 # ------------------------------------------------------------------------------------------------
-class FPISolver(eqx.Module):
-    """Common loop of the FPI solvers: Dineva steps (2.12) on a direction built from ∇Φ.
+class _FPIState(eqx.Module):
+    """The iterate of an FPI solver: z, ∇Φ(z), the error h of the next step, σ, ‖∇Φ(z)‖,
+    whether the last step was accepted (finite), the σ flips counted so far and whether the
+    next step flips σ."""
 
-    Fields: ``A_opt`` (the adaptive parameter; a float64 array, so runs differing only in it
-    share one compiled executable), ``phi`` (φ of (2.12)), ``n_iter`` (the inner-iteration
-    budget, static), ``tol`` (static: None = always ``n_iter`` iterations, as the thesis; a
-    number = stop as soon as ‖∇Φ‖ ≤ tol, status CONVERGED), ``init`` (static, one of
-    :data:`INITS`), ``spectrum`` (static: also report the extreme eigenvalues of ∇∇Φ and JᵀJ at
-    the returned point, with a dense Hessian — off the hot path, default off).
+    z: jax.Array
+    g: jax.Array
+    h: jax.Array
+    sigma: jax.Array
+    gn: jax.Array
+    finite: jax.Array
+    flips: jax.Array
+    flip_next: jax.Array
+
+
+def _tolerance(value):
+    t = as_f64(value)
+    if not isinstance(t, jax.core.Tracer) and (t.shape != () or not 0 <= float(t) < float("inf")):
+        raise ValueError(f"tol={value!r}: must be a finite number >= 0 (0: always the whole budget n_iter)")
+    return t
+
+
+class FPISolver(AbstractFixedPointIteration):
+    """Common iteration of the FPI solvers: Dineva steps (2.12) on a direction built from ∇Φ.
+
+    An iteration on the protocol of :mod:`banach.solve`. Fields: ``A_opt`` (the adaptive
+    parameter, data), ``phi`` (φ of (2.12)), ``n_iter`` (the inner-iteration budget, static),
+    ``tol`` (data, default 0: stop as soon as ‖∇Φ‖ ≤ tol, status CONVERGED; 0 runs the whole
+    budget, as the thesis), ``loop`` (static: ``"scan"``, default, runs ``n_iter`` iterations and
+    skips those after termination; ``"while"`` stops at termination — the same iterates),
+    ``start_from`` (static, one of :data:`INITS`), ``spectrum`` (static: also report the extreme
+    eigenvalues of ∇∇Φ and JᵀJ at the returned point, with a dense Hessian — off the hot path,
+    default off).
+
+    One Dineva step per iteration; a step whose result or gradient is not finite is rejected
+    and ends the iteration with status DIVERGED (``iterations`` is then the index of the failed
+    step). The state holds the error h of the *next* step besides z and ∇Φ(z): each iteration
+    takes the step, then evaluates ∇Φ and h at the new point together (:meth:`evaluate`).
     """
 
     A_opt: jax.Array = eqx.field(converter=as_f64)
     phi: Phi = phi_linear
     n_iter: int = eqx.field(static=True, default=100)
-    tol: float | None = eqx.field(static=True, default=None)
-    init: str = eqx.field(static=True, default="shoot")
+    tol: jax.Array = eqx.field(converter=_tolerance, default=0.0)
+    loop: str = eqx.field(static=True, default="scan")
+    start_from: str = eqx.field(static=True, default="shoot")
     spectrum: bool = eqx.field(static=True, default=False)
 
     #: the σ variant (3.12) flips the sign of the step; the Jᵀ form does not
@@ -185,12 +214,10 @@ class FPISolver(eqx.Module):
     def __check_init__(self):
         if isinstance(self.n_iter, bool) or not isinstance(self.n_iter, int) or self.n_iter < 1:
             raise ValueError(f"n_iter={self.n_iter!r}: must be an integer >= 1")
-        if self.tol is not None:
-            t = self.tol
-            if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t < float("inf"):
-                raise ValueError(f"tol={t!r}: must be None or a finite number > 0")
-        if self.init not in INITS:
-            raise ValueError(f"init={self.init!r}: must be one of {', '.join(INITS)}")
+        if self.start_from not in INITS:
+            raise ValueError(f"start_from={self.start_from!r}: must be one of {', '.join(INITS)}")
+        if self.loop not in ("scan", "while"):
+            raise ValueError(f"loop={self.loop!r}: must be 'scan' or 'while'")
         if not isinstance(self.A_opt, jax.core.Tracer):
             a = jnp.asarray(self.A_opt)
             if a.shape != () or not bool(jnp.isfinite(a)):
@@ -198,150 +225,112 @@ class FPISolver(eqx.Module):
                 raise ValueError(f"A_opt={shown!r}: must be a finite scalar")
 
     @property
+    def budget(self) -> int:
+        """The iteration budget :meth:`solve` runs with (``n_iter``)."""
+        return self.n_iter
+
+    @property
     def form(self) -> str:
         """'sigma' or 'jt': the rates the stagnation floor uses (see :func:`stagnation_floor`)."""
         return "sigma" if self.uses_sigma else "jt"
 
     @abc.abstractmethod
-    def direction(self, problem: HorizonProblem, ctx: HorizonContext, z, g, sigma):
-        """The error h of Dineva's step at z (g = ∇Φ(z), σ the current sign)."""
+    def evaluate(self, problem: HorizonProblem, ctx: HorizonContext, z, previous: _FPIState | None):
+        """``(∇Φ(z), h, σ)`` at z: the gradient, the error of the step from z and its sign;
+        ``previous`` is the state the step to z started from (None at the first iterate)."""
 
     # ---- the start point ----------------------------------------------------------------
     def start(self, problem: HorizonProblem, ctx: HorizonContext, z0):
-        """The initial iterate of the horizon (see ``init``)."""
+        """The initial iterate of the horizon (see ``start_from``)."""
         z0 = jnp.asarray(z0, dtype=jnp.float64)
-        if self.init == "given":
+        if self.start_from == "given":
             return z0
         _, v, _ = problem.split(z0)
         lam = jnp.zeros((problem.horizon, problem.n), dtype=jnp.float64)
-        if self.init == "inverse":
+        if self.start_from == "inverse":
             v = nominal_controls(problem, ctx)
-        if self.init == "nominal":
+        if self.start_from == "nominal":
             k = problem.order
             q = jnp.asarray(ctx.y_nom, dtype=jnp.float64)[k:].reshape(problem.horizon, problem.n)
         else:
             q = problem.shoot(v, ctx)
         return problem.join(q, v, lam)
 
-    # ---- the iteration ------------------------------------------------------------------
-    def _done(self, gn):
-        return jnp.asarray(False) if self.tol is None else gn <= self.tol
-
-    def grad_and_direction(self, problem: HorizonProblem, ctx: HorizonContext, z, sigma):
-        """(∇Φ(z), h) at z: the gradient and the error of the step from z (see :meth:`direction`).
-
-        One call per iteration, both at the same point, so a direction that differentiates ∇Φ
-        can share its evaluation (:class:`FPIJacobianTranspose`).
-        """
-        g = problem.grad(z, ctx)
-        return g, self.direction(problem, ctx, z, g, sigma)
-
-    def iterate(self, problem: HorizonProblem, ctx: HorizonContext, z):
-        """Inner iterations from z: ``(z, g, iterations, status, history, σ flips)``.
-
-        One Dineva step per iteration; a step whose result or gradient is not finite is
-        rejected and stops the iteration with status DIVERGED (``iterations`` is then the index
-        of the failed step). With ``tol`` a ``while_loop`` stops early; without, a ``scan`` of
-        exactly ``n_iter`` steps.
-
-        The carry holds the direction h of the *next* step besides z and ∇Φ(z): each iteration
-        takes the step, then evaluates ∇Φ and h at the new point together
-        (:meth:`grad_and_direction`: for FPI-Jᵀ one linearisation of ∇Φ, where a Hessian-vector
-        product at the old point would evaluate ∇Φ a second time). The same steps in the same
-        order; the last iteration's h goes unused. Without ``tol`` the history is the scan's
-        per-iteration output (NaN for the iterations a stopped horizon skips), not a carried
-        array updated at a traced index — under ``vmap`` that was a scatter and a select of the
-        whole (batch, n_iter + 1) array every iteration.
-        """
-        n = self.n_iter
-        g, h = self.grad_and_direction(problem, ctx, z, jnp.asarray(1.0))
-        gn0 = jnp.linalg.norm(g)
-        finite0 = jnp.all(jnp.isfinite(z)) & jnp.isfinite(gn0)
-        status0 = jnp.where(~finite0, DIVERGED, jnp.where(self._done(gn0), CONVERGED, -1))
-
-        def step(c):
-            z, g, h, sigma, it, status, flips = c
-            z_new = dineva_step(z, h, self.A_opt, self.phi)
-            if self.uses_sigma:
-                g_new = problem.grad(z_new, ctx)
-                sigma_new = sigma_rule(z_new - z, g_new - g)
-                h_new = self.direction(problem, ctx, z_new, g_new, sigma_new)
-            else:
-                sigma_new = sigma
-                g_new, h_new = self.grad_and_direction(problem, ctx, z_new, sigma)
-            gn = jnp.linalg.norm(g_new)
-            finite = jnp.all(jnp.isfinite(z_new)) & jnp.isfinite(gn)
-            it = it + 1
-            done = self._done(gn)
-            if self.uses_sigma:
-                # a flip counts when the next step is taken with the other sign
-                flips = flips + jnp.where(finite & (it < n) & ~done & (sigma_new != sigma), 1, 0)
-            status = jnp.where(~finite, DIVERGED,
-                     jnp.where(done, CONVERGED,
-                     jnp.where(it >= n, MAX_ITER, -1)))
-            keep = lambda new, old: jnp.where(finite, new, old)
-            c = (keep(z_new, z), keep(g_new, g), keep(h_new, h), keep(sigma_new, sigma), it, status, flips)
-            return c, jnp.where(finite, gn, jnp.nan)
-
-        carry = (z, g, h, jnp.asarray(1.0), jnp.array(0), status0, jnp.array(0))
-        if self.tol is None:
-            def body(c, _):
-                # after a rejected step (or a non-finite start) the carry stays as it is
-                return jax.lax.cond(c[5] < 0, step, lambda c: (c, jnp.asarray(jnp.nan)), c)
-
-            carry, recorded = jax.lax.scan(body, carry, None, length=n)
-            hist = jnp.concatenate([gn0[None], recorded])
-        else:
-            def body_tol(ch):
-                c, hist = ch
-                c, gn = step(c)
-                return c, hist.at[c[4]].set(gn)
-
-            hist0 = jnp.full(n + 1, jnp.nan).at[0].set(gn0)
-            carry, hist = jax.lax.while_loop(lambda ch: ch[0][5] < 0, body_tol, (carry, hist0))
-        z, g, _, _, it, status, flips = carry
-        return z, g, it, status, hist, flips
-
+    # ---- the protocol ------------------------------------------------------------------------
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
-        """Drive ∇Φ towards 0 from the initial iterate of ``init``; returns ``(z, FPIReport)``."""
-        z, _, it, status, hist, flips = self.iterate(problem, ctx, self.start(problem, ctx, z0))
+        """Drive ∇Φ towards 0 from the initial iterate of ``start_from``; returns ``(z, FPIReport)``."""
+        return iterate(self, problem, ctx, z0, max_steps=self.n_iter, loop=self.loop)
+
+    def init(self, problem: HorizonProblem, ctx: HorizonContext, z0) -> _FPIState:
+        z = self.start(problem, ctx, z0)
+        g, h, sigma = self.evaluate(problem, ctx, z, None)
+        gn = jnp.linalg.norm(g)
+        finite = jnp.all(jnp.isfinite(z)) & jnp.isfinite(gn)
+        return _FPIState(z, g, h, sigma, gn, finite, jnp.array(0), jnp.array(False))
+
+    def step(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState) -> _FPIState:
+        return self.restart(problem, ctx, state, self.map(problem, ctx, state))
+
+    def map(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState):
+        """The fixed-point map at the state's iterate: Dineva's step (2.12) z + ψ(‖h‖)·h."""
+        return dineva_step(state.z, state.h, self.A_opt, self.phi)
+
+    def point(self, state: _FPIState):
+        return state.z
+
+    def restart(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState, z) -> _FPIState:
+        """The state at the new iterate z reached from ``state``: ∇Φ and h there; a non-finite
+        z or gradient is rejected (the state stays, ``finite`` False)."""
+        # a flip counts when the next step is taken with the other sign: this one
+        flips = state.flips + jnp.where(state.flip_next, 1, 0)
+        g, h, sigma = self.evaluate(problem, ctx, z, state)
+        gn = jnp.linalg.norm(g)
+        finite = jnp.all(jnp.isfinite(z)) & jnp.isfinite(gn)
+        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+        return _FPIState(keep(z, state.z), keep(g, state.g), keep(h, state.h), keep(sigma, state.sigma),
+                         keep(gn, state.gn), finite, flips, finite & (sigma != state.sigma))
+
+    def terminate(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState):
+        status = jnp.where(~state.finite, DIVERGED, jnp.where(state.gn <= self.tol, CONVERGED, RUNNING))
+        return status != RUNNING, status
+
+    def monitor(self, state: _FPIState):
+        return jnp.where(state.finite, state.gn, jnp.nan)
+
+    def postprocess(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState, iterations, result,
+                    history):
+        z = state.z
         gn, obj, res = report_point(problem, ctx, z)
         nan = jnp.asarray(jnp.nan)
-        spec = hessian_spectrum(problem, ctx, z) if self.spectrum else (nan,) * 4
-        return z, FPIReport(it, hist[0], gn, hist, obj, res, status, flips, *spec)
+        w = hessian_spectrum(problem, ctx, z) if self.spectrum else (nan,) * 4
+        return z, FPIReport(iterations=iterations, grad_norm_first=history[0], grad_norm=gn,
+                            grad_norm_history=history, objective=obj, constraint_residual=res, status=result,
+                            sigma_changes=state.flips, hess_eig_min=w[0], hess_eig_max=w[1],
+                            jtj_eig_min=w[2], jtj_eig_max=w[3])
 
 
 class FPIJacobianTranspose(FPISolver):
-    """FPI-Jᵀ, the thesis's "original algorithm" (§3.4, (3.11); SPEC §4.3).
+    """FPI-Jᵀ, the thesis's "original algorithm" (§3.4, (3.11)).
 
-    Dineva's step (2.12) with h = ∇∇Φ(z)·∇Φ(z) (one Hessian-vector product), target 0. Thesis
-    settings (§3.4): φ(ξ) = ξ/2 + 0.3, A_opt ∈ {−1e-5, −1e-2}, 100 inner iterations. With φ
-    linear the step is z ← z + (A_opt/2)·∇∇Φ∇Φ, a gradient step on ½‖∇Φ‖² with step |A_opt|/2;
-    it is stable while |A_opt|·φ'(ξ*)·λ_max(JᵀJ) < 2 (A_opt = −1e-1 diverges on the vdP horizon).
+    Dineva's step (2.12) with h = ∇∇Φ(z)·∇Φ(z), target 0: ∇Φ(z) and h from one linearisation
+    of ∇Φ at z (``jax.linearize``: the gradient is its primal output, the Hessian-vector product
+    its tangent map — the Hessian is never formed). Thesis settings (§3.4): φ(ξ) = ξ/2 + 0.3,
+    A_opt ∈ {−1e-5, −1e-2}, 100 inner iterations. With φ linear the step is
+    z ← z + (A_opt/2)·∇∇Φ∇Φ, a gradient step on ½‖∇Φ‖² with step |A_opt|/2; it is stable while
+    |A_opt|·φ'(ξ*)·λ_max(JᵀJ) < 2 (A_opt = −1e-1 diverges on the vdP horizon).
 
     Example:
         >>> solver = FPIJacobianTranspose(-1e-2, n_iter=100)        # doctest: +SKIP
         >>> z, report = solver.solve(problem, ctx, z0)               # doctest: +SKIP
     """
 
-    def direction(self, problem, ctx, z, g, sigma):
-        return problem.hvp(z, ctx, g)
-
-    def grad_and_direction(self, problem, ctx, z, sigma):
-        """∇Φ(z) and h = ∇∇Φ(z)·∇Φ(z) from one linearisation of ∇Φ at z (``jax.linearize``:
-        the gradient is its primal output, the Hessian-vector product its tangent map) — what
-        :meth:`direction` gives, without evaluating ∇Φ twice (:meth:`HorizonProblem.hvp` is this
-        forward-over-reverse product). A subclass that overrides :meth:`direction`, or a problem
-        with its own ``hvp``, gets the generic gradient, then :meth:`direction`."""
-        if type(self).direction is not FPIJacobianTranspose.direction or \
-                getattr(type(problem), "hvp", None) is not HorizonProblem.hvp:
-            return super().grad_and_direction(problem, ctx, z, sigma)
+    def evaluate(self, problem, ctx, z, previous):
         g, hvp = jax.linearize(lambda zz: problem.grad(zz, ctx), z)
-        return g, hvp(g)
+        return g, hvp(g), jnp.asarray(1.0)
 
 
 class FPISigma(FPISolver):
-    """FPI-σ, the Jacobian-free sign-switching variant (§3.6–3.7, (3.12); SPEC §1.3, §4.3).
+    """FPI-σ, the Jacobian-free sign-switching variant (§3.6–3.7, (3.12)).
 
     Dineva's step with h = σ·∇Φ(z): σ starts at +1 in every horizon and is set after each step
     from the step just taken, σ = +1 if Δzᵀ Δ∇Φ ≥ 0 else −1. One gradient per iteration, no
@@ -353,14 +342,16 @@ class FPISigma(FPISolver):
     uses_sigma: ClassVar[bool] = True
     n_iter: int = eqx.field(static=True, default=12)
 
-    def direction(self, problem, ctx, z, g, sigma):
-        return sigma * g
+    def evaluate(self, problem, ctx, z, previous):
+        g = problem.grad(z, ctx)
+        sigma = jnp.asarray(1.0) if previous is None else sigma_rule(z - previous.z, g - previous.g)
+        return g, sigma * g, sigma
 
 
 # ------------------------------------------------------------------------------------------------
 # solver quality against the reference NLP solver (issue 4, item 4)
 # ------------------------------------------------------------------------------------------------
-class Comparison(NamedTuple):
+class Comparison(eqx.Module):
     """An FPI point against the reference optimum from the same start, with its diagnostics.
 
     ``stagnation_floor`` (‖P g₀‖ at the FPI's initial iterate, :func:`stagnation_floor` with the
@@ -396,12 +387,12 @@ def compare_with_reference(problem: HorizonProblem, ctx: HorizonContext, z_start
     """Solve the horizon with ``reference`` from ``z_start`` and compare with the FPI point ``z``.
 
     ``z_start`` is the FPI's initial iterate (``solver.start(problem, ctx, z0)``): with
-    ``init="shoot"`` its controls are the ones the reference starts from and its positions the
+    ``start_from="shoot"`` its controls are the ones the reference starts from and its positions the
     ones the reference shoots, so both solvers start at the same point. ``A``, ``n_iter``,
     ``phi`` and ``sigma_form`` are the FPI solver's (A_opt, budget, φ, σ variant — a bool that
     may be an array, so the σ and Jᵀ runs of one horizon length share one compiled comparison);
     they define the stagnation floor. The objective gap, the FPI point's constraint residual
-    (in its report) and the distance between the two points go together (SPEC §4.3). Two dense
+    (in its report) and the distance between the two points go together. Two dense
     Hessians (at z_start and z, in one vmapped trace) and a reference solve (``reference``,
     default ``ReferenceNLP()``): a diagnostic, to be mapped over the horizons of a run after it.
     """
@@ -420,43 +411,20 @@ def compare_with_reference(problem: HorizonProblem, ctx: HorizonContext, z_start
     y, y_ref = problem.outputs(problem.grid(q, ctx)), problem.outputs(problem.grid(q_ref, ctx))
     k = problem.order
     return Comparison(
-        floor, *spec, jnp.max(jnp.abs(ctx.y_nom[k:] - y[k:])),
-        ref.objective, ref.grad_norm, ref.constraint_residual, ref.status, ref.iterations,
-        jnp.max(jnp.abs(ctx.y_nom[k:] - y_ref[k:])), gap, jnp.max(jnp.abs(y - y_ref)),
-        jnp.max(jnp.abs(problem.control_map(v) - problem.control_map(v_ref))))
+        stagnation_floor=floor, hess_eig_min=spec[0], hess_eig_max=spec[1], jtj_eig_min=spec[2],
+        jtj_eig_max=spec[3], nominal_distance=jnp.max(jnp.abs(ctx.y_nom[k:] - y[k:])),
+        ref_objective=ref.objective, ref_grad_norm=ref.grad_norm, ref_constraint_residual=ref.constraint_residual,
+        ref_status=ref.status, ref_iterations=ref.iterations,
+        ref_nominal_distance=jnp.max(jnp.abs(ctx.y_nom[k:] - y_ref[k:])), objective_gap=gap,
+        position_distance=jnp.max(jnp.abs(y - y_ref)),
+        control_distance=jnp.max(jnp.abs(problem.control_map(v) - problem.control_map(v_ref))))
 
 
-class ComparedReport(NamedTuple):
-    """:class:`FPIReport` (the FPI solve) followed by :class:`Comparison` (``cmp_`` prefix on the
-    fields both have: the spectrum at the FPI point)."""
+class ComparedReport(FPIReport):
+    """:class:`FPIReport` (the FPI solve) and, as ``comparison``, its :class:`Comparison` with
+    the reference solve of the same horizon."""
 
-    iterations: jax.Array
-    grad_norm_first: jax.Array
-    grad_norm: jax.Array
-    grad_norm_history: jax.Array
-    objective: jax.Array
-    constraint_residual: jax.Array
-    status: jax.Array
-    sigma_changes: jax.Array
-    hess_eig_min: jax.Array
-    hess_eig_max: jax.Array
-    jtj_eig_min: jax.Array
-    jtj_eig_max: jax.Array
-    stagnation_floor: jax.Array
-    cmp_hess_eig_min: jax.Array
-    cmp_hess_eig_max: jax.Array
-    cmp_jtj_eig_min: jax.Array
-    cmp_jtj_eig_max: jax.Array
-    nominal_distance: jax.Array
-    ref_objective: jax.Array
-    ref_grad_norm: jax.Array
-    ref_constraint_residual: jax.Array
-    ref_status: jax.Array
-    ref_iterations: jax.Array
-    ref_nominal_distance: jax.Array
-    objective_gap: jax.Array
-    position_distance: jax.Array
-    control_distance: jax.Array
+    comparison: Comparison
 
 
 class WithReference(eqx.Module):
@@ -477,25 +445,13 @@ class WithReference(eqx.Module):
         start = s.start(problem, ctx, z0)
         z, rep = s.solve(problem, ctx, z0)
         cmp = compare_with_reference(problem, ctx, start, z, s.A_opt, s.n_iter, s.phi, s.uses_sigma, self.reference)
-        return z, ComparedReport(*rep, *cmp)
+        return z, _extend(rep, ComparedReport, comparison=cmp)
 
 
-class RecordedReport(NamedTuple):
+class RecordedReport(FPIReport):
     """:class:`FPIReport` plus what a later, batched comparison needs: the horizon's context
     (``t0``, ``x0``, ``y_nom``), the FPI's initial iterate ``z_start`` and its result ``z``."""
 
-    iterations: jax.Array
-    grad_norm_first: jax.Array
-    grad_norm: jax.Array
-    grad_norm_history: jax.Array
-    objective: jax.Array
-    constraint_residual: jax.Array
-    status: jax.Array
-    sigma_changes: jax.Array
-    hess_eig_min: jax.Array
-    hess_eig_max: jax.Array
-    jtj_eig_min: jax.Array
-    jtj_eig_max: jax.Array
     t0: jax.Array
     x0: jax.Array
     y_nom: jax.Array
@@ -516,4 +472,5 @@ class Recorded(eqx.Module):
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
         start = self.solver.start(problem, ctx, z0)
         z, rep = self.solver.solve(problem, ctx, z0)
-        return z, RecordedReport(*rep, jnp.asarray(ctx.t0, dtype=jnp.float64), ctx.x0, ctx.y_nom, start, z)
+        return z, _extend(rep, RecordedReport, t0=jnp.asarray(ctx.t0, dtype=jnp.float64), x0=ctx.x0,
+                          y_nom=ctx.y_nom, z_start=start, z=z)

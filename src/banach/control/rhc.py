@@ -31,6 +31,7 @@ import numpy as np
 
 from ..integrate import euler_step
 from ..models.base import Plant
+from ..solve import report_fields
 from .adaptive import AdaptiveController
 from .horizon import HorizonContext, HorizonProblem
 from .solvers import DIVERGED
@@ -66,7 +67,7 @@ class RHCResult(NamedTuple):
     valid: np.ndarray
     horizon_index: np.ndarray
     step_in_horizon: np.ndarray
-    reports: dict  # per horizon: SolverReport fields as arrays
+    reports: dict  # per horizon: the solver report's fields (banach.solve.report_fields) as arrays
     diverged_at: dict | None
     compile_s: float
     run_s: float
@@ -250,7 +251,7 @@ class RecedingHorizon(eqx.Module):
             r_des=flat(r_des), r_def=flat(r_def), r_real=flat(r_real),
             valid=np.repeat(valid_h, M), horizon_index=np.repeat(np.arange(n_horizons), M),
             step_in_horizon=np.tile(np.arange(1, M + 1), n_horizons),
-            reports={k: np.asarray(v) for k, v in rep._asdict().items()},
+            reports={k: np.asarray(v) for k, v in report_fields(rep).items()},
             diverged_at=diverged_at, compile_s=compile_s, run_s=run_s)
 
 

@@ -1,4 +1,5 @@
-"""Solvers for the horizon problem (SPEC §4.3). Every solver has the same interface:
+"""Solvers for the horizon problem (thesis §2.3, Ch. 3). Every solver is an iteration on the
+protocol of :mod:`banach.solve` (``init`` / ``step`` / ``terminate``) and has the same interface:
 ``solver.solve(problem, ctx, z0) -> (z, SolverReport)``.
 
 :class:`ReferenceNLP` is the reference solver that really reaches the optimum (the thesis used
@@ -19,29 +20,37 @@ kink); the solver solves that smoothed problem.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..models.base import as_f64
+from ..solve import RUNNING, AbstractIterativeSolver, Result, iterate, result_name
 from .horizon import HorizonContext, HorizonProblem
 
-#: SolverReport.status codes
-CONVERGED, MAX_ITER, STALLED, DIVERGED = 0, 1, 2, 3
-STATUS_NAMES = {CONVERGED: "converged", MAX_ITER: "max_iter", STALLED: "stalled", DIVERGED: "diverged"}
+#: the :class:`banach.solve.Result` codes by their short names (``SolverReport.status``)
+CONVERGED, MAX_ITER, STALLED, DIVERGED = Result.CONVERGED, Result.MAX_ITER, Result.STALLED, Result.DIVERGED
+STATUS_NAMES = {r.value: result_name(r) for r in Result}
 
 
-class SolverReport(NamedTuple):
-    """What every horizon solver reports (SPEC §4.3)."""
+class SolverReport(eqx.Module):
+    """What every horizon solver reports (thesis §2.3; the report of :func:`banach.solve.iterate`).
+
+    ``status`` is a :class:`banach.solve.Result` code; ``iterations`` the iterations taken (for
+    a diverged solve, the iteration at which the non-finite value appeared);
+    ``grad_norm_first``/``grad_norm`` ‖∇Φ‖ at the start and at the returned point;
+    ``grad_norm_history`` the solver's monitored norm per iteration (budget + 1 entries, NaN
+    after the last); ``objective`` the cost without the λ terms; ``constraint_residual``
+    max |Δ^k q − Δt^k f̌| (state units) at the returned point.
+    """
 
     iterations: jax.Array
-    grad_norm_first: jax.Array  # ‖∇Φ‖ at the start point
-    grad_norm: jax.Array  # ‖∇Φ‖ at the end point
-    grad_norm_history: jax.Array  # per iteration (max_iter + 1,), NaN after the last
-    objective: jax.Array  # cost without the λ terms
-    constraint_residual: jax.Array  # max |Δ^k q − Δt^k f̌| (state units)
-    status: jax.Array  # CONVERGED | MAX_ITER | STALLED | DIVERGED
+    grad_norm_first: jax.Array
+    grad_norm: jax.Array
+    grad_norm_history: jax.Array
+    objective: jax.Array
+    constraint_residual: jax.Array
+    status: jax.Array
 
 
 def report_point(problem: HorizonProblem, ctx: HorizonContext, z):
@@ -112,79 +121,105 @@ _DERIVATIVES = ("adjoint", "shooting", "sensitivity")
 _REPAIRS = ("eigh", "shift")
 
 
-class ReferenceNLP(eqx.Module):
-    """Single shooting + eigenvalue-modified Newton with Armijo backtracking.
+class _NewtonState(eqx.Module):
+    """The iterate of :class:`ReferenceNLP`: controls ``v`` (flattened), Ĵ(v), ∇Ĵ(v), the
+    projected-Newton direction at v, the projected gradient norm, and whether the last line
+    search (or the floor test) found no more progress."""
 
-    Stops when ‖∇Ĵ(v)‖ ≤ ``gtol`` (converged), when no step along the Newton direction lowers Ĵ
-    any more (stalled: Ĵ has reached its round-off floor, ≈ 1e-16·|Ĵ| — the attainable optimum
-    in float64, which for large objectives can leave ‖∇Ĵ‖ above an absolute ``gtol``), after ``max_iter`` iterations,
-    or when a non-finite value appears (diverged). With ``stall_rtol`` > 0 (default 0: off) it
-    also stops as stalled, without searching, when the Newton decrement on the free variables,
-    −Σ_free g_i d_i = g_Fᵀ H_F⁻¹ g_F (twice the decrease the repaired quadratic model predicts),
-    is ≤ ``stall_rtol``·|Ĵ|: no step in the free variables can then gain more than a few ulps of
-    Ĵ, so ``stall_rtol`` ≈ 1e-15 saves the last iterations and the futile ``max_halvings``
-    evaluations at the floor. (The decrease of the *projected* step, −∇Ĵᵀ(P(v + d) − v), is not
-    a safe test: a free variable at a bound whose Newton step points outwards is clipped, the
-    projected step can then be no descent at all, and T1DM `scenario2-long` stopped far from
-    its optimum with it.) With ``halving_rtol`` > 0 (default 0: off) the Armijo search also
-    gives up (a failed search: stalled) once the step length s has shrunk so far that the gain the
-    quadratic model predicts for it, s·g_Fᵀ H_F⁻¹ g_F, is ≤ ``halving_rtol``·|Ĵ|: a step that
-    can gain only a few ulps of Ĵ is not searched for through the remaining ``max_halvings``.
-    That matters under ``vmap``, where one problem's futile search at the floor makes the whole
-    batch evaluate Ĵ 40 more times (T1DM cohort: see ``T1dmRhc._loop``).
+    v: jax.Array
+    f: jax.Array
+    g: jax.Array
+    d: jax.Array
+    gn: jax.Array
+    stalled: jax.Array
+
+
+def _nonnegative(name: str, value):
+    """``value`` as a float64 array; a concrete value must be a finite scalar ≥ 0."""
+    a = as_f64(value)
+    if not isinstance(a, jax.core.Tracer) and (a.shape != () or not 0 <= float(a) < float("inf")):
+        raise ValueError(f"ReferenceNLP: {name}={value!r}: must be a finite number >= 0")
+    return a
+
+
+class ReferenceNLP(AbstractIterativeSolver):
+    """Single shooting + eigenvalue-modified projected Newton with Armijo backtracking.
+
+    An iteration on the protocol of :mod:`banach.solve`: from v, an Armijo search along the
+    (projected) Newton direction, then Ĵ, ∇Ĵ, ∇²Ĵ and the next direction at the new point.
+    It ends **converged** when the projected gradient ‖P(v − ∇Ĵ) − v‖ ≤ ``gtol``; **stalled**
+    when no step along the Newton direction lowers Ĵ any more (Ĵ has reached its round-off floor,
+    ≈ 1e-16·|Ĵ| — the attainable optimum in float64, which for large objectives can leave ‖∇Ĵ‖
+    above an absolute ``gtol``); **max_iter** after ``max_iter`` iterations; **diverged** when a
+    non-finite value appears.
+
+    With ``stall_rtol`` > 0 (default 0: off) it also ends stalled, without searching, when the
+    Newton decrement on the free variables, −Σ_free g_i d_i = g_Fᵀ H_F⁻¹ g_F (twice the decrease
+    the repaired quadratic model predicts), is ≤ ``stall_rtol``·|Ĵ|: no step in the free
+    variables can then gain more than a few ulps of Ĵ. (The decrease of the *projected* step,
+    −∇Ĵᵀ(P(v + d) − v), is not a safe test: a free variable at a bound whose Newton step points
+    outwards is clipped, and the projected step can then be no descent at all.) With
+    ``halving_rtol`` > 0 (default 0: off) the Armijo search gives up (a failed search: stalled)
+    once the step length s has shrunk so far that the gain the quadratic model predicts for it,
+    s·g_Fᵀ H_F⁻¹ g_F, is ≤ ``halving_rtol``·|Ĵ|, instead of halving through the remaining
+    ``max_halvings``; under ``vmap`` one problem's futile search would make the whole batch
+    evaluate Ĵ that many more times. ``gtol``, ``rel_floor``, ``stall_rtol``, ``halving_rtol``,
+    ``lower`` and ``upper`` are data: solvers that differ only in them share one executable.
 
     ``derivatives`` chooses how ∇Ĵ and ∇²Ĵ are computed: ``"adjoint"`` (default) assembles them
     from the full-space derivatives of Φ (:func:`reduced_derivatives`: dense in the N·n
     positions, cheap to compile); ``"shooting"`` differentiates Ĵ through the shooting scan
-    (forward-over-reverse, cost ∝ N_u·N·n instead of (N·n)³) — the choice for long horizons of
-    many-state plants (T1DM: 7 states × 180 steps); ``"sensitivity"`` differentiates the scan to
-    first order only (:func:`sensitivity_derivatives`: adjoint multipliers from one reverse pass,
-    dq/dv from one forward pass, then the Hessian of the scan-free Φ along Z = [dq/dv; I]) —
-    the same exact Hessian, faster for short horizons (T1DM 10 steps: 1.09 → 0.93 ms per
-    horizon), slower for long ones (180 steps: 8.5 → 9.8 ms). ``derivatives`` may also be a
-    problem-specific object with ``value(problem, ctx, v)`` (Ĵ, for the line search) and
-    ``value_grad_hessian(problem, ctx, v)`` ((Ĵ, ∇Ĵ, ∇²Ĵ)), v flattened — e.g. derivatives that
-    exploit the plant's structure (:class:`banach.experiments.t1dm_rhc.T1dmShooting`); it must
-    give the same Ĵ and its exact derivatives, so the iteration is the same.
+    (forward-over-reverse, cost ∝ N_u·N·n instead of (N·n)³: the choice for long horizons of
+    many-state plants); ``"sensitivity"`` differentiates the scan to first order only
+    (:func:`sensitivity_derivatives`: the same exact Hessian, cheaper for short horizons).
+    ``derivatives`` may also be a problem-specific object with ``value(problem, ctx, v)`` (Ĵ,
+    for the line search) and ``value_grad_hessian(problem, ctx, v)`` ((Ĵ, ∇Ĵ, ∇²Ĵ)), v
+    flattened — e.g. derivatives that exploit the plant's structure; it must give the same Ĵ
+    and its exact derivatives, so the iteration is the same. docs/performance.md compares them.
 
     ``repair`` chooses what a Hessian that Cholesky rejects is replaced by: ``"eigh"`` (default)
-    the eigenvalue modification above; ``"shift"`` H + τI with the Gershgorin bound
-    τ = max(0, max_i(Σ_{j≠i}|H_ij| − H_ii)) + ``rel_floor``·max_i|H_ii| (diagonally dominant, so
-    positive definite; Nocedal & Wright §3.4, "adding a multiple of the identity"), factorised by
-    a second Cholesky. Both make every step a descent direction and leave the optimum alone; they
-    differ only on the iterations whose Hessian is indefinite. Under ``vmap`` (a batch of
-    problems) the two branches of the test both run for every problem, so ``"eigh"`` costs a
-    batched ``eigh`` per iteration (T1DM cohort, 18 × 18: 28–37 µs per patient against ≈ 3 µs
-    for a Cholesky and its solve, measured at 50 and 100 patients); ``"shift"`` costs a second
-    Cholesky.
+    the eigenvalue modification (|eigenvalues|, floored at ``rel_floor``·max|eig|); ``"shift"``
+    H + τI with the Gershgorin bound τ = max(0, max_i(Σ_{j≠i}|H_ij| − H_ii)) +
+    ``rel_floor``·max_i|H_ii| (diagonally dominant, so positive definite; Nocedal & Wright §3.4,
+    "adding a multiple of the identity"), factorised by a second Cholesky. Both make every step a
+    descent direction and leave the optimum alone; they differ only on the iterations whose
+    Hessian is indefinite. Under ``vmap`` both branches of the positive-definiteness test run
+    for every problem, so ``"shift"`` avoids a batched ``eigh`` per iteration.
 
-    ``lower``/``upper`` (data, default ∓∞) box the control variables v (use them with the
-    identity control map for bounded inputs): the iteration is then Bertsekas's *projected
-    Newton* method — the variables at a bound whose gradient points outwards form the active
-    set, the Newton step acts on the others, the Armijo search runs along the projection
-    P(v + s·d), and "converged" means a projected gradient ‖P(v − ∇Ĵ) − v‖ ≤ ``gtol``. With
-    infinite bounds the active set is empty and this is the plain method above.
+    ``lower``/``upper`` (default ∓∞) box the control variables v (use them with the identity
+    control map for bounded inputs): the iteration is then Bertsekas's *projected Newton*
+    method — the variables at a bound whose gradient points outwards form the active set, the
+    Newton step acts on the others, and the Armijo search runs along the projection
+    P(v + s·d). With infinite bounds the active set is empty and this is plain Newton.
 
     ``multipliers`` (default True): return the solution with its adjoint multipliers and report
     the full ‖∇Φ‖ there (:meth:`HorizonProblem.feasible_point`: a dense Jacobian of the
     constraints and a triangular solve, O((N·n)²)). False returns λ = 0 and reports the
     (projected) reduced gradient ‖∇Ĵ‖ — the same number at a feasible point up to round-off —
-    for loops that use only the positions and controls (T1DM: 35 → 13 ms per 180-step horizon).
+    for loops that use only the positions and controls.
+
+    Kinks: the cost terms are smooth by construction (:class:`banach.costs.Power` smooths |s| to
+    √(s² + ε²)); the solver solves that smoothed problem.
     """
 
     max_iter: int = eqx.field(static=True, default=50)
-    gtol: float = eqx.field(static=True, default=1e-10)
-    rel_floor: float = eqx.field(static=True, default=1e-12)
+    gtol: jax.Array = eqx.field(converter=lambda a: _nonnegative("gtol", a), default=1e-10)
+    rel_floor: jax.Array = eqx.field(converter=lambda a: _nonnegative("rel_floor", a), default=1e-12)
     max_halvings: int = eqx.field(static=True, default=40)
-    stall_rtol: float = eqx.field(static=True, default=0.0)
-    halving_rtol: float = eqx.field(static=True, default=0.0)
+    stall_rtol: jax.Array = eqx.field(converter=lambda a: _nonnegative("stall_rtol", a), default=0.0)
+    halving_rtol: jax.Array = eqx.field(converter=lambda a: _nonnegative("halving_rtol", a), default=0.0)
     derivatives: object = eqx.field(static=True, default="adjoint")
     multipliers: bool = eqx.field(static=True, default=True)
     repair: str = eqx.field(static=True, default="eigh")
-    lower: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=-jnp.inf)
-    upper: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=jnp.inf)
+    lower: jax.Array = eqx.field(converter=as_f64, default=-jnp.inf)
+    upper: jax.Array = eqx.field(converter=as_f64, default=jnp.inf)
 
     def __check_init__(self):
+        for name in ("max_iter", "max_halvings"):
+            n = getattr(self, name)
+            if isinstance(n, bool) or not isinstance(n, int) or n < (1 if name == "max_iter" else 0):
+                raise ValueError(f"ReferenceNLP: {name}={n!r}: must be an integer >= "
+                                 f"{1 if name == 'max_iter' else 0}")
         custom = all(callable(getattr(self.derivatives, a, None)) for a in ("value", "value_grad_hessian"))
         if not custom and self.derivatives not in _DERIVATIVES:
             allowed = ", ".join(map(repr, _DERIVATIVES))
@@ -194,134 +229,146 @@ class ReferenceNLP(eqx.Module):
             raise ValueError(f"repair={self.repair!r}: must be one of {', '.join(map(repr, _REPAIRS))}")
 
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
-        _, v0, _ = problem.split(z0)
-        shape = v0.shape
+        """``(z, SolverReport)``: :func:`banach.solve.iterate` with a ``while_loop`` of at most
+        ``max_iter`` iterations."""
+        return iterate(self, problem, ctx, z0, max_steps=self.max_iter, loop="while")
 
-        custom = not isinstance(self.derivatives, str)
+    # ---- Ĵ and its derivatives ------------------------------------------------------------
+    @staticmethod
+    def _shape(problem):
+        return (problem.n_controls, problem.n_u)
 
-        def reduced(vflat):
-            if custom:
-                return self.derivatives.value(problem, ctx, vflat)
-            v = vflat.reshape(shape)
-            z = problem.join(problem.shoot(v, ctx), v, jnp.zeros((problem.horizon, problem.n)))
-            return problem.objective(z, ctx)
+    def _reduced(self, problem, ctx, vflat):
+        """Ĵ(v) = objective(shoot(v), v)."""
+        if not isinstance(self.derivatives, str):
+            return self.derivatives.value(problem, ctx, vflat)
+        v = vflat.reshape(self._shape(problem))
+        z = problem.join(problem.shoot(v, ctx), v, jnp.zeros((problem.horizon, problem.n)))
+        return problem.objective(z, ctx)
 
-        def derivatives(vflat):
-            if custom:
-                return self.derivatives.value_grad_hessian(problem, ctx, vflat)
-            if self.derivatives == "shooting":
-                f, g = jax.value_and_grad(reduced)(vflat)
-                return f, g, jax.hessian(reduced)(vflat)
-            if self.derivatives == "sensitivity":
-                return sensitivity_derivatives(problem, ctx, vflat.reshape(shape))
-            return reduced_derivatives(problem, ctx, vflat.reshape(shape))
+    def _derivatives(self, problem, ctx, vflat):
+        """(Ĵ, ∇Ĵ, ∇²Ĵ) at v (see ``derivatives``)."""
+        if not isinstance(self.derivatives, str):
+            return self.derivatives.value_grad_hessian(problem, ctx, vflat)
+        if self.derivatives == "shooting":
+            reduced = lambda w: self._reduced(problem, ctx, w)  # noqa: E731
+            f, g = jax.value_and_grad(reduced)(vflat)
+            return f, g, jax.hessian(reduced)(vflat)
+        v = vflat.reshape(self._shape(problem))
+        if self.derivatives == "sensitivity":
+            return sensitivity_derivatives(problem, ctx, v)
+        return reduced_derivatives(problem, ctx, v)
 
-        def modified_newton(g, H):
-            if self.repair == "shift":
-                diag = jnp.diag(H)
-                radius = jnp.sum(jnp.abs(H), axis=1) - jnp.abs(diag)
-                tau = jnp.maximum(jnp.max(radius - diag), 0.0) + self.rel_floor * jnp.max(jnp.abs(diag)) + 1e-300
-                L = jnp.linalg.cholesky(H + tau * jnp.eye(g.size))
-                return -jax.scipy.linalg.cho_solve((L, True), g)
-            w, Q = jnp.linalg.eigh(H)
-            a = jnp.abs(w)
-            a = jnp.maximum(a, self.rel_floor * jnp.max(a) + 1e-300)
-            return -Q @ ((Q.T @ g) / a)
+    # ---- the projected Newton step ----------------------------------------------------------
+    def _bounds(self, problem):
+        shape = self._shape(problem)
+        return jnp.broadcast_to(self.lower, shape).ravel(), jnp.broadcast_to(self.upper, shape).ravel()
 
-        lo = jnp.broadcast_to(self.lower, shape).ravel()
-        hi = jnp.broadcast_to(self.upper, shape).ravel()
+    def _project(self, problem, v):
+        lo, hi = self._bounds(problem)
+        return jnp.clip(v, lo, hi)
 
-        def project(v):
-            return jnp.clip(v, lo, hi)
+    def _projected_gradient_norm(self, problem, v, g):
+        return jnp.linalg.norm(self._project(problem, v - g) - v)
 
-        def projected_gradient_norm(v, g):
-            return jnp.linalg.norm(project(v - g) - v)
+    def _active_set(self, problem, v, g):
+        lo, hi = self._bounds(problem)
+        return ((v <= lo) & (g > 0)) | ((v >= hi) & (g < 0))
 
-        def active_set(v, g):
-            return ((v <= lo) & (g > 0)) | ((v >= hi) & (g < 0))
+    def _modified_newton(self, g, H):
+        """−H̃⁻¹g for a Hessian that Cholesky rejected (see ``repair``)."""
+        if self.repair == "shift":
+            diag = jnp.diag(H)
+            radius = jnp.sum(jnp.abs(H), axis=1) - jnp.abs(diag)
+            tau = jnp.maximum(jnp.max(radius - diag), 0.0) + self.rel_floor * jnp.max(jnp.abs(diag)) + 1e-300
+            L = jnp.linalg.cholesky(H + tau * jnp.eye(g.size))
+            return -jax.scipy.linalg.cho_solve((L, True), g)
+        w, Q = jnp.linalg.eigh(H)
+        a = jnp.abs(w)
+        a = jnp.maximum(a, self.rel_floor * jnp.max(a) + 1e-300)
+        return -Q @ ((Q.T @ g) / a)
 
-        def newton_direction(v, g, H):
-            # projected Newton: the active bounds leave the Newton system (identity rows), so
-            # their step is −g (pointing outwards, undone by the projection)
-            active = active_set(v, g)
-            both = active[:, None] | active[None, :]
-            H = jnp.where(both, jnp.where(jnp.eye(g.size, dtype=bool), 1.0, 0.0), H)
-            # Cholesky when H is positive definite (the usual case, ~10x cheaper than eigh)
-            L = jnp.linalg.cholesky(H)
-            pd = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diag(L)) > jnp.sqrt(self.rel_floor) * jnp.max(jnp.diag(L)))
-            return jax.lax.cond(pd, lambda: -jax.scipy.linalg.cho_solve((L, True), g),
-                                lambda: modified_newton(g, H))
+    def _direction(self, problem, v, g, H):
+        """The projected Newton direction: the active bounds leave the Newton system (identity
+        rows), so their step is −g (pointing outwards, undone by the projection)."""
+        active = self._active_set(problem, v, g)
+        both = active[:, None] | active[None, :]
+        H = jnp.where(both, jnp.where(jnp.eye(g.size, dtype=bool), 1.0, 0.0), H)
+        # Cholesky when H is positive definite (the usual case, far cheaper than eigh)
+        L = jnp.linalg.cholesky(H)
+        pd = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diag(L)) > jnp.sqrt(self.rel_floor) * jnp.max(jnp.diag(L)))
+        return jax.lax.cond(pd, lambda: -jax.scipy.linalg.cho_solve((L, True), g),
+                            lambda: self._modified_newton(g, H))
 
-        def line_search(v, f, g, d):
-            def armijo(s, f_new):
-                return f_new <= f + 1e-4 * (g @ (project(v + s * d) - v))
+    def _decrement(self, problem, v, g, d):
+        """The Newton decrement on the free variables, g_Fᵀ H_FF⁻¹ g_F (≥ 0: H is positive
+        definite after the repair)."""
+        return -jnp.sum(jnp.where(self._active_set(problem, v, g), 0.0, g * d))
 
-            if self.halving_rtol > 0:  # the full step's predicted gain, and the floor it is held to
-                gain, floor = decrement(v, g, d), self.halving_rtol * jnp.abs(f)
+    def _at_floor(self, problem, v, f, g, d):
+        """``stall_rtol`` > 0 and the Newton decrement at Ĵ's round-off floor."""
+        return (self.stall_rtol > 0) & (self._decrement(problem, v, g, d) <= self.stall_rtol * jnp.abs(f))
 
-            def cond(c):
-                s, f_new, k = c
-                go = jnp.logical_and(k < self.max_halvings, ~armijo(s, f_new))
-                if self.halving_rtol > 0:  # the step's predicted gain is at Ĵ's round-off floor
-                    go = go & (s * gain > floor)
-                return go
+    def _line_search(self, problem, ctx, state):
+        """Armijo backtracking along P(v + s·d): ``(s, Ĵ there, whether Armijo holds)``."""
+        v, f, g, d = state.v, state.f, state.g, state.d
+        project = lambda w: self._project(problem, w)  # noqa: E731
 
-            def body(c):
-                s, _, k = c
-                s = s / 2
-                return s, reduced(project(v + s * d)), k + 1
+        def armijo(s, f_new):
+            return f_new <= f + 1e-4 * (g @ (project(v + s * d) - v))
 
-            s, f_new, k = jax.lax.while_loop(cond, body, (1.0, reduced(project(v + d)), 0))
-            return s, f_new, armijo(s, f_new)
-
-        hist0 = jnp.full(self.max_iter + 1, jnp.nan)
+        # the full step's predicted gain, and the floor it is held to (``halving_rtol``)
+        gain, floor = self._decrement(problem, v, g, d), self.halving_rtol * jnp.abs(f)
 
         def cond(c):
-            return c[5] < 0
-
-        def decrement(v, g, d):
-            # the Newton decrement on the free variables, g_Fᵀ H_FF⁻¹ g_F (≥ 0: H is positive
-            # definite after the repair)
-            return -jnp.sum(jnp.where(active_set(v, g), 0.0, g * d))
-
-        def at_floor(v, f, g, d):
-            return decrement(v, g, d) <= self.stall_rtol * jnp.abs(f)
+            s, f_new, k = c
+            go = jnp.logical_and(k < self.max_halvings, ~armijo(s, f_new))
+            return go & ((self.halving_rtol <= 0) | (s * gain > floor))
 
         def body(c):
-            v, f, g, d, it, status, hist = c
-            s, f_new, ok = line_search(v, f, g, d)
-            v_new = jnp.where(ok, project(v + s * d), v)
-            f_new, g_new, H_new = derivatives(v_new)
-            d_new = newton_direction(v_new, g_new, H_new)
-            gn = projected_gradient_norm(v_new, g_new)
-            it = it + 1
-            hist = hist.at[it].set(gn)
-            stalled = ~ok | ~(f_new < f)
-            if self.stall_rtol > 0:
-                stalled = stalled | at_floor(v_new, f_new, g_new, d_new)
-            status = jnp.where(~jnp.isfinite(f_new) | ~jnp.isfinite(gn), DIVERGED,
-                     jnp.where(gn <= self.gtol, CONVERGED,
-                     jnp.where(stalled, STALLED,
-                     jnp.where(it >= self.max_iter, MAX_ITER, -1))))
-            return v_new, f_new, g_new, d_new, it, status, hist
+            s, _, k = c
+            s = s / 2
+            return s, self._reduced(problem, ctx, project(v + s * d)), k + 1
 
-        v = project(v0.ravel())
-        f, g, H = derivatives(v)
-        d = newton_direction(v, g, H)
-        gn0 = projected_gradient_norm(v, g)
-        floor0 = at_floor(v, f, g, d) if self.stall_rtol > 0 else False
-        status0 = jnp.where(~jnp.isfinite(f) | ~jnp.isfinite(gn0), DIVERGED,
-                            jnp.where(gn0 <= self.gtol, CONVERGED, jnp.where(floor0, STALLED, -1)))
-        hist0 = hist0.at[0].set(gn0)
-        v, f, g, d, it, status, hist = jax.lax.while_loop(
-            cond, body, (v, f, g, d, jnp.array(0), status0, hist0))
-        v = v.reshape(shape)
+        s, f_new, _ = jax.lax.while_loop(cond, body, (1.0, self._reduced(problem, ctx, project(v + d)), 0))
+        return s, f_new, armijo(s, f_new)
+
+    # ---- the protocol ------------------------------------------------------------------------
+    def init(self, problem: HorizonProblem, ctx: HorizonContext, z0) -> _NewtonState:
+        _, v0, _ = problem.split(z0)
+        v = self._project(problem, v0.ravel())
+        f, g, H = self._derivatives(problem, ctx, v)
+        d = self._direction(problem, v, g, H)
+        return _NewtonState(v, f, g, d, self._projected_gradient_norm(problem, v, g),
+                            self._at_floor(problem, v, f, g, d))
+
+    def step(self, problem: HorizonProblem, ctx: HorizonContext, state: _NewtonState) -> _NewtonState:
+        s, _, ok = self._line_search(problem, ctx, state)
+        v = jnp.where(ok, self._project(problem, state.v + s * state.d), state.v)
+        f, g, H = self._derivatives(problem, ctx, v)
+        d = self._direction(problem, v, g, H)
+        stalled = ~ok | ~(f < state.f) | self._at_floor(problem, v, f, g, d)
+        return _NewtonState(v, f, g, d, self._projected_gradient_norm(problem, v, g), stalled)
+
+    def terminate(self, problem: HorizonProblem, ctx: HorizonContext, state: _NewtonState):
+        status = jnp.where(~jnp.isfinite(state.f) | ~jnp.isfinite(state.gn), DIVERGED,
+                 jnp.where(state.gn <= self.gtol, CONVERGED,
+                 jnp.where(state.stalled, STALLED, RUNNING)))
+        return status != RUNNING, status
+
+    def monitor(self, state: _NewtonState):
+        return state.gn
+
+    def postprocess(self, problem: HorizonProblem, ctx: HorizonContext, state: _NewtonState, iterations, result,
+                    history):
+        v = state.v.reshape(self._shape(problem))
         if self.multipliers:
             z = problem.feasible_point(v, ctx)
             gn, obj, res = report_point(problem, ctx, z)
         else:  # the shot point with λ = 0; ‖∇Φ‖ reported as the (projected) reduced gradient
             z = problem.join(problem.shoot(v, ctx), v, jnp.zeros((problem.horizon, problem.n)))
-            gn, obj = jnp.linalg.norm(project(v.ravel() - g) - v.ravel()), f
+            gn, obj = state.gn, state.f
             res = jnp.max(jnp.abs(problem.position_residual(z, ctx)))
         # at the (feasible) start point ‖∇Φ‖ with adjoint multipliers equals ‖∇Ĵ(v0)‖
-        return z, SolverReport(it, gn0, gn, hist, obj, res, status)
+        return z, SolverReport(iterations=iterations, grad_norm_first=history[0], grad_norm=gn,
+                               grad_norm_history=history, objective=obj, constraint_residual=res, status=result)

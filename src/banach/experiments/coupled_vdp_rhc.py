@@ -167,7 +167,7 @@ class CoupledVdpRhc(Experiment):
         t_end = p["t_end"] / 10 if quick else p["t_end"]
         N = p["horizon"]
         n_h = max(round(t_end / p["dt"]) // N, 1)
-        tol = p["tol"] if p["tol"] > 0 else None
+        tol, fpi_loop = p["tol"], "while" if p["tol"] > 0 else "scan"
         reference = ReferenceNLP(max_iter=p["reference_max_iter"])
         phi = PHIS[p["phi"]]
         runs, raw, datasets, spectra = {}, {}, {}, {}
@@ -179,7 +179,7 @@ class CoupledVdpRhc(Experiment):
             u_gen = jnp.tile(jnp.asarray(forces, dtype=jnp.float64), (n_h * N + N + 4, 1))
             nominal = np.asarray(simulate_open_loop(gen, jnp.zeros(2 * n), u_gen, p["dt"]))
             problem = self.problem(p, approx)
-            solver = FPISigma(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, init=p["init"])
+            solver = FPISigma(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, loop=fpi_loop, start_from=p["init"])
             ctrl = AdaptiveController(approx, TrackingLaw(p["Lambda"], order=2), Dineva(f64(p["A_track"]), phi))
             loop = RecedingHorizon(exact, problem, Recorded(solver), ctrl, adaptive=True,
                                    adaptive_from=p["adaptive_from"], step=get_integrator(p["integrator"]))

@@ -187,10 +187,10 @@ class DuffingFpiRhc(Experiment):
         N = p["horizon"]
         n_h = max(round(t_end / p["dt"]) // N, 1)
         nominal = self.nominal(p, n_h * N + N + 4)
-        tol = p["tol"] if p["tol"] > 0 else None
+        tol, fpi_loop = p["tol"], "while" if p["tol"] > 0 else "scan"
         reference = ReferenceNLP(max_iter=p["reference_max_iter"])
         phi = PHIS[p["phi"]]
-        solver = FPIJacobianTranspose(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, init=p["init"])
+        solver = FPIJacobianTranspose(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, loop=fpi_loop, start_from=p["init"])
         plans = self.plans(p)
         runs, raw, datasets = {}, {}, {}
         compile_s = run_s = 0.0

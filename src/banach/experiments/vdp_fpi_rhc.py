@@ -48,6 +48,7 @@ from ..costs import Power
 from ..fpt import Dineva, phi_atanh, phi_linear
 from ..integrate import get_integrator, simulate_open_loop
 from ..models.vanderpol import VDP_APPROX, VDP_EXACT, VanDerPol
+from ..solve import report_fields
 from ..tracking import TrackingLaw
 from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
 
@@ -98,7 +99,7 @@ def comparison_batch(problem, solver, rep: dict, reference: ReferenceNLP):
     args = tuple(jnp.asarray(rep[k]) for k in ("t0", "x0", "y_nom", "z_start", "z"))
     t0 = time.perf_counter()
     fpi = (solver.A_opt, solver.n_iter, solver.phi, jnp.asarray(solver.uses_sigma))
-    out = jax.tree_util.tree_map(np.asarray, _compare(problem, fpi, reference, *args)._asdict())
+    out = jax.tree_util.tree_map(np.asarray, report_fields(_compare(problem, fpi, reference, *args)))
     return out, time.perf_counter() - t0
 
 
@@ -474,7 +475,7 @@ class VdpFpiRhc(Experiment):
         n_h = max(round(t_end / p["dt"]) // N, 1)
         nominal = generator_nominal(p, n_h * N + N + 4)
         x0 = nominal[0]
-        tol = p["tol"] if p["tol"] > 0 else None
+        tol, fpi_loop = p["tol"], "while" if p["tol"] > 0 else "scan"
         reference = ReferenceNLP(max_iter=p["reference_max_iter"])
         plans = self.plans(p)
         runs, raw, cmps, datasets = {}, {}, {}, {}
@@ -482,7 +483,7 @@ class VdpFpiRhc(Experiment):
         progress.start(len(plans), "vdp-fpi-rhc runs")
         for name, (A, adaptive, diff) in plans.items():
             problem = eqx.tree_at(lambda q: q.difference_tracking, self.problem(p), jnp.asarray(diff))
-            solver = FPIJacobianTranspose(f64(A), phi=PHIS[p["phi"]], n_iter=p["n_iter"], tol=tol, init=p["init"])
+            solver = FPIJacobianTranspose(f64(A), phi=PHIS[p["phi"]], n_iter=p["n_iter"], tol=tol, loop=fpi_loop, start_from=p["init"])
             law = TrackingLaw(p["Lambda"], order=2)
             ctrl = AdaptiveController(VDP_APPROX, law, Dineva(f64(p["A_dc"]), PHIS[p["phi"]]))
             # the non-adaptive run: the same law with the deformation never switched on

@@ -143,7 +143,7 @@ class VdpSigmaRhc(Experiment):
         steps = round(t_end / p["dt"])
         nominal = generator_nominal(p, steps + max(p["horizon"], p["horizon_long"]) + 4)
         x0 = nominal[0]
-        tol = p["tol"] if p["tol"] > 0 else None
+        tol, fpi_loop = p["tol"], "while" if p["tol"] > 0 else "scan"
         reference = ReferenceNLP(max_iter=p["reference_max_iter"])
         phi = PHIS[p["phi"]]
         plans = self.plans(p)
@@ -153,7 +153,7 @@ class VdpSigmaRhc(Experiment):
         for name, (form, N, alpha, diff) in plans.items():
             problem = self.problem(p, N, alpha, diff)
             cls = FPISigma if form == "sigma" else FPIJacobianTranspose
-            solver = cls(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, init=p["init"])
+            solver = cls(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, loop=fpi_loop, start_from=p["init"])
             ctrl = AdaptiveController(VDP_APPROX, TrackingLaw(p["Lambda"], order=2), Dineva(f64(p["A_track"]), phi))
             loop = RecedingHorizon(VDP_EXACT, problem, Recorded(solver), ctrl, adaptive=True,
                                    adaptive_from=p["adaptive_from"], step=get_integrator(p["integrator"]))

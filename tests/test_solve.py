@@ -1,0 +1,127 @@
+"""The iteration protocol (banach.solve): one driver, two loops, stepping from Python, the
+shared result codes, nested reports — on a small protocol solver held against optimistix."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+import banach  # noqa: F401  (float64)
+from banach.solve import RUNNING, AbstractIterativeSolver, Result, iterate, report_fields, result_name
+
+
+class PicardState(eqx.Module):
+    y: jax.Array
+    change: jax.Array
+
+
+class PicardReport(eqx.Module):
+    iterations: jax.Array
+    status: jax.Array
+    history: jax.Array
+    extra: eqx.Module | None = None
+
+
+class Picard(AbstractIterativeSolver):
+    """y ← f(y) until |f(y) − y| ≤ tol (a Banach iteration); ``problem`` is f."""
+
+    tol: jax.Array = eqx.field(converter=jnp.asarray, default=1e-12)
+
+    def init(self, problem, ctx, y0):
+        y0 = jnp.asarray(y0, dtype=jnp.float64)
+        return PicardState(y0, jnp.abs(problem(y0) - y0))
+
+    def step(self, problem, ctx, state):
+        y = problem(state.y)
+        return PicardState(y, jnp.abs(problem(y) - y))
+
+    def terminate(self, problem, ctx, state):
+        status = jnp.where(~jnp.isfinite(state.change), Result.DIVERGED,
+                           jnp.where(state.change <= self.tol, Result.CONVERGED, RUNNING))
+        return status != RUNNING, status
+
+    def monitor(self, state):
+        return state.change
+
+    def postprocess(self, problem, ctx, state, iterations, result, history):
+        return state.y, PicardReport(iterations=iterations, status=result, history=history)
+
+
+def test_while_and_scan_agree_with_optimistix():
+    y_w, rep_w = jax.jit(lambda y: iterate(Picard(), jnp.cos, None, y, max_steps=200, loop="while"))(1.0)
+    y_s, rep_s = jax.jit(lambda y: iterate(Picard(), jnp.cos, None, y, max_steps=200, loop="scan"))(1.0)
+    ref = optx.fixed_point(lambda y, args: jnp.cos(y), optx.FixedPointIteration(rtol=0.0, atol=1e-12),
+                           jnp.array(1.0), max_steps=200)
+    assert float(y_w) == pytest.approx(float(ref.value), abs=1e-11)
+    assert int(rep_w.status) == int(rep_s.status) == Result.CONVERGED
+    assert int(rep_w.iterations) == int(rep_s.iterations) > 10
+    assert float(y_w) == float(y_s)
+    np.testing.assert_array_equal(np.asarray(rep_w.history), np.asarray(rep_s.history))
+    k = int(rep_w.iterations)
+    assert np.all(np.isfinite(rep_w.history[: k + 1])) and np.all(np.isnan(rep_w.history[k + 1:]))
+    assert np.all(np.diff(np.asarray(rep_w.history[: k + 1])) < 0)  # a contraction
+
+
+def test_stepping_from_python_is_the_driver():
+    solver, f = Picard(), jnp.cos
+    step = jax.jit(lambda s: solver.step(f, None, s))
+    state = solver.init(f, None, 1.0)
+    for i in range(500):
+        done, result = solver.terminate(f, None, state)
+        if done:
+            break
+        state = step(state)
+    y, rep = iterate(solver, f, None, 1.0, max_steps=500)
+    assert int(result) == Result.CONVERGED and i == int(rep.iterations)
+    assert float(state.y) == float(y)
+
+
+def test_budget_divergence_and_a_start_that_has_converged():
+    y, rep = iterate(Picard(), jnp.cos, None, 1.0, max_steps=5)
+    assert int(rep.status) == Result.MAX_ITER and int(rep.iterations) == 5
+    _, rep = iterate(Picard(), lambda y: 3.0 * y**3, None, 2.0, max_steps=50)  # blows up
+    assert int(rep.status) == Result.DIVERGED and 0 < int(rep.iterations) < 50
+    _, rep = iterate(Picard(), jnp.cos, None, 0.7390851332151607, max_steps=5, loop="scan")
+    assert int(rep.status) == Result.CONVERGED and int(rep.iterations) == 0
+    _, rep = iterate(Picard(), jnp.cos, None, 1.0, max_steps=0)
+    assert int(rep.status) == Result.MAX_ITER and int(rep.iterations) == 0
+
+
+def test_tolerance_is_data():
+    traces = []
+
+    @jax.jit
+    def run(tol):
+        traces.append(1)
+        return iterate(Picard(tol=tol), jnp.cos, None, 1.0, max_steps=200)[1]
+
+    its = [int(run(jnp.float64(t)).iterations) for t in (1e-4, 1e-8, 1e-12)]
+    assert its[0] < its[1] < its[2] and len(traces) == 1
+
+
+def test_batched_runs_end_one_by_one():
+    ys = jnp.array([1.0, 0.2, 1e3])
+    y, rep = jax.vmap(lambda y0: iterate(Picard(), lambda y: jnp.where(y0 > 100, y * y + 2.0, jnp.cos(y)),
+                                         None, y0, max_steps=100))(ys)
+    assert [result_name(s) for s in rep.status] == ["converged", "converged", "diverged"]
+
+
+@pytest.mark.parametrize("kwargs, words", [({"max_steps": -1}, "max_steps=-1"), ({"max_steps": 2.0}, "max_steps=2.0"),
+                                           ({"max_steps": True}, "max_steps=True"),
+                                           ({"max_steps": 3, "loop": "for"}, "loop='for'")])
+def test_bad_driver_arguments(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        iterate(Picard(), jnp.cos, None, 1.0, **kwargs)
+
+
+def test_result_names_and_report_fields():
+    assert [result_name(r) for r in Result] == ["converged", "max_iter", "stalled", "diverged"]
+    assert result_name(7) == "?"
+    inner = PicardReport(iterations=1, status=0, history=2)
+    fields = report_fields(PicardReport(iterations=3, status=1, history=4, extra=inner))
+    assert fields == {"iterations": 3, "status": 1, "history": 4, "extra.iterations": 1, "extra.status": 0,
+                      "extra.history": 2}
