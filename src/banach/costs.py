@@ -42,6 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check, is_concrete
+
 __all__ = ["CostTerm", "Power", "Tamed", "soft_sign"]
 
 # Below this value the base of a guarded power is treated as 0. It only has to keep the
@@ -50,23 +52,12 @@ __all__ = ["CostTerm", "Power", "Tamed", "soft_sign"]
 _BASE_FLOOR = 1e-100
 
 
+# input checks (at the boundary, in ``__check_init__``: concrete values only, so a term built
+# inside vmap, whose fields are tracers, is not checked; see banach._checks)
 # ------------------------------------------------------------------------------------------------
-# input checks (at the boundary; skipped for traced values, e.g. a Tamed built inside vmap)
-# ------------------------------------------------------------------------------------------------
-def _concrete(value):
-    """``value`` as a NumPy array, or None when it is a JAX tracer (not checkable here)."""
-    if isinstance(value, jax.core.Tracer):
-        return None
-    return np.asarray(value, dtype=float)
-
-
 def _require(cls_name: str, field: str, value, ok, allowed: str) -> None:
     """Raise ``ValueError`` naming ``field``, its ``value`` and what is ``allowed``."""
-    v = _concrete(value)
-    if v is None:
-        return
-    if not (np.all(np.isfinite(v)) and np.all(ok(v))):
-        raise ValueError(f"{cls_name}: {field} must be {allowed}; got {field}={value!r}.")
+    check(cls_name, field, value, ok, allowed, traced=False)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -171,8 +162,9 @@ class Power(CostTerm):
         _require(name, "A", self.A, lambda v: v > 0, "a finite number > 0")
         _require(name, "alpha", self.alpha, lambda v: v > 0, "a finite number > 0")
         _require(name, "eps", self.eps, lambda v: v >= 0, "a finite number >= 0")
-        eps, alpha = _concrete(self.eps), _concrete(self.alpha)
-        if eps is not None and alpha is not None and np.any((eps == 0) & (alpha < 2)):
+        if is_concrete(self.eps, self.alpha) and np.any(
+            (np.asarray(self.eps) == 0) & (np.asarray(self.alpha) < 2)
+        ):
             raise ValueError(
                 f"{name}: eps=0 is allowed only for alpha >= 2 (|e/A|^alpha has an infinite or "
                 f"NaN Hessian at e=0 below that); got eps={self.eps!r} with alpha={self.alpha!r}. "

@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
+from ._checks import check, checker, is_concrete
+
 __all__ = [
     "Phi",
     "PhiLinear",
@@ -70,11 +72,6 @@ def safe_norm(v):
     s = jnp.sum(v * v)
     pos = s > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
-
-
-def _is_concrete(*xs) -> bool:
-    """True when no argument is a JAX tracer, i.e. we are outside jit/vmap/grad."""
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
 # --------------------------------------------------------------------------------------------
@@ -191,7 +188,7 @@ class PhiLinear(Phi):
                 f"PhiLinear needs |slope_| < 1 (an attractive fixed point), got {slope_!r}"
             )
         self.slope_ = slope_
-        self.offset = float(offset)
+        self.offset = float(check("PhiLinear", "offset", offset))
         self.xi_star = self.offset / (1.0 - slope_)
         self.slope = slope_
         self.series = (0.0, 0.0)
@@ -214,7 +211,7 @@ class PhiAtanh(Phi):
     series: tuple[float, float]
 
     def __init__(self, D: float = 0.3):
-        self.D = float(D)
+        self.D = float(check("PhiAtanh", "D", D))
         fixed_point = _attractive_fixed_point(lambda xi: _atanh_phi(xi, self.D))
         self.xi_star, self.slope, self.series = fixed_point
 
@@ -248,6 +245,8 @@ def phi_custom(fn: Callable) -> Phi:
         ValueError: if no fixed point is found, or |φ'(ξ*)| ≥ 1 (the message names the value);
             e.g. φ(ξ) = 2ξ + 1 has the repulsive fixed point ξ* = −1 with φ' = 2.
     """
+    if not callable(fn):
+        raise TypeError(f"phi_custom: fn={fn!r}: must be a callable scalar function")
     xi_star, slope, series = _attractive_fixed_point(fn)
     return PhiCustom(fn=fn, xi_star=xi_star, slope=slope, series=series)
 
@@ -259,6 +258,20 @@ phi_atanh = PhiAtanh()
 # --------------------------------------------------------------------------------------------
 # Dineva's transformation (2.12), its Jᵀ form (3.11), σ switching (3.12)
 # --------------------------------------------------------------------------------------------
+
+def _nonzero(v):
+    return v != 0
+
+
+def _positive(v):
+    return v > 0
+
+
+_FINITE_NONZERO = "a finite nonzero number"
+# RFPT parameters: B_c carries the direction (thesis ±1), A_c the gain, so A_c > 0; a negative
+# A_c would silently flip the direction chosen by B_c (tanh is odd).
+_B_C_ALLOWED = "a finite nonzero number (the sign of the correction; thesis: -1 or +1)"
+_A_C_ALLOWED = "a finite number > 0 (the gain; the direction is B_c's sign)"
 
 # Below |A|·r < _SERIES_TAU the step factor ψ(r) uses its Taylor series (see dineva_step).
 _SERIES_TAU = 1e-4
@@ -302,6 +315,7 @@ def dineva_step(q, h, A, phi: Phi = phi_linear):
     Returns:
         q_{i+1}, same shape as ``q``.
     """
+    A = check("dineva_step", "A", A, _nonzero, _FINITE_NONZERO, traced=False)
     h = jnp.asarray(h)
     return q + _psi(safe_norm(h), A, phi) * h
 
@@ -357,7 +371,11 @@ def sigma_iterate(response, q0, target, A, n_iter: int, phi: Phi = phi_linear):
         i = 0…n_iter; ``info['sigma']`` (n_iter,): the σ_i used in step i; and
         ``info['sigma_changes']``: the number of flips in that sequence (an int array).
     """
-    q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
+    if not isinstance(n_iter, (int, np.integer)) or isinstance(n_iter, bool) or n_iter < 0:
+        raise ValueError(f"sigma_iterate: n_iter={n_iter!r}: must be a Python int >= 0")
+    A = check("sigma_iterate", "A", A, _nonzero, _FINITE_NONZERO)
+    q0 = check("sigma_iterate", "q0", jnp.asarray(q0, dtype=jnp.result_type(float)))
+    target = check("sigma_iterate", "target", target)
     x_shape = jax.eval_shape(response, q0).shape
     if x_shape != q0.shape:
         raise ValueError(
@@ -423,11 +441,16 @@ class Dineva(Deformation):
         r_def = r_def_prev + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖ ,   h = r_real_prev − r_des
 
     Converges locally when every eigenvalue of I + φ'(ξ*)·A·∂r_real/∂r_def lies inside the unit
-    circle (thesis: A = −0.5 with φ linear).
+    circle (thesis: A = −0.5 with φ linear). A must be finite and nonzero (A = 0 never adapts),
+    checked at construction (``equinox.error_if`` when built from a traced value).
     """
 
-    A: float
+    A: float = eqx.field(converter=checker("Dineva", "A", _nonzero, _FINITE_NONZERO))
     phi: Phi = phi_linear
+
+    def __check_init__(self):
+        if not isinstance(self.phi, Phi):
+            raise TypeError(f"Dineva: phi={self.phi!r}: must be a banach.fpt.Phi (see phi_custom)")
 
     def __call__(self, r_def_prev, r_real_prev, r_des):
         return dineva_step(r_def_prev, r_real_prev - r_des, self.A, self.phi)
@@ -444,11 +467,15 @@ class RFPT(Deformation):
     values that occur). Locally contractive iff |1 + B_c·A_c·f'(x*)·(x* + K_c)| < 1, see
     :func:`rfpt_contraction_factor`. Defaults: thesis Table 2.3 (K_c = 1e4, B_c = −1,
     A_c = 1.3e-4).
+
+    Allowed (checked at construction, ``ValueError`` naming the value; with ``equinox.error_if``
+    at run time when built from traced values): K_c finite and nonzero (K_c = 0 puts the false
+    fixed point at 0), B_c finite and nonzero (the direction), A_c finite and > 0 (the gain).
     """
 
-    K_c: float = 1e4
-    B_c: float = -1.0
-    A_c: float = 1.3e-4
+    K_c: float = eqx.field(default=1e4, converter=checker("RFPT", "K_c", _nonzero, _FINITE_NONZERO))
+    B_c: float = eqx.field(default=-1.0, converter=checker("RFPT", "B_c", _nonzero, _B_C_ALLOWED))
+    A_c: float = eqx.field(default=1.3e-4, converter=checker("RFPT", "A_c", _positive, _A_C_ALLOWED))
 
     def __call__(self, r_def_prev, r_real_prev, r_des):
         factor = self.B_c * jnp.tanh(self.A_c * (r_real_prev - r_des))
@@ -468,17 +495,22 @@ class RFPTMIMO(Deformation):
     Linearized (K_c ≫ |r_def|) the error maps by I + B_c·A_c·K_c·∂r_real/∂r_def. In one
     dimension this is *not* the scalar :class:`RFPT` (its false fixed point is −K_c·sign(h)).
     The ‖h‖ ≤ eps guard is NaN-free in value and gradient. Defaults: the thesis's K_c, B_c, A_c.
+    Allowed: as :class:`RFPT` (K_c, B_c finite nonzero, A_c finite > 0), eps finite ≥ 0.
     """
 
-    K_c: float = 1e4
-    B_c: float = -1.0
-    A_c: float = 1.3e-4
+    K_c: float = eqx.field(default=1e4, converter=checker("RFPTMIMO", "K_c", _nonzero, _FINITE_NONZERO))
+    B_c: float = eqx.field(default=-1.0, converter=checker("RFPTMIMO", "B_c", _nonzero, _B_C_ALLOWED))
+    A_c: float = eqx.field(default=1.3e-4, converter=checker("RFPTMIMO", "A_c", _positive, _A_C_ALLOWED))
     sigmoid: str = eqx.field(default="tanh", static=True)
-    eps: float = 1e-12
+    eps: float = eqx.field(
+        default=1e-12, converter=checker("RFPTMIMO", "eps", lambda v: v >= 0, "a finite number >= 0")
+    )
 
     def __check_init__(self):
         if self.sigmoid not in _SIGMOIDS:
-            raise ValueError(f"sigmoid must be one of {sorted(_SIGMOIDS)}, got {self.sigmoid!r}")
+            raise ValueError(
+                f"RFPTMIMO: sigmoid={self.sigmoid!r}: must be one of {sorted(_SIGMOIDS)}"
+            )
 
     def __call__(self, r_def_prev, r_real_prev, r_des):
         h = r_real_prev - r_des
@@ -506,7 +538,7 @@ def rfpt_contraction_factor(K_c, B_c, A_c, dfdx, x_star):
 
 def _check_radius(R_a, **vectors) -> None:
     """Eager-only check R_a > ‖v‖; skipped under tracing (there the buffer clamps at 0)."""
-    if not _is_concrete(R_a, *vectors.values()):
+    if not is_concrete(R_a, *vectors.values()):
         return
     R = float(R_a)
     for name, v in vectors.items():
