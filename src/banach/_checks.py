@@ -20,7 +20,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["as_f64", "is_concrete", "check", "checker", "check_shape", "show"]
+__all__ = ["as_f64", "is_concrete", "check", "checker", "check_shape", "show", "positive", "nonzero"]
+
+
+def positive(v):
+    """``v > 0`` (an ``ok`` predicate for :func:`check`)."""
+    return v > 0
+
+
+def nonzero(v):
+    """``v != 0`` (an ``ok`` predicate for :func:`check`)."""
+    return v != 0
 
 
 def as_f64(value):

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
-from ._checks import check, checker, is_concrete
+from ._checks import check, checker, is_concrete, nonzero, positive
 
 __all__ = [
     "Phi",
@@ -259,14 +259,6 @@ phi_atanh = PhiAtanh()
 # Dineva's transformation (2.12), its Jᵀ form (3.11), σ switching (3.12)
 # --------------------------------------------------------------------------------------------
 
-def _nonzero(v):
-    return v != 0
-
-
-def _positive(v):
-    return v > 0
-
-
 _FINITE_NONZERO = "a finite nonzero number"
 # RFPT parameters: B_c carries the direction (thesis ±1), A_c the gain, so A_c > 0; a negative
 # A_c would silently flip the direction chosen by B_c (tanh is odd).
@@ -315,7 +307,7 @@ def dineva_step(q, h, A, phi: Phi = phi_linear):
     Returns:
         q_{i+1}, same shape as ``q``.
     """
-    A = check("dineva_step", "A", A, _nonzero, _FINITE_NONZERO, traced=False)
+    A = check("dineva_step", "A", A, nonzero, _FINITE_NONZERO, traced=False)
     h = jnp.asarray(h)
     return q + _psi(safe_norm(h), A, phi) * h
 
@@ -373,7 +365,7 @@ def sigma_iterate(response, q0, target, A, n_iter: int, phi: Phi = phi_linear):
     """
     if not isinstance(n_iter, (int, np.integer)) or isinstance(n_iter, bool) or n_iter < 0:
         raise ValueError(f"sigma_iterate: n_iter={n_iter!r}: must be a Python int >= 0")
-    A = check("sigma_iterate", "A", A, _nonzero, _FINITE_NONZERO)
+    A = check("sigma_iterate", "A", A, nonzero, _FINITE_NONZERO)
     q0 = check("sigma_iterate", "q0", jnp.asarray(q0, dtype=jnp.result_type(float)))
     target = check("sigma_iterate", "target", target)
     x_shape = jax.eval_shape(response, q0).shape
@@ -445,7 +437,7 @@ class Dineva(Deformation):
     checked at construction (``equinox.error_if`` when built from a traced value).
     """
 
-    A: float = eqx.field(converter=checker("Dineva", "A", _nonzero, _FINITE_NONZERO))
+    A: float = eqx.field(converter=checker("Dineva", "A", nonzero, _FINITE_NONZERO))
     phi: Phi = phi_linear
 
     def __check_init__(self):
@@ -473,9 +465,9 @@ class RFPT(Deformation):
     fixed point at 0), B_c finite and nonzero (the direction), A_c finite and > 0 (the gain).
     """
 
-    K_c: float = eqx.field(default=1e4, converter=checker("RFPT", "K_c", _nonzero, _FINITE_NONZERO))
-    B_c: float = eqx.field(default=-1.0, converter=checker("RFPT", "B_c", _nonzero, _B_C_ALLOWED))
-    A_c: float = eqx.field(default=1.3e-4, converter=checker("RFPT", "A_c", _positive, _A_C_ALLOWED))
+    K_c: float = eqx.field(default=1e4, converter=checker("RFPT", "K_c", nonzero, _FINITE_NONZERO))
+    B_c: float = eqx.field(default=-1.0, converter=checker("RFPT", "B_c", nonzero, _B_C_ALLOWED))
+    A_c: float = eqx.field(default=1.3e-4, converter=checker("RFPT", "A_c", positive, _A_C_ALLOWED))
 
     def __call__(self, r_def_prev, r_real_prev, r_des):
         factor = self.B_c * jnp.tanh(self.A_c * (r_real_prev - r_des))
@@ -498,9 +490,9 @@ class RFPTMIMO(Deformation):
     Allowed: as :class:`RFPT` (K_c, B_c finite nonzero, A_c finite > 0), eps finite ≥ 0.
     """
 
-    K_c: float = eqx.field(default=1e4, converter=checker("RFPTMIMO", "K_c", _nonzero, _FINITE_NONZERO))
-    B_c: float = eqx.field(default=-1.0, converter=checker("RFPTMIMO", "B_c", _nonzero, _B_C_ALLOWED))
-    A_c: float = eqx.field(default=1.3e-4, converter=checker("RFPTMIMO", "A_c", _positive, _A_C_ALLOWED))
+    K_c: float = eqx.field(default=1e4, converter=checker("RFPTMIMO", "K_c", nonzero, _FINITE_NONZERO))
+    B_c: float = eqx.field(default=-1.0, converter=checker("RFPTMIMO", "B_c", nonzero, _B_C_ALLOWED))
+    A_c: float = eqx.field(default=1.3e-4, converter=checker("RFPTMIMO", "A_c", positive, _A_C_ALLOWED))
     sigmoid: str = eqx.field(default="tanh", static=True)
     eps: float = eqx.field(
         default=1e-12, converter=checker("RFPTMIMO", "eps", lambda v: v >= 0, "a finite number >= 0")

@@ -17,23 +17,30 @@ from math import comb
 import equinox as eqx
 import jax.numpy as jnp
 
-from .models.base import as_f64
+from ._checks import as_f64, checker, positive
+from .integrate import check_dt
 
 
 class TrackingLaw(eqx.Module):
     """A PD- or PID-type kinematic tracking law of order ``order`` with rate Λ (1/s).
 
     State in, state out: :meth:`init` gives the integral of the error (zeros), :meth:`desired`
-    returns the desired highest derivative and the updated integral.
+    returns the desired highest derivative and the updated integral. ``Lambda`` must be a
+    finite rate > 0 (the error decays like exp(−Λt); checked at construction, with
+    ``equinox.error_if`` when built from a traced value), ``order`` an int >= 1.
     """
 
-    Lambda: float = eqx.field(converter=as_f64)
+    Lambda: float = eqx.field(
+        converter=checker("TrackingLaw", "Lambda", positive, "a finite rate > 0 (1/s)", convert=as_f64)
+    )
     order: int = eqx.field(static=True, default=1)
     integral: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
-        if self.order < 1:
-            raise ValueError(f"order={self.order}: must be an integer >= 1")
+        if not isinstance(self.order, int) or isinstance(self.order, bool) or self.order < 1:
+            raise ValueError(f"TrackingLaw: order={self.order!r}: must be an integer >= 1")
+        if not isinstance(self.integral, bool):
+            raise TypeError(f"TrackingLaw: integral={self.integral!r}: must be True or False")
 
     def init(self, n_dof: int):
         """The error integral ∫e dt at the start (zeros)."""
@@ -46,8 +53,14 @@ class TrackingLaw(eqx.Module):
         measured state [q, …, q^(r-1)]; ``integ`` the running ∫e (updated by explicit Euler
         with the current error *after* use). Returns ``(x_des^(r), integ_next)``.
         """
+        dt = check_dt("TrackingLaw.desired", dt, traced=False)
         r, lam = self.order, self.Lambda
         n = nominal.shape[-1]
+        if nominal.ndim != 2 or nominal.shape[0] != r + 1 or jnp.shape(x) != (r * n,):
+            raise ValueError(
+                f"TrackingLaw.desired: nominal has shape {nominal.shape} and x shape {jnp.shape(x)}: "
+                f"an order-{r} law needs nominal of shape ({r + 1}, n_dof) and x of shape ({r} * n_dof,)"
+            )
         errors = nominal[:r] - x.reshape(r, n)  # e, ė, …, e^(r-1)
         if self.integral:
             terms = [comb(r + 1, 0) * lam ** (r + 1) * integ]

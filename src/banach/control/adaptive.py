@@ -25,9 +25,11 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ..integrate import euler_step
-from ..models.base import Plant
+from .._checks import check, is_concrete, show
+from ..integrate import check_dt, euler_step
+from ..models.base import Plant, check_state
 from ..tracking import TrackingLaw
 
 
@@ -60,6 +62,31 @@ class AdaptiveController(eqx.Module):
     law: TrackingLaw
     deformation: eqx.Module | None = None
     u_limits: tuple[float, float] | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        where = "AdaptiveController"
+        if not isinstance(self.model, Plant):
+            raise TypeError(f"{where}: model={self.model!r}: must be a banach.models.Plant")
+        if not isinstance(self.law, TrackingLaw):
+            raise TypeError(f"{where}: law={self.law!r}: must be a banach.tracking.TrackingLaw")
+        if self.law.order != self.model.order:
+            raise ValueError(
+                f"{where}: law.order={self.law.order}: must equal model.order={self.model.order} "
+                f"(the law prescribes the model's highest derivative; {type(self.model).declared()})"
+            )
+        if self.deformation is not None and not callable(self.deformation):
+            raise TypeError(
+                f"{where}: deformation={self.deformation!r}: must be None or a callable "
+                f"(r_def_prev, r_real_prev, r_des) -> r_def, e.g. banach.fpt.RFPT()"
+            )
+        if self.u_limits is not None:
+            lim = self.u_limits
+            try:
+                lo, hi = (float(v) for v in lim)
+            except (TypeError, ValueError):
+                raise TypeError(f"{where}: u_limits={lim!r}: must be None or a pair (u_min, u_max)") from None
+            if not lo <= hi:  # also NaN
+                raise ValueError(f"{where}: u_limits={lim!r}: must be (u_min, u_max) with u_min <= u_max")
 
     def init(self) -> AdaptiveState:
         n = self.model.n_dof
@@ -94,10 +121,22 @@ class AdaptiveController(eqx.Module):
 def nominal_derivatives(x_nom, dt, order):
     """Stack x_N and its forward-difference derivatives up to ``order``.
 
-    ``x_nom`` has shape (T + order, n); returns (T, order + 1, n) with
-    ``out[j, i] = Δ^i x_N[j] / Δt^i`` — consistent with the Euler discretisation.
+    ``x_nom`` has shape (T + order, n) with T >= 1 (a 1-D nominal of one coordinate is
+    ``x_nom[:, None]``); returns (T, order + 1, n) with ``out[j, i] = Δ^i x_N[j] / Δt^i`` —
+    consistent with the Euler discretisation. ``order`` is an int >= 0, ``dt`` > 0; ``x_nom``
+    must be finite (``equinox.error_if`` when traced).
     """
+    where = "nominal_derivatives"
+    if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or order < 0:
+        raise ValueError(f"{where}: order={order!r}: must be an int >= 0")
     x_nom = jnp.asarray(x_nom, dtype=jnp.float64)
+    if x_nom.ndim != 2 or x_nom.shape[0] <= order:
+        raise ValueError(
+            f"{where}: x_nom has shape {x_nom.shape}: must have shape (T + order, n) = (T + {order}, n) "
+            f"with T >= 1 (one row per time step; x_nom[:, None] for one coordinate)"
+        )
+    x_nom = check(where, "x_nom", x_nom, None, "finite (no NaN or inf entries)")
+    dt = check_dt(where, dt)
     T = x_nom.shape[0] - order
     rows = [x_nom[:T]]
     diff = x_nom
@@ -114,8 +153,43 @@ def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal,
     ``nominal`` has shape (T, k + 1, n_dof) (see :func:`nominal_derivatives`); the deformation is
     active from step ``adaptive_from`` on. Returns ``(x, StepRecord)`` with ``x`` of shape
     (T + 1, n_state) (initial state first) and per-step records of length T.
+
+    Checked at the entry, before the loop: the plant and the controller's model agree in
+    ``order``, ``n_dof`` and ``n_u``; ``x0`` has shape (n_state,) and ``nominal`` the shape
+    above; ``x0``, ``nominal`` are finite and ``dt`` > 0 (``ValueError``; ``equinox.error_if`` at
+    run time when traced). Nothing is checked inside the loop: a state or signal that becomes
+    non-finite there is a divergence, returned as it is (find its step with
+    ``jnp.argmin(jnp.all(jnp.isfinite(x), axis=1))``), not an error.
     """
-    x0 = jnp.asarray(x0, dtype=jnp.float64)
+    where = "simulate_tracking"
+    if not isinstance(controller, AdaptiveController):
+        raise TypeError(f"{where}: controller={controller!r}: must be an AdaptiveController")
+    model = controller.model
+    x0 = check_state(where, plant, x0, t0)
+    for name in ("order", "n_dof", "n_u"):
+        if getattr(model, name) != getattr(plant, name):
+            raise ValueError(
+                f"{where}: controller.model.{name}={getattr(model, name)} != plant.{name}="
+                f"{getattr(plant, name)}: the model must describe the plant "
+                f"({type(model).declared()}; {type(plant).declared()})"
+            )
+    u = jax.eval_shape(model.inverse, t0, x0, jax.ShapeDtypeStruct((model.n_dof,), jnp.float64))
+    if u.shape != (model.n_u,):
+        raise ValueError(
+            f"{where}: {type(model).__name__}.inverse returns shape {u.shape}: must be "
+            f"({model.n_u},) = (n_u,) ({type(model).declared()})"
+        )
+    nominal = jnp.asarray(nominal, dtype=jnp.float64)
+    k, n = controller.law.order, plant.n_dof
+    if nominal.ndim != 3 or nominal.shape[1:] != (k + 1, n) or nominal.shape[0] < 1:
+        raise ValueError(
+            f"{where}: nominal has shape {nominal.shape}: must have shape (T, {k + 1}, {n}) = "
+            f"(steps, order + 1, n_dof) with T >= 1 (see nominal_derivatives)"
+        )
+    nominal = check(where, "nominal", nominal, None, "finite (no NaN or inf entries)", traced=False)
+    dt = check_dt(where, dt)
+    if is_concrete(adaptive_from) and (np.ndim(adaptive_from) or np.asarray(adaptive_from).dtype.kind not in "iu"):
+        raise TypeError(f"{where}: adaptive_from={show(adaptive_from)}: must be an int step index")
 
     def body(carry, inputs):
         x, state = carry

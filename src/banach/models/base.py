@@ -13,16 +13,30 @@ A user plant subclasses :class:`Plant`, sets ``order``, ``n_dof`` and ``n_u`` an
 from __future__ import annotations
 
 import abc
+import warnings
 from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._checks import as_f64 as as_f64  # the one float64 converter (re-exported: public name)
+from .._checks import check, checker, nonzero, positive
 
-def as_f64(value):
-    """Field converter: parameters become float64 arrays (no weak types, tracers allowed)."""
-    return jnp.asarray(value, dtype=jnp.float64)
+__all__ = ["Plant", "LeastSquaresInverseWarning", "as_f64", "parameter", "check_state"]
+
+
+class LeastSquaresInverseWarning(UserWarning):
+    """:meth:`Plant.inverse` fell back to least squares: ``n_u != n_dof``, so no ``u`` realises
+    every response exactly (``n_u < n_dof``) or many do (``n_u > n_dof``, minimum norm)."""
+
+
+def parameter(plant: str, name: str, ok=None, allowed: str = "a finite number", **kwargs):
+    """A plant parameter field: checked (finite and ``ok``, see ``banach._checks.check``), then
+    float64. ``kwargs`` go to ``equinox.field`` (e.g. ``default``)."""
+    return eqx.field(converter=checker(plant, name, ok, allowed, convert=as_f64), **kwargs)
+
+
 
 
 class Plant(eqx.Module):
@@ -35,6 +49,22 @@ class Plant(eqx.Module):
     order: ClassVar[int] = 1
     n_dof: ClassVar[int] = 1
     n_u: ClassVar[int] = 1
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        for name in ("order", "n_dof", "n_u"):
+            value = getattr(cls, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise TypeError(f"{cls.__name__}: {name}={value!r}: must be an int >= 1 (a class variable)")
+
+    @classmethod
+    def declared(cls) -> str:
+        """Text naming ``order``, ``n_dof`` and ``n_u``, and which of them the class inherits
+        from :class:`Plant`'s defaults (for error messages)."""
+        own = set().union(*(vars(c) for c in cls.__mro__ if c is not Plant and issubclass(c, Plant)))
+        parts = [f"{n}={getattr(cls, n)}" + ("" if n in own else " (Plant's default)")
+                 for n in ("order", "n_dof", "n_u")]
+        return f"{cls.__name__} declares " + ", ".join(parts)
 
     @property
     def n_state(self) -> int:
@@ -55,8 +85,10 @@ class Plant(eqx.Module):
         """Input ``u`` that makes the response equal ``r`` (the model inverse of the adaptive loop).
 
         The default is exact for plants affine in ``u``: ``u = B⁻¹ (r − f(t, x, 0))`` with
-        ``B = ∂f/∂u`` by autodiff (square ``B`` required; least squares otherwise). Override for
-        plants that are not affine in ``u``.
+        ``B = ∂f/∂u`` by autodiff (square ``B``). With ``n_u != n_dof`` it falls back to least
+        squares (``jnp.linalg.lstsq``: the best fit for ``n_u < n_dof``, the minimum-norm input
+        for ``n_u > n_dof``) and warns with :class:`LeastSquaresInverseWarning` (when traced, once
+        per trace). Override for plants that are not affine in ``u``.
         """
         u0 = jnp.zeros(self.n_u, dtype=jnp.result_type(x))
         f0 = self.response(t, x, u0)
@@ -64,6 +96,13 @@ class Plant(eqx.Module):
         rhs = jnp.asarray(r, dtype=f0.dtype) - f0
         if self.n_u == self.n_dof:
             return jnp.linalg.solve(B, rhs)
+        kind = "best fit: r is not realised exactly" if self.n_u < self.n_dof else "minimum-norm u"
+        warnings.warn(
+            f"{type(self).__name__}.inverse: n_u={self.n_u} != n_dof={self.n_dof}: the default "
+            f"inverse falls back to least squares ({kind}); override inverse() if that is not meant",
+            LeastSquaresInverseWarning,
+            stacklevel=2,
+        )
         return jnp.linalg.lstsq(B, rhs)[0]
 
     def output(self, x):
@@ -73,3 +112,34 @@ class Plant(eqx.Module):
     def position(self, x):
         """The generalised coordinates ``q`` (first ``n_dof`` entries of the state)."""
         return x[: self.n_dof]
+
+
+def check_state(where: str, plant: Plant, x, t=0.0, name: str = "x0"):
+    """``x`` as float64 after checking it against ``plant``: a :class:`Plant`, ``x`` of shape
+    ``(plant.n_state,)`` and finite (``equinox.error_if`` when traced), and ``plant.response``
+    giving shape ``(n_dof,)`` for ``u`` of shape ``(n_u,)``. Errors name the class variables
+    and which of them are :class:`Plant`'s defaults (a plant that forgot to set ``n_dof``)."""
+    if not isinstance(plant, Plant):
+        raise TypeError(f"{where}: plant={plant!r}: must be a banach.models.Plant")
+    x = as_f64(x)
+    n = plant.n_state
+    if x.shape != (n,):
+        raise ValueError(
+            f"{where}: {name} has shape {x.shape}: must have shape ({n},), the state "
+            f"[q, ..., q^(order-1)] of length order*n_dof ({type(plant).declared()})"
+        )
+    x = check(where, name, x, None, "finite (no NaN or inf entries)")
+    u = jax.ShapeDtypeStruct((plant.n_u,), jnp.float64)
+    try:
+        r = jax.eval_shape(plant.response, t, x, u)
+    except Exception as exc:  # noqa: BLE001 (any failure of the user's response)
+        raise ValueError(
+            f"{where}: {type(plant).__name__}.response(t, x, u) fails for x of shape ({n},) and u "
+            f"of shape ({plant.n_u},) ({type(plant).declared()}): {type(exc).__name__}: {exc}"
+        ) from exc
+    if getattr(r, "shape", None) != (plant.n_dof,):
+        raise ValueError(
+            f"{where}: {type(plant).__name__}.response returns shape {getattr(r, 'shape', r)} for u "
+            f"of shape ({plant.n_u},): must be ({plant.n_dof},) = (n_dof,) ({type(plant).declared()})"
+        )
+    return x

@@ -19,10 +19,9 @@ input u = [u_1, u_2] (n_u = 2: square, so the adaptive layer's inverse model is 
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax.numpy as jnp
 
-from .base import Plant, as_f64
+from .base import Plant, nonzero, parameter, positive
 
 
 class CoupledVanDerPol(Plant):
@@ -35,14 +34,14 @@ class CoupledVanDerPol(Plant):
     order = 2
     n_dof = 2
     n_u = 2
-    m: jnp.ndarray = eqx.field(converter=as_f64)
-    k: jnp.ndarray = eqx.field(converter=as_f64)
-    b: jnp.ndarray = eqx.field(converter=as_f64)
-    d: jnp.ndarray = eqx.field(converter=as_f64)
-    c: jnp.ndarray = eqx.field(converter=as_f64)
-    e: jnp.ndarray = eqx.field(converter=as_f64)
-    kappa: jnp.ndarray = eqx.field(converter=as_f64)
-    gamma: jnp.ndarray = eqx.field(converter=as_f64)
+    m: jnp.ndarray = parameter("CoupledVanDerPol", "m", positive, "finite masses > 0")
+    k: jnp.ndarray = parameter("CoupledVanDerPol", "k")
+    b: jnp.ndarray = parameter("CoupledVanDerPol", "b")
+    d: jnp.ndarray = parameter("CoupledVanDerPol", "d")
+    c: jnp.ndarray = parameter("CoupledVanDerPol", "c")
+    e: jnp.ndarray = parameter("CoupledVanDerPol", "e", nonzero, "finite nonzero numbers (the inverse divides by e)")
+    kappa: jnp.ndarray = parameter("CoupledVanDerPol", "kappa")
+    gamma: jnp.ndarray = parameter("CoupledVanDerPol", "gamma")
 
     def __check_init__(self):
         for name in ("m", "k", "b", "d", "c", "e"):

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import equinox as eqx
 
-from .base import Plant, as_f64
+from .base import Plant, parameter, positive
 
 
 class Duffing(Plant):
     """m q̈ = −k q − l q³ − b q̇ + u (3.6a). State x = [q, q̇]."""
 
     order = 2
-    m: float = eqx.field(converter=as_f64)
-    k: float = eqx.field(converter=as_f64)
-    l: float = eqx.field(converter=as_f64)  # noqa: E741 (the thesis's name)
-    b: float = eqx.field(converter=as_f64)
+    m: float = parameter("Duffing", "m", positive, "a finite mass > 0")
+    k: float = parameter("Duffing", "k")
+    l: float = parameter("Duffing", "l")  # noqa: E741 (the thesis's name)
+    b: float = parameter("Duffing", "b")
 
     def response(self, t, x, u):
         q, qd = x[:1], x[1:]

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import equinox as eqx
 
-from .base import Plant, as_f64
+from .base import Plant, nonzero, parameter
 
 
 class FirstOrderLTI(Plant):
@@ -14,8 +13,8 @@ class FirstOrderLTI(Plant):
     is neglected (thesis §2.3.1).
     """
 
-    c: float = eqx.field(converter=as_f64)
-    d: float = eqx.field(converter=as_f64)
+    c: float = parameter("FirstOrderLTI", "c")
+    d: float = parameter("FirstOrderLTI", "d", nonzero, "a finite nonzero number (the inverse divides by d)")
 
     def response(self, t, x, u):
         return -self.c * x + self.d * u

@@ -23,22 +23,31 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
-from .base import Plant, as_f64
+from .._checks import checker
+from .base import Plant, as_f64, parameter, positive
 
 STATE_NAMES = ("D1", "D2", "S1", "S2", "G", "X", "I")
 STATE_UNITS = ("mg/dL", "mg/dL", "mU/L", "mU/L", "mg/dL", "1/min", "mU/L")
 
 
+def nonnegative(v):
+    return v >= 0
+
+
+def _meal_field(name, ok, allowed):
+    return checker("Meals", name, ok, allowed, convert=lambda v: jnp.atleast_1d(as_f64(v)))
+
+
 class Meals(eqx.Module):
     """Carbohydrate intake as data: meal k delivers ``rate[k]`` g/min on [start, start + duration)."""
 
-    start: jnp.ndarray = eqx.field(converter=lambda v: jnp.atleast_1d(as_f64(v)))
-    duration: jnp.ndarray = eqx.field(converter=lambda v: jnp.atleast_1d(as_f64(v)))
-    rate: jnp.ndarray = eqx.field(converter=lambda v: jnp.atleast_1d(as_f64(v)))
+    start: jnp.ndarray = eqx.field(converter=_meal_field("start", None, "finite times (min)"))
+    duration: jnp.ndarray = eqx.field(converter=_meal_field("duration", nonnegative, "finite durations >= 0 (min)"))
+    rate: jnp.ndarray = eqx.field(converter=_meal_field("rate", nonnegative, "finite rates >= 0 (g/min)"))
 
     def __check_init__(self):
         shapes = {self.start.shape, self.duration.shape, self.rate.shape}
-        if len(shapes) != 1:
+        if len(shapes) != 1 or len(self.start.shape) != 1:
             raise ValueError(f"meals: start, duration and rate must have one length, got {sorted(shapes)}")
 
     @classmethod
@@ -66,20 +75,24 @@ class T1DM(Plant):
 
     n_dof: ClassVar[int] = 7
     meals: Meals = eqx.field(default_factory=Meals.none)
-    G_B: jnp.ndarray = eqx.field(converter=as_f64, default=110.0)  # mg/dL
-    I_B: jnp.ndarray = eqx.field(converter=as_f64, default=1.5)  # mU/L
-    p1: jnp.ndarray = eqx.field(converter=as_f64, default=0.028)  # 1/min
-    p2: jnp.ndarray = eqx.field(converter=as_f64, default=0.025)  # 1/min
-    p3: jnp.ndarray = eqx.field(converter=as_f64, default=0.00013)  # L/(mU·min)
-    n: jnp.ndarray = eqx.field(converter=as_f64, default=0.23)  # 1/min
-    BW: jnp.ndarray = eqx.field(converter=as_f64, default=75.0)  # kg
-    V_I_per_kg: jnp.ndarray = eqx.field(converter=as_f64, default=0.12)  # L/kg
-    V_G_per_kg: jnp.ndarray = eqx.field(converter=as_f64, default=0.16)  # L/kg
-    M_wG: jnp.ndarray = eqx.field(converter=as_f64, default=180.1558)  # g/mol
-    A_g: jnp.ndarray = eqx.field(converter=as_f64, default=0.8)
-    C: jnp.ndarray = eqx.field(converter=as_f64, default=18.018)  # mmol/L ↔ mg/dL
-    tau_D: jnp.ndarray = eqx.field(converter=as_f64, default=40.0)  # min
-    tau_S: jnp.ndarray = eqx.field(converter=as_f64, default=55.0)  # min
+    G_B: jnp.ndarray = parameter("T1DM", "G_B", default=110.0)  # mg/dL
+    I_B: jnp.ndarray = parameter("T1DM", "I_B", default=1.5)  # mU/L
+    p1: jnp.ndarray = parameter("T1DM", "p1", default=0.028)  # 1/min
+    p2: jnp.ndarray = parameter("T1DM", "p2", default=0.025)  # 1/min
+    p3: jnp.ndarray = parameter("T1DM", "p3", default=0.00013)  # L/(mU·min)
+    n: jnp.ndarray = parameter("T1DM", "n", default=0.23)  # 1/min
+    BW: jnp.ndarray = parameter("T1DM", "BW", positive, "a finite number > 0", default=75.0)  # kg
+    V_I_per_kg: jnp.ndarray = parameter("T1DM", "V_I_per_kg", positive, "a finite number > 0", default=0.12)  # L/kg
+    V_G_per_kg: jnp.ndarray = parameter("T1DM", "V_G_per_kg", positive, "a finite number > 0", default=0.16)  # L/kg
+    M_wG: jnp.ndarray = parameter("T1DM", "M_wG", positive, "a finite number > 0", default=180.1558)  # g/mol
+    A_g: jnp.ndarray = parameter("T1DM", "A_g", default=0.8)
+    C: jnp.ndarray = parameter("T1DM", "C", default=18.018)  # mmol/L ↔ mg/dL
+    tau_D: jnp.ndarray = parameter("T1DM", "tau_D", positive, "a finite number > 0", default=40.0)  # min
+    tau_S: jnp.ndarray = parameter("T1DM", "tau_S", positive, "a finite number > 0", default=55.0)  # min
+
+    def __check_init__(self):
+        if not isinstance(self.meals, Meals):
+            raise TypeError(f"T1DM: meals={self.meals!r}: must be a Meals (e.g. Meals.none())")
 
     @property
     def V_I(self):

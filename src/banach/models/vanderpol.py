@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import equinox as eqx
 
-from .base import Plant, as_f64
+from .base import Plant, nonzero, parameter, positive
 
 
 class VanDerPol(Plant):
@@ -16,12 +15,12 @@ class VanDerPol(Plant):
     """
 
     order = 2
-    m: float = eqx.field(converter=as_f64)
-    k: float = eqx.field(converter=as_f64)
-    b: float = eqx.field(converter=as_f64)
-    d: float = eqx.field(converter=as_f64)
-    c: float = eqx.field(converter=as_f64)
-    e: float = eqx.field(converter=as_f64)
+    m: float = parameter("VanDerPol", "m", positive, "a finite mass > 0")
+    k: float = parameter("VanDerPol", "k")
+    b: float = parameter("VanDerPol", "b")
+    d: float = parameter("VanDerPol", "d")
+    c: float = parameter("VanDerPol", "c")
+    e: float = parameter("VanDerPol", "e", nonzero, "a finite nonzero number (the inverse divides by e)")
 
     def response(self, t, x, u):
         q, qd = x[:1], x[1:]
