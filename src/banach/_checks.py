@@ -54,8 +54,9 @@ def show(value) -> str:
 
 
 def check(where: str, name: str, value, ok=None, allowed: str = "a finite number", *,
-          traced: bool = True):
-    """``value`` (unchanged when concrete) after checking that it is finite and ``ok``.
+          traced: bool = True, finite: bool = True):
+    """``value`` (unchanged when concrete) after checking that it is finite (unless
+    ``finite=False``) and ``ok``.
 
     ``ok`` maps the values (a NumPy array, or a JAX array when traced) to booleans, e.g.
     ``lambda v: v > 0``; every entry must pass. A value that is not a number raises
@@ -68,7 +69,7 @@ def check(where: str, name: str, value, ok=None, allowed: str = "a finite number
         if not traced:
             return value
         v = jnp.asarray(value)
-        bad = ~jnp.isfinite(v)
+        bad = ~jnp.isfinite(v) if finite else jnp.zeros(v.shape, bool)
         if ok is not None:
             bad = bad | ~ok(v)
         return eqx.error_if(value, jnp.any(bad), f"{where}: {name}: must be {allowed} (checked at run time)")
@@ -77,7 +78,7 @@ def check(where: str, name: str, value, ok=None, allowed: str = "a finite number
     except (TypeError, ValueError):
         raise TypeError(f"{where}: {name}={value!r}: must be {allowed}") from None
     with np.errstate(invalid="ignore"):
-        good = np.isfinite(v) & (True if ok is None else np.asarray(ok(v), dtype=bool))
+        good = (np.isfinite(v) if finite else True) & (True if ok is None else np.asarray(ok(v), dtype=bool))
     if not np.all(good):
         entry = ""
         if v.ndim:

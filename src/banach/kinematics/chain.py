@@ -33,6 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from banach._checks import as_f64 as _f64
+from banach._checks import check, is_concrete, show
 from banach.kinematics.lie import (
     JOINT_TYPES,
     _safe_norm,
@@ -63,18 +65,15 @@ __all__ = [
 ]
 
 
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
-
-
 #: joints per group of :meth:`SerialChain._kinematics_prefix`: a group's (g, 3, 3) float64
 #: rotations stay ≤ 512 B, the size up to which XLA:CPU runs a loop body's kernels in sequence
 #: (``banach.kinematics.ik._SMALL_BYTES``)
 _PREFIX_GROUP = 7
 
 
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
+def _is_rotation(M):
+    """Entrywise: MᵀM = I to 1e-9 and det M > 0 (a traced check of a rotation matrix)."""
+    return (jnp.abs(M.T @ M - jnp.eye(3)) <= 1e-9) & (jnp.linalg.det(M) > 0)
 
 
 def _select(mask, a, b):
@@ -194,25 +193,45 @@ class SerialChain(eqx.Module):
             if v.shape != shape:
                 raise ValueError(f"{label} must have shape {shape}, got {v.shape}")
 
-        if _is_concrete(axes, tool_rotation, base_rotation, lower, upper):
+        where = "SerialChain"
+        for label, v in (("axes", axes), ("shifts", shifts), ("tool_point", tool_point),
+                         ("tool_rotation", tool_rotation), ("base_rotation", base_rotation),
+                         ("base_position", base_position)):
+            check(where, label, v, None, "finite (no NaN or inf entries)", traced=False)
+        if is_concrete(axes, tool_rotation, base_rotation, lower, upper):
             norms = np.linalg.norm(np.asarray(axes), axis=1)
             bad = np.nonzero(np.abs(norms - 1.0) > 1e-9)[0]
             if bad.size:
                 i = int(bad[0])
                 raise ValueError(
-                    f"axes must be unit vectors: axes[{i}] = {np.asarray(axes[i]).tolist()} "
-                    f"has norm {norms[i]!r}"
+                    f"{where}: axes[{i}]={np.asarray(axes[i]).tolist()} (joint {joint_names[i]!r}) "
+                    f"has norm {norms[i]!r}: must be a unit vector"
                 )
             for label, M in (("tool_rotation", tool_rotation), ("base_rotation", base_rotation)):
                 M = np.asarray(M)
                 if not (np.allclose(M.T @ M, np.eye(3), atol=1e-9) and np.linalg.det(M) > 0):
-                    raise ValueError(f"{label} must be a rotation matrix, got {M.tolist()}")
+                    raise ValueError(f"{where}: {label} must be a rotation matrix, got {M.tolist()}")
             lo, up = np.asarray(lower), np.asarray(upper)
-            if np.any(np.isnan(lo)) or np.any(np.isnan(up)) or np.any(lo > up):
+            bad = np.nonzero(np.isnan(lo) | np.isnan(up) | (lo > up))[0]
+            if bad.size:
+                i = int(bad[0])
                 raise ValueError(
-                    f"joint limits must satisfy lower <= upper, got lower={lo.tolist()}, "
-                    f"upper={up.tolist()}"
+                    f"{where}: joint {joint_names[i]!r} (index {i}) has limits lower={show(lo[i])}, "
+                    f"upper={show(up[i])}: must be numbers (±inf allowed, not NaN) with lower <= upper"
                 )
+        else:  # built from traced values: the same conditions, checked at run time
+            shifts = check(where, "shifts", shifts, None, "finite")
+            tool_point = check(where, "tool_point", tool_point, None, "finite")
+            base_position = check(where, "base_position", base_position, None, "finite")
+            axes = check(where, "axes", axes, lambda a: jnp.abs(jnp.linalg.norm(a, axis=1, keepdims=True) - 1.0) <= 1e-9,
+                         "finite unit vectors")
+            tool_rotation = check(where, "tool_rotation", tool_rotation, _is_rotation, "a rotation matrix")
+            base_rotation = check(where, "base_rotation", base_rotation, _is_rotation, "a rotation matrix")
+            # the limits are data that few methods read: their run-time check rides on the axes
+            axes = eqx.error_if(
+                axes, jnp.any(jnp.isnan(lower) | jnp.isnan(upper) | (lower > upper)),
+                f"{where}: lower, upper: must be joint limits with lower <= upper, not NaN (checked at run time)",
+            )
 
         self.axes = axes
         self.shifts = shifts

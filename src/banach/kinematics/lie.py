@@ -57,7 +57,13 @@ JOINT_TYPES = ("revolute", "prismatic")
 
 def _check_joint_type(joint_type: str) -> None:
     if joint_type not in JOINT_TYPES:
-        raise ValueError(f"joint_type must be one of {JOINT_TYPES}, got {joint_type!r}")
+        raise ValueError(f"joint_type must be one of {JOINT_TYPES}, got joint_type={joint_type!r}")
+
+
+def _check_leading(where: str, name: str, x, shape: tuple) -> None:
+    """A static (trace-time, free) check of the leading dimensions of ``x``."""
+    if tuple(x.shape[: len(shape)]) != shape:
+        raise ValueError(f"{where}: {name} has shape {x.shape}: its leading dimensions must be {shape}")
 
 
 
@@ -73,6 +79,7 @@ def hat(w):
            + e3·[[0,−1,0],[1,0,0],[0,0,0]].
     """
     w = jnp.asarray(w)
+    _check_leading("hat", "w", w, (3,))
     z = jnp.zeros_like(w[0])
     return jnp.stack(
         [
@@ -87,6 +94,7 @@ def vee(S):
     """The vector of a skew matrix (inverse of :func:`hat`); of a general 3×3 matrix, the vector
     of its skew part (S − Sᵀ)/2."""
     S = jnp.asarray(S)
+    _check_leading("vee", "S", S, (3, 3))
     return 0.5 * jnp.stack([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
 
 
@@ -100,6 +108,8 @@ def rodrigues(axis, angle):
     angles keep full relative precision.
     """
     axis = jnp.asarray(axis)
+    if axis.shape != (3,):
+        raise ValueError(f"rodrigues: axis has shape {axis.shape}: must have shape (3,)")
     v = 2 * jnp.sin(angle / 2) ** 2
     eye = jnp.eye(3, dtype=axis.dtype)
     return (1 - v) * eye + jnp.sin(angle) * hat(axis) + v * (axis[:, None] * axis[None, :])

@@ -61,7 +61,10 @@ def _load(path):
 
 
 def _check_joint_elements(root, path: str) -> None:
-    """The parts of every <joint> that the chain needs, with messages naming the joint."""
+    """The parts of every <joint> that the chain needs, with messages naming the joint: name,
+    type, parent and child links that are declared <link>s, 3 finite numbers in origin/axis
+    attributes, and numeric (not NaN) limit bounds."""
+    declared = {link.get("name") for link in root.findall("link")}
     for k, joint in enumerate(root.findall("joint")):
         name = joint.get("name")
         label = f"joint {name!r}" if name else f"joint #{k + 1} (no name)"
@@ -74,6 +77,8 @@ def _check_joint_elements(root, path: str) -> None:
             el = joint.find(tag)
             if problem is None and (el is None or not el.get("link")):
                 problem = f'has no <{tag} link="..."/>'
+            elif problem is None and el.get("link") not in declared:
+                problem = f'has <{tag} link="{el.get("link")}"/>: no <link name="{el.get("link")}"> is declared'
         for tag, attrs in (("origin", ("xyz", "rpy")), ("axis", ("xyz",))):
             el = joint.find(tag)
             for attr in attrs:
@@ -85,6 +90,16 @@ def _check_joint_elements(root, path: str) -> None:
                         values = []
                     if len(values) != 3 or not all(np.isfinite(values)):
                         problem = f'has <{tag} {attr}="{text}">: need 3 finite numbers'
+        limit = joint.find("limit")
+        for attr in ("lower", "upper"):
+            text = None if limit is None else limit.get(attr)
+            if problem is None and text is not None:
+                try:
+                    value = float(text)
+                except ValueError:
+                    value = float("nan")
+                if np.isnan(value):
+                    problem = f'has <limit {attr}="{text}">: need a number (not NaN)'
         if problem is not None:
             raise ValueError(f"malformed URDF {path!r}: {label} {problem}")
 
@@ -145,6 +160,9 @@ def chain_from_urdf(path, base_link: str, tip_link: str) -> SerialChain:
     joint on the path, a zero axis, or a path without movable joints.
     """
     path = os.fspath(path)
+    for label, link in (("base_link", base_link), ("tip_link", tip_link)):
+        if not isinstance(link, str):
+            raise TypeError(f"chain_from_urdf: {label}={link!r}: must be a link name (str)")
     robot = _load(path)
     joints = _path_joints(robot, base_link, tip_link, path)
 
