@@ -49,7 +49,8 @@ def show(value) -> str:
     if v.size == 1 and v.dtype.kind in "biuf":
         return repr(v.dtype.type(v.reshape(())).item())
     if v.dtype.kind in "biuf":
-        return np.array2string(v, threshold=8, edgeitems=3, separator=", ")
+        text = np.array2string(v, threshold=6, edgeitems=2, separator=", ", max_line_width=10**6)
+        return " ".join(text.split())  # one line
     return repr(value)
 
 
@@ -81,7 +82,7 @@ def check(where: str, name: str, value, ok=None, allowed: str = "a finite number
         good = (np.isfinite(v) if finite else True) & (True if ok is None else np.asarray(ok(v), dtype=bool))
     if not np.all(good):
         entry = ""
-        if v.ndim:
+        if v.size > 1:
             i = tuple(int(k) for k in np.argwhere(~good)[0])
             entry = f" ({name}[{', '.join(map(str, i))}]={show(v[i])})"
         raise ValueError(f"{where}: {name}={show(value)}{entry}: must be {allowed}")

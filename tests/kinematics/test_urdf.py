@@ -290,6 +290,36 @@ def test_small_chain_features(tmp_path):
             "tip",
             r"joint 'j3' has a zero axis",
         ),
+        (  # a joint pointing at a link that is not declared (issue 19 §2)
+            SMALL.format(side_type="fixed").replace('<child link="side"/>', '<child link="ghost"/>'),
+            "base",
+            "tip",
+            r"joint 'j_side' has <child link=\"ghost\"/>: no <link name=\"ghost\"> is declared",
+        ),
+        (
+            SMALL.format(side_type="fixed").replace('<parent link="c"/>', '<parent link="cc"/>'),
+            "base",
+            "tip",
+            r"joint 'j3' has <parent link=\"cc\"/>: no <link name=\"cc\"> is declared",
+        ),
+        (  # a NaN limit: the message names the joint
+            SMALL.format(side_type="fixed").replace('lower="-1" upper="1"', 'lower="nan" upper="1"'),
+            "base",
+            "tip",
+            r"joint 'j3' has <limit lower=\"nan\">: need a number \(not NaN\)",
+        ),
+        (
+            SMALL.format(side_type="fixed").replace('lower="-1" upper="1"', 'lower="-1" upper="one"'),
+            "base",
+            "tip",
+            r"joint 'j3' has <limit upper=\"one\">: need a number",
+        ),
+        (  # crossed limits reach SerialChain, which names the joint
+            SMALL.format(side_type="fixed").replace('lower="-1" upper="1"', 'lower="1" upper="-1"'),
+            "base",
+            "tip",
+            r"joint 'j3' \(index 2\) has limits lower=1.0, upper=-1.0",
+        ),
     ],
 )
 def test_bad_urdf_input(tmp_path, text, base, tip, match):
