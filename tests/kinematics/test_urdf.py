@@ -249,6 +249,11 @@ def test_small_chain_features(tmp_path):
         np.testing.assert_allclose(p[k], T[:3, 3], rtol=0, atol=1e-14)
 
 
+def _edited(old, new, match):
+    """A bad-input case: SMALL (side joint fixed) with ``old`` replaced by ``new``, base to tip."""
+    return SMALL.format(side_type="fixed").replace(old, new), "base", "tip", match
+
+
 @pytest.mark.parametrize(
     "text, base, tip, match",
     [
@@ -290,36 +295,16 @@ def test_small_chain_features(tmp_path):
             "tip",
             r"joint 'j3' has a zero axis",
         ),
-        (  # a joint pointing at a link that is not declared (issue 19 §2)
-            SMALL.format(side_type="fixed").replace('<child link="side"/>', '<child link="ghost"/>'),
-            "base",
-            "tip",
-            r"joint 'j_side' has <child link=\"ghost\"/>: no <link name=\"ghost\"> is declared",
-        ),
-        (
-            SMALL.format(side_type="fixed").replace('<parent link="c"/>', '<parent link="cc"/>'),
-            "base",
-            "tip",
-            r"joint 'j3' has <parent link=\"cc\"/>: no <link name=\"cc\"> is declared",
-        ),
-        (  # a NaN limit: the message names the joint
-            SMALL.format(side_type="fixed").replace('lower="-1" upper="1"', 'lower="nan" upper="1"'),
-            "base",
-            "tip",
-            r"joint 'j3' has <limit lower=\"nan\">: need a number \(not NaN\)",
-        ),
-        (
-            SMALL.format(side_type="fixed").replace('lower="-1" upper="1"', 'lower="-1" upper="one"'),
-            "base",
-            "tip",
-            r"joint 'j3' has <limit upper=\"one\">: need a number",
-        ),
-        (  # crossed limits reach SerialChain, which names the joint
-            SMALL.format(side_type="fixed").replace('lower="-1" upper="1"', 'lower="1" upper="-1"'),
-            "base",
-            "tip",
-            r"joint 'j3' \(index 2\) has limits lower=1.0, upper=-1.0",
-        ),
+        # a joint pointing at a link that is not declared (issue 19 §2)
+        _edited('<child link="side"/>', '<child link="ghost"/>',
+                r"joint 'j_side' has <child link=\"ghost\"/>: no <link name=\"ghost\"> is declared"),
+        _edited('<parent link="c"/>', '<parent link="cc"/>',
+                r"joint 'j3' has <parent link=\"cc\"/>: no <link name=\"cc\"> is declared"),
+        # a NaN or non-numeric limit; crossed limits reach SerialChain: the messages name the joint
+        _edited('lower="-1" upper="1"', 'lower="nan" upper="1"',
+                r"joint 'j3' has <limit lower=\"nan\">: need a number \(not NaN\)"),
+        _edited('lower="-1" upper="1"', 'lower="-1" upper="one"', r"joint 'j3' has <limit upper=\"one\">: need a number"),
+        _edited('lower="-1" upper="1"', 'lower="1" upper="-1"', r"joint 'j3' \(index 2\) has limits lower=1.0, upper=-1.0"),
     ],
 )
 def test_bad_urdf_input(tmp_path, text, base, tip, match):
