@@ -72,7 +72,7 @@ class AdaptiveController(eqx.Module):
         if self.law.order != self.model.order:
             raise ValueError(
                 f"{where}: law.order={self.law.order}: must equal model.order={self.model.order} "
-                f"(the law prescribes the model's highest derivative; {type(self.model).declared()})"
+                f"(the law prescribes the model's highest derivative; {type(self.model)._declared()})"
             )
         if self.deformation is not None and not callable(self.deformation):
             raise TypeError(
@@ -171,13 +171,13 @@ def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal,
             raise ValueError(
                 f"{where}: controller.model.{name}={getattr(model, name)} != plant.{name}="
                 f"{getattr(plant, name)}: the model must describe the plant "
-                f"({type(model).declared()}; {type(plant).declared()})"
+                f"({type(model)._declared()}; {type(plant)._declared()})"
             )
     u = jax.eval_shape(model.inverse, t0, x0, jax.ShapeDtypeStruct((model.n_dof,), jnp.float64))
     if u.shape != (model.n_u,):
         raise ValueError(
             f"{where}: {type(model).__name__}.inverse returns shape {u.shape}: must be "
-            f"({model.n_u},) = (n_u,) ({type(model).declared()})"
+            f"({model.n_u},) = (n_u,) ({type(model)._declared()})"
         )
     nominal = jnp.asarray(nominal, dtype=jnp.float64)
     k, n = controller.law.order, plant.n_dof

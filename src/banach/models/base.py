@@ -58,7 +58,7 @@ class Plant(eqx.Module):
                 raise TypeError(f"{cls.__name__}: {name}={value!r}: must be an int >= 1 (a class variable)")
 
     @classmethod
-    def declared(cls) -> str:
+    def _declared(cls) -> str:
         """Text naming ``order``, ``n_dof`` and ``n_u``, and which of them the class inherits
         from :class:`Plant`'s defaults (for error messages)."""
         own = set().union(*(vars(c) for c in cls.__mro__ if c is not Plant and issubclass(c, Plant)))
@@ -126,7 +126,7 @@ def check_state(where: str, plant: Plant, x, t=0.0, name: str = "x0"):
     if x.shape != (n,):
         raise ValueError(
             f"{where}: {name} has shape {x.shape}: must have shape ({n},), the state "
-            f"[q, ..., q^(order-1)] of length order*n_dof ({type(plant).declared()})"
+            f"[q, ..., q^(order-1)] of length order*n_dof ({type(plant)._declared()})"
         )
     x = check(where, name, x, None, "finite (no NaN or inf entries)")
     u = jax.ShapeDtypeStruct((plant.n_u,), jnp.float64)
@@ -135,11 +135,11 @@ def check_state(where: str, plant: Plant, x, t=0.0, name: str = "x0"):
     except Exception as exc:  # noqa: BLE001 (any failure of the user's response)
         raise ValueError(
             f"{where}: {type(plant).__name__}.response(t, x, u) fails for x of shape ({n},) and u "
-            f"of shape ({plant.n_u},) ({type(plant).declared()}): {type(exc).__name__}: {exc}"
+            f"of shape ({plant.n_u},) ({type(plant)._declared()}): {type(exc).__name__}: {exc}"
         ) from exc
     if getattr(r, "shape", None) != (plant.n_dof,):
         raise ValueError(
             f"{where}: {type(plant).__name__}.response returns shape {getattr(r, 'shape', r)} for u "
-            f"of shape ({plant.n_u},): must be ({plant.n_dof},) = (n_dof,) ({type(plant).declared()})"
+            f"of shape ({plant.n_u},): must be ({plant.n_dof},) = (n_dof,) ({type(plant)._declared()})"
         )
     return x
