@@ -67,6 +67,7 @@ from banach.batch import sharded_vmap
 from banach.control.fpi import FPIJacobianTranspose, FPISigma
 from banach.control.horizon import HorizonContext, HorizonProblem
 from banach.control.solvers import CONVERGED, DIVERGED, STATUS_NAMES, ReferenceNLP
+from banach.solve import Anderson
 
 from .common import Result, blocked, measure, ms, target_met
 
@@ -459,6 +460,48 @@ def hvp_rows(case: Case, repeat: int) -> list[Result]:
 
 
 # ------------------------------------------------------------------------------------------------
+# Anderson acceleration of the FPI solvers (banach.solve.Anderson), at equal accuracy
+# ------------------------------------------------------------------------------------------------
+ANDERSON_MEMORY = 5
+
+
+def anderson_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sigma")) -> list[Result]:
+    """Plain vs Anderson-accelerated FPI on the case's horizon, each stopped at the same ‖∇Φ‖.
+
+    Two accuracies: the plain solver's own ‖∇Φ‖ after the experiment's budget (what the thesis
+    runs), and a tenth of it, each within ``budget`` iterations (``loop="while"``); a solver that
+    does not reach one gets no ratio. The ratio is the
+    plain solver's time over the accelerated one's; iterations are in the row's extra.
+    """
+    problem, ctx = case.problem, case.context()
+    z0 = case.start(ctx)
+    out = []
+    for form in forms:
+        make = case.jt if form == "jt" else case.sigma
+        thesis = _report(case.jitted(form, make())(ctx, z0)[1])
+        for label, target in (("budget", thesis["grad_norm"]), ("budget-tenth", thesis["grad_norm"] / 10)):
+            plain_s = make(n_iter=budget, tol=target, loop="while")
+            acc_s = Anderson(make(n_iter=budget, tol=target, loop="while"), memory=ANDERSON_MEMORY)
+            f_plain = case.jitted(f"{form}-plain-{label}", plain_s)
+            f_acc = case.jitted(f"{form}-anderson-{label}", acc_s)
+            rp, ra = _report(f_plain(ctx, z0)[1]), _report(f_acc(ctx, z0)[1])
+            reached = {k: r["status"] == STATUS_NAMES[CONVERGED] for k, r in (("plain", rp), ("anderson", ra))}
+            times = measure({"plain": partial(f_plain, ctx, z0), "anderson": partial(f_acc, ctx, z0)}, repeat)
+            tp, ta = times["plain"]["median_s"], times["anderson"]["median_s"]
+            note = (f"to norm(gradPhi) <= {target:.3g}: plain {rp['iterations']} it. ({rp['status']}), Anderson m = "
+                    f"{ANDERSON_MEMORY} {ra['iterations']} it. ({ra['status']})")
+            both = all(reached.values())
+            out.append(Result(f"{NAME}/anderson/{case.name}/{form}-{label}", ms(ta), "ms",
+                              f"the plain FPI-{form} to the same norm(gradPhi)", tp / ta if both else None,
+                              note=note if both else note + "; NOT BOTH REACHED THE TARGET: no ratio",
+                              extra={"case": case.name, "form": form, "target_grad_norm": target, "budget": budget,
+                                     "memory": ANDERSON_MEMORY, "banach_ms": ms(ta), "reference_ms": ms(tp),
+                                     "plain_report": rp, "anderson_report": ra, "reached": reached,
+                                     "repeat": repeat}))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
 def run(repeat: int, cases=CASES, batch: int = BATCH, budget: int = BUDGET,
         batch_cases=("vdp-G10", "vdp-G12")) -> list[Result]:
     out = []
@@ -471,6 +514,7 @@ def run(repeat: int, cases=CASES, batch: int = BATCH, budget: int = BUDGET,
             continue
         out += solver_rows(case, repeat, budget)
         out += hvp_rows(case, repeat)
+        out += anderson_rows(case, repeat, budget)
         if name in batch_cases:
             out += batch_rows(case, repeat, batch)
     return out
