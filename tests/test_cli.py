@@ -272,6 +272,38 @@ def test_bad_input_exit_2_one_line_nothing_written(dummy, runner, tmp_path, monk
     assert entries(tmp_path) == []  # no out/, no results/, no temporary directory
 
 
+HUGE = "9" * 400
+
+
+@pytest.mark.parametrize("how", ["set", "config", "seed"])
+def test_huge_integer_is_bad_input(dummy, runner, tmp_path, monkeypatch, how):
+    """An integer of hundreds of digits (float() of it overflows): exit 2, one line naming the key,
+    the value abbreviated and what is allowed; never an OverflowError."""
+    from banach import experiments
+
+    monkeypatch.chdir(tmp_path)
+    args = ["run", NAME, "--out", str(tmp_path / "out")]
+    key, allowed = "horizon", "an integer in [1, 10000]"
+    if how == "set":
+        args += ["--set", f"horizon={HUGE}"]
+    elif how == "config":
+        (tmp_path / "c.toml").write_text(f"horizon = {HUGE}\n")
+        args += ["--config", str(tmp_path / "c.toml")]
+    else:
+        seeded = type("Seeded", (Dummy,), {"name": "seeded", "params": Dummy.params + (
+            Param("seed", 0, doc="random seed", low=0),)})()
+        monkeypatch.setattr(experiments, "_registered", {**experiments._registered})
+        experiments.register(seeded)  # the copy above is dropped after the test
+        args = ["run", "seeded", "--out", str(tmp_path / "out"), "--seed", HUGE]
+        key, allowed = "seed", "an integer >= 0"
+    r = invoke(runner, *args)
+    assert r.exit_code == 2, r.stderr
+    (line,) = r.stderr.splitlines()
+    assert line.startswith(f"banach: error: parameter {key}=999999") and f"must be {allowed}" in line
+    assert "characters)" in line and len(line) < 160
+    assert not (tmp_path / "out").exists()
+
+
 def test_bad_config_files(dummy, runner, tmp_path):
     out = tmp_path / "out"
     cases = {

@@ -66,6 +66,28 @@ def test_param_rejects_with_one_line_message(param, value, message):
     assert "\n" not in str(e.value)
 
 
+HUGE = "9" * 400  # an integer of hundreds of digits: float() of it overflows
+
+
+@pytest.mark.parametrize("param, value, allowed", [
+    (Param("h", 20, low=1, high=10_000), HUGE, "an integer in [1, 10000]"),
+    (Param("h", 20, low=1, high=10_000), int(HUGE), "an integer in [1, 10000]"),
+    (Param("n", 0, low=0), HUGE, "an integer >= 0"),
+    (Param("n", 0, low=0), int(HUGE), "an integer >= 0"),
+    (Param("n", 0, low=0), 2**63, "an integer >= 0 (a 64-bit integer)"),
+    (Param("x", 1.0), int(HUGE), "a finite number"),
+    (Param("x", 1.0), HUGE, "a finite number"),
+    (Param("h", 20), "1" * 5000, "an integer"),  # beyond int()'s digit limit as well
+])
+def test_param_huge_integers_are_bad_input(param, value, allowed):
+    with pytest.raises(BadInput) as e:
+        param.validate(value)
+    text = str(e.value)
+    assert text.startswith(f"parameter {param.name}=") and f"must be {allowed}" in text
+    assert len(text) < 150 and "\n" not in text  # the value abbreviated
+    assert "characters)" in text or str(value) in text
+
+
 def test_param_validate_typed_values():
     n = Param("n", 20, low=1)
     assert n.validate(np.int64(3)) == 3 and type(n.validate(np.int64(3))) is int

@@ -69,6 +69,18 @@ def _fmt(x: float | int) -> str:
     return repr(x)
 
 
+_ABBREV = 40
+
+
+def _abbrev(value: Any) -> str:
+    """``repr(value)``, its middle cut out when longer than 40 characters (a number of hundreds
+    of digits stays a one-line message): ``'1234567890123456…7890 (300 characters)'``."""
+    text = repr(value)
+    if len(text) <= _ABBREV:
+        return text
+    return f"{text[:24]}…{text[-8:]} ({len(text)} characters)"
+
+
 @dataclass(frozen=True)
 class Param:
     """One experiment parameter: its thesis default, unit, documentation and allowed values.
@@ -139,9 +151,9 @@ class Param:
             text += " other than " + ", ".join(_fmt(x) for x in self.exclude)
         return text
 
-    def _bad(self, value: Any) -> BadInput:
+    def _bad(self, value: Any, also: str = "") -> BadInput:
         unit = f" (in {self.unit})" if self.unit else ""
-        return BadInput(f"parameter {self.name}={value!r}: must be {self.allowed()}{unit}")
+        return BadInput(f"parameter {self.name}={_abbrev(value)}: must be {self.allowed()}{also}{unit}")
 
     # ---------------------------------------------------------------- parsing
     def parse(self, text: str) -> float | int | str | bool:
@@ -178,6 +190,8 @@ class Param:
                 raise self._bad(text) from None
         else:
             value = text
+        if isinstance(value, float) and math.isinf(value) and "inf" not in s.lower():
+            raise self._bad(text)  # digits beyond any float: name them as typed, not as inf
         return self.validate(value)
 
     def validate(self, value: Any) -> float | int | str | bool:
@@ -213,7 +227,10 @@ class Param:
                     value = value.item()
                 else:
                     raise self._bad(value)
-            x = float(value)
+            try:
+                x = float(value)
+            except OverflowError:  # an integer of hundreds of digits: beyond any float
+                raise self._bad(value) from None
             if not math.isfinite(x):
                 raise self._bad(value)
             if kind is int:
@@ -223,6 +240,8 @@ class Param:
                     out = int(x)
                 else:
                     raise self._bad(value)
+                if not -(2**63) <= out < 2**63:  # numpy, JAX and netCDF hold 64 bits at most
+                    raise self._bad(value, " (a 64-bit integer)")
             else:
                 out = x
             if self.low is not None and (
