@@ -583,3 +583,22 @@ def test_quick_compilation_adds_its_flags_and_never_overrides_the_users(monkeypa
     monkeypatch.setenv("XLA_FLAGS", "")
     cli_module._quick_compilation()
     assert os.environ["XLA_FLAGS"] == ""
+
+
+def test_t1dm_blow_up_is_a_reported_divergence(tmp_path):
+    """A meal rate of 1e300 g/min blows every T1DM run up: exit 0, each run `diverged` with its
+    `diverged_at`, claims not evaluated, and stderr empty (no traceback, no NumPy warning)."""
+    out = tmp_path / "t1dm"
+    meals = json.dumps([{"start": 5, "duration": 15, "rate": 1e300}])
+    p = subprocess.run(
+        [sys.executable, "-m", "banach", "run", "t1dm-rhc", "--quick", "--out", str(out),
+         "--set", "t_end=200", "--set", f"meals={meals}"],
+        cwd=tmp_path, env={**os.environ, "JAX_PLATFORMS": "cpu"}, capture_output=True, text=True,
+        timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr == ""
+    s = strict_json((out / "summary.json").read_text())
+    assert s["runs"] and all(r["status"] == "diverged" and r["diverged_at"] for r in s["runs"].values())
+    assert all(c["holds"] is None for c in s["claims"])
+    assert p.stdout.splitlines() == [f"{out}: 0/{len(s['claims'])} claims hold ({len(s['claims'])} not "
+                                     f"evaluated); {len(s['runs'])}/{len(s['runs'])} runs diverged"]

@@ -580,6 +580,96 @@ def test_every_experiment_has_a_dt_check():
 DT_CHECK_PENDING: dict[str, str] = {}
 
 
+# ------------------------------------------------------------------------------ every run diverged
+class _NaNMetrics(dict):
+    """A diverged run's metrics: every metric NaN (as a run that diverged at once has them)."""
+
+    def __missing__(self, key):
+        return math.nan
+
+    def get(self, key, default=None):
+        return math.nan
+
+
+def _nan(*shape):
+    return np.full(shape, math.nan)
+
+
+#: what a claims function reads from ``result.extra`` besides the runs, as an all-diverged run
+#: leaves it (NaN data); experiments not listed read only the runs
+_DIVERGED_EXTRA = {
+    "lti-rhc": lambda p: {"sweep": [int(n) for n in p["sweep_horizons"].split(",")]},
+    "ik-8axis": lambda p: {"raw": {n: {"q": _nan(5, 8)} for n in ("identity", "pose-half", "block-q7q8")}},
+    "ik-compare": lambda p: {"paths": {"panda": {"model_err": _nan(5), "sigma_min_q_a": math.nan,
+                                                 "sigma_min_q_b": math.nan}},
+                             "sweep": [1.0, 5.0, 20.0]},
+}
+
+
+def _diverged() -> RunResult:
+    return RunResult(status="diverged", diverged_at={"horizon": 0, "step": 0}, metrics=_NaNMetrics())
+
+
+def _claims_with_every_run_diverged(exp):
+    """``exp.claims`` on a result whose every run diverged with NaN metrics: the runs its
+    ``plans``/``plan`` or its module's ``RUNS`` name; a run the claims ask for that is not there
+    yet is added (the KeyError names it) and the claims are called again."""
+    params = exp.defaults()
+    plans = getattr(exp, "plans", None) or getattr(exp, "plan", None)
+    names = plans(params) if plans is not None else getattr(sys.modules[type(exp).__module__], "RUNS", ())
+    runs = {n: _diverged() for n in names}
+    extra = _DIVERGED_EXTRA.get(exp.name, lambda p: {})(params)
+    for _ in range(1000):
+        result = ExperimentResult(runs=dict(runs), extra=extra)
+        try:
+            return exp.claims(result, params), runs
+        except KeyError as e:
+            name = e.args[0]
+            if not isinstance(name, str) or name in runs:
+                raise
+            runs[name] = _diverged()
+    raise AssertionError(f"{exp.name}: the claims kept asking for more runs")
+
+
+def test_every_experiment_claims_survive_every_run_diverging():
+    """Every built-in experiment's claims, with every run diverged and every metric NaN: no
+    exception, no warning, claims of the contract (``holds`` null where ``measured`` is)."""
+    import warnings
+
+    from banach.experiments import registry
+    from banach.results import _claims
+
+    for name, exp in registry().items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            claims, runs = _claims_with_every_run_diverged(exp)
+        assert runs, f"{name}: the claims read no run"
+        checked = _claims(claims, name)  # what write_experiment checks: ids, holds, strict JSON
+        assert checked, f"{name}: no claims"
+        for c in checked:
+            assert c["measured"] is not None or c["holds"] is None, (name, c["id"])
+
+
+def test_t1dm_metrics_of_a_run_without_a_valid_step_have_every_key():
+    """A T1DM run that diverges at once (no valid step) has the metrics of one that did not, NaN:
+    its claims read them (it was `KeyError: 'min_G'`, exit 3)."""
+    from types import SimpleNamespace
+
+    from banach.experiments import t1dm_rhc
+
+    exp = t1dm_rhc.EXPERIMENT
+    p = exp.defaults()
+    loop, bounds = exp._loop(p, 1, False, True, False, 1.0)
+    n = 4
+    reports = {"status": np.array([3]), "iterations": np.array([7]), "constraint_residual": np.array([0.0])}
+    ok = SimpleNamespace(valid=np.ones(n, bool), x=np.full((n, 7), 100.0), t=np.arange(n, dtype=float),
+                         u=np.ones((n, 1)), reports=reports, compile_s=0.0, run_s=0.0)
+    dead = SimpleNamespace(**{**vars(ok), "valid": np.zeros(n, bool), "x": _nan(n, 7)})
+    good, bad = (t1dm_rhc._metrics(r, loop.plant, bounds, p) for r in (ok, dead))
+    assert set(bad) == set(good)
+    assert math.isnan(bad["min_G"]) and math.isnan(bad["time_in_range_pct"]) and good["min_G"] == 100.0
+
+
 # ------------------------------------------------------------------------------ --jobs
 def _extra_modules(tmp_path, monkeypatch, **modules) -> None:
     """Experiment modules ``name -> source`` importable by `banach run` children
@@ -727,3 +817,17 @@ def _processes_mentioning(text: str) -> list[str]:
         if any(text.encode() in a for a in args):
             found.append(b" ".join(args).decode(errors="replace"))
     return found
+
+
+def test_metrics_of_a_blown_up_or_empty_run_warn_nothing():
+    """The RMS of a run that blew up is inf and that of no step NaN, without a NumPy warning
+    (a run that exits 0 leaves stderr empty)."""
+    import warnings
+
+    from banach.experiments import lti_rhc, vdp_fpi_rhc
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for rms in (lti_rhc._rms, vdp_fpi_rhc._rms):
+            assert rms(np.array([1e200, 1.0])) == math.inf
+            assert math.isnan(rms(np.array([])))

@@ -225,7 +225,8 @@ def _ratio(a, b):
 
 def _rms(x):
     x = np.asarray(x)
-    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+    with np.errstate(over="ignore"):  # a run that blew up: x**2 overflows, its RMS is inf (a result)
+        return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
 
 
 def _metrics(r: RHCResult, horizon: int) -> dict:

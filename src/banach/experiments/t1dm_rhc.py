@@ -625,8 +625,13 @@ def _metrics(r: RHCResult, plant: T1DM, bounds, p) -> dict:
     v = r.valid
     G = r.x[v, 4]
     t_end = r.t[-1]
-    out = clinical.glucose_metrics(G) if G.size else {}
-    out |= clinical.insulin_metrics(r.u[v, 0], p["dt"], *bounds) if G.size else {}
+    # a run that blew up has G so large that its SD overflows to inf: that is its result
+    with np.errstate(over="ignore", invalid="ignore"):
+        if G.size and np.all(G > 0):
+            out = clinical.glucose_metrics(G) | clinical.insulin_metrics(r.u[v, 0], p["dt"], *bounds)
+        else:  # no valid step (diverged at once) or G <= 0: the same metrics (claims read them), NaN
+            out = dict.fromkeys(clinical.glucose_metrics(np.ones(1))
+                                | clinical.insulin_metrics(np.ones(1), p["dt"], *bounds), float("nan"))
     ok = np.isin(r.reports["status"], (CONVERGED, STALLED))
     out |= {
         "premeal_max_dev": _premeal_dev(G, p, t_end, p["dt"]) if G.size else float("nan"),

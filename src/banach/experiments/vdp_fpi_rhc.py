@@ -116,7 +116,8 @@ def _compare(problem, fpi, reference, t0, x0, y_nom, z_start, z):
 
 def _rms(x) -> float:
     x = np.asarray(x)
-    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+    with np.errstate(over="ignore"):  # a run that blew up: x**2 overflows, its RMS is inf (a result)
+        return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
 
 
 def _med(x) -> float:
@@ -179,7 +180,8 @@ def run_metrics(r: RHCResult, cmp: dict | None, valid_h: np.ndarray) -> dict:
             "position_distance_max": _max(cmp["position_distance"]),
             "control_distance_median": _med(cmp["control_distance"]),
             "reference_grad_norm_max": _max(cmp["ref_grad_norm"]),
-            "reference_optimal_fraction": float(np.mean(np.isin(cmp["ref_status"], (0, 2)))),
+            "reference_optimal_fraction": float(np.mean(np.isin(cmp["ref_status"], (0, 2))))
+            if np.size(cmp["ref_status"]) else float("nan"),  # no horizon compared: no mean (and no warning)
             "jtj_condition": _med(cmp["jtj_eig_min"] / cmp["jtj_eig_max"]),
             "jtj_eig_max_median": _med(cmp["jtj_eig_max"]),
             "hess_eig_min_median": _med(cmp["hess_eig_min"]),
