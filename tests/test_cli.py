@@ -54,7 +54,7 @@ class Dummy(Experiment):
             "ok",
             doc="what the dummy does",
             choices=("ok", "diverge", "raise", "interrupt", "terminate", "fail_write",
-                     "interrupt_write", "no_units", "sleep"),
+                     "interrupt_write", "no_units", "sleep", "finalizers"),
         ),
         Param("plot", True, doc="write the figure"),
         Param("marker", "", doc="a file touched when run starts (for the signal test)"),
@@ -75,6 +75,12 @@ class Dummy(Experiment):
             raise _Terminated
         if mode == "sleep":
             time.sleep(60)
+        if mode == "finalizers":  # ~3 s mostly inside __del__, where a signal's exception is lost
+            progress.start(3000, "finalizers")
+            for _ in range(3000):
+                obj = _SlowDel()
+                del obj
+                progress.advance()
         n = params["horizon"]
         t = np.arange(n) * params["dt"]
         runs = {}
@@ -138,6 +144,13 @@ class Dummy(Experiment):
 
 
 EXPERIMENT = Dummy()
+
+
+class _SlowDel:
+    def __del__(self):
+        end = time.perf_counter() + 1e-3
+        while time.perf_counter() < end:
+            pass
 
 
 # ------------------------------------------------------------------------------ fixtures/helpers
@@ -528,8 +541,9 @@ def test_subprocess_exit_codes_and_stderr(tmp_path):
     assert entries(tmp_path) == ["diverge"]  # nothing from the failed run
 
 
-def sigint_when_started(cmd, marker: pathlib.Path, *, cwd, env) -> tuple[int, str]:
-    """Start ``cmd``, send SIGINT (a real Ctrl-C) once it has written ``marker``; (status, stderr)."""
+def sigint_when_started(cmd, marker: pathlib.Path, *, cwd, env, delay: float = 0.0) -> tuple[int, str]:
+    """Start ``cmd``, send SIGINT (a real Ctrl-C) ``delay`` s after it has written ``marker``;
+    (status, stderr)."""
     # SIGINT at its default in the child, as under a terminal: a shell running this suite in the
     # background (no job control) starts it with SIGINT ignored, and Python keeps it ignored
     p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -540,6 +554,7 @@ def sigint_when_started(cmd, marker: pathlib.Path, *, cwd, env) -> tuple[int, st
             assert p.poll() is None, p.communicate()
             assert time.monotonic() < deadline
             time.sleep(0.02)
+        time.sleep(delay)
         p.send_signal(signal.SIGINT)
         _, stderr = p.communicate(timeout=120)
     finally:
@@ -563,6 +578,31 @@ def test_subprocess_ctrl_c_leaves_previous_dir(dummy, runner, tmp_path):
     assert stderr.splitlines() == ["banach: interrupted"]
     assert snapshot(out) == before
     assert entries(tmp_path) == ["out", "started"]
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
+def test_subprocess_sigint_at_random_times_is_never_lost(dummy, runner, tmp_path):
+    """SIGINT at random times while the run spends its time in ``__del__`` methods, where the
+    interpreter drops a KeyboardInterrupt ("Exception ignored"): every time exit 130, the
+    previous DIR untouched (the run checks the signal at each progress step and before it
+    renames its output into place)."""
+    import random
+
+    out = tmp_path / "out"
+    run_ok(runner, out, "--set", "plot=false")
+    before = snapshot(out)
+    rng = random.Random(19)
+    for trial in range(4):
+        marker = tmp_path / f"started{trial}"
+        delay = rng.uniform(0.0, 1.5)
+        returncode, stderr = sigint_when_started(
+            [sys.executable, "-m", "banach", "run", NAME, "--out", str(out), "--force",
+             "--set", "mode=finalizers", "--set", "plot=false", "--set", f"marker={marker}"],
+            marker, cwd=tmp_path, env=env_with_dummy(), delay=delay)
+        assert returncode == 130, (trial, delay, stderr)
+        assert stderr.splitlines() == ["banach: interrupted"], stderr  # no "Exception ignored"
+        assert snapshot(out) == before, (trial, delay)
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("started")) == ["out"]
 
 
 def test_quick_compilation_adds_its_flags_and_never_overrides_the_users(monkeypatch):

@@ -304,12 +304,12 @@ def test_a_lost_sigterm_still_writes_nothing(dummies, tmp_path, monkeypatch):
     out = tmp_path / "res"
     assert invoke("reproduce", "--out", str(out), "--only", "tiny-b").exit_code == 0
     snap = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    monkeypatch.setattr(cli, "_sigterm_received", [])
+    monkeypatch.setattr(cli, "_signals_received", [])
     run = dummies["tiny-b"].run
 
     def swallowed_sigterm(params, quick, progress):
         with contextlib.suppress(KeyboardInterrupt):  # what "Exception ignored" amounts to
-            cli._on_sigterm(15, None)
+            cli._on_signal(15, None)
         return run(params, quick, progress)
 
     monkeypatch.setattr(dummies["tiny-b"], "run", swallowed_sigterm)
@@ -804,6 +804,60 @@ def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word
     assert after == before
     assert sorted(q.name for q in out.iterdir()) == ["report.html", "tiny-one", "tiny-two"]
     assert not _processes_mentioning(str(out)), "a `banach run` child outlived reproduce"
+
+
+def _children(pid: int) -> list[int]:
+    """The live (not zombie) processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if fields[0] != "Z" and int(fields[1]) == pid:
+                out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    with contextlib.suppress(OSError, IndexError):
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux /proc")
+def test_children_die_with_a_killed_reproduce(tmp_path, monkeypatch):
+    """`kill -9` of `banach reproduce --jobs 2`: its `banach run` children end too (they do not
+    finish and replace DIR/<name> behind a stale report.html); DIR stays as it was."""
+    import signal
+    import subprocess
+
+    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    marker = tmp_path / "started"
+    p = subprocess.Popen([sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force",
+                          "--jobs", "2", "--only", "tiny-one,tiny-two"], cwd=tmp_path,
+                         env=dict(os.environ, **{SLEEP_MARKER: str(marker)}),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 180
+        while not marker.exists() or len(_children(p.pid)) < 2:
+            assert p.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        children = _children(p.pid)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        deadline = time.monotonic() + 60
+        while any(_alive(c) for c in children):
+            assert time.monotonic() < deadline, "a `banach run` child outlived its killed parent"
+            time.sleep(0.05)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+    assert sorted(q.name for q in out.iterdir()) == ["report.html", "tiny-one", "tiny-two"]
 
 
 def _processes_mentioning(text: str) -> list[str]:

@@ -35,7 +35,7 @@ import click
 from . import __version__
 from .experiments import get, in_process_only, registry
 from .experiments.base import BadInput, Experiment, NullProgress, Progress
-from .jobs import Finished, Job, PipeProgress, cpu_count, run_jobs
+from .jobs import PARENT_ENV, Finished, Job, PipeProgress, cpu_count, run_jobs
 from .results import (
     check_creatable,
     check_output_dir,
@@ -458,19 +458,46 @@ def _is_open(fd: int) -> bool:
     return True
 
 
+class _Checked:
+    """A :class:`Progress` that first raises a signal whose exception was lost (:func:`_check_signals`),
+    so that a run stops at its next progress step."""
+
+    def __init__(self, progress: Progress) -> None:
+        self._progress = progress
+
+    def start(self, total: int, description: str) -> None:
+        _check_signals()
+        self._progress.start(total, description)
+
+    def advance(self, n: int = 1) -> None:
+        _check_signals()
+        self._progress.advance(n)
+
+
+def _commit() -> None:
+    """Called by write_experiment just before it renames the finished output into place: the
+    last point where a signal (even one whose exception was lost) cancels the run; from here on
+    a signal is only recorded (:func:`_on_signal`), so the rename is never half done."""
+    _check_signals()
+    _committing[0] = True
+
+
 def _run_one(exp: Experiment, params: dict, half: dict | None, quick: bool, outdir: str,
              force: bool, progress: Progress) -> dict:
     """Run ``exp`` (and its Δt/2 rerun when ``half`` is given), write ``outdir`` atomically."""
+    _check_signals()
+    progress = _Checked(progress)
     prov = provenance()
     result = exp.run(params, quick, progress)
     block = None
     if half is not None:
         half_result = exp.run(half, quick, _Prefixed(progress, "dt/2: "))
         block = dt_check_block(exp, params, half, result.runs, half_result.runs)
-    if _sigterm_received:  # terminated, the exception lost on the way: write nothing
-        raise _Terminated()
-    return write_experiment(outdir, exp, params, quick, result, force=force, dt_check=block,
-                            provenance=prov)
+    try:
+        return write_experiment(outdir, exp, params, quick, result, force=force, dt_check=block,
+                                provenance=prov, before_replace=_commit)
+    finally:
+        _committing[0] = False
 
 
 # ------------------------------------------------------------------------------ banach reproduce
@@ -666,15 +693,72 @@ def report_command(out: str) -> None:
 
 
 # ------------------------------------------------------------------------------ entry point
-#: SIGTERM has arrived. Its exception can be lost — raised while the interpreter runs a
-#: ``__del__`` or a callback, it is printed as "Exception ignored" and dropped — so a run checks
-#: this before it writes anything (:func:`_run_one`).
-_sigterm_received: list[int] = []
+#: The SIGINTs and SIGTERMs that have arrived. Their exception can be lost — raised while the
+#: interpreter runs a ``__del__`` or a callback, it is printed as "Exception ignored" (a bare
+#: ``KeyboardInterrupt:``) and dropped — so a run checks this at each progress step and before
+#: its output is renamed into place (:func:`_run_one`, :func:`_commit`).
+_signals_received: list[int] = []
+#: True while a finished run's output is renamed into place: a signal is then only recorded
+#: (the run has finished; `banach reproduce` stops before its next experiment).
+_committing: list[bool] = [False]
 
 
-def _on_sigterm(signum, frame):
-    _sigterm_received.append(signum)
-    raise _Terminated()
+def _interruption(signum: int) -> KeyboardInterrupt:
+    return _Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def _on_signal(signum, frame):
+    _signals_received.append(signum)
+    if not _committing[0]:
+        raise _interruption(signum)
+
+
+def _unraisable(hook):
+    """``sys.unraisablehook`` that drops the signal exceptions raised inside a ``__del__`` or a
+    callback (recorded in :data:`_signals_received` and raised again at the next check), so
+    that stderr says only ``banach: interrupted``; anything else goes to ``hook``."""
+    def unraisable(info):
+        if not (isinstance(info.exc_value, KeyboardInterrupt) and _signals_received):
+            hook(info)
+    return unraisable
+
+
+def _check_signals() -> None:
+    """Raise the first signal received (Ctrl-C: KeyboardInterrupt; SIGTERM: _Terminated)."""
+    if _signals_received:
+        raise _interruption(_signals_received[0])
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """A `banach run` child of `banach reproduce --jobs` ends (as on SIGTERM: nothing written)
+    when its parent dies, even by `kill -9`: Linux's ``prctl(PR_SET_PDEATHSIG, SIGTERM)``, else
+    a thread watching the parent's pid. A parent already gone at start terminates it at once."""
+    try:
+        parent = int(os.environ.pop(PARENT_ENV, ""))
+    except ValueError:
+        return
+    armed = False
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0
+    if os.getppid() != parent:  # the parent died before the death signal was armed
+        _signals_received.append(signal.SIGTERM)
+        return
+    if not armed:
+        threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
+                         name="banach-parent-watch").start()
+
+
+def _watch_parent(parent: int, poll_s: float = 0.5) -> None:
+    while os.getppid() == parent:
+        threading.Event().wait(poll_s)
+    os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _persistent_compilation_cache() -> None:
@@ -698,7 +782,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     _persistent_compilation_cache()
     if threading.current_thread() is threading.main_thread():
         with contextlib.suppress(ValueError, OSError):
-            signal.signal(signal.SIGTERM, _on_sigterm)
+            signal.signal(signal.SIGTERM, _on_signal)
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not ignored
+                signal.signal(signal.SIGINT, _on_signal)
+            sys.unraisablehook = _unraisable(sys.unraisablehook)
+        _die_with_parent()
     return cli.main(args=argv, prog_name="banach", standalone_mode=False)
 
 

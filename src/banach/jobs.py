@@ -10,6 +10,9 @@ Children run in their own session: a Ctrl-C in the terminal reaches the parent o
 sends one SIGTERM to every running child (a child's SIGINT may be ignored, when the parent was
 started from a background shell; SIGTERM takes the same cleanup path in ``banach run``) and
 waits while they clean up — so no child is interrupted twice in the middle of its cleanup.
+A child also ends (as on SIGTERM, writing nothing) when the parent dies, even by ``kill -9``:
+its environment names the parent (``BANACH_PARENT_PID``) and ``banach.cli`` arms Linux's
+parent-death signal, or watches the parent's pid elsewhere.
 """
 
 from __future__ import annotations
@@ -27,6 +30,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from .experiments.base import Progress
+
+#: the child's environment names its parent (banach.cli: the child dies with it, even on kill -9)
+PARENT_ENV = "BANACH_PARENT_PID"
 
 __all__ = ["Job", "Finished", "PipeProgress", "cpu_count", "run_jobs"]
 
@@ -118,7 +124,7 @@ def _spawn(job: Job, progress: Progress) -> _Child:
         proc = subprocess.Popen(
             [sys.executable, "-m", "banach", *job.args, "--progress-fd", str(w)],
             stdin=subprocess.DEVNULL, stdout=out, stderr=err, pass_fds=(w,),
-            start_new_session=True,
+            start_new_session=True, env={**os.environ, PARENT_ENV: str(os.getpid())},
         )
     except BaseException:
         os.close(r)

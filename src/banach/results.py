@@ -26,6 +26,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from typing import Any
 
 from .experiments.base import BadInput, Experiment, ExperimentResult, RunResult
@@ -437,6 +438,7 @@ def write_experiment(
     force: bool,
     dt_check: dict | None = None,
     provenance: dict | None = None,
+    before_replace: Callable[[], None] | None = None,
 ) -> dict:
     """Write ``outdir`` atomically: ``<run>.nc`` files, figures, ``summary.json``; return the summary.
 
@@ -446,6 +448,8 @@ def write_experiment(
     ``KeyboardInterrupt``) the temporary directory is removed and the old ``outdir`` is left as
     it was. ``outdir`` is checked again with :func:`check_output_dir` first. ``provenance``
     defaults to :func:`provenance` now; pass the one taken when the run started.
+    ``before_replace`` is called when everything is written, just before the rename; an exception
+    from it cancels the write (the CLI checks there for a signal whose exception was lost).
     """
     out = _paths(outdir)
     h = parameters_hash(params)
@@ -456,6 +460,8 @@ def write_experiment(
     try:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; DIR gets the usual mode
         summary = _build(tmp, experiment, params, quick, result, dt_check, prov)
+        if before_replace is not None:
+            before_replace()
         _replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
