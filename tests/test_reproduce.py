@@ -765,6 +765,15 @@ def test_reproduce_jobs_child_failure(tmp_path, monkeypatch):
     assert not [p for p in out.rglob(".*")]
 
 
+def _two_tiny_results(tmp_path, monkeypatch):
+    """``res/`` with the results of tiny-one and tiny-two (importable by children), and its files."""
+    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
+    return out, {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+
 @pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
 @pytest.mark.parametrize("sig, code, word", [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated")])
 def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word):
@@ -773,11 +782,7 @@ def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word
     import signal
     import subprocess
 
-    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
-                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
-    out = tmp_path / "res"
-    assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
-    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    out, before = _two_tiny_results(tmp_path, monkeypatch)
     marker = tmp_path / "started"
     cmd = [sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force", "--jobs", "2",
            "--only", "tiny-one,tiny-two"]  # the built-ins are visible to this process
@@ -830,11 +835,7 @@ def test_children_die_with_a_killed_reproduce(tmp_path, monkeypatch):
     import signal
     import subprocess
 
-    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
-                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
-    out = tmp_path / "res"
-    assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
-    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    out, before = _two_tiny_results(tmp_path, monkeypatch)
     marker = tmp_path / "started"
     p = subprocess.Popen([sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force",
                           "--jobs", "2", "--only", "tiny-one,tiny-two"], cwd=tmp_path,
