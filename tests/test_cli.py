@@ -511,6 +511,38 @@ def test_failure_keeps_previous_dir(dummy, runner, tmp_path, mode, code):
     assert entries(tmp_path) == ["out"]  # the temporary directory is gone
 
 
+def _no_space(*args, **kwargs):
+    import errno
+
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+@pytest.mark.parametrize("where", ["netcdf", "summary", "report"])
+def test_full_disk_exit_4_one_line_old_output_intact(dummy, runner, tmp_path, monkeypatch, where):
+    """No space left on device (ENOSPC injected into the writer): exit 4 (docs/output.md), one
+    line naming the output and the problem, no traceback; the previous output intact."""
+    import xarray as xr
+
+    out = tmp_path / "out"
+    if where == "report":
+        assert invoke(runner, "reproduce", "--out", str(out)).exit_code == 0
+        args, shown = ["report", str(out)], f"{out}/report.html"
+    else:
+        run_ok(runner, out)
+        args, shown = ["run", NAME, "--out", str(out)], f"output directory {out}"
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    if where == "netcdf":
+        monkeypatch.setattr(xr.Dataset, "to_netcdf", _no_space)
+    else:
+        monkeypatch.setattr(os, "fsync", _no_space)  # summary.json and report.html are fsync'ed
+    r = invoke(runner, *args)
+    assert r.exit_code == 4, r.stderr
+    assert r.stderr.splitlines() == [f"banach: error: {shown}: cannot write it: No space left on "
+                                     "device (ENOSPC); nothing was written, a previous one is left as it was"]
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert entries(tmp_path) == ["out"] and not list(out.glob(".*"))
+
+
 # ------------------------------------------------------------------------------ the real process
 # Each `python -m banach` pays the jax import (1-3 s), so the processes run side by side.
 def test_subprocess_exit_codes_and_stderr(tmp_path):

@@ -37,6 +37,7 @@ from .experiments import get, in_process_only, registry
 from .experiments.base import BadInput, Experiment, NullProgress, Progress
 from .jobs import PARENT_ENV, Finished, Job, PipeProgress, cpu_count, run_jobs
 from .results import (
+    DiskFull,
     check_creatable,
     check_output_dir,
     dt_check_block,
@@ -98,6 +99,9 @@ class BanachGroup(click.Group):
         except BadInput as e:
             _error(str(e))
             return 2
+        except DiskFull as e:  # the environment, not the input: its own status
+            _error(e.strerror)
+            return 4
         except click.exceptions.NoArgsIsHelpError as e:  # bare `banach`: the help, on stdout
             click.echo(e.ctx.get_help())
             return 0

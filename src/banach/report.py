@@ -34,7 +34,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from .experiments.base import Experiment
-from .results import SUMMARY
+from .results import SUMMARY, disk_full_named
 
 __all__ = ["REPORT", "Entry", "collect", "count_claims", "render", "write_report",
            "github_anchor", "decision_headings", "decisions_path"]
@@ -439,20 +439,21 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
 def write_report(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | None = None) -> pathlib.Path:
     """Write ``DIR/report.html`` atomically (a temporary file beside it, then renamed); return it."""
     out = pathlib.Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
     text = render(collect(out, experiments), out)
-    fd, tmp = tempfile.mkstemp(prefix=f".{REPORT}.tmp-", dir=out)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        mask = os.umask(0o022)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, out / REPORT)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with disk_full_named(str(out / REPORT)):
+        out.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{REPORT}.tmp-", dir=out)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            mask = os.umask(0o022)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)
+            os.replace(tmp, out / REPORT)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
     return out / REPORT

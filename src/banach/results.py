@@ -14,7 +14,9 @@ an existing ``DIR`` holding a run with different parameters is only replaced wit
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import errno
 import hashlib
 import json
 import math
@@ -33,6 +35,8 @@ from .experiments.base import BadInput, Experiment, ExperimentResult, RunResult
 
 __all__ = [
     "OutputError",
+    "DiskFull",
+    "disk_full_named",
     "SUMMARY",
     "parameters_hash",
     "provenance",
@@ -57,6 +61,28 @@ _RUN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+=-]*")
 
 class OutputError(RuntimeError):
     """An experiment produced output that breaks the contract (a bug: CLI exit status 3)."""
+
+
+#: the OSErrors of a full disk: no space left, disk quota exceeded
+DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+class DiskFull(OSError):
+    """The output could not be written for want of space (ENOSPC, EDQUOT): CLI exit status 4,
+    one line; nothing half-written, a previous output left as it was."""
+
+
+@contextlib.contextmanager
+def disk_full_named(what: str):
+    """Turn a full-disk OSError inside the block into :class:`DiskFull` naming ``what``."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno not in DISK_FULL or isinstance(e, DiskFull):
+            raise
+        raise DiskFull(e.errno, f"{what}: cannot write it: {os.strerror(e.errno)} "
+                                f"({errno.errorcode[e.errno]}); nothing was written, a previous one is "
+                                "left as it was") from e
 
 
 # ------------------------------------------------------------------------------------- JSON
@@ -455,17 +481,18 @@ def write_experiment(
     h = parameters_hash(params)
     check_output_dir(outdir, h, force, experiment=experiment.name)
     prov = provenance if provenance is not None else _make_provenance()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; DIR gets the usual mode
-        summary = _build(tmp, experiment, params, quick, result, dt_check, prov)
-        if before_replace is not None:
-            before_replace()
-        _replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with disk_full_named(f"output directory {os.fspath(outdir)}"):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+        try:
+            os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; DIR gets the usual mode
+            summary = _build(tmp, experiment, params, quick, result, dt_check, prov)
+            if before_replace is not None:
+                before_replace()
+            _replace(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     return summary
 
 
