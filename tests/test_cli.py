@@ -362,6 +362,9 @@ def test_summary_has_every_field_and_is_strict_json(dummy, runner, tmp_path):
     r = run_ok(runner, out, "--quick")
     assert r.stdout.splitlines() == [f"{out}: 1/3 claims hold (1 not evaluated)"]
     s = strict_json((out / "summary.json").read_text())
+    from banach.results import summary_problem
+
+    assert summary_problem(s) is None  # src/banach/summary.schema.json
     for key in ("experiment", "thesis_section", "thesis_figures", "quick", "parameters",
                 "parameters_hash", "provenance", "runs", "key_metrics", "claims", "figures",
                 "timing", "dt_check", "cohort"):

@@ -368,6 +368,70 @@ def test_report_command_rewrites(dummies, tmp_path):
     assert r.exit_code == 2 and "not a directory" in r.stderr
 
 
+@pytest.mark.parametrize("change, where", [
+    ({"claims": 5}, "claims: 5 is not of type 'array'"),
+    ({"claims": [1]}, "claims[0]: 1 is not of type 'object'"),
+    ({"runs": "x"}, "runs: 'x' is not of type 'object'"),
+    ({"figures": 7}, "figures: 7 is not of type 'array'"),
+    ({"parameters_hash": None}, "parameters_hash: None is not of type 'string'"),
+])
+def test_report_on_a_structurally_wrong_summary(dummies, tmp_path, change, where):
+    """`banach report` checks each summary.json against its JSON Schema: exit 2, one line naming
+    the file and what is wrong, no traceback, the report left as it was."""
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out)).exit_code == 0
+    path = out / "tiny-b" / "summary.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **change}))
+    before = (out / "report.html").read_bytes()
+    r = invoke("report", str(out))
+    assert r.exit_code == 2, r.output
+    assert r.stderr.splitlines() == [f"banach: error: {path}: does not follow its schema "
+                                     f"(summary.schema.json): {where}"]
+    assert (out / "report.html").read_bytes() == before
+
+
+def test_written_summaries_follow_the_schema(dummies, tmp_path):
+    from banach.results import summary_problem
+
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out), "--dt-check").exit_code == 0
+    for name in dummies:
+        assert summary_problem(json.loads((out / name / "summary.json").read_text())) is None
+
+
+def test_report_of_banach_run_outputs(dummies, tmp_path):
+    """`banach report DIR` on a `banach run --out DIR`: that experiment; on a folder of `banach
+    run` outputs under other names: those (not every registered experiment "without results")."""
+    one = tmp_path / "one"
+    assert invoke("run", "tiny-a", "--out", str(one)).exit_code == 0
+    r = invoke("report", str(one))
+    assert r.exit_code == 0, r.output
+    assert r.stdout.strip() == f"{one / 'report.html'}: 3 claims: 1 hold, 1 do not hold, 1 could not be evaluated"
+    rep = parse_report(one / "report.html")
+    assert list(rep.sections) == ["tiny-a"] and ("tiny-a", "x.png") in rep.images
+    many = tmp_path / "many"
+    for sub, name in (("first", "tiny-a"), ("second", "tiny-b")):
+        assert invoke("run", name, "--out", str(many / sub)).exit_code == 0
+    r = invoke("report", str(many))
+    assert r.exit_code == 0 and "6 claims" in r.stdout and "without results" not in r.stdout, r.output
+    assert sorted(parse_report(many / "report.html").sections) == ["first", "second"]
+    (tmp_path / "empty").mkdir()
+    r = invoke("report", str(tmp_path / "empty"))
+    assert r.exit_code == 2 and "no results in it" in r.stderr and len(r.stderr.splitlines()) == 1
+    assert not (tmp_path / "empty" / "report.html").exists()
+
+
+def test_report_messages_name_dir_not_out(dummies, tmp_path):
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out)).exit_code == 0
+    (out / "report.html").unlink()
+    (out / "report.html").mkdir()
+    r = invoke("report", str(out))
+    assert r.stderr.splitlines() == [f"banach: error: DIR {out}: report.html exists and is not a file"]
+    r = invoke("report", str(tmp_path / "none"))
+    assert r.exit_code == 2 and r.stderr.startswith(f"banach: error: DIR {tmp_path / 'none'}: not a directory")
+
+
 # ------------------------------------------------------------------------------ Δt/2 check
 def test_default_halve_dt(dummies):
     e = dummies["tiny-a"]

@@ -519,23 +519,24 @@ def _only(only: Sequence[str], experiments: dict[str, Experiment]) -> list[str]:
     return [n for n in experiments if n in wanted]
 
 
-def _check_reproduce_out(out: str) -> None:
-    """``--out`` must be (or be creatable as) a writable directory; checked before anything runs."""
+def _check_reproduce_out(out: str, label: str = "--out") -> None:
+    """``out`` must be (or be creatable as) a writable directory; checked before anything runs.
+    Messages name it as ``f"{label} {out}"`` (the option, or ``DIR`` for `banach report DIR`)."""
     from .report import REPORT
 
     if not out.strip():
-        raise BadInput(f"--out {out!r}: must be a directory path")
+        raise BadInput(f"{label} {out!r}: must be a directory path")
     path = pathlib.Path(os.path.abspath(out))
     if path.exists() or path.is_symlink():
         if not path.is_dir():
-            raise BadInput(f"--out {out}: exists and is not a directory")
+            raise BadInput(f"{label} {out}: exists and is not a directory")
         if not os.access(path, os.W_OK | os.X_OK):
-            raise BadInput(f"--out {out}: the directory is not writable")
+            raise BadInput(f"{label} {out}: the directory is not writable")
         report = path / REPORT
         if report.exists() and not report.is_file():
-            raise BadInput(f"--out {out}: {REPORT} exists and is not a file")
+            raise BadInput(f"{label} {out}: {REPORT} exists and is not a file")
         return
-    check_creatable(path, f"--out {out}")
+    check_creatable(path, f"{label} {out}")
 
 
 def _jobs(value: str, n_plans: int) -> int:
@@ -685,14 +686,16 @@ def _report_tally(out: str, experiments: dict[str, Experiment]) -> str:
 @cli.command("report", short_help="Rewrite DIR/report.html from the results in DIR.")
 @click.argument("out", default="results", metavar="[DIR]")
 def report_command(out: str) -> None:
-    """Write DIR/report.html from the DIR/<experiment>/summary.json files already there."""
+    """Write DIR/report.html from the DIR/<experiment>/summary.json files already there, or
+    from DIR/summary.json when DIR is one experiment's output (`banach run --out DIR`)."""
     from .report import write_report
 
     if not os.path.isdir(out):
-        raise BadInput(f"{out}: not a directory (expected the --out of `banach reproduce`)")
-    _check_reproduce_out(out)
+        raise BadInput(f"DIR {out}: not a directory (expected the --out of `banach reproduce` "
+                       "or `banach run`)")
+    _check_reproduce_out(out, "DIR")
     experiments = registry()
-    report = write_report(out, experiments)
+    report = write_report(out, experiments, strict=True)
     click.echo(f"{report}: {_report_tally(out, experiments)}")
 
 

@@ -34,7 +34,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from .experiments.base import Experiment
-from .results import SUMMARY, disk_full_named
+from .experiments.base import BadInput
+from .results import SCHEMA, SUMMARY, disk_full_named, summary_problem
 
 __all__ = ["REPORT", "Entry", "collect", "count_claims", "render", "write_report",
            "github_anchor", "decision_headings", "decisions_path"]
@@ -54,35 +55,62 @@ class Entry:
         self.directory, self.problem = directory, problem
 
 
-def _load(path: pathlib.Path) -> tuple[dict | None, str]:
+def _load(path: pathlib.Path, strict: bool = False) -> tuple[dict | None, str]:
+    """``(summary, "")`` of ``path/summary.json``, else ``(None, why)``: not run, unreadable, or
+    not following the summary's JSON Schema (:func:`banach.results.summary_problem`). With
+    ``strict`` a file that is there but broken raises :class:`BadInput` instead."""
     try:
         with open(path / SUMMARY, encoding="utf-8") as f:
             data = json.load(f)
     except FileNotFoundError:
         return None, "not run: no results in this directory"
     except (OSError, ValueError) as e:
-        return None, f"unreadable {SUMMARY}: {e}"
-    if not isinstance(data, dict) or "claims" not in data:
-        return None, f"{SUMMARY} is not a banach summary"
-    return data, ""
+        problem = f"unreadable {SUMMARY}: {e}"
+    else:
+        why = summary_problem(data)
+        if why is None:
+            return data, ""
+        problem = f"{SUMMARY} does not follow its schema ({SCHEMA}): {why}"
+    if strict:
+        raise BadInput(f"{path / SUMMARY}: {problem.removeprefix(SUMMARY + ' ')}")
+    return None, problem
 
 
-def collect(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | None = None) -> list[Entry]:
-    """The report's entries: every experiment of ``experiments`` (registry order, present or
-    not), then any other ``DIR/<name>/summary.json`` (an experiment not registered here)."""
+def collect(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | None = None,
+            *, strict: bool = False) -> list[Entry]:
+    """The report's entries.
+
+    ``DIR`` itself holding a ``summary.json`` (a `banach run --out DIR`): that one experiment.
+    Otherwise every experiment of ``experiments`` (registry order, present or not), then any
+    other ``DIR/<name>/summary.json`` (its experiment looked up by the summary's name) — the
+    registered ones only when at least one of them has a directory in ``DIR``, so a folder of
+    `banach run` outputs under other names lists just those. ``strict``: see :func:`_load`.
+    """
     out = pathlib.Path(outdir)
     experiments = dict(experiments or {})
-    entries = []
-    for name, exp in experiments.items():
-        summary, problem = _load(out / name)
-        entries.append(Entry(name, exp, summary, out / name, problem))
+
+    def entry(name: str, directory: pathlib.Path, exp: Experiment | None = None) -> Entry:
+        summary, problem = _load(directory, strict)
+        if exp is None and summary is not None:
+            exp = experiments.get(str(summary.get("experiment")))
+        return Entry(name, exp, summary, directory, problem)
+
+    if (out / SUMMARY).is_file():
+        only = entry(out.name, out)
+        if only.summary is not None:
+            only.name = str(only.summary["experiment"])
+        return [only]
+    registered = [entry(name, out / name, exp) for name, exp in experiments.items()]
+    others = []
     if out.is_dir():
         for sub in sorted(p for p in out.iterdir() if p.is_dir() and not p.name.startswith(".")):
             if sub.name not in experiments and (sub / SUMMARY).is_file():
-                summary, problem = _load(sub)
-                if summary is not None:
-                    entries.append(Entry(sub.name, None, summary, sub, problem))
-    return entries
+                other = entry(sub.name, sub)
+                if other.summary is not None:
+                    others.append(other)
+    if others and not any(e.directory.is_dir() for e in registered):
+        return others
+    return registered + others
 
 
 def count_claims(entries: list[Entry]) -> dict[str, int]:
@@ -436,10 +464,17 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
     ])
 
 
-def write_report(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | None = None) -> pathlib.Path:
-    """Write ``DIR/report.html`` atomically (a temporary file beside it, then renamed); return it."""
+def write_report(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | None = None,
+                 *, strict: bool = False) -> pathlib.Path:
+    """Write ``DIR/report.html`` atomically (a temporary file beside it, then renamed); return it.
+    ``strict``: a broken ``summary.json`` is :class:`BadInput` (:func:`collect`); no results at
+    all too."""
     out = pathlib.Path(outdir)
-    text = render(collect(out, experiments), out)
+    entries = collect(out, experiments, strict=strict)
+    if strict and not any(e.summary is not None for e in entries):
+        raise BadInput(f"{outdir}: no results in it (no {SUMMARY} in {outdir} or in its "
+                       "subdirectories; expected the --out of `banach reproduce` or `banach run`)")
+    text = render(entries, out)
     with disk_full_named(str(out / REPORT)):
         out.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{REPORT}.tmp-", dir=out)

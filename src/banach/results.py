@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import errno
+import functools
 import hashlib
 import json
 import math
@@ -44,6 +45,9 @@ __all__ = [
     "check_creatable",
     "write_experiment",
     "load_summary",
+    "SCHEMA",
+    "summary_schema",
+    "summary_problem",
     "to_json",
     "DT_CHECK_THRESHOLD",
     "key_metric_values",
@@ -494,6 +498,32 @@ def write_experiment(
             shutil.rmtree(tmp, ignore_errors=True)
             raise
     return summary
+
+
+SCHEMA = "summary.schema.json"
+"""The JSON Schema of ``summary.json`` (draft 2020-12), shipped in the package."""
+
+
+@functools.cache
+def summary_schema() -> dict:
+    """The JSON Schema of ``summary.json`` (``src/banach/summary.schema.json``)."""
+    from importlib.resources import files
+
+    return json.loads(files("banach").joinpath(SCHEMA).read_text(encoding="utf-8"))
+
+
+def summary_problem(data: Any) -> str | None:
+    """Why ``data`` is not a ``summary.json`` of docs/output.md (its schema, checked with
+    ``jsonschema``): where and what, in one line; None when it is one."""
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(summary_schema())
+    error = jsonschema.exceptions.best_match(validator.iter_errors(data))
+    if error is None:
+        return None
+    where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error.absolute_path).lstrip(".")
+    message = error.message if len(error.message) <= 160 else error.message[:150] + " …"
+    return f"{where or 'the top level'}: {message}"
 
 
 def load_summary(outdir: os.PathLike | str) -> dict:
