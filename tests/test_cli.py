@@ -347,6 +347,29 @@ def test_config_merge_set_wins(dummy, runner, tmp_path):
     assert params["gain"] == -1.0  # default
 
 
+def test_config_summary_json_round_trips(dummy, runner, tmp_path):
+    """`--config DIR/summary.json` takes its parameters: the same parameters_hash, so the same
+    DIR is replaced without --force; --set still wins; another experiment's summary: exit 2."""
+    out, again = tmp_path / "out", tmp_path / "again"
+    run_ok(runner, out, "--set", "horizon=30", "--set", "dt=2e-3", "--set", "plot=false")
+    s = json.loads((out / "summary.json").read_text())
+    run_ok(runner, again, "--config", str(out / "summary.json"))
+    t = json.loads((again / "summary.json").read_text())
+    assert t["parameters"] == s["parameters"] and t["parameters_hash"] == s["parameters_hash"]
+    run_ok(runner, out, "--config", str(out / "summary.json"))  # same hash: no --force needed
+    run_ok(runner, again, "--config", str(out / "summary.json"), "--set", "horizon=31", "--force")
+    assert json.loads((again / "summary.json").read_text())["parameters"]["horizon"] == 31
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**s, "experiment": "lti-rhc"}))
+    r = invoke(runner, "run", NAME, "--config", str(other), "--out", str(tmp_path / "x"))
+    assert r.exit_code == 2 and r.stderr.splitlines() == [
+        f"banach: error: --config {other}: the summary of experiment 'lti-rhc', not of '{NAME}'"]
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    r = invoke(runner, "run", NAME, "--config", str(bad), "--out", str(tmp_path / "x"))
+    assert r.exit_code == 2 and "not valid JSON" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
 def test_int_param_takes_integral_float(dummy, runner, tmp_path):
     out = tmp_path / "out"
     run_ok(runner, out, "--set", "horizon=20.0")

@@ -18,8 +18,9 @@ import os
 os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written headless
 
 import contextlib
-import pathlib
 import io
+import json
+import pathlib
 import shutil
 import re
 import signal
@@ -239,24 +240,48 @@ def _show(value: object) -> str:
     return repr(value) if isinstance(value, float) else str(value)
 
 
-def _read_config(path: str) -> dict:
+def _read_config(path: str, experiment: str) -> dict:
+    """The KEY = VALUE pairs of ``--config``: a flat TOML table, or a JSON object — a
+    ``summary.json`` (its ``parameters``, which must be of ``experiment``) or a flat one."""
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            raw = f.read()
     except FileNotFoundError:
         raise BadInput(f"--config {path}: no such file") from None
     except IsADirectoryError:
-        raise BadInput(f"--config {path}: is a directory, expected a TOML file") from None
+        raise BadInput(f"--config {path}: is a directory, expected a TOML file or a summary.json") from None
     except OSError as e:
         raise BadInput(f"--config {path}: cannot read it ({e.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise BadInput(f"--config {path}: not valid TOML ({e})") from None
+    if raw.lstrip()[:1] == b"{":  # TOML never starts with "{": JSON
+        data = _read_json_config(path, raw, experiment)
+    else:
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise BadInput(f"--config {path}: not valid TOML ({e})") from None
     for key, value in data.items():
         if isinstance(value, dict):
             raise BadInput(
                 f"--config {path}: [{key}] is a table; expected a flat table of KEY = VALUE lines"
             )
     return data
+
+
+def _read_json_config(path: str, raw: bytes, experiment: str) -> dict:
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BadInput(f"--config {path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise BadInput(f"--config {path}: expected a JSON object (a summary.json or KEY: VALUE pairs)")
+    if "parameters" not in data:
+        return data
+    if data.get("experiment") != experiment:
+        raise BadInput(f"--config {path}: the summary of experiment {data.get('experiment')!r}, "
+                       f"not of {experiment!r}")
+    if not isinstance(data["parameters"], dict):
+        raise BadInput(f"--config {path}: its parameters are not a JSON object of KEY: VALUE pairs")
+    return data["parameters"]
 
 
 def _split_set(item: str) -> tuple[str, str]:
@@ -269,7 +294,7 @@ def _split_set(item: str) -> tuple[str, str]:
 
 def _overrides(exp: Experiment, sets: Sequence[str], config: str | None) -> dict:
     """--config values, then --set values (which win), --set strings parsed by their Param."""
-    overrides: dict = dict(_read_config(config)) if config is not None else {}
+    overrides: dict = dict(_read_config(config, exp.name)) if config is not None else {}
     for item in sets:
         key, text = _split_set(item)
         param = exp.param(key)
@@ -380,8 +405,9 @@ def _tally(outdir: str, summary: dict) -> str:
 @click.argument("name", required=False)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Set a parameter (repeatable); see `banach run NAME --help` for the keys.")
-@click.option("--config", metavar="FILE.toml",
-              help="Read parameters from a flat TOML table (KEY = VALUE); --set wins.")
+@click.option("--config", metavar="FILE",
+              help="Read parameters from a flat TOML table (KEY = VALUE) or a summary.json (its "
+                   "parameters); --set wins.")
 @click.option("--out", metavar="DIR", help="Output directory.  [default: results/NAME]")
 @click.option("--quick", is_flag=True, callback=_quick_option,
               help="The same parameters, shorter simulated time (a CI smoke run).")
