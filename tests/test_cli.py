@@ -458,6 +458,15 @@ def test_diverged_run_is_a_result(dummy, runner, tmp_path):
     assert s["runs"]["adaptive"]["status"] == "ok"
 
 
+def test_dt_check_leaves_the_diverged_run_out(dummy, runner, tmp_path):
+    out = tmp_path / "out"
+    r = run_ok(runner, out, "--set", "mode=diverge", "--set", "plot=false", "--dt-check")
+    assert r.stdout.strip().endswith("(1 diverged run(s) left out)")
+    chk = json.loads((out / "summary.json").read_text())["dt_check"]
+    assert chk["left_out"] == {"classic": "diverged at dt and at dt/2"}
+    assert chk["values"]["rms"]["run"] == "adaptive"
+
+
 def test_default_out_is_results_name(dummy, runner, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     r = invoke(runner, "run", NAME, "--set", "plot=false")

@@ -493,6 +493,31 @@ def test_dt_check_flags_a_step_dependent_metric(dummies):
     assert "energy" in dt_check_block(e, p, half, runs, half_runs)["flagged"]
 
 
+def test_dt_check_leaves_diverged_runs_out(dummies):
+    """A run that diverged at dt or at dt/2 is not compared (its metrics measure the blow-up):
+    the largest change comes from the other runs, `left_out` names it and where it diverged."""
+    from banach.results import dt_check_block
+
+    e = dummies["tiny-a"]
+    p = e.resolve({})
+    half = e.halve_dt(p)
+    runs = {"slow": RunResult(metrics={"energy": 1.0, "peak": 2.0}),
+            "fast": RunResult(status="diverged", metrics={"energy": 1e30, "peak": 1.0})}
+    half_runs = {"slow": RunResult(metrics={"energy": 1.01, "peak": 2.0}),
+                 "fast": RunResult(metrics={"energy": 3.0, "peak": 1.0})}
+    chk = dt_check_block(e, p, half, runs, half_runs)
+    assert chk["max_rel_change"]["energy"] == pytest.approx(0.01)
+    assert chk["values"]["energy"]["run"] == "slow"
+    assert chk["left_out"] == {"fast": "diverged at dt"}
+    # peak_fast names the diverged run only: it cannot be compared, and says why
+    assert chk["max_rel_change"]["peak_fast"] is None and "peak_fast" in chk["flagged"]
+    assert chk["notes"]["peak_fast"] == "only runs that diverged have this metric (left out)"
+    runs["fast"].status, half_runs["fast"].status = "ok", "diverged"
+    assert dt_check_block(e, p, half, runs, half_runs)["left_out"] == {"fast": "diverged at dt/2"}
+    runs["fast"].status = "diverged"
+    assert dt_check_block(e, p, half, runs, half_runs)["left_out"] == {"fast": "diverged at dt and at dt/2"}
+
+
 def test_dt_check_without_time_step_is_bad_input(dummies, tmp_path):
     e = dummies["tiny-a"]
     e.dt_param = None

@@ -398,6 +398,8 @@ def _tally(outdir: str, summary: dict) -> str:
         text += (f"; dt/2 check: {', '.join(flagged)} changed by more than "
                  f"{100 * check['threshold']:g} %" if flagged else
                  f"; dt/2 check: every key metric within {100 * check['threshold']:g} %")
+        if check.get("left_out"):
+            text += f" ({len(check['left_out'])} diverged run(s) left out)"
     return text
 
 

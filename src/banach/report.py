@@ -307,12 +307,16 @@ def _dt_check(block: dict) -> str:
             f'<td class="n">{_e(_num(v.get("dt")))}</td><td class="n">{_e(_num(v.get("dt_half")))}</td>'
             f'<td class="n">{_e("—" if rel is None else f"{100 * rel:.3g} %")}</td><td>{flag}'
             + (f'<br><span class="muted">{_e(notes[key])}</span>' if key in notes else "") + "</td></tr>")
+    left_out = block.get("left_out") or {}
+    gone = "; ".join(f"{run}: {why}" for run, why in left_out.items())
     changed = block.get("changed") or {}
     what = "; ".join(f"{k}: {_num(a)} → {_num(b)}" for k, (a, b) in changed.items()) if changed else ""
     return (f"<h3>Δt/2 reliability check (thesis §1.3)</h3><p>Step {_e(_num(block.get('dt_base')))} → "
             f"{_e(_num(block.get('dt')))}; a key metric is flagged above {_e(_num(100 * thr))} % "
             f"relative change (largest over the runs that have it).</p>"
             + (f'<p class="muted">Parameters changed: {_e(what)}</p>' if what else "")
+            + (f'<p class="muted" data-dt-left-out>Left out of the comparison (diverged): {_e(gone)}</p>'
+               if gone else "")
             + "<table><tr><th>key metric</th><th>run</th><th>at Δt</th><th>at Δt/2</th>"
               "<th>largest relative change</th><th></th></tr>" + "".join(rows) + "</table>")
 

@@ -598,10 +598,21 @@ def dt_check_block(
     is ``flagged`` when that change exceeds ``threshold`` or when it cannot be compared (found in
     no run, non-finite in one of the two runs only, or zero at Δt and not at Δt/2): ``notes``
     says why. Values non-finite in both runs (a run that diverges either way) are skipped.
-    ``changed`` lists the parameters the check changed, ``{key: [at Δt, at Δt/2]}``.
+    A run that diverged at either step is left out of the comparison (its metrics measure the
+    divergence, not the step): ``left_out`` says which and where; a key metric that only such
+    runs have cannot be compared. ``changed`` lists the parameters the check changed,
+    ``{key: [at Δt, at Δt/2]}``.
     """
-    base = key_metric_values(runs, experiment.key_metrics)
-    half = key_metric_values(half_runs, experiment.key_metrics)
+    left_out = {}
+    for run in runs:
+        at = [label for label, rs in (("dt", runs), ("dt/2", half_runs))
+              if run in rs and _status(rs[run]) == "diverged"]
+        if at:
+            left_out[run] = "diverged at " + " and at ".join(at)
+    every = key_metric_values(runs, experiment.key_metrics)
+    base = key_metric_values({k: v for k, v in runs.items() if k not in left_out}, experiment.key_metrics)
+    half = key_metric_values({k: v for k, v in half_runs.items() if k not in left_out},
+                             experiment.key_metrics)
     max_rel: dict[str, float | None] = {}
     values: dict[str, dict] = {}
     notes: dict[str, str] = {}
@@ -620,7 +631,8 @@ def dt_check_block(
             if worst is None or rel > worst[0]:
                 worst = (rel, run)
         if not base[key]:
-            problem = "no run has this metric"
+            problem = ("only runs that diverged have this metric (left out)" if every[key]
+                       else "no run has this metric")
         if worst is not None:
             max_rel[key] = worst[0]
             run = worst[1]
@@ -642,4 +654,9 @@ def dt_check_block(
         "values": values,
         "changed": to_json(changed, "dt_check.changed"),
         "notes": notes,
+        "left_out": left_out,
     }
+
+
+def _status(entry: Any) -> str:
+    return entry["status"] if isinstance(entry, dict) else entry.status
