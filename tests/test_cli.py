@@ -709,3 +709,38 @@ def test_t1dm_blow_up_is_a_reported_divergence(tmp_path):
     assert all(c["holds"] is None for c in s["claims"])
     assert p.stdout.splitlines() == [f"{out}: 0/{len(s['claims'])} claims hold ({len(s['claims'])} not "
                                      f"evaluated); {len(s['runs'])}/{len(s['runs'])} runs diverged"]
+
+
+# ------------------------------------------------------------------------------ start-up
+def test_list_and_help_do_not_import_jax(tmp_path):
+    """`banach list` and `banach run NAME --help` read the experiments' catalogue, not their
+    modules: JAX (seconds to import) is never imported (benchmarks/startup.py times them)."""
+    code = ("import sys\nfrom banach.cli import main\n"
+            "codes = [main(['list']), main(['list', '--names']), main(['run', 'lti-rhc', '--help']),"
+            " main(['run', 't1dm-rhc', '-h'])]\n"
+            "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'numpy')"
+            " or m.startswith('banach.experiments.') and m != 'banach.experiments._catalog'"
+            " and m != 'banach.experiments.base'))\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120, env={k: v for k, v in os.environ.items() if k != "BANACH_EXTRA_EXPERIMENTS"})
+    assert p.returncode == 0, p.stderr
+    last = p.stdout.splitlines()[-1]
+    assert last == "[0, 0, 0, 0] []", last
+    assert "lti-rhc" in p.stdout and "sweep_horizons" in p.stdout and "cohort_scenario" in p.stdout
+
+
+def test_progress_bar_says_compiling_until_the_first_step():
+    import io
+
+    from rich.console import Console
+    from rich.progress import Progress as RichProgress
+
+    with RichProgress(console=Console(file=io.StringIO())) as bar:
+        p = cli_module._RichProgress(bar)
+        p.start(None, "starting (compiling…)")
+        p.start(5, "scenario1")
+        assert [t.description for t in bar.tasks] == ["scenario1 (compiling…)"]  # placeholder gone
+        p.advance()
+        assert bar.tasks[-1].description == "scenario1" and bar.tasks[-1].completed == 1
+        p.start(3, "")
+        assert bar.tasks[-1].description == "compiling…"

@@ -388,3 +388,24 @@ def test_get_imports_only_the_named_builtin(monkeypatch):
     monkeypatch.setattr(sys, "meta_path", [Forbidden(), *sys.meta_path])
     monkeypatch.setattr(experiments, "BUILTIN", ("heavy_other", "fake_one"))
     assert experiments.get("fake-one") is module.EXPERIMENT
+
+
+def test_catalog_is_current():
+    """The catalogue `banach list` and `banach run NAME --help` read (banach/experiments/_catalog.py)
+    matches the built-in modules; regenerate it with `python -c "import banach.experiments as e;
+    e.write_catalog()"` after changing an experiment's parameters, summary or metrics."""
+    from banach.experiments._catalog import CATALOG
+
+    assert experiments.catalog_data() == CATALOG, "stale: run banach.experiments.write_catalog()"
+    shown = experiments.catalog()
+    for name, exp in experiments.registry().items():
+        info = shown[name]
+        assert isinstance(info, experiments.ExperimentInfo), name  # not imported
+        assert info.params == exp.params and info.summary == exp.summary, name
+
+
+def test_catalog_of_an_edited_module_imports_it(monkeypatch):
+    """A module edited since the catalogue was made is imported (slower, never wrong)."""
+    monkeypatch.setattr(experiments, "_source_hash", lambda module: "edited")
+    exp = experiments.describe("lti-rhc")
+    assert isinstance(exp, Experiment) and exp.name == "lti-rhc"

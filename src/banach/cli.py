@@ -34,7 +34,8 @@ from collections.abc import Iterator, Sequence
 import click
 
 from . import __version__
-from .experiments import get, in_process_only, registry
+from .experiments import catalog, describe, get, in_process_only, registry
+from .experiments import ExperimentInfo
 from .experiments.base import BadInput, Experiment, NullProgress, Progress
 from .jobs import PARENT_ENV, Finished, Job, PipeProgress, cpu_count, run_jobs
 from .results import (
@@ -179,7 +180,7 @@ def cli() -> None:
 @click.option("--names", is_flag=True, help="Print only the experiment names, one per line.")
 def list_command(names: bool) -> None:
     """List the experiments with their thesis section and a one-line summary."""
-    experiments = registry()
+    experiments = catalog()  # the built-ins without importing them (or JAX)
     if names:
         for name in experiments:
             click.echo(name)
@@ -200,7 +201,7 @@ def list_command(names: bool) -> None:
 
 
 # ------------------------------------------------------------------------------ banach run
-def _experiment_help(ctx: click.Context, exp: Experiment) -> str:
+def _experiment_help(ctx: click.Context, exp: "Experiment | ExperimentInfo") -> str:
     """The help of `banach run NAME --help`: the experiment, its parameters, the options."""
     from rich.console import Console
 
@@ -303,13 +304,19 @@ def _overrides(exp: Experiment, sets: Sequence[str], config: str | None) -> dict
     return overrides
 
 
+#: what a bar says until its first step: the first chunk of a loop includes its compilation
+COMPILING = "compiling…"
+
+
 class _RichProgress:
-    """:class:`Progress` on a rich progress bar; each ``start`` begins a new task."""
+    """:class:`Progress` on a rich progress bar; each ``start`` begins a new task, labelled
+    "<description> (compiling…)" until its first ``advance`` (a bar at 0/N is compiling)."""
 
     def __init__(self, progress) -> None:
         self._progress = progress
         self._task = None
         self._tasks: list = []
+        self._label: str | None = None  # the description, once the first step is done
 
     def start(self, total: int, description: str) -> None:
         if self._task is not None:
@@ -319,7 +326,10 @@ class _RichProgress:
                 self._tasks.remove(self._task)
             else:
                 self._progress.stop_task(self._task)
-        self._task = self._progress.add_task(str(description), total=total)
+        label = str(description)
+        self._label = label if total is not None else None
+        shown = f"{label} ({COMPILING})" if label and total is not None else (label or COMPILING)
+        self._task = self._progress.add_task(shown, total=total)
         self._tasks.append(self._task)
 
     def close(self) -> None:
@@ -331,6 +341,9 @@ class _RichProgress:
     def advance(self, n: int = 1) -> None:
         if self._task is None:
             self.start(None, "running")
+        if self._label is not None:
+            self._progress.update(self._task, description=self._label)
+            self._label = None
         self._progress.advance(self._task, n)
 
 
@@ -378,7 +391,9 @@ def _progress(enabled: bool) -> Iterator[Progress]:
         yield NullProgress()
         return
     with _rich_bar() as bar:
-        yield _RichProgress(bar)
+        progress = _RichProgress(bar)
+        progress.start(None, f"starting ({COMPILING})")  # until the experiment's first bar
+        yield progress
 
 
 def _tally(outdir: str, summary: dict) -> str:
@@ -448,10 +463,10 @@ def run_command(
             click.echo(ctx.get_help())
             return
         raise click.UsageError("missing argument NAME, the experiment to run", ctx=ctx)
-    exp = get(name)
     if show_help:
-        click.echo(_experiment_help(ctx, exp))
+        click.echo(_experiment_help(ctx, describe(name)))  # without importing it (or JAX)
         return
+    exp = get(name)
     overrides = _overrides(exp, sets, config)
     for option, key, value in (("--cohort", "cohort", cohort), ("--seed", "seed", seed)):
         if value is not None:
@@ -471,6 +486,7 @@ def run_command(
     outdir = out if out is not None else os.path.join("results", exp.name)
     check_output_dir(outdir, parameters_hash(params), force, experiment=exp.name)
 
+    _persistent_compilation_cache()
     if progress_fd is not None:
         if progress_fd < 0 or not _is_open(progress_fd):
             raise BadInput(f"--progress-fd {progress_fd}: not an open file descriptor")
@@ -628,6 +644,7 @@ def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str
         check_output_dir(outdir, parameters_hash(params), force, experiment=n)
         plans.append((exp, params, half, outdir))
 
+    _persistent_compilation_cache()
     show = not no_progress and sys.stderr.isatty()
     lines = []
     failure = None
@@ -722,7 +739,7 @@ def report_command(out: str) -> None:
         raise BadInput(f"DIR {out}: not a directory (expected the --out of `banach reproduce` "
                        "or `banach run`)")
     _check_reproduce_out(out, "DIR")
-    experiments = registry()
+    experiments = catalog()
     report = write_report(out, experiments, strict=True)
     click.echo(f"{report}: {_report_tally(out, experiments)}")
 
@@ -813,8 +830,7 @@ def _persistent_compilation_cache() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The console script: run the CLI and return its exit status (0, 2, 3, 130, 143)."""
-    _persistent_compilation_cache()
+    """The console script: run the CLI and return its exit status (0, 2, 3, 4, 130, 143)."""
     if threading.current_thread() is threading.main_thread():
         with contextlib.suppress(ValueError, OSError):
             signal.signal(signal.SIGTERM, _on_signal)
