@@ -466,6 +466,7 @@ def run_command(
     if show_help:
         click.echo(_experiment_help(ctx, describe(name)))  # without importing it (or JAX)
         return
+    _persistent_compilation_cache()  # before an experiment module (which may compile) is imported
     exp = get(name)
     overrides = _overrides(exp, sets, config)
     for option, key, value in (("--cohort", "cohort", cohort), ("--seed", "seed", seed)):
@@ -486,7 +487,6 @@ def run_command(
     outdir = out if out is not None else os.path.join("results", exp.name)
     check_output_dir(outdir, parameters_hash(params), force, experiment=exp.name)
 
-    _persistent_compilation_cache()
     if progress_fd is not None:
         if progress_fd < 0 or not _is_open(progress_fd):
             raise BadInput(f"--progress-fd {progress_fd}: not an open file descriptor")
@@ -629,6 +629,7 @@ def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str
     """
     from .report import REPORT, write_report
 
+    _persistent_compilation_cache()  # before the experiment modules (which may compile) are imported
     experiments = registry()
     names = _only(only, experiments)
     parallel = _jobs(jobs, len(names))
@@ -644,7 +645,6 @@ def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str
         check_output_dir(outdir, parameters_hash(params), force, experiment=n)
         plans.append((exp, params, half, outdir))
 
-    _persistent_compilation_cache()
     show = not no_progress and sys.stderr.isatty()
     lines = []
     failure = None
