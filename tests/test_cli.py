@@ -744,3 +744,21 @@ def test_progress_bar_says_compiling_until_the_first_step():
         assert bar.tasks[-1].description == "scenario1" and bar.tasks[-1].completed == 1
         p.start(3, "")
         assert bar.tasks[-1].description == "compiling…"
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
+def test_a_child_whose_parent_is_gone_writes_nothing(tmp_path):
+    """A `banach reproduce --jobs` child started after its parent died (BANACH_PARENT_PID is not
+    its parent any more) ends as terminated, writing nothing; without prctl a thread watching
+    the parent's pid sends the same SIGTERM."""
+    env = dict(env_with_dummy(), BANACH_PARENT_PID=str(os.getpid() + 10**6))
+    p = subprocess.run([sys.executable, "-m", "banach", "run", NAME, "--out", str(tmp_path / "out"),
+                        "--set", "plot=false"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 143 and p.stderr.splitlines() == ["banach: terminated"], p.stderr
+    assert entries(tmp_path) == []
+    code = ("import signal, sys, time\nfrom banach import cli\n"
+            "signal.signal(signal.SIGTERM, lambda *a: (print('terminated'), sys.exit(0)))\n"
+            "cli._watch_parent(-1, 0.01)\ntime.sleep(30)\nprint('still running')\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.stdout.split() == ["terminated"], p.stderr
