@@ -54,7 +54,7 @@ class Dummy(Experiment):
             "ok",
             doc="what the dummy does",
             choices=("ok", "diverge", "raise", "interrupt", "terminate", "fail_write",
-                     "interrupt_write", "no_units", "sleep"),
+                     "interrupt_write", "no_units", "sleep", "finalizers"),
         ),
         Param("plot", True, doc="write the figure"),
         Param("marker", "", doc="a file touched when run starts (for the signal test)"),
@@ -75,6 +75,12 @@ class Dummy(Experiment):
             raise _Terminated
         if mode == "sleep":
             time.sleep(60)
+        if mode == "finalizers":  # ~3 s mostly inside __del__, where a signal's exception is lost
+            progress.start(3000, "finalizers")
+            for _ in range(3000):
+                obj = _SlowDel()
+                del obj
+                progress.advance()
         n = params["horizon"]
         t = np.arange(n) * params["dt"]
         runs = {}
@@ -138,6 +144,13 @@ class Dummy(Experiment):
 
 
 EXPERIMENT = Dummy()
+
+
+class _SlowDel:
+    def __del__(self):
+        end = time.perf_counter() + 1e-3
+        while time.perf_counter() < end:
+            pass
 
 
 # ------------------------------------------------------------------------------ fixtures/helpers
@@ -272,6 +285,38 @@ def test_bad_input_exit_2_one_line_nothing_written(dummy, runner, tmp_path, monk
     assert entries(tmp_path) == []  # no out/, no results/, no temporary directory
 
 
+HUGE = "9" * 400
+
+
+@pytest.mark.parametrize("how", ["set", "config", "seed"])
+def test_huge_integer_is_bad_input(dummy, runner, tmp_path, monkeypatch, how):
+    """An integer of hundreds of digits (float() of it overflows): exit 2, one line naming the key,
+    the value abbreviated and what is allowed; never an OverflowError."""
+    from banach import experiments
+
+    monkeypatch.chdir(tmp_path)
+    args = ["run", NAME, "--out", str(tmp_path / "out")]
+    key, allowed = "horizon", "an integer in [1, 10000]"
+    if how == "set":
+        args += ["--set", f"horizon={HUGE}"]
+    elif how == "config":
+        (tmp_path / "c.toml").write_text(f"horizon = {HUGE}\n")
+        args += ["--config", str(tmp_path / "c.toml")]
+    else:
+        seeded = type("Seeded", (Dummy,), {"name": "seeded", "params": Dummy.params + (
+            Param("seed", 0, doc="random seed", low=0),)})()
+        monkeypatch.setattr(experiments, "_registered", {**experiments._registered})
+        experiments.register(seeded)  # the copy above is dropped after the test
+        args = ["run", "seeded", "--out", str(tmp_path / "out"), "--seed", HUGE]
+        key, allowed = "seed", "an integer >= 0"
+    r = invoke(runner, *args)
+    assert r.exit_code == 2, r.stderr
+    (line,) = r.stderr.splitlines()
+    assert line.startswith(f"banach: error: parameter {key}=999999") and f"must be {allowed}" in line
+    assert "characters)" in line and len(line) < 160
+    assert not (tmp_path / "out").exists()
+
+
 def test_bad_config_files(dummy, runner, tmp_path):
     out = tmp_path / "out"
     cases = {
@@ -302,6 +347,29 @@ def test_config_merge_set_wins(dummy, runner, tmp_path):
     assert params["gain"] == -1.0  # default
 
 
+def test_config_summary_json_round_trips(dummy, runner, tmp_path):
+    """`--config DIR/summary.json` takes its parameters: the same parameters_hash, so the same
+    DIR is replaced without --force; --set still wins; another experiment's summary: exit 2."""
+    out, again = tmp_path / "out", tmp_path / "again"
+    run_ok(runner, out, "--set", "horizon=30", "--set", "dt=2e-3", "--set", "plot=false")
+    s = json.loads((out / "summary.json").read_text())
+    run_ok(runner, again, "--config", str(out / "summary.json"))
+    t = json.loads((again / "summary.json").read_text())
+    assert t["parameters"] == s["parameters"] and t["parameters_hash"] == s["parameters_hash"]
+    run_ok(runner, out, "--config", str(out / "summary.json"))  # same hash: no --force needed
+    run_ok(runner, again, "--config", str(out / "summary.json"), "--set", "horizon=31", "--force")
+    assert json.loads((again / "summary.json").read_text())["parameters"]["horizon"] == 31
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**s, "experiment": "lti-rhc"}))
+    r = invoke(runner, "run", NAME, "--config", str(other), "--out", str(tmp_path / "x"))
+    assert r.exit_code == 2 and r.stderr.splitlines() == [
+        f"banach: error: --config {other}: the summary of experiment 'lti-rhc', not of '{NAME}'"]
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    r = invoke(runner, "run", NAME, "--config", str(bad), "--out", str(tmp_path / "x"))
+    assert r.exit_code == 2 and "not valid JSON" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
 def test_int_param_takes_integral_float(dummy, runner, tmp_path):
     out = tmp_path / "out"
     run_ok(runner, out, "--set", "horizon=20.0")
@@ -317,6 +385,9 @@ def test_summary_has_every_field_and_is_strict_json(dummy, runner, tmp_path):
     r = run_ok(runner, out, "--quick")
     assert r.stdout.splitlines() == [f"{out}: 1/3 claims hold (1 not evaluated)"]
     s = strict_json((out / "summary.json").read_text())
+    from banach.results import summary_problem
+
+    assert summary_problem(s) is None  # src/banach/summary.schema.json
     for key in ("experiment", "thesis_section", "thesis_figures", "quick", "parameters",
                 "parameters_hash", "provenance", "runs", "key_metrics", "claims", "figures",
                 "timing", "dt_check", "cohort"):
@@ -385,6 +456,15 @@ def test_diverged_run_is_a_result(dummy, runner, tmp_path):
     assert s["runs"]["classic"]["status"] == "diverged"
     assert s["runs"]["classic"]["diverged_at"] == {"horizon": 3, "step": 1, "iteration": 57}
     assert s["runs"]["adaptive"]["status"] == "ok"
+
+
+def test_dt_check_leaves_the_diverged_run_out(dummy, runner, tmp_path):
+    out = tmp_path / "out"
+    r = run_ok(runner, out, "--set", "mode=diverge", "--set", "plot=false", "--dt-check")
+    assert r.stdout.strip().endswith("(1 diverged run(s) left out)")
+    chk = json.loads((out / "summary.json").read_text())["dt_check"]
+    assert chk["left_out"] == {"classic": "diverged at dt and at dt/2"}
+    assert chk["values"]["rms"]["run"] == "adaptive"
 
 
 def test_default_out_is_results_name(dummy, runner, tmp_path, monkeypatch):
@@ -466,6 +546,38 @@ def test_failure_keeps_previous_dir(dummy, runner, tmp_path, mode, code):
     assert entries(tmp_path) == ["out"]  # the temporary directory is gone
 
 
+def _no_space(*args, **kwargs):
+    import errno
+
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+@pytest.mark.parametrize("where", ["netcdf", "summary", "report"])
+def test_full_disk_exit_4_one_line_old_output_intact(dummy, runner, tmp_path, monkeypatch, where):
+    """No space left on device (ENOSPC injected into the writer): exit 4 (docs/output.md), one
+    line naming the output and the problem, no traceback; the previous output intact."""
+    import xarray as xr
+
+    out = tmp_path / "out"
+    if where == "report":
+        assert invoke(runner, "reproduce", "--out", str(out)).exit_code == 0
+        args, shown = ["report", str(out)], f"{out}/report.html"
+    else:
+        run_ok(runner, out)
+        args, shown = ["run", NAME, "--out", str(out)], f"output directory {out}"
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    if where == "netcdf":
+        monkeypatch.setattr(xr.Dataset, "to_netcdf", _no_space)
+    else:
+        monkeypatch.setattr(os, "fsync", _no_space)  # summary.json and report.html are fsync'ed
+    r = invoke(runner, *args)
+    assert r.exit_code == 4, r.stderr
+    assert r.stderr.splitlines() == [f"banach: error: {shown}: cannot write it: No space left on "
+                                     "device (ENOSPC); nothing was written, a previous one is left as it was"]
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert entries(tmp_path) == ["out"] and not list(out.glob(".*"))
+
+
 # ------------------------------------------------------------------------------ the real process
 # Each `python -m banach` pays the jax import (1-3 s), so the processes run side by side.
 def test_subprocess_exit_codes_and_stderr(tmp_path):
@@ -496,8 +608,9 @@ def test_subprocess_exit_codes_and_stderr(tmp_path):
     assert entries(tmp_path) == ["diverge"]  # nothing from the failed run
 
 
-def sigint_when_started(cmd, marker: pathlib.Path, *, cwd, env) -> tuple[int, str]:
-    """Start ``cmd``, send SIGINT (a real Ctrl-C) once it has written ``marker``; (status, stderr)."""
+def sigint_when_started(cmd, marker: pathlib.Path, *, cwd, env, delay: float = 0.0) -> tuple[int, str]:
+    """Start ``cmd``, send SIGINT (a real Ctrl-C) ``delay`` s after it has written ``marker``;
+    (status, stderr)."""
     # SIGINT at its default in the child, as under a terminal: a shell running this suite in the
     # background (no job control) starts it with SIGINT ignored, and Python keeps it ignored
     p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -508,6 +621,7 @@ def sigint_when_started(cmd, marker: pathlib.Path, *, cwd, env) -> tuple[int, st
             assert p.poll() is None, p.communicate()
             assert time.monotonic() < deadline
             time.sleep(0.02)
+        time.sleep(delay)
         p.send_signal(signal.SIGINT)
         _, stderr = p.communicate(timeout=120)
     finally:
@@ -533,6 +647,31 @@ def test_subprocess_ctrl_c_leaves_previous_dir(dummy, runner, tmp_path):
     assert entries(tmp_path) == ["out", "started"]
 
 
+@pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
+def test_subprocess_sigint_at_random_times_is_never_lost(dummy, runner, tmp_path):
+    """SIGINT at random times while the run spends its time in ``__del__`` methods, where the
+    interpreter drops a KeyboardInterrupt ("Exception ignored"): every time exit 130, the
+    previous DIR untouched (the run checks the signal at each progress step and before it
+    renames its output into place)."""
+    import random
+
+    out = tmp_path / "out"
+    run_ok(runner, out, "--set", "plot=false")
+    before = snapshot(out)
+    rng = random.Random(19)
+    for trial in range(4):
+        marker = tmp_path / f"started{trial}"
+        delay = rng.uniform(0.0, 1.5)
+        returncode, stderr = sigint_when_started(
+            [sys.executable, "-m", "banach", "run", NAME, "--out", str(out), "--force",
+             "--set", "mode=finalizers", "--set", "plot=false", "--set", f"marker={marker}"],
+            marker, cwd=tmp_path, env=env_with_dummy(), delay=delay)
+        assert returncode == 130, (trial, delay, stderr)
+        assert stderr.splitlines() == ["banach: interrupted"], stderr  # no "Exception ignored"
+        assert snapshot(out) == before, (trial, delay)
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("started")) == ["out"]
+
+
 def test_quick_compilation_adds_its_flags_and_never_overrides_the_users(monkeypatch):
     """`--quick`'s XLA flags go into XLA_FLAGS before JAX's backend exists; a flag the user set
     keeps the user's value, and once the backend exists nothing changes (it would not apply)."""
@@ -551,3 +690,75 @@ def test_quick_compilation_adds_its_flags_and_never_overrides_the_users(monkeypa
     monkeypatch.setenv("XLA_FLAGS", "")
     cli_module._quick_compilation()
     assert os.environ["XLA_FLAGS"] == ""
+
+
+def test_t1dm_blow_up_is_a_reported_divergence(tmp_path):
+    """A meal rate of 1e300 g/min blows every T1DM run up: exit 0, each run `diverged` with its
+    `diverged_at`, claims not evaluated, and stderr empty (no traceback, no NumPy warning)."""
+    out = tmp_path / "t1dm"
+    meals = json.dumps([{"start": 5, "duration": 15, "rate": 1e300}])
+    p = subprocess.run(
+        [sys.executable, "-m", "banach", "run", "t1dm-rhc", "--quick", "--out", str(out),
+         "--set", "t_end=200", "--set", f"meals={meals}"],
+        cwd=tmp_path, env={**os.environ, "JAX_PLATFORMS": "cpu"}, capture_output=True, text=True,
+        timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr == ""
+    s = strict_json((out / "summary.json").read_text())
+    assert s["runs"] and all(r["status"] == "diverged" and r["diverged_at"] for r in s["runs"].values())
+    assert all(c["holds"] is None for c in s["claims"])
+    assert p.stdout.splitlines() == [f"{out}: 0/{len(s['claims'])} claims hold ({len(s['claims'])} not "
+                                     f"evaluated); {len(s['runs'])}/{len(s['runs'])} runs diverged"]
+
+
+# ------------------------------------------------------------------------------ start-up
+def test_list_and_help_do_not_import_jax(tmp_path):
+    """`banach list` and `banach run NAME --help` read the experiments' catalogue, not their
+    modules: JAX (seconds to import) is never imported (benchmarks/startup.py times them)."""
+    code = ("import sys\nfrom banach.cli import main\n"
+            "codes = [main(['list']), main(['list', '--names']), main(['run', 'lti-rhc', '--help']),"
+            " main(['run', 't1dm-rhc', '-h'])]\n"
+            "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'numpy')"
+            " or m.startswith('banach.experiments.') and m != 'banach.experiments._catalog'"
+            " and m != 'banach.experiments.base'))\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120, env={k: v for k, v in os.environ.items() if k != "BANACH_EXTRA_EXPERIMENTS"})
+    assert p.returncode == 0, p.stderr
+    last = p.stdout.splitlines()[-1]
+    assert last == "[0, 0, 0, 0] []", last
+    assert "lti-rhc" in p.stdout and "sweep_horizons" in p.stdout and "cohort_scenario" in p.stdout
+
+
+def test_progress_bar_says_compiling_until_the_first_step():
+    import io
+
+    from rich.console import Console
+    from rich.progress import Progress as RichProgress
+
+    with RichProgress(console=Console(file=io.StringIO())) as bar:
+        p = cli_module._RichProgress(bar)
+        p.start(None, "starting (compiling…)")
+        p.start(5, "scenario1")
+        assert [t.description for t in bar.tasks] == ["scenario1 (compiling…)"]  # placeholder gone
+        p.advance()
+        assert bar.tasks[-1].description == "scenario1" and bar.tasks[-1].completed == 1
+        p.start(3, "")
+        assert bar.tasks[-1].description == "compiling…"
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
+def test_a_child_whose_parent_is_gone_writes_nothing(tmp_path):
+    """A `banach reproduce --jobs` child started after its parent died (BANACH_PARENT_PID is not
+    its parent any more) ends as terminated, writing nothing; without prctl a thread watching
+    the parent's pid sends the same SIGTERM."""
+    env = dict(env_with_dummy(), BANACH_PARENT_PID=str(os.getpid() + 10**6))
+    p = subprocess.run([sys.executable, "-m", "banach", "run", NAME, "--out", str(tmp_path / "out"),
+                        "--set", "plot=false"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 143 and p.stderr.splitlines() == ["banach: terminated"], p.stderr
+    assert entries(tmp_path) == []
+    code = ("import signal, sys, time\nfrom banach import cli\n"
+            "signal.signal(signal.SIGTERM, lambda *a: (print('terminated'), sys.exit(0)))\n"
+            "cli._watch_parent(-1, 0.01)\ntime.sleep(30)\nprint('still running')\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.stdout.split() == ["terminated"], p.stderr

@@ -304,12 +304,12 @@ def test_a_lost_sigterm_still_writes_nothing(dummies, tmp_path, monkeypatch):
     out = tmp_path / "res"
     assert invoke("reproduce", "--out", str(out), "--only", "tiny-b").exit_code == 0
     snap = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    monkeypatch.setattr(cli, "_sigterm_received", [])
+    monkeypatch.setattr(cli, "_signals_received", [])
     run = dummies["tiny-b"].run
 
     def swallowed_sigterm(params, quick, progress):
         with contextlib.suppress(KeyboardInterrupt):  # what "Exception ignored" amounts to
-            cli._on_sigterm(15, None)
+            cli._on_signal(15, None)
         return run(params, quick, progress)
 
     monkeypatch.setattr(dummies["tiny-b"], "run", swallowed_sigterm)
@@ -366,6 +366,70 @@ def test_report_command_rewrites(dummies, tmp_path):
     check_report(out, dummies)
     r = invoke("report", str(tmp_path / "none"))
     assert r.exit_code == 2 and "not a directory" in r.stderr
+
+
+@pytest.mark.parametrize("change, where", [
+    ({"claims": 5}, "claims: 5 is not of type 'array'"),
+    ({"claims": [1]}, "claims[0]: 1 is not of type 'object'"),
+    ({"runs": "x"}, "runs: 'x' is not of type 'object'"),
+    ({"figures": 7}, "figures: 7 is not of type 'array'"),
+    ({"parameters_hash": None}, "parameters_hash: None is not of type 'string'"),
+])
+def test_report_on_a_structurally_wrong_summary(dummies, tmp_path, change, where):
+    """`banach report` checks each summary.json against its JSON Schema: exit 2, one line naming
+    the file and what is wrong, no traceback, the report left as it was."""
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out)).exit_code == 0
+    path = out / "tiny-b" / "summary.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **change}))
+    before = (out / "report.html").read_bytes()
+    r = invoke("report", str(out))
+    assert r.exit_code == 2, r.output
+    assert r.stderr.splitlines() == [f"banach: error: {path}: does not follow its schema "
+                                     f"(summary.schema.json): {where}"]
+    assert (out / "report.html").read_bytes() == before
+
+
+def test_written_summaries_follow_the_schema(dummies, tmp_path):
+    from banach.results import summary_problem
+
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out), "--dt-check").exit_code == 0
+    for name in dummies:
+        assert summary_problem(json.loads((out / name / "summary.json").read_text())) is None
+
+
+def test_report_of_banach_run_outputs(dummies, tmp_path):
+    """`banach report DIR` on a `banach run --out DIR`: that experiment; on a folder of `banach
+    run` outputs under other names: those (not every registered experiment "without results")."""
+    one = tmp_path / "one"
+    assert invoke("run", "tiny-a", "--out", str(one)).exit_code == 0
+    r = invoke("report", str(one))
+    assert r.exit_code == 0, r.output
+    assert r.stdout.strip() == f"{one / 'report.html'}: 3 claims: 1 hold, 1 do not hold, 1 could not be evaluated"
+    rep = parse_report(one / "report.html")
+    assert list(rep.sections) == ["tiny-a"] and ("tiny-a", "x.png") in rep.images
+    many = tmp_path / "many"
+    for sub, name in (("first", "tiny-a"), ("second", "tiny-b")):
+        assert invoke("run", name, "--out", str(many / sub)).exit_code == 0
+    r = invoke("report", str(many))
+    assert r.exit_code == 0 and "6 claims" in r.stdout and "without results" not in r.stdout, r.output
+    assert sorted(parse_report(many / "report.html").sections) == ["first", "second"]
+    (tmp_path / "empty").mkdir()
+    r = invoke("report", str(tmp_path / "empty"))
+    assert r.exit_code == 2 and "no results in it" in r.stderr and len(r.stderr.splitlines()) == 1
+    assert not (tmp_path / "empty" / "report.html").exists()
+
+
+def test_report_messages_name_dir_not_out(dummies, tmp_path):
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out)).exit_code == 0
+    (out / "report.html").unlink()
+    (out / "report.html").mkdir()
+    r = invoke("report", str(out))
+    assert r.stderr.splitlines() == [f"banach: error: DIR {out}: report.html exists and is not a file"]
+    r = invoke("report", str(tmp_path / "none"))
+    assert r.exit_code == 2 and r.stderr.startswith(f"banach: error: DIR {tmp_path / 'none'}: not a directory")
 
 
 # ------------------------------------------------------------------------------ Δt/2 check
@@ -427,6 +491,31 @@ def test_dt_check_flags_a_step_dependent_metric(dummies):
     assert dt_check_block(e, p, half, runs, half_runs)["max_rel_change"]["energy"] == pytest.approx(0.01)
     half_runs["fast"].metrics["energy"] = math.inf
     assert "energy" in dt_check_block(e, p, half, runs, half_runs)["flagged"]
+
+
+def test_dt_check_leaves_diverged_runs_out(dummies):
+    """A run that diverged at dt or at dt/2 is not compared (its metrics measure the blow-up):
+    the largest change comes from the other runs, `left_out` names it and where it diverged."""
+    from banach.results import dt_check_block
+
+    e = dummies["tiny-a"]
+    p = e.resolve({})
+    half = e.halve_dt(p)
+    runs = {"slow": RunResult(metrics={"energy": 1.0, "peak": 2.0}),
+            "fast": RunResult(status="diverged", metrics={"energy": 1e30, "peak": 1.0})}
+    half_runs = {"slow": RunResult(metrics={"energy": 1.01, "peak": 2.0}),
+                 "fast": RunResult(metrics={"energy": 3.0, "peak": 1.0})}
+    chk = dt_check_block(e, p, half, runs, half_runs)
+    assert chk["max_rel_change"]["energy"] == pytest.approx(0.01)
+    assert chk["values"]["energy"]["run"] == "slow"
+    assert chk["left_out"] == {"fast": "diverged at dt"}
+    # peak_fast names the diverged run only: it cannot be compared, and says why
+    assert chk["max_rel_change"]["peak_fast"] is None and "peak_fast" in chk["flagged"]
+    assert chk["notes"]["peak_fast"] == "only runs that diverged have this metric (left out)"
+    runs["fast"].status, half_runs["fast"].status = "ok", "diverged"
+    assert dt_check_block(e, p, half, runs, half_runs)["left_out"] == {"fast": "diverged at dt/2"}
+    runs["fast"].status = "diverged"
+    assert dt_check_block(e, p, half, runs, half_runs)["left_out"] == {"fast": "diverged at dt and at dt/2"}
 
 
 def test_dt_check_without_time_step_is_bad_input(dummies, tmp_path):
@@ -580,6 +669,96 @@ def test_every_experiment_has_a_dt_check():
 DT_CHECK_PENDING: dict[str, str] = {}
 
 
+# ------------------------------------------------------------------------------ every run diverged
+class _NaNMetrics(dict):
+    """A diverged run's metrics: every metric NaN (as a run that diverged at once has them)."""
+
+    def __missing__(self, key):
+        return math.nan
+
+    def get(self, key, default=None):
+        return math.nan
+
+
+def _nan(*shape):
+    return np.full(shape, math.nan)
+
+
+#: what a claims function reads from ``result.extra`` besides the runs, as an all-diverged run
+#: leaves it (NaN data); experiments not listed read only the runs
+_DIVERGED_EXTRA = {
+    "lti-rhc": lambda p: {"sweep": [int(n) for n in p["sweep_horizons"].split(",")]},
+    "ik-8axis": lambda p: {"raw": {n: {"q": _nan(5, 8)} for n in ("identity", "pose-half", "block-q7q8")}},
+    "ik-compare": lambda p: {"paths": {"panda": {"model_err": _nan(5), "sigma_min_q_a": math.nan,
+                                                 "sigma_min_q_b": math.nan}},
+                             "sweep": [1.0, 5.0, 20.0]},
+}
+
+
+def _diverged() -> RunResult:
+    return RunResult(status="diverged", diverged_at={"horizon": 0, "step": 0}, metrics=_NaNMetrics())
+
+
+def _claims_with_every_run_diverged(exp):
+    """``exp.claims`` on a result whose every run diverged with NaN metrics: the runs its
+    ``plans``/``plan`` or its module's ``RUNS`` name; a run the claims ask for that is not there
+    yet is added (the KeyError names it) and the claims are called again."""
+    params = exp.defaults()
+    plans = getattr(exp, "plans", None) or getattr(exp, "plan", None)
+    names = plans(params) if plans is not None else getattr(sys.modules[type(exp).__module__], "RUNS", ())
+    runs = {n: _diverged() for n in names}
+    extra = _DIVERGED_EXTRA.get(exp.name, lambda p: {})(params)
+    for _ in range(1000):
+        result = ExperimentResult(runs=dict(runs), extra=extra)
+        try:
+            return exp.claims(result, params), runs
+        except KeyError as e:
+            name = e.args[0]
+            if not isinstance(name, str) or name in runs:
+                raise
+            runs[name] = _diverged()
+    raise AssertionError(f"{exp.name}: the claims kept asking for more runs")
+
+
+def test_every_experiment_claims_survive_every_run_diverging():
+    """Every built-in experiment's claims, with every run diverged and every metric NaN: no
+    exception, no warning, claims of the contract (``holds`` null where ``measured`` is)."""
+    import warnings
+
+    from banach.experiments import registry
+    from banach.results import _claims
+
+    for name, exp in registry().items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            claims, runs = _claims_with_every_run_diverged(exp)
+        assert runs, f"{name}: the claims read no run"
+        checked = _claims(claims, name)  # what write_experiment checks: ids, holds, strict JSON
+        assert checked, f"{name}: no claims"
+        for c in checked:
+            assert c["measured"] is not None or c["holds"] is None, (name, c["id"])
+
+
+def test_t1dm_metrics_of_a_run_without_a_valid_step_have_every_key():
+    """A T1DM run that diverges at once (no valid step) has the metrics of one that did not, NaN:
+    its claims read them (it was `KeyError: 'min_G'`, exit 3)."""
+    from types import SimpleNamespace
+
+    from banach.experiments import t1dm_rhc
+
+    exp = t1dm_rhc.EXPERIMENT
+    p = exp.defaults()
+    loop, bounds = exp._loop(p, 1, False, True, False, 1.0)
+    n = 4
+    reports = {"status": np.array([3]), "iterations": np.array([7]), "constraint_residual": np.array([0.0])}
+    ok = SimpleNamespace(valid=np.ones(n, bool), x=np.full((n, 7), 100.0), t=np.arange(n, dtype=float),
+                         u=np.ones((n, 1)), reports=reports, compile_s=0.0, run_s=0.0)
+    dead = SimpleNamespace(**{**vars(ok), "valid": np.zeros(n, bool), "x": _nan(n, 7)})
+    good, bad = (t1dm_rhc._metrics(r, loop.plant, bounds, p) for r in (ok, dead))
+    assert set(bad) == set(good)
+    assert math.isnan(bad["min_G"]) and math.isnan(bad["time_in_range_pct"]) and good["min_G"] == 100.0
+
+
 # ------------------------------------------------------------------------------ --jobs
 def _extra_modules(tmp_path, monkeypatch, **modules) -> None:
     """Experiment modules ``name -> source`` importable by `banach run` children
@@ -675,6 +854,15 @@ def test_reproduce_jobs_child_failure(tmp_path, monkeypatch):
     assert not [p for p in out.rglob(".*")]
 
 
+def _two_tiny_results(tmp_path, monkeypatch):
+    """``res/`` with the results of tiny-one and tiny-two (importable by children), and its files."""
+    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
+    out = tmp_path / "res"
+    assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
+    return out, {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+
 @pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
 @pytest.mark.parametrize("sig, code, word", [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated")])
 def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word):
@@ -683,11 +871,7 @@ def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word
     import signal
     import subprocess
 
-    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
-                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
-    out = tmp_path / "res"
-    assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
-    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    out, before = _two_tiny_results(tmp_path, monkeypatch)
     marker = tmp_path / "started"
     cmd = [sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force", "--jobs", "2",
            "--only", "tiny-one,tiny-two"]  # the built-ins are visible to this process
@@ -716,6 +900,56 @@ def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word
     assert not _processes_mentioning(str(out)), "a `banach run` child outlived reproduce"
 
 
+def _children(pid: int) -> list[int]:
+    """The live (not zombie) processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if fields[0] != "Z" and int(fields[1]) == pid:
+                out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    with contextlib.suppress(OSError, IndexError):
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux /proc")
+def test_children_die_with_a_killed_reproduce(tmp_path, monkeypatch):
+    """`kill -9` of `banach reproduce --jobs 2`: its `banach run` children end too (they do not
+    finish and replace DIR/<name> behind a stale report.html); DIR stays as it was."""
+    import signal
+    import subprocess
+
+    out, before = _two_tiny_results(tmp_path, monkeypatch)
+    marker = tmp_path / "started"
+    p = subprocess.Popen([sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force",
+                          "--jobs", "2", "--only", "tiny-one,tiny-two"], cwd=tmp_path,
+                         env=dict(os.environ, **{SLEEP_MARKER: str(marker)}),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 180
+        while not marker.exists() or len(_children(p.pid)) < 2:
+            assert p.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        children = _children(p.pid)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        deadline = time.monotonic() + 60
+        while any(_alive(c) for c in children):
+            assert time.monotonic() < deadline, "a `banach run` child outlived its killed parent"
+            time.sleep(0.05)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+    assert sorted(q.name for q in out.iterdir()) == ["report.html", "tiny-one", "tiny-two"]
+
+
 def _processes_mentioning(text: str) -> list[str]:
     """Command lines of the live processes that contain ``text`` (Linux /proc; [] elsewhere)."""
     found = []
@@ -727,3 +961,17 @@ def _processes_mentioning(text: str) -> list[str]:
         if any(text.encode() in a for a in args):
             found.append(b" ".join(args).decode(errors="replace"))
     return found
+
+
+def test_metrics_of_a_blown_up_or_empty_run_warn_nothing():
+    """The RMS of a run that blew up is inf and that of no step NaN, without a NumPy warning
+    (a run that exits 0 leaves stderr empty)."""
+    import warnings
+
+    from banach.experiments import lti_rhc, vdp_fpi_rhc
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for rms in (lti_rhc._rms, vdp_fpi_rhc._rms):
+            assert rms(np.array([1e200, 1.0])) == math.inf
+            assert math.isnan(rms(np.array([])))

@@ -66,6 +66,28 @@ def test_param_rejects_with_one_line_message(param, value, message):
     assert "\n" not in str(e.value)
 
 
+HUGE = "9" * 400  # an integer of hundreds of digits: float() of it overflows
+
+
+@pytest.mark.parametrize("param, value, allowed", [
+    (Param("h", 20, low=1, high=10_000), HUGE, "an integer in [1, 10000]"),
+    (Param("h", 20, low=1, high=10_000), int(HUGE), "an integer in [1, 10000]"),
+    (Param("n", 0, low=0), HUGE, "an integer >= 0"),
+    (Param("n", 0, low=0), int(HUGE), "an integer >= 0"),
+    (Param("n", 0, low=0), 2**63, "an integer >= 0 (a 64-bit integer)"),
+    (Param("x", 1.0), int(HUGE), "a finite number"),
+    (Param("x", 1.0), HUGE, "a finite number"),
+    (Param("h", 20), "1" * 5000, "an integer"),  # beyond int()'s digit limit as well
+])
+def test_param_huge_integers_are_bad_input(param, value, allowed):
+    with pytest.raises(BadInput) as e:
+        param.validate(value)
+    text = str(e.value)
+    assert text.startswith(f"parameter {param.name}=") and f"must be {allowed}" in text
+    assert len(text) < 150 and "\n" not in text  # the value abbreviated
+    assert "characters)" in text or str(value) in text
+
+
 def test_param_validate_typed_values():
     n = Param("n", 20, low=1)
     assert n.validate(np.int64(3)) == 3 and type(n.validate(np.int64(3))) is int
@@ -366,3 +388,24 @@ def test_get_imports_only_the_named_builtin(monkeypatch):
     monkeypatch.setattr(sys, "meta_path", [Forbidden(), *sys.meta_path])
     monkeypatch.setattr(experiments, "BUILTIN", ("heavy_other", "fake_one"))
     assert experiments.get("fake-one") is module.EXPERIMENT
+
+
+def test_catalog_is_current():
+    """The catalogue `banach list` and `banach run NAME --help` read (banach/experiments/_catalog.py)
+    matches the built-in modules; regenerate it with `python -c "import banach.experiments as e;
+    e.write_catalog()"` after changing an experiment's parameters, summary or metrics."""
+    from banach.experiments._catalog import CATALOG
+
+    assert experiments.catalog_data() == CATALOG, "stale: run banach.experiments.write_catalog()"
+    shown = experiments.catalog()
+    for name, exp in experiments.registry().items():
+        info = shown[name]
+        assert isinstance(info, experiments.ExperimentInfo), name  # not imported
+        assert info.params == exp.params and info.summary == exp.summary, name
+
+
+def test_catalog_of_an_edited_module_imports_it(monkeypatch):
+    """A module edited since the catalogue was made is imported (slower, never wrong)."""
+    monkeypatch.setattr(experiments, "_source_hash", lambda module: "edited")
+    exp = experiments.describe("lti-rhc")
+    assert isinstance(exp, Experiment) and exp.name == "lti-rhc"

@@ -18,8 +18,9 @@ import os
 os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written headless
 
 import contextlib
-import pathlib
 import io
+import json
+import pathlib
 import shutil
 import re
 import signal
@@ -33,10 +34,12 @@ from collections.abc import Iterator, Sequence
 import click
 
 from . import __version__
-from .experiments import get, in_process_only, registry
+from .experiments import catalog, describe, get, in_process_only, registry
+from .experiments import ExperimentInfo
 from .experiments.base import BadInput, Experiment, NullProgress, Progress
-from .jobs import Finished, Job, PipeProgress, cpu_count, run_jobs
+from .jobs import PARENT_ENV, Finished, Job, PipeProgress, cpu_count, run_jobs
 from .results import (
+    DiskFull,
     check_creatable,
     check_output_dir,
     dt_check_block,
@@ -98,6 +101,9 @@ class BanachGroup(click.Group):
         except BadInput as e:
             _error(str(e))
             return 2
+        except DiskFull as e:  # the environment, not the input: its own status
+            _error(e.strerror)
+            return 4
         except click.exceptions.NoArgsIsHelpError as e:  # bare `banach`: the help, on stdout
             click.echo(e.ctx.get_help())
             return 0
@@ -174,7 +180,7 @@ def cli() -> None:
 @click.option("--names", is_flag=True, help="Print only the experiment names, one per line.")
 def list_command(names: bool) -> None:
     """List the experiments with their thesis section and a one-line summary."""
-    experiments = registry()
+    experiments = catalog()  # the built-ins without importing them (or JAX)
     if names:
         for name in experiments:
             click.echo(name)
@@ -195,7 +201,7 @@ def list_command(names: bool) -> None:
 
 
 # ------------------------------------------------------------------------------ banach run
-def _experiment_help(ctx: click.Context, exp: Experiment) -> str:
+def _experiment_help(ctx: click.Context, exp: "Experiment | ExperimentInfo") -> str:
     """The help of `banach run NAME --help`: the experiment, its parameters, the options."""
     from rich.console import Console
 
@@ -235,24 +241,48 @@ def _show(value: object) -> str:
     return repr(value) if isinstance(value, float) else str(value)
 
 
-def _read_config(path: str) -> dict:
+def _read_config(path: str, experiment: str) -> dict:
+    """The KEY = VALUE pairs of ``--config``: a flat TOML table, or a JSON object — a
+    ``summary.json`` (its ``parameters``, which must be of ``experiment``) or a flat one."""
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            raw = f.read()
     except FileNotFoundError:
         raise BadInput(f"--config {path}: no such file") from None
     except IsADirectoryError:
-        raise BadInput(f"--config {path}: is a directory, expected a TOML file") from None
+        raise BadInput(f"--config {path}: is a directory, expected a TOML file or a summary.json") from None
     except OSError as e:
         raise BadInput(f"--config {path}: cannot read it ({e.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise BadInput(f"--config {path}: not valid TOML ({e})") from None
+    if raw.lstrip()[:1] == b"{":  # TOML never starts with "{": JSON
+        data = _read_json_config(path, raw, experiment)
+    else:
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise BadInput(f"--config {path}: not valid TOML ({e})") from None
     for key, value in data.items():
         if isinstance(value, dict):
             raise BadInput(
                 f"--config {path}: [{key}] is a table; expected a flat table of KEY = VALUE lines"
             )
     return data
+
+
+def _read_json_config(path: str, raw: bytes, experiment: str) -> dict:
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BadInput(f"--config {path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise BadInput(f"--config {path}: expected a JSON object (a summary.json or KEY: VALUE pairs)")
+    if "parameters" not in data:
+        return data
+    if data.get("experiment") != experiment:
+        raise BadInput(f"--config {path}: the summary of experiment {data.get('experiment')!r}, "
+                       f"not of {experiment!r}")
+    if not isinstance(data["parameters"], dict):
+        raise BadInput(f"--config {path}: its parameters are not a JSON object of KEY: VALUE pairs")
+    return data["parameters"]
 
 
 def _split_set(item: str) -> tuple[str, str]:
@@ -265,7 +295,7 @@ def _split_set(item: str) -> tuple[str, str]:
 
 def _overrides(exp: Experiment, sets: Sequence[str], config: str | None) -> dict:
     """--config values, then --set values (which win), --set strings parsed by their Param."""
-    overrides: dict = dict(_read_config(config)) if config is not None else {}
+    overrides: dict = dict(_read_config(config, exp.name)) if config is not None else {}
     for item in sets:
         key, text = _split_set(item)
         param = exp.param(key)
@@ -274,13 +304,19 @@ def _overrides(exp: Experiment, sets: Sequence[str], config: str | None) -> dict
     return overrides
 
 
+#: what a bar says until its first step: the first chunk of a loop includes its compilation
+COMPILING = "compiling…"
+
+
 class _RichProgress:
-    """:class:`Progress` on a rich progress bar; each ``start`` begins a new task."""
+    """:class:`Progress` on a rich progress bar; each ``start`` begins a new task, labelled
+    "<description> (compiling…)" until its first ``advance`` (a bar at 0/N is compiling)."""
 
     def __init__(self, progress) -> None:
         self._progress = progress
         self._task = None
         self._tasks: list = []
+        self._label: str | None = None  # the description, once the first step is done
 
     def start(self, total: int, description: str) -> None:
         if self._task is not None:
@@ -290,7 +326,10 @@ class _RichProgress:
                 self._tasks.remove(self._task)
             else:
                 self._progress.stop_task(self._task)
-        self._task = self._progress.add_task(str(description), total=total)
+        label = str(description)
+        self._label = label if total is not None else None
+        shown = f"{label} ({COMPILING})" if label and total is not None else (label or COMPILING)
+        self._task = self._progress.add_task(shown, total=total)
         self._tasks.append(self._task)
 
     def close(self) -> None:
@@ -302,6 +341,9 @@ class _RichProgress:
     def advance(self, n: int = 1) -> None:
         if self._task is None:
             self.start(None, "running")
+        if self._label is not None:
+            self._progress.update(self._task, description=self._label)
+            self._label = None
         self._progress.advance(self._task, n)
 
 
@@ -349,7 +391,9 @@ def _progress(enabled: bool) -> Iterator[Progress]:
         yield NullProgress()
         return
     with _rich_bar() as bar:
-        yield _RichProgress(bar)
+        progress = _RichProgress(bar)
+        progress.start(None, f"starting ({COMPILING})")  # until the experiment's first bar
+        yield progress
 
 
 def _tally(outdir: str, summary: dict) -> str:
@@ -369,6 +413,8 @@ def _tally(outdir: str, summary: dict) -> str:
         text += (f"; dt/2 check: {', '.join(flagged)} changed by more than "
                  f"{100 * check['threshold']:g} %" if flagged else
                  f"; dt/2 check: every key metric within {100 * check['threshold']:g} %")
+        if check.get("left_out"):
+            text += f" ({len(check['left_out'])} diverged run(s) left out)"
     return text
 
 
@@ -376,8 +422,9 @@ def _tally(outdir: str, summary: dict) -> str:
 @click.argument("name", required=False)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Set a parameter (repeatable); see `banach run NAME --help` for the keys.")
-@click.option("--config", metavar="FILE.toml",
-              help="Read parameters from a flat TOML table (KEY = VALUE); --set wins.")
+@click.option("--config", metavar="FILE",
+              help="Read parameters from a flat TOML table (KEY = VALUE) or a summary.json (its "
+                   "parameters); --set wins.")
 @click.option("--out", metavar="DIR", help="Output directory.  [default: results/NAME]")
 @click.option("--quick", is_flag=True, callback=_quick_option,
               help="The same parameters, shorter simulated time (a CI smoke run).")
@@ -416,10 +463,11 @@ def run_command(
             click.echo(ctx.get_help())
             return
         raise click.UsageError("missing argument NAME, the experiment to run", ctx=ctx)
-    exp = get(name)
     if show_help:
-        click.echo(_experiment_help(ctx, exp))
+        click.echo(_experiment_help(ctx, describe(name)))  # without importing it (or JAX)
         return
+    _persistent_compilation_cache()  # before an experiment module (which may compile) is imported
+    exp = get(name)
     overrides = _overrides(exp, sets, config)
     for option, key, value in (("--cohort", "cohort", cohort), ("--seed", "seed", seed)):
         if value is not None:
@@ -458,19 +506,46 @@ def _is_open(fd: int) -> bool:
     return True
 
 
+class _Checked:
+    """A :class:`Progress` that first raises a signal whose exception was lost (:func:`_check_signals`),
+    so that a run stops at its next progress step."""
+
+    def __init__(self, progress: Progress) -> None:
+        self._progress = progress
+
+    def start(self, total: int, description: str) -> None:
+        _check_signals()
+        self._progress.start(total, description)
+
+    def advance(self, n: int = 1) -> None:
+        _check_signals()
+        self._progress.advance(n)
+
+
+def _commit() -> None:
+    """Called by write_experiment just before it renames the finished output into place: the
+    last point where a signal (even one whose exception was lost) cancels the run; from here on
+    a signal is only recorded (:func:`_on_signal`), so the rename is never half done."""
+    _check_signals()
+    _committing[0] = True
+
+
 def _run_one(exp: Experiment, params: dict, half: dict | None, quick: bool, outdir: str,
              force: bool, progress: Progress) -> dict:
     """Run ``exp`` (and its Δt/2 rerun when ``half`` is given), write ``outdir`` atomically."""
+    _check_signals()
+    progress = _Checked(progress)
     prov = provenance()
     result = exp.run(params, quick, progress)
     block = None
     if half is not None:
         half_result = exp.run(half, quick, _Prefixed(progress, "dt/2: "))
         block = dt_check_block(exp, params, half, result.runs, half_result.runs)
-    if _sigterm_received:  # terminated, the exception lost on the way: write nothing
-        raise _Terminated()
-    return write_experiment(outdir, exp, params, quick, result, force=force, dt_check=block,
-                            provenance=prov)
+    try:
+        return write_experiment(outdir, exp, params, quick, result, force=force, dt_check=block,
+                                provenance=prov, before_replace=_commit)
+    finally:
+        _committing[0] = False
 
 
 # ------------------------------------------------------------------------------ banach reproduce
@@ -488,23 +563,24 @@ def _only(only: Sequence[str], experiments: dict[str, Experiment]) -> list[str]:
     return [n for n in experiments if n in wanted]
 
 
-def _check_reproduce_out(out: str) -> None:
-    """``--out`` must be (or be creatable as) a writable directory; checked before anything runs."""
+def _check_reproduce_out(out: str, label: str = "--out") -> None:
+    """``out`` must be (or be creatable as) a writable directory; checked before anything runs.
+    Messages name it as ``f"{label} {out}"`` (the option, or ``DIR`` for `banach report DIR`)."""
     from .report import REPORT
 
     if not out.strip():
-        raise BadInput(f"--out {out!r}: must be a directory path")
+        raise BadInput(f"{label} {out!r}: must be a directory path")
     path = pathlib.Path(os.path.abspath(out))
     if path.exists() or path.is_symlink():
         if not path.is_dir():
-            raise BadInput(f"--out {out}: exists and is not a directory")
+            raise BadInput(f"{label} {out}: exists and is not a directory")
         if not os.access(path, os.W_OK | os.X_OK):
-            raise BadInput(f"--out {out}: the directory is not writable")
+            raise BadInput(f"{label} {out}: the directory is not writable")
         report = path / REPORT
         if report.exists() and not report.is_file():
-            raise BadInput(f"--out {out}: {REPORT} exists and is not a file")
+            raise BadInput(f"{label} {out}: {REPORT} exists and is not a file")
         return
-    check_creatable(path, f"--out {out}")
+    check_creatable(path, f"{label} {out}")
 
 
 def _jobs(value: str, n_plans: int) -> int:
@@ -553,6 +629,7 @@ def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str
     """
     from .report import REPORT, write_report
 
+    _persistent_compilation_cache()  # before the experiment modules (which may compile) are imported
     experiments = registry()
     names = _only(only, experiments)
     parallel = _jobs(jobs, len(names))
@@ -654,27 +731,86 @@ def _report_tally(out: str, experiments: dict[str, Experiment]) -> str:
 @cli.command("report", short_help="Rewrite DIR/report.html from the results in DIR.")
 @click.argument("out", default="results", metavar="[DIR]")
 def report_command(out: str) -> None:
-    """Write DIR/report.html from the DIR/<experiment>/summary.json files already there."""
+    """Write DIR/report.html from the DIR/<experiment>/summary.json files already there, or
+    from DIR/summary.json when DIR is one experiment's output (`banach run --out DIR`)."""
     from .report import write_report
 
     if not os.path.isdir(out):
-        raise BadInput(f"{out}: not a directory (expected the --out of `banach reproduce`)")
-    _check_reproduce_out(out)
-    experiments = registry()
-    report = write_report(out, experiments)
+        raise BadInput(f"DIR {out}: not a directory (expected the --out of `banach reproduce` "
+                       "or `banach run`)")
+    _check_reproduce_out(out, "DIR")
+    experiments = catalog()
+    report = write_report(out, experiments, strict=True)
     click.echo(f"{report}: {_report_tally(out, experiments)}")
 
 
 # ------------------------------------------------------------------------------ entry point
-#: SIGTERM has arrived. Its exception can be lost — raised while the interpreter runs a
-#: ``__del__`` or a callback, it is printed as "Exception ignored" and dropped — so a run checks
-#: this before it writes anything (:func:`_run_one`).
-_sigterm_received: list[int] = []
+#: The SIGINTs and SIGTERMs that have arrived. Their exception can be lost — raised while the
+#: interpreter runs a ``__del__`` or a callback, it is printed as "Exception ignored" (a bare
+#: ``KeyboardInterrupt:``) and dropped — so a run checks this at each progress step and before
+#: its output is renamed into place (:func:`_run_one`, :func:`_commit`).
+_signals_received: list[int] = []
+#: True while a finished run's output is renamed into place: a signal is then only recorded
+#: (the run has finished; `banach reproduce` stops before its next experiment).
+_committing: list[bool] = [False]
 
 
-def _on_sigterm(signum, frame):
-    _sigterm_received.append(signum)
-    raise _Terminated()
+def _interruption(signum: int) -> KeyboardInterrupt:
+    return _Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def _on_signal(signum, frame):
+    _signals_received.append(signum)
+    if not _committing[0]:
+        raise _interruption(signum)
+
+
+def _unraisable(hook):
+    """``sys.unraisablehook`` that drops the signal exceptions raised inside a ``__del__`` or a
+    callback (recorded in :data:`_signals_received` and raised again at the next check), so
+    that stderr says only ``banach: interrupted``; anything else goes to ``hook``."""
+    def unraisable(info):
+        if not (isinstance(info.exc_value, KeyboardInterrupt) and _signals_received):
+            hook(info)
+    return unraisable
+
+
+def _check_signals() -> None:
+    """Raise the first signal received (Ctrl-C: KeyboardInterrupt; SIGTERM: _Terminated)."""
+    if _signals_received:
+        raise _interruption(_signals_received[0])
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """A `banach run` child of `banach reproduce --jobs` ends (as on SIGTERM: nothing written)
+    when its parent dies, even by `kill -9`: Linux's ``prctl(PR_SET_PDEATHSIG, SIGTERM)``, else
+    a thread watching the parent's pid. A parent already gone at start terminates it at once."""
+    try:
+        parent = int(os.environ.pop(PARENT_ENV, ""))
+    except ValueError:
+        return
+    armed = False
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0
+    if os.getppid() != parent:  # the parent died before the death signal was armed
+        _signals_received.append(signal.SIGTERM)
+        return
+    if not armed:
+        threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
+                         name="banach-parent-watch").start()
+
+
+def _watch_parent(parent: int, poll_s: float = 0.5) -> None:
+    while os.getppid() == parent:
+        threading.Event().wait(poll_s)
+    os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _persistent_compilation_cache() -> None:
@@ -694,11 +830,14 @@ def _persistent_compilation_cache() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The console script: run the CLI and return its exit status (0, 2, 3, 130, 143)."""
-    _persistent_compilation_cache()
+    """The console script: run the CLI and return its exit status (0, 2, 3, 4, 130, 143)."""
     if threading.current_thread() is threading.main_thread():
         with contextlib.suppress(ValueError, OSError):
-            signal.signal(signal.SIGTERM, _on_sigterm)
+            signal.signal(signal.SIGTERM, _on_signal)
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not ignored
+                signal.signal(signal.SIGINT, _on_signal)
+            sys.unraisablehook = _unraisable(sys.unraisablehook)
+        _die_with_parent()
     return cli.main(args=argv, prog_name="banach", standalone_mode=False)
 
 

@@ -14,7 +14,10 @@ an existing ``DIR`` holding a run with different parameters is only replaced wit
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import errno
+import functools
 import hashlib
 import json
 import math
@@ -26,12 +29,15 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from typing import Any
 
 from .experiments.base import BadInput, Experiment, ExperimentResult, RunResult
 
 __all__ = [
     "OutputError",
+    "DiskFull",
+    "disk_full_named",
     "SUMMARY",
     "parameters_hash",
     "provenance",
@@ -39,6 +45,9 @@ __all__ = [
     "check_creatable",
     "write_experiment",
     "load_summary",
+    "SCHEMA",
+    "summary_schema",
+    "summary_problem",
     "to_json",
     "DT_CHECK_THRESHOLD",
     "key_metric_values",
@@ -56,6 +65,28 @@ _RUN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+=-]*")
 
 class OutputError(RuntimeError):
     """An experiment produced output that breaks the contract (a bug: CLI exit status 3)."""
+
+
+#: the OSErrors of a full disk: no space left, disk quota exceeded
+DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+class DiskFull(OSError):
+    """The output could not be written for want of space (ENOSPC, EDQUOT): CLI exit status 4,
+    one line; nothing half-written, a previous output left as it was."""
+
+
+@contextlib.contextmanager
+def disk_full_named(what: str):
+    """Turn a full-disk OSError inside the block into :class:`DiskFull` naming ``what``."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno not in DISK_FULL or isinstance(e, DiskFull):
+            raise
+        raise DiskFull(e.errno, f"{what}: cannot write it: {os.strerror(e.errno)} "
+                                f"({errno.errorcode[e.errno]}); nothing was written, a previous one is "
+                                "left as it was") from e
 
 
 # ------------------------------------------------------------------------------------- JSON
@@ -437,6 +468,7 @@ def write_experiment(
     force: bool,
     dt_check: dict | None = None,
     provenance: dict | None = None,
+    before_replace: Callable[[], None] | None = None,
 ) -> dict:
     """Write ``outdir`` atomically: ``<run>.nc`` files, figures, ``summary.json``; return the summary.
 
@@ -446,21 +478,52 @@ def write_experiment(
     ``KeyboardInterrupt``) the temporary directory is removed and the old ``outdir`` is left as
     it was. ``outdir`` is checked again with :func:`check_output_dir` first. ``provenance``
     defaults to :func:`provenance` now; pass the one taken when the run started.
+    ``before_replace`` is called when everything is written, just before the rename; an exception
+    from it cancels the write (the CLI checks there for a signal whose exception was lost).
     """
     out = _paths(outdir)
     h = parameters_hash(params)
     check_output_dir(outdir, h, force, experiment=experiment.name)
     prov = provenance if provenance is not None else _make_provenance()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; DIR gets the usual mode
-        summary = _build(tmp, experiment, params, quick, result, dt_check, prov)
-        _replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with disk_full_named(f"output directory {os.fspath(outdir)}"):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+        try:
+            os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; DIR gets the usual mode
+            summary = _build(tmp, experiment, params, quick, result, dt_check, prov)
+            if before_replace is not None:
+                before_replace()
+            _replace(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     return summary
+
+
+SCHEMA = "summary.schema.json"
+"""The JSON Schema of ``summary.json`` (draft 2020-12), shipped in the package."""
+
+
+@functools.cache
+def summary_schema() -> dict:
+    """The JSON Schema of ``summary.json`` (``src/banach/summary.schema.json``)."""
+    from importlib.resources import files
+
+    return json.loads(files("banach").joinpath(SCHEMA).read_text(encoding="utf-8"))
+
+
+def summary_problem(data: Any) -> str | None:
+    """Why ``data`` is not a ``summary.json`` of docs/output.md (its schema, checked with
+    ``jsonschema``): where and what, in one line; None when it is one."""
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(summary_schema())
+    error = jsonschema.exceptions.best_match(validator.iter_errors(data))
+    if error is None:
+        return None
+    where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error.absolute_path).lstrip(".")
+    message = error.message if len(error.message) <= 160 else error.message[:150] + " …"
+    return f"{where or 'the top level'}: {message}"
 
 
 def load_summary(outdir: os.PathLike | str) -> dict:
@@ -535,10 +598,21 @@ def dt_check_block(
     is ``flagged`` when that change exceeds ``threshold`` or when it cannot be compared (found in
     no run, non-finite in one of the two runs only, or zero at Δt and not at Δt/2): ``notes``
     says why. Values non-finite in both runs (a run that diverges either way) are skipped.
-    ``changed`` lists the parameters the check changed, ``{key: [at Δt, at Δt/2]}``.
+    A run that diverged at either step is left out of the comparison (its metrics measure the
+    divergence, not the step): ``left_out`` says which and where; a key metric that only such
+    runs have cannot be compared. ``changed`` lists the parameters the check changed,
+    ``{key: [at Δt, at Δt/2]}``.
     """
-    base = key_metric_values(runs, experiment.key_metrics)
-    half = key_metric_values(half_runs, experiment.key_metrics)
+    left_out = {}
+    for run in runs:
+        at = [label for label, rs in (("dt", runs), ("dt/2", half_runs))
+              if run in rs and _status(rs[run]) == "diverged"]
+        if at:
+            left_out[run] = "diverged at " + " and at ".join(at)
+    every = key_metric_values(runs, experiment.key_metrics)
+    base = key_metric_values({k: v for k, v in runs.items() if k not in left_out}, experiment.key_metrics)
+    half = key_metric_values({k: v for k, v in half_runs.items() if k not in left_out},
+                             experiment.key_metrics)
     max_rel: dict[str, float | None] = {}
     values: dict[str, dict] = {}
     notes: dict[str, str] = {}
@@ -557,7 +631,8 @@ def dt_check_block(
             if worst is None or rel > worst[0]:
                 worst = (rel, run)
         if not base[key]:
-            problem = "no run has this metric"
+            problem = ("only runs that diverged have this metric (left out)" if every[key]
+                       else "no run has this metric")
         if worst is not None:
             max_rel[key] = worst[0]
             run = worst[1]
@@ -579,4 +654,9 @@ def dt_check_block(
         "values": values,
         "changed": to_json(changed, "dt_check.changed"),
         "notes": notes,
+        "left_out": left_out,
     }
+
+
+def _status(entry: Any) -> str:
+    return entry["status"] if isinstance(entry, dict) else entry.status
