@@ -383,7 +383,7 @@ def test_summary_has_every_field_and_is_strict_json(dummy, runner, tmp_path):
 
     out = tmp_path / "out"
     r = run_ok(runner, out, "--quick")
-    assert r.stdout.splitlines() == [f"{out}: 1/3 claims hold (1 not evaluated)"]
+    assert r.stdout.splitlines() == [f"{out}: thesis: 1/3 reproduce (1 not evaluated)"]
     s = strict_json((out / "summary.json").read_text())
     from banach.results import summary_problem
 
@@ -603,7 +603,7 @@ def test_subprocess_exit_codes_and_stderr(tmp_path):
     ] and stdout == ""
     stdout, stderr, _ = done["diverge"]
     out = tmp_path / "diverge"
-    assert stdout.splitlines() == [f"{out}: 1/3 claims hold (1 not evaluated); 1/2 runs diverged"]
+    assert stdout.splitlines() == [f"{out}: thesis: 1/3 reproduce (1 not evaluated); 1/2 runs diverged"]
     assert stderr == ""  # no progress bar when stderr is not a terminal
     assert entries(tmp_path) == ["diverge"]  # nothing from the failed run
 
@@ -707,8 +707,10 @@ def test_t1dm_blow_up_is_a_reported_divergence(tmp_path):
     s = strict_json((out / "summary.json").read_text())
     assert s["runs"] and all(r["status"] == "diverged" and r["diverged_at"] for r in s["runs"].values())
     assert all(c["holds"] is None for c in s["claims"])
-    assert p.stdout.splitlines() == [f"{out}: 0/{len(s['claims'])} claims hold ({len(s['claims'])} not "
-                                     f"evaluated); {len(s['runs'])}/{len(s['runs'])} runs diverged"]
+    from banach.report import tally
+
+    assert p.stdout.splitlines() == [f"{out}: {tally(s['claims'])}; {len(s['runs'])}/{len(s['runs'])} runs diverged"]
+    assert tally(s["claims"]).startswith("thesis: 0/") and "checks: 0/" in tally(s["claims"])
 
 
 # ------------------------------------------------------------------------------ start-up

@@ -200,7 +200,7 @@ def test_reproduce_every_experiment_and_report(dummies, tmp_path):
     assert "<b>6 claims</b>" in text
     total = re.search(r'data-overview-total="true">(.*?)</tr>', text).group(1)
     assert re.findall(r">(\d+)<", total)[:4] == ["2", "2", "2", "6"]
-    assert "report.html: 6 claims: 2 hold, 2 do not hold, 2 could not be evaluated" in r.output
+    assert "report.html: 6 claims — thesis: 2/6 reproduce (2 not evaluated)" in r.output
     # the decisions link points at docs/decisions.md with the GitHub anchor of the heading
     href = os.path.relpath(ROOT / "docs" / "decisions.md", out).replace(os.sep, "/")
     assert f"{href}#float64-at-import" in rep.links
@@ -406,7 +406,7 @@ def test_report_of_banach_run_outputs(dummies, tmp_path):
     assert invoke("run", "tiny-a", "--out", str(one)).exit_code == 0
     r = invoke("report", str(one))
     assert r.exit_code == 0, r.output
-    assert r.stdout.strip() == f"{one / 'report.html'}: 3 claims: 1 hold, 1 do not hold, 1 could not be evaluated"
+    assert r.stdout.strip() == f"{one / 'report.html'}: 3 claims — thesis: 1/3 reproduce (1 not evaluated)"
     rep = parse_report(one / "report.html")
     assert list(rep.sections) == ["tiny-a"] and ("tiny-a", "x.png") in rep.images
     many = tmp_path / "many"
@@ -827,7 +827,7 @@ def test_reproduce_jobs_runs_children_side_by_side(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     assert invoke("reproduce", "--out", str(seq), "--quick", "--jobs", "1").exit_code == 0
     for name in ("tiny-one", "tiny-two"):
-        assert f"{par / name}: 1/3 claims hold" in r.stdout
+        assert f"{par / name}: thesis: 1/3 reproduce" in r.stdout
         a, b = (json.loads((d / name / "summary.json").read_text()) for d in (par, seq))
         assert a["claims"] == b["claims"] and a["runs"] == b["runs"] and a["quick"] is True
         # a child compiles its quick run for compile speed; this process, whose JAX backend
@@ -975,3 +975,20 @@ def test_metrics_of_a_blown_up_or_empty_run_warn_nothing():
         for rms in (lti_rhc._rms, vdp_fpi_rhc._rms):
             assert rms(np.array([1e200, 1.0])) == math.inf
             assert math.isnan(rms(np.array([])))
+
+
+def test_claims_are_counted_by_kind():
+    from banach.experiments import claim
+    from banach.report import _verdict, tally
+
+    claims = [claim("a", "", "", "", 2.0, ">", 1.0), claim("b", "", "", "", 0.0, ">", 1.0),
+              claim("c", "", "", "", float("nan"), ">", 1.0, kind="measured"),
+              claim("d", "", "", "", 2.0, ">", 1.0, kind="check")]
+    assert [c["kind"] for c in claims] == ["thesis", "thesis", "measured", "check"]
+    assert tally(claims) == "thesis: 1/2 reproduce; measured: 0/1 reproduce (1 not evaluated); checks: 1/1 hold"
+    assert tally([{"holds": True}]) == "thesis: 1/1 reproduce"  # a summary from before kinds
+    assert tally([]) == "no claims"
+    assert ">reproduces<" in _verdict(True) and ">does not reproduce<" in _verdict(False, "measured")
+    assert ">holds<" in _verdict(True, "check") and ">fails<" in _verdict(False, "check")
+    with pytest.raises(ValueError, match="kind='claim'"):
+        claim("e", "", "", "", 1.0, ">", 0.0, kind="claim")

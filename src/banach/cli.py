@@ -397,12 +397,9 @@ def _progress(enabled: bool) -> Iterator[Progress]:
 
 
 def _tally(outdir: str, summary: dict) -> str:
-    claims = summary["claims"]
-    hold = sum(c["holds"] is True for c in claims)
-    unknown = sum(c["holds"] is None for c in claims)
-    text = f"{outdir}: {hold}/{len(claims)} claims hold" if claims else f"{outdir}: no claims"
-    if unknown:
-        text += f" ({unknown} not evaluated)"
+    from .report import tally
+
+    text = f"{outdir}: {tally(summary['claims'])}"
     runs = summary["runs"]
     diverged = sum(r["status"] == "diverged" for r in runs.values())
     if diverged:
@@ -720,11 +717,11 @@ def _reproduce_parallel(plans, parallel: int, quick: bool, force: bool, dt_check
 
 
 def _report_tally(out: str, experiments: dict[str, Experiment]) -> str:
-    from .report import collect, count_claims
+    from .report import collect, count_claims, tally
 
-    counts = count_claims(collect(out, experiments))
-    return (f"{counts['total']} claims: {counts['holds']} hold, {counts['fails']} do not hold, "
-            f"{counts['unknown']} could not be evaluated"
+    entries = collect(out, experiments)
+    counts = count_claims(entries)
+    return (f"{counts['total']} claims — {tally([c for e in entries if e.summary for c in e.summary['claims']])}"
             + (f"; {counts['missing']} experiment(s) without results" if counts["missing"] else ""))
 
 

@@ -113,6 +113,34 @@ def collect(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | N
     return registered + others
 
 
+#: per claim kind: its label in tallies, the verb of a claim that holds, and the verdicts
+#: (holds, does not hold); a summary written before kinds existed counts as "thesis"
+KIND_WORDS = {
+    "thesis": ("thesis", "reproduce", "reproduces", "does not reproduce"),
+    "measured": ("measured", "reproduce", "reproduces", "does not reproduce"),
+    "check": ("checks", "hold", "holds", "fails"),
+}
+
+
+def claim_kind(c: dict) -> str:
+    """The claim's kind (``"thesis"`` when absent or unknown)."""
+    k = c.get("kind")
+    return k if k in KIND_WORDS else "thesis"
+
+
+def tally(claims: list[dict]) -> str:
+    """The claims counted by kind: ``"thesis: 5/6 reproduce (1 not evaluated); checks: 1/1 hold"``."""
+    parts = []
+    for kind, (label, verb, _, _) in KIND_WORDS.items():
+        mine = [c for c in claims if claim_kind(c) == kind]
+        if not mine:
+            continue
+        text = f"{label}: {sum(c.get('holds') is True for c in mine)}/{len(mine)} {verb}"
+        unknown = sum(c.get("holds") is None for c in mine)
+        parts.append(text + (f" ({unknown} not evaluated)" if unknown else ""))
+    return "; ".join(parts) or "no claims"
+
+
 def count_claims(entries: list[Entry]) -> dict[str, int]:
     """Claims over every entry: ``total``, ``holds``, ``fails``, ``unknown``; ``missing`` entries."""
     c = {"total": 0, "holds": 0, "fails": 0, "unknown": 0, "missing": 0}
@@ -210,11 +238,15 @@ def _value(x: Any) -> str:
     return _e(_num(x))
 
 
-def _verdict(holds: Any) -> str:
+def _verdict(holds: Any, kind: str = "thesis") -> str:
+    """The verdict of a claim of ``kind``: reproduces / does not reproduce (thesis, measured) or
+    holds / fails (checks) — words and colours that say whether the thesis's statement came
+    out, not whether the outcome is good."""
+    _, _, yes, no = KIND_WORDS.get(kind, KIND_WORDS["thesis"])
     if holds is True:
-        return '<span class="v holds">holds</span>'
+        return f'<span class="v holds">{yes}</span>'
     if holds is False:
-        return '<span class="v fails">does not hold</span>'
+        return f'<span class="v fails">{no}</span>'
     return '<span class="v unknown">could not be evaluated</span>'
 
 
@@ -230,7 +262,7 @@ h3{margin-top:1.5rem;font-size:1.1rem}
 table{border-collapse:collapse;margin:.5rem 0;font-size:.9rem} th,td{border:1px solid #ccc;
 padding:.25rem .5rem;vertical-align:top;text-align:left} th{background:#f2f2f2}
 td.n{text-align:right;font-variant-numeric:tabular-nums;white-space:nowrap}
-.v{font-weight:600;white-space:nowrap} .holds{color:#146c2e} .fails{color:#b00020}
+.v{font-weight:600;white-space:nowrap} .holds{color:#1a4f8b} .fails{color:#9a5300}
 .unknown{color:#8a5a00} .flag{color:#b00020;font-weight:600} .muted{color:#666;font-size:.85rem}
 figure{margin:1rem 0;max-width:100%} figure img{max-width:100%;height:auto;border:1px solid #ddd}
 figcaption{font-size:.85rem;color:#333} .missing{color:#b00020;font-weight:600}
@@ -260,7 +292,7 @@ def _figure(entry: Entry, fig: dict) -> str:
 
 def _claims_table(entry: Entry, claims: list[dict]) -> str:
     head = ("<tr><th>claim</th><th>statement</th><th>thesis says</th><th>measured</th>"
-            "<th>criterion</th><th>holds</th></tr>")
+            "<th>criterion</th><th>kind</th><th>verdict</th></tr>")
     return f'<table class="claims">{head}{"".join(_claim_rows(entry, claims, False))}</table>'
 
 
@@ -282,14 +314,15 @@ def _claim_rows(entry: Entry, claims: list[dict], overview: bool) -> list[str]:
         holds = c.get("holds")
         rows.append(
             f'<tr data-claim="{_e(cid)}" data-experiment="{_e(entry.name)}" '
-            f'data-holds="{"true" if holds is True else "false" if holds is False else "null"}">'
+            f'data-holds="{"true" if holds is True else "false" if holds is False else "null"}" '
+            f'data-kind="{claim_kind(c)}">'
             + (f'<td><a href="#{_slug(entry.name)}">{_e(entry.name)}</a></td>' if overview else "")
             + f"<td><code>{_e(cid)}</code></td>"
             + (f"<td>{_e(c.get('statement', ''))}</td>" if overview else
                f"<td>{_e(c.get('statement', ''))}{note_html}</td>"
                f"<td><i>{_e(thesis.get('ref', ''))}</i>: “{_e(thesis.get('says', ''))}”</td>")
             + f"{cell}<td class=\"n\">{_e(crit.get('op', ''))} {_e(_num(crit.get('threshold')))}</td>"
-            f"<td>{_verdict(holds)}</td></tr>")
+            f"<td>{_e(claim_kind(c))}</td><td>{_verdict(holds, claim_kind(c))}</td></tr>")
     return rows
 
 
@@ -426,14 +459,19 @@ def _overview(entries: list[Entry]) -> str:
             f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td>§{_e(e.summary.get("thesis_section", ""))}</td>'
             f'<td class="n holds">{c["holds"]}</td><td class="n fails">{c["fails"]}</td>'
             f'<td class="n unknown">{c["unknown"]}</td><td class="n">{c["total"]}</td>'
-            f'<td class="n">{div}/{len(runs)}</td><td>{dt}{" (quick)" if e.summary.get("quick") else ""}</td></tr>')
+            f'<td>{_e(tally(e.summary.get("claims") or []))}</td><td class="n">{div}/{len(runs)}</td><td>{dt}{" (quick)" if e.summary.get("quick") else ""}</td></tr>')
     t = count_claims(entries)
     rows.append(f'<tr data-overview-total="true"><th colspan="2">all experiments</th><th class="n holds">{t["holds"]}</th>'
                 f'<th class="n fails">{t["fails"]}</th><th class="n unknown">{t["unknown"]}</th>'
-                f'<th class="n">{t["total"]}</th><th></th><th></th></tr>')
-    return ("<table class=\"overview\"><tr><th>experiment</th><th>thesis</th><th>holds</th><th>does not hold</th>"
-            "<th>could not be evaluated</th><th>claims</th><th>runs diverged</th><th>Δt/2 check</th></tr>"
+                f'<th class="n">{t["total"]}</th><th>{_e(_all_tally(entries))}</th><th></th><th></th></tr>')
+    return ("<table class=\"overview\"><tr><th>experiment</th><th>thesis</th><th>reproduce / hold</th>"
+            "<th>do not</th><th>could not be evaluated</th><th>claims</th><th>by kind</th><th>runs diverged</th>"
+            "<th>Δt/2 check</th></tr>"
             + "".join(rows) + "</table>")
+
+
+def _all_tally(entries: list[Entry]) -> str:
+    return tally([c for e in entries if e.summary for c in e.summary.get("claims") or []])
 
 
 def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
@@ -446,7 +484,7 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
     versions = sorted({str((e.summary.get("provenance") or {}).get("banach", "")) for e in entries if e.summary})
     rows = [r for e in entries if e.summary for r in _claim_rows(e, e.summary.get("claims") or [], True)]
     all_claims = ('<table class="claims overview-claims"><tr><th>experiment</th><th>claim</th>'
-                  "<th>statement</th><th>measured</th><th>criterion</th><th>holds</th></tr>"
+                  "<th>statement</th><th>measured</th><th>criterion</th><th>kind</th><th>verdict</th></tr>"
                   + "".join(rows) + "</table>") if rows else ""
     return "".join([
         "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">",
@@ -456,11 +494,10 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
         (f"<p class=\"muted\">banach {_e(', '.join(versions) or '?')}; runs started "
          f"{_e(started[0] if started else '?')} … {_e(started[-1] if started else '?')} (UTC). "
          "Each claim is computed by the experiment's own code; “holds” is never typed in.</p>"),
-        f"<p><b>{t['total']} claims</b>: <span class=\"holds\">{t['holds']} hold</span>, "
-        f"<span class=\"fails\">{t['fails']} do not hold</span>, "
-        f"<span class=\"unknown\">{t['unknown']} could not be evaluated</span>"
+        f"<p><b>{t['total']} claims</b> — {_e(_all_tally(entries))}"
         + (f"; <span class=\"missing\">{t['missing']} experiment(s) without results</span>" if t["missing"] else "")
-        + ".</p>",
+        + ". <span class=\"muted\">thesis: statements of the thesis; measured: runs in the thesis's setting "
+          "whose outcome the thesis reports; checks: properties of this implementation.</span></p>",
         _overview(entries),
         "<details open><summary>Every claim</summary>", all_claims or "<p>no claims</p>", "</details>",
         "".join(_section(e, out, headings, path) for e in entries),

@@ -7,8 +7,8 @@ A change that flips a verdict or moves a measured value beyond the tolerances fa
     banach reproduce --out results --force          # full mode, as `make run`
     python tests/golden/golden.py results           # rewrite full_mode.json from results/
 
-What is compared (docs/output.md names every field): per experiment, each claim's ``holds`` (equal)
-and ``measured`` (within the tolerances), each run's ``status`` and ``diverged_at`` (equal) and
+What is compared (docs/output.md names every field): per experiment, each claim's ``holds`` and
+``kind`` (equal) and ``measured`` (within the tolerances), each run's ``status`` and ``diverged_at`` (equal) and
 its metrics (within the tolerances). Wall-clock metrics (:data:`TIMING_METRICS`) are left out:
 they measure the machine, not the method.
 """
@@ -41,7 +41,8 @@ def extract(results: Path) -> dict:
         if s.get("quick"):
             raise ValueError(f"{summary}: a --quick run; the golden file holds full-mode runs")
         out[s["experiment"]] = {
-            "claims": {c["id"]: {"holds": c["holds"], "measured": c["measured"]} for c in s["claims"]},
+            "claims": {c["id"]: {"holds": c["holds"], "measured": c["measured"], "kind": c.get("kind", "thesis")}
+                       for c in s["claims"]},
             "runs": {name: {"status": r["status"], "diverged_at": r["diverged_at"],
                             "metrics": {k: v for k, v in sorted(r["metrics"].items())
                                         if k not in TIMING_METRICS}}
@@ -73,8 +74,9 @@ def differences(measured: dict, golden: dict) -> list[str]:
                 out.append(f"{exp} claim {cid}: {'missing' if cid not in m['claims'] else 'new'}")
                 continue
             mc, gc = m["claims"][cid], g["claims"][cid]
-            if mc["holds"] != gc["holds"]:
-                out.append(f"{exp} claim {cid}: holds {mc['holds']} (golden {gc['holds']})")
+            for key in ("holds", "kind"):
+                if mc.get(key) != gc.get(key):
+                    out.append(f"{exp} claim {cid}: {key} {mc.get(key)!r} (golden {gc.get(key)!r})")
             if not _close(mc["measured"], gc["measured"]):
                 out.append(f"{exp} claim {cid}: measured {mc['measured']!r} (golden {gc['measured']!r})")
         for run in sorted(set(g["runs"]) | set(m["runs"])):

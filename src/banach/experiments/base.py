@@ -46,6 +46,7 @@ __all__ = [
     "Progress",
     "NullProgress",
     "claim",
+    "CLAIM_KINDS",
     "Experiment",
 ]
 
@@ -316,6 +317,10 @@ class NullProgress:
 _OPS = {">=": operator.ge, "<=": operator.le, ">": operator.gt, "<": operator.lt}
 
 
+#: the kinds of claim (see :func:`claim`)
+CLAIM_KINDS = ("thesis", "measured", "check")
+
+
 def claim(
     id: str,
     statement: str,
@@ -325,8 +330,15 @@ def claim(
     op: str,
     threshold: float,
     note: str = "",
+    kind: str = "thesis",
 ) -> dict:
     """A claim of ``docs/output.md``: ``holds`` is computed as ``measured <op> threshold``.
+
+    ``kind`` (one of :data:`CLAIM_KINDS`): ``"thesis"`` — a statement of the thesis, reproduced
+    or not; ``"measured"`` — a run in the thesis's setting whose outcome the thesis reports,
+    checked against it and reported as measured; ``"check"`` — a property of this
+    implementation (an invariant, or a statement that holds by construction), not a claim of
+    the thesis. The report and the tallies count the kinds apart.
 
     ``measured`` None or NaN gives ``holds = None`` (could not be evaluated; the note says so
     unless one is given). ``measured`` and ``threshold`` are stored as floats.
@@ -336,6 +348,8 @@ def claim(
     """
     if op not in _OPS:
         raise ValueError(f"claim {id!r}: op={op!r} must be one of {', '.join(_OPS)}")
+    if kind not in CLAIM_KINDS:
+        raise ValueError(f"claim {id!r}: kind={kind!r} must be one of {', '.join(CLAIM_KINDS)}")
     threshold = float(threshold)
     if not math.isfinite(threshold):
         raise ValueError(f"claim {id!r}: threshold={threshold!r} must be finite")
@@ -355,6 +369,7 @@ def claim(
         "criterion": {"op": op, "threshold": threshold},
         "holds": holds,
         "note": str(note),
+        "kind": kind,
     }
 
 

@@ -164,7 +164,7 @@ class Ik2DofJacobianFree(Experiment):
             "with per-point smoothing every per-point joint step is at most Δq_max (all smoothed "
             "runs); measured: the largest per-point joint step / Δq_max",
             "§4.4, Figs 4.12-4.13", "the smoothing limits the joint speed between grid points",
-            worst / dq, "<=", 1.0 + 1e-9,
+            worst / dq, "<=", 1.0 + 1e-9, kind="check",
             note="largest per-point joint step by run: " + ", ".join(
                 f"{k}: {m[k]['joint_step_max']:.4g} rad" for k in smooth)
                  + f"; unsmoothed L1.0-raw: {m['L1.0-raw']['joint_step_max']:.4g} rad")]

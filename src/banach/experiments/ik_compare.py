@@ -500,7 +500,7 @@ class IkCompare(Experiment):
             "target by about the model error: median position error / median model error within "
             "a factor 2 for every solver and arm; measured: the largest max(r, 1/r)",
             "beyond §4 (SPEC §6 ik-compare)", "model-trusting solvers miss by the model error",
-            worst if math.isfinite(worst) else None, "<=", 2.0,
+            worst if math.isfinite(worst) else None, "<=", 2.0, kind="check",
             note="r by run: " + ", ".join(f"{k}: {v:.3g}" for k, v in ratios.items())
                  + "; median model error: " + ", ".join(
                      f"{arm} {float(np.median(paths[arm]['model_err'])):.3g} m" for arm in arms)))
@@ -552,7 +552,7 @@ class IkCompare(Experiment):
             "sweep) has ‖Δq‖ < 0.81 rad (φ_atanh: sup |φ(ξ) − ξ*| = atanh(1/2) + ξ* ≈ 0.8088); "
             "measured: the largest ‖Δq‖",
             "§1.1 / SPEC §1.1", "FPT steps are bounded by construction",
-            max(fpt_norm.values()), "<", 0.81,
+            max(fpt_norm.values()), "<", 0.81, kind="check",
             note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates at "
                  "a large initial error); largest inner-step norm of pinv: " + ", ".join(
                 f"{arm} {m[f'{arm}-pinv-closed']['inner_step_norm_max']:.3g}" for arm in arms)))

@@ -183,7 +183,9 @@ class LtiRhc(Experiment):
             "rfpt-robust-to-Kc-Ac",
             "adaptive RMS(x_opt - x) of (K_c, A_c) = (1e4, 1.3e-4), (1e2, 1.3e-2), (1e3, 1.3e-3) agree within a factor 2; measured: max/min",
             "§2.3.1, last paragraph", "for the alternative adaptive parameter settings quite similar results were obtained",
-            _ratio(max(kc), min(kc)) if all(np.isfinite(kc)) else None, "<=", 2.0))
+            _ratio(max(kc), min(kc)) if all(np.isfinite(kc)) else None, "<=", 2.0, kind="check",
+            note="a check, not a test of the thesis's statement: the three settings share K_c·A_c = 1.3, "
+                 "the product that sets the RFPT's correction near its fixed point, so they agree by arithmetic"))
         sweep = result.extra["sweep"]
         says_h = ("in contrast to the traditional RHC, in which decreasing horizon length improves the "
                   "tracking precision, in my case some increase in the horizon length improves the precision")

@@ -14,7 +14,8 @@ Runs (docs/output.md, "t1dm-rhc"; choices in docs/decisions.md, "t1dm-rhc: …")
 - each of the four also ``-unannounced``: the controller's model sees no meals;
 - ``scenario1-literal`` — the thesis's literal map u = u_bias + tanh v (u within u_bias ± 1);
 - ``scenario1-literal-dL`` — the same with V_I in dL (×10) in patient and model, the hypothesis
-  under which the literal map would match what the thesis reports (SPEC §4.4).
+  under which the literal map would match what the thesis reports (docs/decisions.md, "t1dm-rhc: the literal
+  map and the V_I-in-dL hypothesis").
 
 Insulin is bounded to [0, 2·u_bias] (literal: [u_bias − 1, u_bias + 1]): by default as box
 constraints solved by the reference solver's projected Newton (``control_map=box``), optionally
@@ -300,25 +301,30 @@ class T1dmRhc(Experiment):
             ref = f"§2.2.1.{k}, Fig {'2.4' if k == '1' else '2.9'}"
             note = "" if "long" in run else ("the 10-step horizon: insulin moves G by ~4e-4 mg/dL per unit inside "
                                               "the horizon, so the optimiser mostly minimises insulin (docs/decisions.md)")
+            kind = "thesis" if "long" in run else "measured"
+            # at the thesis's 10-step horizon scenario1 gives almost no insulin: no hypoglycaemia is
+            # then a property of that setting, not of the controller (a check)
+            hypo_kind, hypo_note = (("check", "a check: " + note) if run == "scenario1" else (kind, note))
             out.append(claim(f"{run}-no-hypoglycaemia", f"{run} ({how}): G never below 70 mg/dL; measured: min G [mg/dL]",
-                             ref, says, m[run]["min_G"], ">=", 70.0, note=note))
+                             ref, says, m[run]["min_G"], ">=", 70.0, note=hypo_note, kind=hypo_kind))
             out.append(claim(f"{run}-in-range", f"{run} ({how}): G within 70-180 mg/dL for the whole run; measured: time in range [%]",
-                             ref, says, m[run]["time_in_range_pct"], ">=", 100.0, note=note))
+                             ref, says, m[run]["time_in_range_pct"], ">=", 100.0, note=note, kind=kind))
             premeal = m[run]["premeal_max_dev"]
             out.append(claim(f"{run}-premeal-90", f"{run} ({how}): pre-meal G of meals 3-8 within 90 ± 10 mg/dL; measured: max |G(meal start) - 90| [mg/dL] over the meals simulated",
-                             ref, says, premeal, "<=", 10.0,
+                             ref, says, premeal, "<=", 10.0, kind=kind,
                              note=note if premeal is not None and np.isfinite(premeal) else "no meal 3-8 inside the simulated time"))
         out.append(claim(
             "literal-map-hypoglycaemia",
             "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
-            "§2.2.1, (2.9); SPEC §4.4", "the controller is able to administer the insulin in accordance to (2.9)-(2.11) where u_i = u_bias + tanh(v_i)",
-            m["scenario1-literal"]["min_G"], "<", 70.0,
+            "§2.2.1, (2.9); docs/decisions.md, t1dm-rhc: the literal map", "the controller is able to administer the insulin in accordance to (2.9)-(2.11) where u_i = u_bias + tanh(v_i)",
+            m["scenario1-literal"]["min_G"], "<", 70.0, kind="measured",
             note=f"resting G under the literal bounds: {m['scenario1-literal']['resting_G_at_upper']:.1f} - {m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL"))
         out.append(claim(
             "literal-map-dL-in-range",
             f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G stays within 70-180 mg/dL; measured: time in range [%]",
-            "§2.2.1, Fig 2.4; SPEC §4.4", says, m["scenario1-literal-dL"]["time_in_range_pct"], ">=", 100.0,
-            note=f"resting G under the literal bounds: {m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - {m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL"))
+            "§2.2.1, Fig 2.4; docs/decisions.md, t1dm-rhc: the literal map", says, m["scenario1-literal-dL"]["time_in_range_pct"], ">=", 100.0,
+            kind="check", note="a check: the insulin is pinned at its bounds and the solver takes no iteration, so G "
+            f"stays at its resting value; resting G under the literal bounds: {m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - {m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL"))
         return out
 
     # ------------------------------------------------------------------------------------
