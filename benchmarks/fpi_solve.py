@@ -37,12 +37,13 @@ every ratio = reference time / banach time from the same process):
    ``tol = 1e-6`` and a budget of ``budget`` iterations; "not reached in N iterations" otherwise,
    with the time of the N iterations) against ReferenceNLP to 1e-6 (and ReferenceNLP against
    SLSQP to 1e-6).
-3. ``fpi-solve/batch/<case>``: FPI-Jᵀ on ``batch`` horizons in one ``jax.vmap`` against the
+3. ``fpi-solve/batch/<case>``: FPI-Jᵀ on ``batch`` horizons in one ``jax.vmap``
+   (:func:`banach.batch.batched`: FPI-Jᵀ makes no LAPACK call, so one call) against the
    same solves one after another from Python (each a call of the jitted solver, blocked) —
    target ≥ 10×; ``…/lax-map``: against a ``lax.map`` over them inside one jit (the loop without
    Python's dispatch; no target); ``…/sharded`` (when JAX has several CPU devices, as the
    runner's default ``--cpu-devices`` gives it): the same vmap with the batch split over the
-   devices by :func:`banach.batch.sharded_vmap`, one core each — against the same sequential
+   devices by :func:`banach.batch.batched` (``devices``), one core each — against the same sequential
    solves, target ≥ 10×. The contexts are ``batch`` consecutive horizons of the nominal
    (every N steps from t₀) with random offsets of the measured state.
 4. ``fpi-solve/hvp/<case>``: FPI-Jᵀ with the Hessian-vector product (the library) against the
@@ -63,7 +64,7 @@ import scipy
 import scipy.optimize
 
 import banach  # noqa: F401  (float64)
-from banach.batch import sharded_vmap
+from banach.batch import batched
 from banach.control.fpi import FPIJacobianTranspose, FPISigma
 from banach.control.horizon import HorizonContext, HorizonProblem
 from banach.control.solvers import CONVERGED, DIVERGED, STATUS_NAMES, ReferenceNLP
@@ -360,16 +361,17 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
     ctxs = batch_contexts(case, batch)
     z0s = jax.vmap(case.start)(ctxs)
     one = case.jitted("jt", solver)
-    batched = blocked(jax.jit(jax.vmap(lambda ctx, z0: solver.solve(problem, ctx, z0))))
+    solve = lambda ctx, z0: solver.solve(problem, ctx, z0)  # noqa: E731
+    vmapped = blocked(batched(solve))
     n_dev = jax.local_device_count()
-    sharded = blocked(sharded_vmap(lambda ctx, z0: solver.solve(problem, ctx, z0))) if n_dev > 1 else None
+    sharded = blocked(batched(solve, devices=jax.local_devices())) if n_dev > 1 else None
     mapped = blocked(jax.jit(lambda c, z: jax.lax.map(lambda a: solver.solve(problem, *a), (c, z))))
     items = [(jax.tree_util.tree_map(lambda a, i=i: a[i], ctxs), z0s[i]) for i in range(batch)]
 
     def sequential():
         return [one(c, z) for c, z in items]  # ``one`` blocks on each result
 
-    zb, rb = batched(ctxs, z0s)
+    zb, rb = vmapped(ctxs, z0s)
     seq = sequential()
     zs = np.stack([np.asarray(z) for z, _ in seq])
     status_seq = np.array([int(r.status) for _, r in seq])
@@ -378,7 +380,7 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
     fine = status_seq != DIVERGED
     scale = max(float(np.max(np.abs(zs[fine]))) if fine.any() else 1.0, 1.0)
     outs = [(np.asarray(zb), np.asarray(rb.status))]
-    fns = {"vmap": lambda: batched(ctxs, z0s), "sequential": sequential}
+    fns = {"vmap": lambda: vmapped(ctxs, z0s), "sequential": sequential}
     if sharded is not None:
         zh, rh = sharded(ctxs, z0s)
         outs.append((np.asarray(zh), np.asarray(rh.status)))

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import banach  # noqa: F401  (float64)
+from banach.batch import batched as in_chunks
 from banach.experiments.ik_compare import Q_INI_8AXIS
 from banach.fpt import phi_atanh
 from banach.kinematics import eight_axis_canonical, ik, panda
@@ -178,9 +179,7 @@ def batch(repeat):
     def one(x):
         return solver.solve(f, jac, q0, x, MAX_ITER)[1]
 
-    @jax.jit
-    def batched(xs):
-        return jax.vmap(one)(xs)
+    batched = in_chunks(one)  # banach.batch: LM here makes no LAPACK call, so one jitted vmap
 
     single = jax.jit(one)
     rep = jax.block_until_ready(batched(xs))

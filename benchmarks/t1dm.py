@@ -35,9 +35,10 @@ the batched vmap of the cohort run (the same per-patient function as
 ``T1dmRhc._loop(..., cohort=True)``: ``T1dmShooting`` derivatives, ``repair="shift"``,
 ``halving_rtol``; batched here as the experiment batches it), compiled by one call, then timed
 on new factors of the same shape (above 50 patients the vmap runs in chunks of
-``COHORT_CHUNK`` = 50, one jitted call per chunk as in the experiment: the plain vmap of 1000 patients hung in
-XLA:CPU here, see ``COHORT_CHUNK``; the chunks run by one thread per core, ``t1dm_rhc.cohort_runs``,
-as in the experiment); against N sequential single-patient runs (one jitted unbatched run of the
+``COHORT_CHUNK`` = 50, one jitted call per chunk as in the experiment, ``t1dm_rhc.cohort_runs``
+through ``banach.batch.batched``: a chunk above 103 lets jaxlib split the batched Cholesky over
+XLA:CPU's thread pool, which deadlocked the plain vmap of 1000 patients, see ``COHORT_CHUNK``; the
+chunks run by one thread per core, as in the experiment); against N sequential single-patient runs (one jitted unbatched run of the
 same function in one thread, timed on a few patients, the median multiplied by N — stated in the
 row). Targets: ratio ≥ 10× at N = 1000 and N = 1000 in
 under 60 s. The simulated time is the experiment's 2000 min (``COHORT_T_END``: N = 1000 takes
@@ -83,7 +84,8 @@ COHORT_T_END = {1: 2000.0, 10: 2000.0, 100: 2000.0, 1000: 2000.0}
 COHORT_SINGLE_RUNS = 3
 # patients per vmap chunk: the experiment's COHORT_CHUNK. XLA:CPU (jaxlib 0.10.2) hung in the plain
 # vmap of 1000 patients on this machine (all threads idle in futex waits; 3 of 3 tries at t_end =
-# 10 min, one with --xla_cpu_multi_thread_eigen=false, and again with the cohort loop)
+# 10 min, one with --xla_cpu_multi_thread_eigen=false, and again with the cohort loop): jaxlib's
+# split of the batched Cholesky over the intra-op pool (banach.batch; docs/pending/batched.md)
 TARGET_COHORT, COHORT_LIMIT_S = 10.0, 60.0
 
 

@@ -169,6 +169,10 @@ def test_cohort_runs_do_not_depend_on_chunks_or_threads():
         np.testing.assert_array_equal(a, b)
         np.testing.assert_allclose(a, c, rtol=1e-12, atol=1e-12)
     assert not np.allclose(runs[0][0][0], runs[0][0][1])  # the patients differ
+    # the cohort solver's 18 x 18 Cholesky stays unsplit up to 103 patients per call
+    # (ceil(2e5 / (18³ / 3))); a larger chunk is refused before anything runs
+    with pytest.raises(ValueError, match="chunk=104 exceeds 103"):
+        cohort_runs(loop, exp.cohort_factors(120, 4), x0, y, 3, float(np.clip(u_ss, *bounds)), chunk=104)
 
 
 def _cohort_horizon(announced=True):

@@ -26,7 +26,6 @@ exp(U(ln 0.7, ln 1.3)) (seeded), all simulated in one batched run under the nomi
 
 from __future__ import annotations
 
-import concurrent.futures
 import os
 import time
 
@@ -37,6 +36,7 @@ import numpy as np
 import xarray as xr
 
 from .. import clinical, plotting
+from ..batch import batched
 from ..control.horizon import BoundedMap, HorizonProblem, IdentityMap
 from ..control.rhc import OutputInjection, RecedingHorizon, RHCResult, scan_horizons
 from ..control.solvers import CONVERGED, STALLED, ReferenceNLP
@@ -54,10 +54,11 @@ COHORT_METRICS = ("time_in_range_pct", "time_below_70_pct", "time_above_180_pct"
 #: the metrics for which larger is better (the worst patient is the minimum)
 _HIGHER_IS_BETTER = ("time_in_range_pct", "min_G")
 _MAX_COHORT_GIB = 8  # memory the batched cohort run may use (this machine has 24 GiB)
-#: patients per batched call: 1000 in one call hung XLA's CPU runtime here, and so did chunks of
-#: 200 run by two threads (3 of 3 tries; 100 by two threads and 50 by up to eight did not);
-#: chunks in sequence, 50 was the fastest (200 patients x 2000 min, alternating, load 2-3: 25 /
-#: 50 / 100 / 200 per chunk 20.9-25.8 / 16.5-21.4 / 23.5-32.1 / 23.0-28.2 s)
+#: patients per batched call (banach.batch.batched): at most 103 keep the cohort solver's batched
+#: 18 x 18 Cholesky unsplit by jaxlib (18³/3 = 1944 flop per matrix, 103 = ceil(2e5 / 1944)), the
+#: split that deadlocked 1000 patients in one call and chunks of 200 on two threads; of the safe
+#: sizes 50 was the fastest (200 patients x 2000 min, chunks in sequence, alternating, load 2-3:
+#: 25 / 50 / 100 per chunk 20.9-25.8 / 16.5-21.4 / 23.5-32.1 s)
 COHORT_CHUNK = 50
 _MEAL_KEYS = ("start", "duration", "rate")
 #: ReferenceNLP.stall_rtol of every run: stop when the Newton decrement on the free controls is
@@ -524,42 +525,22 @@ def cohort_patient(loop: RecedingHorizon, f, x0, y_nom, n_horizons: int, u_init:
     return out[0], out[2], valid, carry.dead, rep.iterations
 
 
-@eqx.filter_jit
-def _cohort_run(loop: RecedingHorizon, factors, x0, y_nom, n_horizons: int, u_init: float):
-    """Every patient's whole run in one ``vmap`` (:func:`cohort_patient`).
-
-    Module level, so that cohorts of one size share one compiled executable."""
-    return jax.vmap(lambda f: cohort_patient(loop, f, x0, y_nom, n_horizons, u_init))(factors)
-
-
 def cohort_runs(loop: RecedingHorizon, factors, x0, y_nom, n_horizons: int, u_init: float, *,
                 chunk: int = COHORT_CHUNK, workers: int | None = None, progress=None):
-    """Every patient's run (:func:`cohort_patient`, ``factors`` (n, 6)) as NumPy arrays: one
-    jitted ``vmap`` (:func:`_cohort_run`) per ``chunk`` patients (the last chunk padded with
-    nominal patients: one executable), the chunks run by ``workers`` threads (default: one per
-    core; JAX releases the GIL while a chunk runs, and a chunk's own kernels keep about one core
-    busy). The patients are independent: the result does not depend on ``workers`` (bitwise)
-    nor, to round-off, on ``chunk``. ``progress`` (optional) is advanced once per chunk."""
+    """Every patient's run (:func:`cohort_patient`, ``factors`` (n, 6)) as NumPy arrays, batched by
+    :func:`banach.batch.batched`: one jitted ``vmap`` per ``chunk`` patients (the last chunk padded
+    with copies of the last patient: one executable), the chunks run by ``workers`` threads
+    (default: one per core; JAX releases the GIL while a chunk runs, and a chunk's own kernels keep
+    about one core busy). The patients are independent: the result does not depend on ``workers``
+    (bitwise) nor, to round-off, on ``chunk``. ``chunk`` must keep the solver's LAPACK calls
+    unsplit (``batched`` refuses a larger one). ``progress`` (optional) is advanced once per chunk."""
     n = len(factors)
-    size = min(n, chunk)
-    padded = np.concatenate([np.asarray(factors, dtype=float), np.ones((-n % size, np.shape(factors)[1]))])
-    starts = range(0, len(padded), size)
-    workers = min(len(starts), workers or os.cpu_count() or 1)
-    if progress is not None:
-        progress.start(len(starts), f"cohort of {n} (chunks of {size}, {workers} thread{'s' * (workers > 1)})")
-
-    def run(i):
-        out = _cohort_run(loop, jnp.asarray(padded[i:i + size]), x0, y_nom, n_horizons, u_init)
-        return [np.asarray(a) for a in out]  # waits for the chunk
-
-    parts = {}
-    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-        futures = {pool.submit(run, i): i for i in starts}
-        for done in concurrent.futures.as_completed(futures):
-            parts[futures[done]] = done.result()
-            if progress is not None:
-                progress.advance(1)
-    return tuple(np.concatenate([parts[i][j] for i in starts])[:n] for j in range(len(parts[0])))
+    calls = -(-n // min(n, chunk))
+    run = batched(cohort_patient, in_axes=(None, 0, None, None, None, None), chunk=chunk,
+                  workers=min(calls, workers or os.cpu_count() or 1))
+    out = run(loop, jnp.asarray(factors, dtype=float), x0, y_nom, n_horizons, u_init, progress=progress,
+              label="cohort")
+    return tuple(np.asarray(a) for a in out)
 
 
 def _parse_meals(text: str) -> list[dict] | None:

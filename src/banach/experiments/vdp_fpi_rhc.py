@@ -34,6 +34,7 @@ import numpy as np
 import xarray as xr
 
 from .. import plotting
+from ..batch import batched
 from ..control.adaptive import AdaptiveController
 from ..control.fpi import (
     INITS,
@@ -91,9 +92,10 @@ def comparison_batch(problem, solver, rep: dict, reference: ReferenceNLP):
     """Every horizon of a run solved by ``reference`` from the FPI's start; a numpy dict.
 
     ``rep`` is an RHC run's stacked :class:`RecordedReport`. The horizons go through one
-    compiled ``lax.map`` (sequential: a vmapped Newton solver compiles 3-4x longer); runs of
-    equal structure and length share it (``eqx.filter_jit``: the problem's and solver's arrays
-    are traced). Horizons after a divergence are frozen copies; callers mask them.
+    compiled ``lax.map`` (:func:`banach.batch.batched` with ``chunk=1``: sequential, since a vmapped
+    Newton solver compiles 3-4x longer); runs of equal structure and length share it (the
+    problem's and solver's arrays are traced). Horizons after a divergence are frozen copies;
+    callers mask them.
     """
     args = tuple(jnp.asarray(rep[k]) for k in ("t0", "x0", "y_nom", "z_start", "z"))
     t0 = time.perf_counter()
@@ -102,16 +104,13 @@ def comparison_batch(problem, solver, rep: dict, reference: ReferenceNLP):
     return out, time.perf_counter() - t0
 
 
-@eqx.filter_jit
-def _compare(problem, fpi, reference, t0, x0, y_nom, z_start, z):
+def _compare_one(problem, fpi, reference, t0, x0, y_nom, z_start, z):
     A, n_iter, phi, sigma_form = fpi
+    return compare_with_reference(problem, HorizonContext(t0, x0, y_nom), z_start, z, A, n_iter, phi,
+                                  sigma_form, reference)
 
-    def one(a):
-        t0, x0, y_nom, z_start, z = a
-        return compare_with_reference(problem, HorizonContext(t0, x0, y_nom), z_start, z, A, n_iter, phi,
-                                      sigma_form, reference)
 
-    return jax.lax.map(one, (t0, x0, y_nom, z_start, z))
+_compare = batched(_compare_one, in_axes=(None, None, None, 0, 0, 0, 0, 0), chunk=1)
 
 
 def _rms(x) -> float:
