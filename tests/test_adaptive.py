@@ -1,4 +1,4 @@
-"""FPT-based adaptive tracking control (SPEC §3; thesis §3.4, Figs 3.3–3.4).
+"""FPT-based adaptive tracking control (thesis §3.4, Figs 3.3–3.4).
 
 References: a plain-Python-float loop written here (law, RFPT formula, approximate inverse, exact
 response, Euler — the same arithmetic as the compiled scan); the non-adaptive loop; a hand-made

@@ -1,4 +1,4 @@
-"""The fixed-point horizon optimisers (SPEC §1.2, §1.3, §4.3; thesis §3.4, §3.6–3.7; issue 4).
+"""The fixed-point horizon optimisers (thesis §3.4, §3.6–3.7, (3.11)–(3.12)).
 
 Independent references:
 - a quadratic Φ(z) = ½zᵀHz − bᵀz with a known spectrum, where both iterations are linear: the

@@ -1,4 +1,4 @@
-"""Tests for banach.fpt (SPEC §1): φ maps, Dineva/Jᵀ/σ iterations, RFPT, abstract rotations.
+"""Tests for banach.fpt (thesis (2.12), (3.11), (3.12), (4.4)–(4.5), Table 2.3): φ maps, Dineva/Jᵀ/σ iterations, RFPT, abstract rotations.
 
 Every numerical check has an independent reference (closed forms, finite differences, NumPy
 loops, mpmath, jax.scipy.linalg.expm) and an explicit tolerance; rates are tested against the
@@ -411,7 +411,7 @@ def test_sigma_iterate_rejects_non_square():
 
 
 # ------------------------------------------------------------------------------------------
-# RFPT (SPEC §1.4)
+# RFPT (thesis §2.3, Table 2.3)
 # ------------------------------------------------------------------------------------------
 
 
@@ -423,7 +423,7 @@ def test_rfpt_fixed_points():
     false = jnp.full(3, -RFPT().K_c)
     for r_real in (jnp.array([5.0, -1e3, 0.0]), r_des + 1.0):
         np.testing.assert_array_equal(rfpt(false, r_real, r_des), false)
-    # the literal formula (SPEC §1.4) at a generic point
+    # the literal formula (Kósi's FPTControl.jl ``G_SISO``) at a generic point
     r_real = jnp.array([0.5, 2.5, -6.0])
     literal = (r_def + 1e4) * (1 - np.tanh(1.3e-4 * (r_real - r_des))) - 1e4
     np.testing.assert_allclose(rfpt(r_def, r_real, r_des), literal, rtol=0, atol=1e-11)

@@ -1,4 +1,4 @@
-"""The horizon problem (SPEC §4.1, §4.1a; thesis (2.8), (3.2), (3.5), (3.7)).
+"""The horizon problem (thesis (2.8), (3.2), (3.5), (3.7); the horizon-boundary conventions of docs/decisions.md).
 
 References: the objective and the auxiliary function written out in NumPy from the equations,
 central finite differences for ∇Φ and ∇∇Φ, the dense Hessian for the Hessian-vector product, the

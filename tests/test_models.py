@@ -1,7 +1,7 @@
-"""Plants and integrators (SPEC §2): thesis parameter tables, the printed equations, model inverses,
+"""Plants and integrators (thesis Tables 2.1, 3.1, 3.2): thesis parameter tables, the printed equations, model inverses,
 user plants, Euler/RK4 against plain NumPy loops and their convergence orders, vmap and no recompilation.
 
-References are independent: the numbers of SPEC §2 / thesis Tables 3.1–3.2 typed in here, the
+References are independent: the numbers of thesis Tables 2.1, 3.1–3.2 typed in here, the
 equations (2.13), (3.4), (3.6) written in plain NumPy, closed-form solutions of the linear plant.
 """
 
@@ -43,7 +43,7 @@ batch_generic_inverse = jax.jit(jax.vmap(lambda p, x, r: Plant.inverse(p, 0.5, x
 
 
 # ------------------------------------------------------------------------------------------------
-# parameter tables (SPEC §2)
+# parameter tables (thesis Tables 2.1, 3.1, 3.2)
 # ------------------------------------------------------------------------------------------------
 TABLES = {
     "LTI_EXACT": (LTI_EXACT, {"c": 2.0, "d": 5.0}),

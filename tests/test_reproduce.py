@@ -626,7 +626,7 @@ def test_builtin_decisions_exist_in_docs():
 
 
 def test_builtin_halve_dt_follows_spec():
-    """SPEC §6: the same horizon duration, the same iteration counts and A; the s step halves."""
+    """The Δt/2 check (thesis §1.3): the same horizon duration, the same iteration counts and A; the s step halves."""
     from banach.experiments import registry
 
     exps = registry()
@@ -649,7 +649,7 @@ def test_builtin_halve_dt_follows_spec():
 
 
 def test_every_experiment_has_a_dt_check():
-    """SPEC §6: every experiment also runs at Δt/2 on request (`halve_dt`, or `dt_param`)."""
+    """Thesis §1.3's reliability check: every experiment also runs at Δt/2 on request (`halve_dt`, or `dt_param`)."""
     from banach.experiments import registry
 
     missing = []

@@ -1,4 +1,4 @@
-"""The classic and adaptive receding-horizon loops (SPEC §4.4; thesis §2.3.1).
+"""The classic and adaptive receding-horizon loops (thesis §2.3.1).
 
 Small LTI setting: Δt = 1e-3, horizon 10 steps, 20 horizons, the Table 2.3 cost. References: the
 optimised trajectory itself (with no model error the classic loop must reproduce it), the classic

@@ -1,4 +1,4 @@
-"""The reference NLP solver (SPEC §4.3) against an independent solver.
+"""The reference NLP solver (beyond the thesis, which used Excel's GRG Solver) against an independent solver.
 
 The reference is scipy's SLSQP solving the SAME problem in FULL SPACE: the free positions and the
 controls are the variables, ``problem.constraints`` are equality constraints, objective gradient

@@ -1,4 +1,4 @@
-"""Kinematic tracking laws (SPEC §3; SPEC-NOTES §1.5).
+"""Kinematic tracking laws (thesis §2.3, §3.4; Kósi's FPTControl.jl ``KB``).
 
 Values: the P/PI/PD/PID formulas against hand-written expressions and the binomial forms
 (d/dt + Λ)^r e = 0 / (d/dt + Λ)^(r+1) ∫e = 0. Laws: a perfect-model loop driven by the law gives
@@ -71,7 +71,7 @@ def test_second_order_PID(data):
     state = np.concatenate([x[0], x[1]])
     r, _ = _desired(law, nom[:3], state, I)
     e, ed = nom[0] - x[0], nom[1] - x[1]
-    # SPEC-NOTES §1.5 (Kósi): ẍ_N + 3Λ ė + 3Λ² e + Λ³ ∫e
+    # Kósi's FPTControl.jl ``KB``: ẍ_N + 3Λ ė + 3Λ² e + Λ³ ∫e
     np.testing.assert_allclose(r, nom[2] + 3 * LAM * ed + 3 * LAM**2 * e + LAM**3 * I, rtol=1e-14, atol=1e-12)
 
 

@@ -1,4 +1,4 @@
-r"""Non-quadratic cost terms (SPEC §4.2; thesis eqs (2.10)–(2.11) and (3.13)–(3.15)).
+r"""Non-quadratic cost terms (thesis §2.2, eqs (2.10)–(2.11); §3.7, eqs (3.13)–(3.15)).
 
 A cost term maps an error array ``e`` (any shape) to **elementwise** penalty values of the same
 shape; the caller sums them (and weights them, e.g. with B for the control term of (2.10), or with
@@ -335,7 +335,8 @@ class Tamed(CostTerm):
     differentiable): finite everywhere,
     ``M/(W·A)`` at 0 for ``alpha = 1`` (half the exact curvature) and ``0`` for ``alpha > 1``.
     Derivatives with respect to the parameters stay exact. Default ``False``: the solvers use the
-    exact gradient (SPEC §4.2); ``True`` reproduces the thesis.
+    exact gradient ((3.15) approximates the derivative of (3.14), it is not
+    its derivative); ``True`` reproduces the thesis.
 
     Args:
         A: tolerated magnitude, finite, ``> 0``.

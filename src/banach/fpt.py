@@ -1,4 +1,4 @@
-"""Fixed point transformations: the core of banach (SPEC §1, thesis Ch. 2–4).
+"""Fixed point transformations: the core of banach (thesis Ch. 2–4).
 
 Every method here turns "find q with x(q) = x_des" (or "find the deformed input whose response
 is the desired one") into a fixed point problem solved by a contractive iteration (Banach's
@@ -75,7 +75,7 @@ def safe_norm(v):
 
 
 # --------------------------------------------------------------------------------------------
-# φ: scalar maps with an attractive fixed point (SPEC §1.1, thesis §2.3, §4.5)
+# φ: scalar maps with an attractive fixed point (thesis §2.3, (2.12); §4.5)
 # --------------------------------------------------------------------------------------------
 
 
@@ -334,7 +334,7 @@ def sigma_rule(dq, dx):
 
 
 def sigma_iterate(response, q0, target, A, n_iter: int, phi: Phi = phi_linear):
-    """Jacobian-free σ-switching iteration for a square task (thesis §3.6, (3.12); SPEC §1.3).
+    """Jacobian-free σ-switching iteration for a square task (thesis §3.6, (3.12)).
 
     Solves σ·target = σ·x(q) with Dineva's step:
 
@@ -410,7 +410,7 @@ def spectral_radius(A, J, phi: Phi = phi_linear):
 
 
 # --------------------------------------------------------------------------------------------
-# Deformations used in the adaptive control loop (SPEC §1.1, §1.4; SPEC-NOTES §1, §2.1)
+# Deformations used in the adaptive control loop (thesis §2.3: Dineva's (2.12) and Tar's RFPT, Table 2.3)
 # --------------------------------------------------------------------------------------------
 
 
@@ -428,7 +428,7 @@ class Deformation(eqx.Module):
 
 
 class Dineva(Deformation):
-    """Dineva's transformation in control form (thesis (2.12), Ch. 3 "A_dc"; SPEC-NOTES §2.1).
+    """Dineva's transformation in control form (thesis (2.12), Ch. 3 "A_dc"; A. Dineva's PhD thesis, Óbuda 2016, eq. (3.5)).
 
         r_def = r_def_prev + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖ ,   h = r_real_prev − r_des
 
@@ -449,7 +449,8 @@ class Dineva(Deformation):
 
 
 class RFPT(Deformation):
-    """Tar's scalar Robust Fixed Point Transformation (SPEC §1.4; SPEC-NOTES §1.1), elementwise.
+    """Tar's scalar Robust Fixed Point Transformation (thesis §2.3, Table 2.3; K. Kósi's FPTControl.jl
+    ``G_SISO``), elementwise.
 
         r_def = (r_def_prev + K_c)·[1 + B_c·tanh(A_c·(r_real_prev − r_des))] − K_c
 
@@ -478,7 +479,7 @@ _SIGMOIDS = {"tanh": jnp.tanh, "kosi": lambda x: x / (1 + jnp.abs(x))}
 
 
 class RFPTMIMO(Deformation):
-    """Multi-dimensional RFPT (Kósi's ``G_MIMO``; SPEC §1.4, SPEC-NOTES §1.2).
+    """Multi-dimensional RFPT (Kósi's ``G_MIMO`` in FPTControl.jl).
 
         h = r_real_prev − r_des,  e = h/‖h‖,  B̃ = B_c·s(A_c‖h‖),
         r_def = (1 + B̃)·r_def_prev + B̃·K_c·e ,   r_def = r_def_prev when ‖h‖ ≤ eps
@@ -514,7 +515,7 @@ class RFPTMIMO(Deformation):
 
 
 def rfpt_contraction_factor(K_c, B_c, A_c, dfdx, x_star):
-    """G'(x*) = 1 + B_c·A_c·f'(x*)·(x* + K_c) for the scalar RFPT (SPEC-NOTES §1.1).
+    """G'(x*) = 1 + B_c·A_c·f'(x*)·(x* + K_c) for the scalar RFPT (FPTControl.jl ``G_SISO``).
 
     The RFPT iteration is locally contractive iff |G'(x*)| < 1, i.e.
     −2 < B_c·A_c·f'(x*)·(x* + K_c) < 0; |G'(x*)| is then the asymptotic rate. Thesis §2.3.1
@@ -524,7 +525,7 @@ def rfpt_contraction_factor(K_c, B_c, A_c, dfdx, x_star):
 
 
 # --------------------------------------------------------------------------------------------
-# Abstract rotations (thesis (4.4)–(4.5), Fig. 4.1; SPEC §1.5)
+# Abstract rotations (thesis (4.4)–(4.5), Fig. 4.1)
 # --------------------------------------------------------------------------------------------
 
 

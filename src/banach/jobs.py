@@ -34,7 +34,7 @@ from .experiments.base import Progress
 #: the child's environment names its parent (banach.cli: the child dies with it, even on kill -9)
 PARENT_ENV = "BANACH_PARENT_PID"
 
-__all__ = ["Job", "Finished", "PipeProgress", "cpu_count", "run_jobs"]
+__all__ = ["Job", "Finished", "PipeProgress", "cpu_count", "memory_gib", "run_jobs"]
 
 _POLL_S = 0.1
 
@@ -44,6 +44,17 @@ def cpu_count() -> int:
     with contextlib.suppress(AttributeError, OSError):
         return max(1, len(os.sched_getaffinity(0)))
     return max(1, os.cpu_count() or 1)
+
+
+def memory_gib() -> float | None:
+    """This machine's memory in GiB (``MemTotal`` of ``/proc/meminfo``), or None where it cannot
+    be read (no /proc: not Linux)."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    return int(line.split()[1]) / 2**20  # kB
+    return None
 
 
 class PipeProgress:

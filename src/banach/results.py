@@ -540,7 +540,7 @@ def load_summary(outdir: os.PathLike | str) -> dict:
 
 # ------------------------------------------------------------------------------------- Δt/2 check
 DT_CHECK_THRESHOLD = 0.05
-"""A key metric whose relative change at Δt/2 exceeds this is flagged (SPEC §6: 5 %)."""
+"""A key metric whose relative change at Δt/2 exceeds this is flagged (the reliability check of thesis §1.3: 5 %)."""
 
 
 def _snake(name: str) -> str:

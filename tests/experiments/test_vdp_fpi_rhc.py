@@ -46,7 +46,7 @@ def _check(out, summary, result):
     assert set(runs) == set(RUNS)
     for name in RUNS[:3]:
         assert runs[name]["status"] == "ok", (name, runs[name])
-    # SPEC 4.1a's f(x_opt, u_opt) as the tracked derivative: the loop drifts off and the
+    # the approximate model's f(x_opt, u_opt) as the tracked derivative: the loop drifts off and the
     # A_opt = -1e-2 iteration diverges; caught and reported with horizon and iteration
     bad = runs["aopt-1e-2-model-derivative"]
     assert bad["status"] == "diverged"

@@ -1,4 +1,4 @@
-"""Tests for banach.kinematics.chain (SPEC §5.1–5.2, thesis (4.7)–(4.16), Table 4.1).
+"""Tests for banach.kinematics.chain (thesis (4.7)–(4.16), Table 4.1).
 
 References: a plain NumPy/scipy product of homogeneous matrices, autodiff (jax.jacfwd),
 central finite differences, closed forms of the planar arm, scipy rotations.
@@ -209,7 +209,7 @@ def test_canonical_q1_motion_keeps_height():
 
 
 # ------------------------------------------------------------------------------------------
-# Jacobians: tangents (SPEC §5.1) vs autodiff vs finite differences
+# Jacobians: tangents (4.14)–(4.16) vs autodiff vs finite differences
 # ------------------------------------------------------------------------------------------
 
 
@@ -386,12 +386,12 @@ def test_tangents_match_literal_4x4_products(name):
 
 def test_raw_tangent_entries_are_not_the_jacobian():
     # The literal reading "arrange the tangent's entries in 12 rows" (vec(Ω_i) and v_i) is
-    # wrong; the mapping vec(Ω_i·R), Ω_i·p + v_i is right (SPEC §5.1).
+    # wrong; the mapping vec(Ω_i·R), Ω_i·p + v_i is right (thesis §4.2.1, read as a Jacobian).
     _, res = results("canonical")
     Om, v, R, p, J_ad = res["Om"][1:], res["v"][1:], res["R"][1:], res["p"][1:], res["J_ad"][1:]
     m = len(Om)
     raw = np.concatenate([Om.reshape(m, 8, 9), v], axis=2).transpose(0, 2, 1)
-    assert np.abs(raw - J_ad).max() > 5.0  # off by O(10) (SPEC: up to 14)
+    assert np.abs(raw - J_ad).max() > 5.0  # off by O(10) (up to 14 on the 8-axis arm)
     assert np.all(np.abs(raw - J_ad).max(axis=(1, 2)) > 0.5)  # at every sample
     # mapped by hand from the same blocks, it agrees with autodiff
     mapped_R = np.einsum("kiab,kbc->kiac", Om, R).reshape(m, 8, 9)
@@ -453,7 +453,7 @@ def test_task6_error_derivative_and_known_offsets():
 
 
 def test_eight_axis_exact_axis_errors():
-    # e^(i) = O1(φ1)O2(φ2)O3(φ3)ě^(i), angles twice Table 4.1: errors 1.8°–15.4° (SPEC §5.2)
+    # e^(i) = O1(φ1)O2(φ2)O3(φ3)ě^(i), angles twice Table 4.1: errors 1.8°–15.4° (Table 4.1's "2×" entries)
     ref = np.stack(
         [
             Rotation.from_euler("XYZ", EIGHT_AXIS_ANGLES[i]).apply(EIGHT_AXIS_AXES[:, i])

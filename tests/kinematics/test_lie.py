@@ -1,4 +1,4 @@
-"""Tests for banach.kinematics.lie (SPEC §5.1, thesis (4.7), (4.13)–(4.16)).
+"""Tests for banach.kinematics.lie (thesis (4.7), (4.13)–(4.16)).
 
 References: scipy.spatial.transform.Rotation, scipy.linalg.expm, numpy.linalg.inv, autodiff,
 mpmath; laws (orthogonality, det = 1, one-parameter group) on random samples.

@@ -1,4 +1,4 @@
-"""Tests for banach.kinematics.urdf (URDF import, SPEC §5.2).
+"""Tests for banach.kinematics.urdf (URDF import).
 
 Reference: a plain NumPy URDF forward kinematics written here — the file parsed with the
 standard library's ElementTree (not yourdfpy), origins composed as T(xyz)·R(rpy) with scipy's

@@ -1,4 +1,4 @@
-"""The thesis experiments (SPEC §6) and their registry.
+"""The thesis experiments (Chapters 2–4) and their registry.
 
 Each built-in experiment is a module ``banach.experiments.<module>`` that defines
 ``EXPERIMENT = <an Experiment instance>``; :data:`BUILTIN` lists those modules. They are imported

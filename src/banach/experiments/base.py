@@ -1,4 +1,4 @@
-"""The experiment interface (SPEC §6): parameters as data, then ``run``, ``figures``, ``claims``.
+"""The experiment interface (one per simulation study of the thesis): parameters as data, then ``run``, ``figures``, ``claims``.
 
 An experiment is a small final subclass of :class:`Experiment` that declares its thesis
 section, figures and parameters (:class:`Param`, with the thesis defaults) and implements three
@@ -390,9 +390,10 @@ class Experiment(abc.ABC):
     dt_steps: tuple[str, ...] = ()
     """Integer parameters that count time steps (a horizon length): :meth:`halve_dt` doubles them."""
     typical_seconds: float | None = None
-    """Rough compile + run time of the full mode on a 2-core machine (measured). Only the order in
-    which ``banach reproduce --jobs`` starts experiments depends on it: longest first, unknown
-    (None) before all."""
+    """Rough compile + run time of the full mode, in seconds: a default, not measured on the
+    machine that runs it (the values and where they come from: docs/performance.md, "Experiment
+    times"). Only the order in which ``banach reproduce --jobs`` starts experiments depends on it
+    — longest first, unknown (None) before all — so only the values' order matters."""
 
     # ---------------------------------------------------------------- parameters
     def param(self, key: str) -> Param | None:
@@ -433,11 +434,11 @@ class Experiment(abc.ABC):
     def check(self, params: dict) -> None:
         """Cross-field checks on resolved parameters; raise :class:`BadInput`. Default: none."""
 
-    # ---------------------------------------------------------------- the Δt/2 check (SPEC §6)
+    # ---------------------------------------------------------------- the Δt/2 check (thesis §1.3)
     def halve_dt(self, params: dict) -> dict:
         """The parameters of the reliability check of thesis §1.3: the same run at Δt/2.
 
-        SPEC §6: the same horizon *duration* (twice the steps), the same Λ, inner-iteration
+        The same horizon *duration* (twice the steps), the same Λ, inner-iteration
         counts and adaptive parameters A, the running costs as Riemann sums (each sum × Δt, so
         that halving Δt does not re-weight the terms); for IK the s step halves. The default
         halves ``params[dt_param]``, doubles every ``dt_steps`` parameter and halves a

@@ -108,7 +108,7 @@ class CoupledVdpRhc(Experiment):
     thesis_figures = ()
     summary = "Jacobian-free sigma FPI horizon optimiser on two nonlinearly coupled van der Pol oscillators vs one"
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 28  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 28  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("grad_norm_last", "nominal_opt_max", "opt_tracking_rms")
     dt_steps = ("horizon",)
     #: headings of docs/decisions.md

@@ -91,7 +91,7 @@ class DuffingFpiRhc(Experiment):
     thesis_figures = tuple(FIGS.values())
     summary = "Adaptive RHC of the Duffing oscillator, horizon (3.7) solved by the fixed point iteration on grad Phi (J^T form)"
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 47  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 47  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("grad_norm_last", "opt_tracking_rms", "tracking_rms", "nominal_opt_max")
     dt_steps = ("horizon",)
     #: headings of docs/decisions.md

@@ -1,7 +1,7 @@
 """Experiment ``ik-2dof-jacobian-free`` — thesis §4.4–4.5, Figs 4.11–4.16.
 
 Jacobian-free FPT with σ switching (:class:`SigmaJacobianFree`) on planar 2-DoF arms: the square
-task x = (x1, x2) of the end point, the nominal fixed in SPEC §5.3,
+task x = (x1, x2) of the end point, the nominal fixed here (the thesis prints none),
 q1_N(s) = (π/2)·sin(2πs), q2_N(s) = π·sin³(2πs) on s ∈ [0, 1] (10⁴ points), φ_atanh with
 D = 0.3, A = −3, 15 inner steps (and 200), with and without the joint-step smoothing
 Δq ← Δq_max·tanh(Δq/Δq_max), Δq_max = 8e-3 rad, applied to the per-point increment. Runs:
@@ -57,7 +57,7 @@ class _PlanarJac(eqx.Module):
 
 
 def nominal(s):
-    """SPEC §5.3: q1_N = (π/2)·sin(2πs), q2_N = π·sin³(2πs) (rad)."""
+    """The fixed nominal: q1_N = (π/2)·sin(2πs), q2_N = π·sin³(2πs) (rad)."""
     w = np.sin(2 * np.pi * np.asarray(s))
     return np.stack([0.5 * np.pi * w, np.pi * w**3], axis=-1)
 
@@ -69,7 +69,7 @@ class Ik2DofJacobianFree(Experiment):
     summary = "Jacobian-free FPT-σ IK of planar 2-DoF arms, with and without joint-step smoothing"
     quick_note = ("s in [0, 0.1] on the full grid step 1e-4 (1001 instead of 10001 points); every "
                   "other parameter unchanged")
-    typical_seconds = 13  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 13  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("pos_err_median", "frac_err_gt_1cm")
     params = (
         Param("points", 10001, "", "grid points on s in [0, s_end] (thesis 10^4)", low=2, high=10_000_000),
@@ -90,7 +90,7 @@ class Ik2DofJacobianFree(Experiment):
                  "Planar 2-DoF arms")
 
     def halve_dt(self, params):
-        """The s step halves (SPEC §6): twice the intervals on the same s range; the per-point
+        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the same s range; the per-point
         joint-step limit Δq_max halves with it (the same limit per unit of s). A and the inner
         step counts are unchanged."""
         return self.resolve(dict(params, points=2 * (params["points"] - 1) + 1,
@@ -294,7 +294,7 @@ def _metrics(rep, crit, p) -> dict:
 def _dataset(s, q_nom, x_nom, rep, crit, L1, L2, kind, A, n_iter, dq_max) -> xr.Dataset:
     data = {
         "q": (("s", "joint"), rep["q"], {"units": "rad", "long_name": "joint coordinates after each point"}),
-        "q_nominal": (("s", "joint"), q_nom, {"units": "rad", "long_name": "nominal joints (SPEC §5.3)"}),
+        "q_nominal": (("s", "joint"), q_nom, {"units": "rad", "long_name": "nominal joints (fixed, not the thesis's)"}),
         "x_nom": (("s", "row"), x_nom, {"units": "m", "long_name": "nominal end point (x1, x2)"}),
         "x": (("s", "row"), rep["x"], {"units": "m", "long_name": "achieved end point"}),
         "pos_err": ("s", rep["pos_err"], {"units": "m", "long_name": "position error"}),

@@ -51,7 +51,7 @@ class Ik8Axis(Experiment):
     summary = "Adaptive IK (approximate Jacobian + abstract rotations) of the 8-axis arm"
     quick_note = ("s in [0, 0.25] instead of [0, 1] (251 instead of 1001 points, same step); "
                   "every other parameter unchanged")
-    typical_seconds = 7  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 7  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("pos_err_median", "ori_err_median")
     params = (
         Param("s_step", 1e-3, "1", "step of the path parameter s", low=0, low_inclusive=False, high=0.1),
@@ -68,7 +68,7 @@ class Ik8Axis(Experiment):
         Param("W_block", 0.01, "1", "𝓦_77 = 𝓦_88 in run block-q7q8", low=0, low_inclusive=False, high=1),
         Param("s_relax", 0.1, "1", "s at which the relaxation claim reads the position error", low=0, low_inclusive=False),
     )
-    dt_param = "s_step"  # the Δt/2 check halves the s step (SPEC §6) ...
+    dt_param = "s_step"  # the Δt/2 check halves the s step (thesis §1.3's check, for IK) ...
     dt_steps = ("n_first",)  # ... and doubles the count of start-up points (the same s range)
     decisions = ("ik-8axis: q_ini, the nominal and the start", "ik-8axis: A from suggest_A at q_ini, φ_atanh",
                  "ik-8axis: thesis R_a = 100, λ_a = 5e-4 kept; what we observe",

@@ -1,4 +1,4 @@
-"""Experiment ``ik-compare`` — beyond the thesis (SPEC §6; issue 5): every IK solver, open and
+"""Experiment ``ik-compare`` — beyond the thesis (Chapter 4's solvers side by side): every IK solver, open and
 closed loop, on a miscalibrated arm along a path that approaches a singular configuration.
 
 Two arms, each as a *model* (what the controller knows) and an *exact* arm (what moves):
@@ -355,7 +355,7 @@ class IkCompare(Experiment):
     quick_note = ("the URDF arm (Panda) only, (points - 1)/4 + 1 points (101 instead of 401) on "
                   "the same path, mismatch sweep 1, 5, 20 instead of 1, 2, 3, 5, 10, 20; every "
                   "other parameter unchanged (the 8-axis arm adds five compilations)")
-    typical_seconds = 88  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 88  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("pos_err_median", "ori_err_median")
     decisions = ("ik-compare: the two arms and the size of the calibration error",
                  "ik-compare: the path ends at a singular configuration found by a fixed rule",
@@ -401,7 +401,7 @@ class IkCompare(Experiment):
             _vector(params["q_end"], n, "q_end", "end (target) of the path")
 
     def halve_dt(self, params):
-        """The s step halves (SPEC §6): twice the intervals on the same path; the thesis
+        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the same path; the thesis
         schedule's first points (n_first) double so that they cover the same stretch of s. A,
         the inner step counts, tolerances and the mismatch are unchanged."""
         return self.resolve(dict(params, points=2 * (params["points"] - 1) + 1,
@@ -499,7 +499,7 @@ class IkCompare(Experiment):
             "every open-loop solver (solve on the model, apply q to the exact arm) misses the "
             "target by about the model error: median position error / median model error within "
             "a factor 2 for every solver and arm; measured: the largest max(r, 1/r)",
-            "beyond §4 (SPEC §6 ik-compare)", "model-trusting solvers miss by the model error",
+            "beyond §4", "model-trusting solvers miss by the model error",
             worst if math.isfinite(worst) else None, "<=", 2.0,
             note="r by run: " + ", ".join(f"{k}: {v:.3g}" for k, v in ratios.items())
                  + "; median model error: " + ", ".join(
@@ -513,7 +513,7 @@ class IkCompare(Experiment):
             "closing the loop (measured pose in the residual, J̌ in the step) lowers every solver's "
             "final position error below its open-loop one; measured: the largest closed/open "
             "ratio of final position errors over solvers and arms",
-            "beyond §4 (SPEC §6 ik-compare)", "closed-loop solvers with J̌: compare and report",
+            "beyond §4", "closed-loop solvers with J̌: compare and report",
             max(c / o for c, o in fin.values()), "<", 1.0,
             note="final position error closed / open [m]: " + ", ".join(
                 f"{k}: {c:.3g} / {o:.3g}" for k, (c, o) in fin.items())))
@@ -551,7 +551,7 @@ class IkCompare(Experiment):
             "every inner step of the FPT solvers (FPT-Jᵀ, adaptive; both loops, every arm, the "
             "sweep) has ‖Δq‖ < 0.81 rad (φ_atanh: sup |φ(ξ) − ξ*| = atanh(1/2) + ξ* ≈ 0.8088); "
             "measured: the largest ‖Δq‖",
-            "§1.1 / SPEC §1.1", "FPT steps are bounded by construction",
+            "§2.3, (2.12)", "FPT steps are bounded by construction",
             max(fpt_norm.values()), "<", 0.81,
             note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates at "
                  "a large initial error); largest inner-step norm of pinv: " + ", ".join(

@@ -53,7 +53,10 @@ COHORT_METRICS = ("time_in_range_pct", "time_below_70_pct", "time_above_180_pct"
                   "mean_G", "cv_G_pct", "lbgi", "hbgi", "total_insulin_U", "premeal_max_dev")
 #: the metrics for which larger is better (the worst patient is the minimum)
 _HIGHER_IS_BETTER = ("time_in_range_pct", "min_G")
-_MAX_COHORT_GIB = 8  # memory the batched cohort run may use (this machine has 24 GiB)
+def _max_cohort_gib() -> float:  # the batched cohort run may use a third of this machine's memory
+    from ..jobs import memory_gib  # (8 GiB where /proc/meminfo cannot be read)
+    total = memory_gib()
+    return 8.0 if total is None else total / 3
 #: patients per batched call: 1000 in one call hung XLA's CPU runtime here, and so did chunks of
 #: 200 run by two threads (3 of 3 tries; 100 by two threads and 50 by up to eight did not);
 #: chunks in sequence, 50 was the fastest (200 patients x 2000 min, alternating, load 2-3: 25 /
@@ -137,9 +140,9 @@ class T1dmRhc(Experiment):
                            f"and long_apply={p['long_apply']}")
         _parse_meals(p["meals"])
         gib = _cohort_bytes(p) / 2**30
-        if gib > _MAX_COHORT_GIB:
+        if gib > (limit := _max_cohort_gib()):
             raise BadInput(f"parameter cohort={p['cohort']!r}: the batched run would need about {gib:.0f} GiB "
-                           f"(more than {_MAX_COHORT_GIB} GiB of this machine's memory); use fewer patients, "
+                           f"(more than {limit:.0f} GiB, a third of this machine's memory); use fewer patients, "
                            "a shorter t_end or a shorter long_horizon")
 
     # ------------------------------------------------------------------------------------

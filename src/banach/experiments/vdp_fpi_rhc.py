@@ -20,7 +20,7 @@ settles at 2.10 m in the damped region x² > d), the plant starts on it; 10 s si
 1 s); u_ini = 50 N (the value §3.7 gives "with the same parameters"); each horizon's FPI starts
 from the previous horizon's controls with the positions shot from them and λ = 0
 (``init="shoot"``); the adaptive layer tracks x_opt with the grid's second difference as ẍ_opt
-(``opt_derivative="differences"``; ``"model"`` is SPEC §4.1a's f̌(x_opt, u_opt)).
+(``opt_derivative="differences"``; ``"model"`` is the approximate model's f̌(x_opt, u_opt)).
 """
 
 from __future__ import annotations
@@ -403,7 +403,7 @@ class VdpFpiRhc(Experiment):
     thesis_figures = ("3.1", "3.2", "3.3", "3.4", "3.5")
     summary = "Adaptive RHC of van der Pol with the horizon solved by the fixed point iteration on grad Phi (J^T form)"
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 23  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 23  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("grad_norm_last", "opt_tracking_rms", "nominal_opt_max", "constraint_residual_max")
     params = (
         Param("dt", 1e-3, "s", "time step (Euler)", low=0, low_inclusive=False, high=0.1),
@@ -427,7 +427,7 @@ class VdpFpiRhc(Experiment):
         Param("init", "shoot", "", "initial iterate of each horizon: positions shot from the controls, on the nominal, "
               "or controls from the model's inverse on the nominal", choices=tuple(i for i in INITS if i != "given")),
         Param("opt_derivative", "differences", "", "x_opt's second derivative for the tracking law: the grid's second "
-              "difference, or the model f(x_opt, u_opt) (SPEC 4.1a)", choices=DERIVATIVES),
+              "difference, or the approximate model f(x_opt, u_opt)", choices=DERIVATIVES),
         *generator_params(),
         Param("adaptive_from", 1, "horizon", "index of the first adaptive horizon (thesis: the 2nd = 1)", low=0),
         Param("integrator", "euler", "", "plant integrator", choices=("euler", "rk4")),
@@ -555,7 +555,7 @@ class VdpFpiRhc(Experiment):
                   f"{fast['constraint_residual_max']:.3g} m (median {fast['constraint_residual_median']:.3g} m); "
                   f"the reference optimum of the same horizons stays up to {ref_max:.3g} m from the nominal on the grid "
                   f"(FPI point: {fast.get('fpi_nominal_max', float('nan')):.3g} m). The FPI point is infeasible: "
-                  f"it is close to the nominal because it does not satisfy the dynamics (SPEC §4.3); "
+                  f"it is close to the nominal because it does not satisfy the dynamics; "
                   f"median objective gap to the optimum {fast.get('cost_gap_vs_reference', float('nan')):.3g}.")))
         return out
 

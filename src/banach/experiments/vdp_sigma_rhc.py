@@ -69,7 +69,7 @@ class VdpSigmaRhc(Experiment):
     thesis_figures = ("3.14", "3.15", "3.16", "3.17", "3.18", "3.19")
     summary = "Adaptive RHC of van der Pol with the Jacobian-free sigma-switching FPI on grad Phi (tamed costs)"
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 46  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 46  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("nominal_opt_max", "grad_norm_last", "opt_tracking_rms")
     params = (
         Param("dt", 1e-3, "s", "time step (Euler)", low=0, low_inclusive=False, high=0.1),
@@ -95,7 +95,7 @@ class VdpSigmaRhc(Experiment):
         Param("init", "shoot", "", "initial iterate of each horizon (see vdp-fpi-rhc)",
               choices=tuple(i for i in INITS if i != "given")),
         Param("opt_derivative", "differences", "", "x_opt's second derivative for the tracking law: the grid's second "
-              "difference, or the model f(x_opt, u_opt) (SPEC 4.1a)", choices=DERIVATIVES),
+              "difference, or the approximate model f(x_opt, u_opt)", choices=DERIVATIVES),
         *generator_params(),
         Param("adaptive_from", 1, "horizon", "index of the first adaptive horizon (the 2nd = 1)", low=0),
         Param("integrator", "euler", "", "plant integrator", choices=("euler", "rk4")),

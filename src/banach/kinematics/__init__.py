@@ -1,4 +1,4 @@
-"""Inverse-kinematics building blocks (SPEC §5, thesis Chapter 4).
+"""Inverse-kinematics building blocks (thesis Chapter 4).
 
 - :mod:`banach.kinematics.lie`: Rodrigues rotations (4.13), homogeneous matrices (4.7) and their
   SE(3) tangents (4.14)–(4.16), rotation-vector log/exp, the geodesic orientation error.

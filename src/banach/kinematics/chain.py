@@ -1,4 +1,4 @@
-"""Serial chains: forward kinematics, 12-row and 6-row Jacobians, the thesis arms (SPEC §5.1–5.2).
+"""Serial chains: forward kinematics, 12-row and 6-row Jacobians, the thesis arms (thesis §4.2, (4.7)–(4.16), Table 4.1).
 
 A :class:`SerialChain` is the product of homogeneous matrices of the thesis (4.7),
 
@@ -12,7 +12,7 @@ base frame — the thesis's columns of E and R in (4.8)–(4.10). Every URDF cha
 this way (the rotations of the joint origins are pushed through to the tool, see
 :func:`banach.kinematics.chain_from_urdf`).
 
-The output f(q) ∈ ℝ¹² (SPEC §5.1) is the end link's rotation R, row-major (rows 1–9, the
+The output f(q) ∈ ℝ¹² (thesis §4.2.1: "the 12 rows") is the end link's rotation R, row-major (rows 1–9, the
 "pose"), followed by its location p (rows 10–12). Its Jacobian comes from the SE(3) tangents
 T_i = P_{i−1}·(dH_i/dq_i·H_i⁻¹)·P_{i−1}⁻¹ = [[Ω_i, v_i], [0ᵀ, 0]] (4.14)–(4.16) through
 
@@ -100,7 +100,7 @@ _rotate_axes = jax.jit(jax.vmap(lambda phi, e: matvec3(rotation_xyz(phi), e)))
 
 
 def pose_output(R, p):
-    """The 12-vector f = [R row-major (9); p (3)] of a pose (SPEC §5.1) — e.g. a target."""
+    """The 12-vector f = [R row-major (9); p (3)] of a pose (thesis §4.2.1) — e.g. a target."""
     return jnp.concatenate([jnp.reshape(R, (9,)), jnp.asarray(p)])
 
 
@@ -111,7 +111,7 @@ def split_output(x):
 
 
 class SerialChain(eqx.Module):
-    """An open kinematic chain of revolute and prismatic joints (thesis (4.7), SPEC §5.1).
+    """An open kinematic chain of revolute and prismatic joints (thesis (4.7), §4.2.1).
 
     Fields (float64 arrays unless said otherwise):
 
@@ -354,7 +354,7 @@ class SerialChain(eqx.Module):
         return self.forward(q)[1]
 
     def output(self, q):
-        """f(q) ∈ ℝ¹²: R row-major (rows 1–9, the pose), then p (rows 10–12) (SPEC §5.1)."""
+        """f(q) ∈ ℝ¹²: R row-major (rows 1–9, the pose), then p (rows 10–12) (thesis §4.2.1)."""
         return pose_output(*self.forward(q))
 
     def joint_points(self, q):
@@ -392,7 +392,7 @@ class SerialChain(eqx.Module):
         return dR, dp, w
 
     def jacobian(self, q):
-        """The 12×n Jacobian of :meth:`output`, analytic from the tangents (SPEC §5.1).
+        """The 12×n Jacobian of :meth:`output`, analytic from the tangents (4.14)–(4.16).
 
         Column i: [vec(Ω_i·R); Ω_i·p + v_i] with (Ω_i, v_i) = :meth:`tangents`, since
         ∂(P_n·G)/∂q_i = T_i·P_n·G for the constant tool transform G. Rank ≤ 6.
@@ -402,8 +402,8 @@ class SerialChain(eqx.Module):
 
     def output_and_jacobian(self, q):
         """(:meth:`output`, :meth:`jacobian`) at q from one forward-kinematics pass — the same
-        values as the two calls, which each run the pass (≈ 1.8 µs for both here against
-        ≈ 2.6 µs for the two calls, Panda on CPU). The IK solvers use it when given
+        values as the two calls, which each run the pass (faster than the two: see
+        docs/performance.md, ik-work-precision). The IK solvers use it when given
         ``chain.output`` and ``chain.jacobian`` (:mod:`banach.kinematics.ik`)."""
         kin = self._kinematics(q)
         dR, dp, _ = self._columns(q, kin)
@@ -493,7 +493,7 @@ def eight_axis_shifts(L1, L2, L3):
 
     Rows: [0, L1, L1, L1, L3, L3, L1, L3], [0, 0, 0, 0, 0, L3, −L2, L2],
     [L1, 0, 0, L2, L3, 0, L3, −L1]. (The thesis's text of (4.9) lost one entry of the second
-    row; it is restored by analogy with (4.10), SPEC §5.2.)
+    row; it is restored by analogy with (4.10).)
     """
     L1, L2, L3 = float(L1), float(L2), float(L3)
     return np.array(

@@ -1,4 +1,4 @@
-"""Rotations and homogeneous matrices of serial chains (SPEC §5.1, thesis §4.2, (4.7)–(4.16)).
+"""Rotations and homogeneous matrices of serial chains (thesis §4.2, (4.7)–(4.16)).
 
 Everything here is a pure JAX function of single (unbatched) arguments — ``jax.vmap`` for
 batches — jit- and grad-safe, float64 under ``import banach``.
@@ -8,7 +8,7 @@ Contents
 - so(3): :func:`hat` (the generator G(e) printed before (4.13)) and :func:`vee`.
 - SO(3): :func:`rodrigues` O(e, θ) (4.13), :func:`so3_exp` and :func:`so3_log` (rotation
   vectors, safe at 0 and at π), :func:`rotation_angle` and :func:`geodesic_angle` (the
-  orientation error acos((tr(R_Nᵀ R) − 1)/2) of SPEC §5.1, evaluated without acos),
+  orientation error acos((tr(R_Nᵀ R) − 1)/2), evaluated without acos),
   :func:`rotation_xyz` (O1(φ1)O2(φ2)O3(φ3) about the workshop axes, Table 4.1).
 - SE(3): :func:`homogeneous` H(e, r, q) (4.7), :func:`homogeneous_derivative` dH/dq (4.14),
   :func:`homogeneous_inverse` (4.14), :func:`joint_tangent` dH/dq·H⁻¹ (4.14),
@@ -146,7 +146,7 @@ def rotation_angle(R):
         θ = atan2(‖R − Rᵀ‖_F/(2√2), (tr R − (k − 2))/2)
 
     For a 3×3 rotation this is atan2(|vee(R)|, (tr R − 1)/2) — equal to acos((tr R − 1)/2)
-    (SPEC §5.1) for an exact rotation, but accurate to round-off at both ends: acos loses half
+    for an exact rotation, but accurate to round-off at both ends: acos loses half
     the digits near θ = 0 (acos(1 − θ²/2) is 0 for θ < 1e-8) and near π. In k dimensions it is
     exactly |ξ| for a rotation by ξ in one plane (e.g. one abstract rotation (4.5), where
     tr R = k − 2 + 2 cos ξ and ‖R − Rᵀ‖_F = 2√2·|sin ξ|); for a product of plane rotations it
@@ -163,7 +163,7 @@ def rotation_angle(R):
 
 
 def geodesic_angle(R_a, R_b):
-    """The geodesic distance on SO(3): the angle of R_aᵀ·R_b (SPEC §5.1's orientation error
+    """The geodesic distance on SO(3): the angle of R_aᵀ·R_b (the orientation error
     acos((tr(R_Nᵀ R) − 1)/2), evaluated by :func:`rotation_angle`)."""
     return rotation_angle(mat3(jnp.asarray(R_a).T, jnp.asarray(R_b)))
 
@@ -285,7 +285,8 @@ def tangent_blocks(T):
     """(Ω, v) of a tangent T = [[Ω, v], [0ᵀ, 0]] ∈ se(3): Ω skew (3×3), v ∈ ℝ³.
 
     For the end pose (R, p) of a chain, ∂R/∂q_i = Ω_i·R and ∂p/∂q_i = Ω_i·p + v_i — the
-    Jacobian's columns are these, not the raw entries of T (SPEC §5.1).
+    Jacobian's columns are these, not the raw entries of T (a literal reading of the thesis's
+    "arrange the entries in 12 rows", §4.2.1, is off by up to 14 on the 8-axis arm).
     """
     T = jnp.asarray(T)
     return T[:3, :3], T[:3, 3]

@@ -1,4 +1,4 @@
-"""URDF import: the serial chain between two links of a robot description (SPEC §5.2).
+"""URDF import: the serial chain between two links of a robot description (real robot models, beside the thesis's 8-axis arm of §4.2).
 
 The file is parsed by `yourdfpy <https://github.com/clemense/yourdfpy>`_ (no meshes are loaded,
 nothing is fetched). The joints on the path from ``base_link`` to ``tip_link`` become a

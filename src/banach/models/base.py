@@ -1,4 +1,4 @@
-"""The plant interface (SPEC §2).
+"""The plant interface (the thesis's exact / approximate / generator models, Tables 2.1, 3.1, 3.2).
 
 A plant is an immutable equinox module holding its parameters. Its state is
 ``x = [q, q̇, …, q^(k-1)]`` stacked into one vector for a plant of order ``k`` with

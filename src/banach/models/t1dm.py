@@ -12,7 +12,7 @@ State x = [D1, D2, S1, S2, G, X, I]:
 
 with d(t) the carbohydrate intake (g/min) and u(t) the insulin infusion (mU/min); time in min.
 Meals are data: ``Meals(start, duration, rate)`` arrays, d(t) = Σ rate_k over the half-open
-windows [start_k, start_k + duration_k) — overlapping meals add up (SPEC §2: with Euler at
+windows [start_k, start_k + duration_k) — overlapping meals add up (with Euler at
 Δt = 1 min and d sampled at the start of each step a 5-min meal gives five samples).
 """
 
