@@ -21,8 +21,8 @@ Each row reports the time per waypoint [µs] at the fastest setting whose *large
 error over the trajectory is ≤ 1e-6 m (None if none), and the whole curve (setting, µs per
 waypoint, max and median position error, mean inner iterations per waypoint) in ``curve``.
 Target for LM on the Panda (rows ``lm`` and ``lm-linear``): ≤ 10 µs per waypoint at 1e-6 m; peer number (not measured here): roboticstoolbox's C++ ``ik_LM`` seeded along
-a dense trajectory, 9.6 µs per waypoint on a Panda on this kind of machine
-(shared/PERFORMANCE-NOTES.md) — ``ratio`` = 9.6 µs / banach's.
+a dense trajectory, 9.6 µs per waypoint on a Panda on a machine of this kind (a published
+number; docs/performance.md) — ``ratio`` = 9.6 µs / banach's.
 
 Batched single-pose solves: 1000 random reachable Panda poses (joints uniform within the limits,
 seed 0), each solved from the ready pose by LM (≤ 100 iterations, tol 1e-9), with ``jax.vmap``

@@ -1,11 +1,10 @@
 """``cli-startup``: wall time of ``python -m banach list`` and ``python -m banach run lti-rhc
---help`` in fresh processes (target < 1 s each; issue 19 §1).
+--help`` in fresh processes (target < 1 s each).
 
 Each command is started ``repeat`` times (at least 5), alternating, after one warm-up each (the
 OS file cache); the median wall time per command is the value. Neither imports JAX or an
-experiment module: they read ``banach/experiments/_catalog.py``. Measured on this 2-core machine,
-shared: medians 4.1 s and 4.3 s before (JAX and all nine experiment modules imported; 3.3-4.8 s),
-0.11-0.21 s after.
+experiment module: they read ``banach/experiments/_catalog.py`` (measured: see docs/performance.md,
+rows ``cli-startup-*``).
 
 No reference implementation: ``ratio`` is null.
 """

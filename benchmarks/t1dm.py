@@ -300,8 +300,8 @@ def _one_patient(c: Case, f):
 def cohort_batched(c: Case, factors, chunk: int | None = None, workers: int | None = None):
     """All patients as the experiment's cohort run batches them (``t1dm_rhc.cohort_runs``: one
     jitted vmap per ``chunk`` patients, default all in one, the chunks run by ``workers`` threads,
-    default one per core). A ``lax.map(batch_size=50)`` inside one call measured slower: 103.4
-    against 96.7 s for N = 1000 × 2000 min with the chunks in sequence, the same factors, load 0.5–1."""
+    default one per core). A ``lax.map(batch_size=50)`` inside one call measured slower
+    (docs/performance-log.md, t1dm, session 5)."""
     return cohort_runs(c.loop, factors, c.x0, c.y_nom, c.n_h, c.u_init, chunk=chunk or len(factors), workers=workers)
 
 
