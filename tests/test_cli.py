@@ -408,7 +408,7 @@ def test_summary_has_every_field_and_is_strict_json(dummy, runner, tmp_path):
     ids = [c["id"] for c in s["claims"]]
     assert ids == ["adaptive-better", "adaptive-tiny", "not-evaluable"]
     for c in s["claims"]:
-        assert set(c) == {"id", "statement", "thesis", "measured", "criterion", "holds", "note"}
+        assert set(c) == {"id", "statement", "thesis", "measured", "criterion", "holds", "note", "kind"}
         assert set(c["thesis"]) == {"ref", "says"} and set(c["criterion"]) == {"op", "threshold"}
     assert [c["holds"] for c in s["claims"]] == [True, False, None]
     assert s["claims"][2]["measured"] is None and s["claims"][2]["note"]

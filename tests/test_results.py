@@ -126,6 +126,7 @@ def test_claim_builds_the_contract_dict():
         "criterion": {"op": ">=", "threshold": 5.0},
         "holds": True,
         "note": "",
+        "kind": "thesis",
     }
     assert type(c["measured"]) is float and type(c["holds"]) is bool
     assert claim("i", "", "", "", 1.0, ">", 1.0)["holds"] is False
