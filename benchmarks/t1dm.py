@@ -85,7 +85,7 @@ COHORT_SINGLE_RUNS = 3
 # patients per vmap chunk: the experiment's COHORT_CHUNK. XLA:CPU (jaxlib 0.10.2) hung in the plain
 # vmap of 1000 patients on this machine (all threads idle in futex waits; 3 of 3 tries at t_end =
 # 10 min, one with --xla_cpu_multi_thread_eigen=false, and again with the cohort loop): jaxlib's
-# split of the batched Cholesky over the intra-op pool (banach.batch; docs/pending/batched.md)
+# split of the batched Cholesky over the intra-op pool (banach.batch; docs/decisions.md, "Batched solves cannot wedge XLA:CPU")
 TARGET_COHORT, COHORT_LIMIT_S = 10.0, 60.0
 
 

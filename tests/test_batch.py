@@ -170,7 +170,7 @@ def test_two_devices_split_the_batch_and_agree():
 
 
 #: 1000 van der Pol horizons of N = 20 (ReferenceNLP, eigenvalue repair): the plain
-#: jit(vmap) of them deadlocks with jaxlib 0.10.2 (docs/pending/batched.md); through ``batched``
+#: jit(vmap) of them deadlocks with jaxlib 0.10.2 (docs/decisions.md, "Batched solves cannot wedge XLA:CPU"); through ``batched``
 #: they must finish, and agree with single solves
 _VDP_1000 = textwrap.dedent("""
     import time

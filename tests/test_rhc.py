@@ -260,3 +260,24 @@ def test_warm_roll_rotates_the_previous_controls(apply_steps):
         rolled.append(np.roll(rolled[-1], -M))
     np.testing.assert_array_equal(a, np.concatenate([g[:M] for g in shifted[1:]]))
     np.testing.assert_array_equal(b, np.concatenate([g[:M] for g in rolled[1:]]))
+
+
+@pytest.mark.parametrize("kwargs, words", [({"dt": -1e-3}, "dt=-0.001"), ({"dt": float("nan")}, "dt=nan"),
+                                           ({"horizon": 0}, "horizon=0"), ({"horizon": 2.0}, "horizon=2.0"),
+                                           ({"control_weight": -1.0}, "control_weight=-1.0"),
+                                           ({"running_cost_scale": 0.0}, "running_cost_scale=0.0")])
+def test_bad_horizon_problem(kwargs, words):
+    args = dict(model=LTI_APPROX_UNDER, dt=1e-3, horizon=5, tracking=Power(1.1, 1.0), control=Power(5e-3, 2.0)) | kwargs
+    with pytest.raises(ValueError, match=words):
+        HorizonProblem(**args)
+
+
+def test_bad_run_arguments():
+    P = HorizonProblem(model=LTI_APPROX_UNDER, dt=1e-3, horizon=5, tracking=Power(1.1, 1.0), control=Power(5e-3, 2.0))
+    loop = RecedingHorizon(LTI_EXACT, P, ShootOnly())
+    y = np.zeros((40, 1))
+    for x0, words in (([0.0, 0.0], r"x0 has shape \(2,\)"), ([np.nan], "x0=nan")):
+        with pytest.raises(ValueError, match=words):
+            loop.run(x0, y, 2)
+    with pytest.raises(ValueError, match="n_horizons=0"):
+        loop.run([0.0], y, 0)

@@ -10,7 +10,7 @@ cannot be inspected while tracing; :func:`check` then returns the value wrapped 
 ``equinox.error_if``, which raises at run time with the same text (the caller must *use* the
 returned value, or the check is dropped). Use it at constructions and loop entries, never in a
 loop body: NaN that appears *inside* a loop is a divergence, reported by the caller with where
-it happened, not an error (docs/pending/boundaries.md).
+it happened, not an error (docs/decisions.md, "Where NaN is an error and where it is a divergence").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""FPT-based adaptive tracking control (SPEC §3; thesis §2.3, §3.4).
+"""FPT-based adaptive tracking control (thesis §2.3, §3.4).
 
 One control step at Δt:
 
@@ -43,7 +43,7 @@ class AdaptiveState(NamedTuple):
 
 
 class StepRecord(NamedTuple):
-    """Per-step signals of the adaptive loop (SPEC §3: desired, deformed, realised)."""
+    """Per-step signals of the adaptive loop (thesis §2.3: desired, deformed, realised)."""
 
     u: jax.Array
     r_des: jax.Array

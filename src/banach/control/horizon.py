@@ -1,8 +1,8 @@
-"""The horizon problem of receding-horizon control (SPEC §4.1; thesis (2.8), (3.2), (3.5), (3.7)).
+"""The horizon problem of receding-horizon control (thesis (2.8), (3.2), (3.5), (3.7)).
 
 Over a horizon of ``N`` control *steps* at Δt a plant of order k has the grid positions
 q_0 … q_{N+k-1}. The first k are fixed by the measured state (explicit Euler:
-q_j = Σ_i C(j, i) Δt^i q^(i)(t_0), e.g. q_1 = q_0 + Δt·q̇_0, SPEC §4.1a); the free variables are
+q_j = Σ_i C(j, i) Δt^i q^(i)(t_0), e.g. q_1 = q_0 + Δt·q̇_0; docs/decisions.md, "The fixed points of a horizon come from the measured state by Euler"); the free variables are
 
     z = (q_k … q_{N+k-1},  v_0 … v_{N-1},  λ_0 … λ_{N-1})      (positions, controls, multipliers)
 
@@ -36,6 +36,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._checks import check, is_concrete
 from ..costs import CostTerm
 from ..models.base import Plant, as_f64
 
@@ -82,7 +83,7 @@ class HorizonProblem(eqx.Module):
     ``difference_tracking`` (data, default False): what :meth:`trajectory` gives the adaptive
     layer as x_opt's highest derivative (see there), and ``running_cost_scale`` (data, default
     1): a factor on the two running sums of the objective (tracking and control), not on the
-    terminal term. The Δt/2 reliability check (SPEC §6, ``banach run NAME --dt-check``) sets it
+    terminal term. The Δt/2 reliability check (thesis §1.3, ``banach run NAME --dt-check``) sets it
     to Δt/Δt₀ = 1/2, so that each sum is a Riemann sum in units of the original step and halving
     Δt does not re-weight the running terms against the terminal one and the constraints.
     ``control_block`` (static, default 1) is *input blocking*: each free control v_b holds for
@@ -104,8 +105,13 @@ class HorizonProblem(eqx.Module):
     running_cost_scale: jax.Array = eqx.field(converter=as_f64, default=1.0)
 
     def __check_init__(self):
-        if self.horizon < 1:
-            raise ValueError(f"horizon={self.horizon}: must be an integer >= 1")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"HorizonProblem: horizon={self.horizon!r}: must be an integer >= 1")
+        if is_concrete(self.dt, self.control_weight, self.running_cost_scale):
+            for name, ok, allowed in (("dt", lambda v: v > 0, "a finite time step > 0"),
+                                      ("control_weight", lambda v: v >= 0, "a finite number >= 0"),
+                                      ("running_cost_scale", lambda v: v > 0, "a finite number > 0")):
+                check("HorizonProblem", name, getattr(self, name), ok, allowed)
         if self.control_block < 1 or self.horizon % self.control_block:
             raise ValueError(f"control_block={self.control_block}: must be >= 1 and divide horizon={self.horizon}")
         if self.constraint_form not in ("position", "derivative"):
@@ -155,7 +161,7 @@ class HorizonProblem(eqx.Module):
 
     # ---- grid ---------------------------------------------------------------------------
     def fixed_points(self, x0):
-        """q_0 … q_{k-1} from the measured state by explicit Euler (SPEC §4.1a)."""
+        """q_0 … q_{k-1} from the measured state by explicit Euler (docs/decisions.md)."""
         k, n = self.order, self.n
         derivs = x0.reshape(k, n)
         return jnp.stack([sum(comb(j, i) * self.dt**i * derivs[i] for i in range(j + 1)) for j in range(k)])
@@ -295,7 +301,7 @@ class HorizonProblem(eqx.Module):
         """(x_opt at steps 0 … N (N + 1, k·n), u_opt (N, n_u), nominal for tracking (N, k + 1, n)).
 
         The tracking nominal holds x_opt, its forward-difference derivatives and, as the
-        highest derivative, ẍ_opt,j = f̌(x_j, (x_{j+1} − x_j)/Δt, u_j) (SPEC §4.1a) — or, with
+        highest derivative, ẍ_opt,j = f̌(x_j, (x_{j+1} − x_j)/Δt, u_j) (docs/decisions.md, "What the adaptive RHC tracks") — or, with
         ``difference_tracking``, the grid's k-th difference Δ^k q_j/Δt^k. The two agree at a
         feasible point; an FPI point is not feasible and its controls hardly leave their start,
         so f̌ then describes the model under the initial controls, not the optimised positions

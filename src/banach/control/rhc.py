@@ -1,4 +1,4 @@
-"""The classic and the adaptive receding-horizon loops (SPEC §4.4; thesis §2.3, §3.4).
+"""The classic and the adaptive receding-horizon loops (thesis §2.3, §3.4).
 
 Per horizon: build the horizon context from the measured state, solve the horizon problem
 with the *approximate* model, then drive the *exact* plant for ``apply_steps`` steps
@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..integrate import euler_step
+from .._checks import check
 from ..models.base import Plant
 from ..solve import report_fields
 from .adaptive import AdaptiveController
@@ -210,9 +211,14 @@ class RecedingHorizon(eqx.Module):
         its last value when shorter than the run needs. ``progress`` (optional) gets
         ``start(total, description)`` and ``advance(n)`` per chunk of horizons.
         """
-        if n_horizons < 1:
-            raise ValueError(f"n_horizons={n_horizons}: must be >= 1")
+        if isinstance(n_horizons, bool) or not isinstance(n_horizons, (int, np.integer)) or n_horizons < 1:
+            raise ValueError(f"RecedingHorizon.run: n_horizons={n_horizons!r}: must be an integer >= 1")
         P, M = self.problem, self.M
+        x0 = jnp.asarray(x0, dtype=jnp.float64)
+        if x0.shape != (P.order * P.n,):
+            raise ValueError(f"RecedingHorizon.run: x0 has shape {x0.shape}: must have shape ({P.order * P.n},), "
+                             f"the state [q, q', ...] of the order-{P.order} plant with {P.n} degree(s) of freedom")
+        x0 = check("RecedingHorizon.run", "x0", x0, allowed="finite (no NaN or inf entries)")
         size = min(n_horizons, chunk or max(1, n_horizons // 20))
         n_chunks = -(-n_horizons // size)
         need = n_chunks * size * M + P.horizon + P.order + 1
