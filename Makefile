@@ -22,8 +22,10 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/banach reproduce --out results --force
 
-# quick-mode reproduction tests and unit tests; the full-mode claims are `make test-full`
+# the linter, then the unit tests, the quick-mode reproduction tests and the full-mode golden file;
+# the slow full-mode claim tests are `make test-full`
 test: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q -n 2 -m "not slow" --durations=15
 
 test-full: $(STAMP)

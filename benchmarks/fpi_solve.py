@@ -133,7 +133,7 @@ def build_case(name: str) -> Case:
     """
     if name.startswith("vdp"):
         from banach.experiments.vdp_fpi_rhc import EXPERIMENT as VDP_FPI
-        from banach.experiments.vdp_fpi_rhc import PHIS, generator_nominal
+        from banach.experiments.common import PHIS, generator_nominal
         if name == "vdp-G10":
             p = VDP_FPI.resolve({})
             problem, A, n, src = VDP_FPI.problem(p), p["A_opt"], p["n_iter"], "vdp-fpi-rhc run aopt-1e-2"
@@ -148,7 +148,7 @@ def build_case(name: str) -> Case:
         return Case(name, problem, nominal, -0.3, p["u_ini"], A, n, PHIS[p["phi"]], src)
     if name == "duffing-G6":
         mod = importlib.import_module("banach.experiments.duffing_fpi_rhc")
-        from banach.experiments.vdp_fpi_rhc import PHIS
+        from banach.experiments.common import PHIS
         E = mod.EXPERIMENT
         p = E.resolve({})
         problem = E.problem(p, p["A_x_loose"], p["alpha_x_sharp"])
@@ -475,7 +475,7 @@ def anderson_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "s
     does not reach one gets no ratio. The ratio is the
     plain solver's time over the accelerated one's; iterations are in the row's extra.
     """
-    problem, ctx = case.problem, case.context()
+    ctx = case.context()
     z0 = case.start(ctx)
     out = []
     for form in forms:

@@ -20,7 +20,7 @@ from banach.models.coupled_vdp import (
     COUPLED_VDP_GENERATOR,
     CoupledVanDerPol,
 )
-from banach.models.vanderpol import VDP_APPROX, VDP_EXACT, VDP_GENERATOR, VanDerPol
+from banach.models.vanderpol import VDP_APPROX, VDP_EXACT, VDP_GENERATOR
 
 SETS = {"exact": (COUPLED_VDP_EXACT, VDP_EXACT), "approx": (COUPLED_VDP_APPROX, VDP_APPROX),
         "generator": (COUPLED_VDP_GENERATOR, VDP_GENERATOR)}

@@ -968,11 +968,11 @@ def test_metrics_of_a_blown_up_or_empty_run_warn_nothing():
     (a run that exits 0 leaves stderr empty)."""
     import warnings
 
-    from banach.experiments import lti_rhc, vdp_fpi_rhc
+    from banach.experiments import common, lti_rhc
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        for rms in (lti_rhc._rms, vdp_fpi_rhc._rms):
+        for rms in (lti_rhc._rms, common._rms):
             assert rms(np.array([1e200, 1.0])) == math.inf
             assert math.isnan(rms(np.array([])))
 

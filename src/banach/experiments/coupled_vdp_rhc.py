@@ -45,7 +45,7 @@ from ..models.coupled_vdp import CoupledVanDerPol
 from ..models.vanderpol import VDP_APPROX, VDP_EXACT, VDP_GENERATOR
 from ..tracking import TrackingLaw
 from .base import BadInput, Experiment, ExperimentResult, Param, claim
-from .vdp_fpi_rhc import PHIS, _med, _ratio, evaluate_run, f64, fig_reference, fig_tracking
+from .common import PHIS, _med, _ratio, evaluate_run, f64, fig_reference, fig_tracking
 from .vdp_sigma_rhc import EXPERIMENT as VDP_SIGMA
 
 RUNS = ("coupled-sigma", "single-sigma")

@@ -51,7 +51,7 @@ from ..models.duffing import DUFFING_APPROX, DUFFING_EXACT, Duffing
 from ..tracking import TrackingLaw
 from .base import BadInput, Experiment, ExperimentResult, Param, claim
 from .vdp_fpi_rhc import EXPERIMENT as VDP_FPI
-from .vdp_fpi_rhc import PHIS, _max, _rms, evaluate_run, f64, fig_reference, fig_tracking
+from .common import PHIS, _max, _rms, evaluate_run, f64, fig_reference, fig_tracking
 
 #: the three varied settings (§3.5.1): name part -> value
 SPEEDS = {"fast": "A_track_fast", "slow": "A_track_slow"}

@@ -454,7 +454,6 @@ def _cost_terms(P: HorizonProblem, y, G, u, order: int):
     """The objective's terms on (N, B) arrays and, for ``order`` 2, their first and second
     derivatives (elementwise, forward mode): w·h_x over j < N, h_T at N, w·B·h_u per step."""
     err = y[:, 1:, 0].T - G  # (N, B): y_j − G_j, j = 1 … N
-    w, B = P.running_cost_scale, P.control_weight
 
     def with_derivs(cost, e):
         if order == 0:

@@ -44,7 +44,7 @@ from ..integrate import get_integrator
 from ..models.vanderpol import VDP_APPROX, VDP_EXACT
 from ..tracking import TrackingLaw
 from .base import BadInput, Experiment, ExperimentResult, Param, claim
-from .vdp_fpi_rhc import (
+from .common import (
     DERIVATIVES,
     PHIS,
     _ratio,

@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_f64 as as_f64  # the one float64 converter (re-exported: public name)
-from .._checks import check, checker, nonzero, positive
+from .._checks import check, checker
+from .._checks import nonzero as nonzero, positive as positive  # re-exported for the plant modules
 
 __all__ = ["Plant", "LeastSquaresInverseWarning", "as_f64", "parameter", "check_state"]
 
