@@ -97,21 +97,21 @@ def _solvers(chain, q0):
         out["pinv", tol] = (ik.PseudoInverse(tol=tol), MAX_ITER, "previous")
         out["dls", tol] = (ik.DampedLeastSquares(damping=1e-6, tol=tol), MAX_ITER, "previous")
     for k in COUNTS:
-        out["fpt-jt", k] = (ik.FPTJacobianTranspose(A=A, phi=phi_atanh), k, "previous")
-        out["adaptive", k] = (ik.AdaptiveAbstractRotation(A=A, phi=phi_atanh), k, "previous")
+        out["fpt-jt", k] = (ik.FPTJacobianTranspose(A=A, phi=phi_atanh, tol=0.0), k, "previous")
+        out["adaptive", k] = (ik.AdaptiveAbstractRotation(A=A, phi=phi_atanh, tol=0.0), k, "previous")
     return out, A
 
 
 def work_precision(arm, chain, q0, repeat):
     q_ref, x = trajectory(chain, q0)
     xs = jnp.asarray(x)
-    f, jac = chain.output, chain.jacobian
+    kin = ik.ChainKinematics(chain)
     solvers, A = _solvers(chain, q0)
     fns, errs, iters = {}, {}, {}
     for key, (solver, n_iter, warm_start) in solvers.items():
         def run(solver=solver, n_iter=n_iter, warm_start=warm_start):
-            return solver.track(f, jac, q_ref[0], xs, n_iter, warm_start=warm_start)[1].pos_err
-        rep = solver.track(f, jac, q_ref[0], xs, n_iter, warm_start=warm_start)[1]
+            return solver.track(kin, q_ref[0], xs, n_iter, warm_start=warm_start)[1].pos_err
+        rep = solver.track(kin, q_ref[0], xs, n_iter, warm_start=warm_start)[1]
         err = np.asarray(rep.pos_err)  # compile + accuracy
         errs[key] = (float(np.max(err)), float(np.median(err)))
         iters[key] = float(np.mean(np.asarray(rep.iterations)))
@@ -172,11 +172,11 @@ def batch(repeat):
     q_rand = np.random.default_rng(0).uniform(lo, hi, (BATCH, 7))
     xs = jax.vmap(chain.output)(jnp.asarray(q_rand))
     solver = ik.LevenbergMarquardt(tol=1e-9)
-    f, jac = chain.output, chain.jacobian
+    kin = ik.ChainKinematics(chain)
     q0 = jnp.asarray(PANDA_READY)
 
     def one(x):
-        return solver.solve(f, jac, q0, x, MAX_ITER)[1]
+        return solver.solve(kin, q0, x, MAX_ITER)[1]
 
     @jax.jit
     def batched(xs):

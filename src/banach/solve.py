@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["RUNNING", "AbstractFixedPointIteration", "AbstractIterativeSolver", "Anderson", "Result", "iterate",
-           "report_fields", "result_name"]
+           "iterate_from", "report_fields", "result_name"]
 
 
 class Result(enum.IntEnum):
@@ -151,20 +151,54 @@ def iterate(solver: AbstractIterativeSolver, problem, ctx, z0, *, max_steps: int
     those after termination are skipped (same iterates, same report). Returns
     ``solver.postprocess(...)``: ``(z, report)``.
     """
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
-        raise ValueError(f"iterate: max_steps={max_steps!r}: must be an integer >= 0")
+    _check_budget(max_steps, loop, record=True)
+    state = solver.init(problem, ctx, z0)
+    return solver.postprocess(problem, ctx, *iterate_from(solver, problem, ctx, state, max_steps=max_steps,
+                                                          loop=loop))
+
+
+def _check_budget(max_steps, loop, record):
     if loop not in _LOOPS:
         raise ValueError(f"iterate: loop={loop!r}: must be one of {', '.join(map(repr, _LOOPS))}")
-    state = solver.init(problem, ctx, z0)
+    if isinstance(max_steps, bool):
+        raise ValueError(f"iterate: max_steps={max_steps!r}: must be an integer >= 0")
+    if isinstance(max_steps, int):
+        if max_steps < 0:
+            raise ValueError(f"iterate: max_steps={max_steps!r}: must be an integer >= 0")
+        return
+    if record or loop != "while":
+        raise ValueError(f"iterate: max_steps={max_steps!r}: must be a Python integer >= 0 (an integer array "
+                         "budget only with loop='while' and record=False)")
+    if not (eqx.is_array(max_steps) and jnp.issubdtype(max_steps.dtype, jnp.integer) and max_steps.shape == ()):
+        raise ValueError(f"iterate: max_steps={max_steps!r}: must be an integer >= 0 or a scalar integer array")
+
+
+def iterate_from(solver: AbstractIterativeSolver, problem, ctx, state, *, max_steps, loop: str = "while",
+                 record: bool = True):
+    """The loop of :func:`iterate`, from a given ``state`` and without ``postprocess``: a warm start
+    (the state a previous run left, e.g. moved to a new problem by the solver), run until the
+    solver terminates or ``max_steps`` iterations are done.
+
+    Returns ``(state, iterations, result, history)``, the arguments ``postprocess`` takes after
+    ``problem, ctx``. ``record=False`` records no history (``None``; ``monitor`` is not called);
+    then, with ``loop="while"``, ``max_steps`` may also be a scalar integer array — a budget
+    that is data, so that a new budget does not recompile (a recorded history or a ``scan``
+    needs a static length).
+    """
+    _check_budget(max_steps, loop, record)
     zero = jnp.array(0)
     status = _status(solver, problem, ctx, state, zero, max_steps)
-    first = jnp.asarray(solver.monitor(state), dtype=jnp.float64)
 
     def advance(state, iterations):
         state = solver.step(problem, ctx, state)
         iterations = iterations + 1
         return state, iterations, _status(solver, problem, ctx, state, iterations, max_steps)
 
+    if not record:
+        state, iterations, status = jax.lax.while_loop(lambda c: c[2] == RUNNING, lambda c: advance(*c[:2]),
+                                                       (state, zero, status))
+        return state, iterations, status, None
+    first = jnp.asarray(solver.monitor(state), dtype=jnp.float64)
     if loop == "while":
         def body(c):
             state, iterations, _, history = c
@@ -184,7 +218,7 @@ def iterate(solver: AbstractIterativeSolver, problem, ctx, z0, *, max_steps: int
 
         (state, iterations, status), recorded = jax.lax.scan(body, (state, zero, status), None, length=max_steps)
         history = jnp.concatenate([first[None], recorded])
-    return solver.postprocess(problem, ctx, state, iterations, status, history)
+    return state, iterations, status, history
 
 
 def report_fields(report) -> dict[str, Any]:

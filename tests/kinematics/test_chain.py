@@ -239,20 +239,25 @@ def test_output_and_jacobian_in_one_pass(name):
     np.testing.assert_allclose(J_f[2], fd_jacobian(chain, qs[2]), rtol=0, atol=1e-8 * scale)
 
 
-def test_ik_uses_the_one_pass_path_of_a_chain():
+def test_ik_chain_kinematics_and_two_functions_agree():
     from banach.kinematics import ik
 
-    assert isinstance(ik._fuse(CANONICAL.output, CANONICAL.jacobian), ik._WithValue)
-    assert not isinstance(ik._fuse(CANONICAL.output, EXACT.jacobian), ik._WithValue)
-    # a non-redundant chain (4 joints), so q is determined by the pose: the one-pass and the
-    # two-call paths agree to the tolerance (they differ in round-off only; on a redundant
-    # arm that round-off moves q along the null space of J)
+    kin = ik.ChainKinematics(CANONICAL)
+    q = jnp.asarray(random_q(CANONICAL, 1)[0])
+    x, J = kin.pose_and_jacobian(q)  # one joint-by-joint pass: the two calls, bit for bit
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(CANONICAL.output(q)))
+    np.testing.assert_array_equal(np.asarray(J), np.asarray(CANONICAL.jacobian(q)))
+    assert kin.sequential().prefix and not kin.prefix
+    # a non-redundant chain (4 joints), so q is determined by the pose: the chain's kinematics
+    # (on CPU, track evaluates its prefix-product form) and two lambdas around the chain's
+    # methods agree to the tolerance (round-off only; on a redundant arm that round-off moves q
+    # along the null space of J)
     chain = MIXED
     q0 = jnp.asarray(random_q(chain, 4)[1])
     xs = jax.vmap(chain.output)(q0[None] + jnp.linspace(0.0, 0.05, 20)[:, None])
     lm = ik.LevenbergMarquardt(tol=1e-12)
-    qs, rep = lm.track(chain.output, chain.jacobian, q0, xs, 30)
-    qs2, rep2 = lm.track(lambda q: chain.output(q), lambda q: chain.jacobian(q), q0, xs, 30)
+    qs, rep = lm.track(ik.ChainKinematics(chain), q0, xs, 30)
+    qs2, rep2 = lm.track(ik.Functions(lambda q: chain.output(q), lambda q: chain.jacobian(q)), q0, xs, 30)
     assert float(jnp.max(rep.residual)) <= 1e-12 and float(jnp.max(rep2.residual)) <= 1e-12
     np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-10)
 
@@ -328,30 +333,25 @@ def test_prefix_product_kinematics_equals_the_joint_by_joint_product(name):
         np.testing.assert_allclose(J1[k], J_fd, rtol=0, atol=1e-8 * scale_J)
 
 
-def test_track_uses_the_prefix_kinematics_and_equals_the_solve_path():
+def test_track_cpu_strategy_equals_the_plain_one():
     from banach.kinematics import ik, panda
     from banach.kinematics.robots import PANDA_READY
 
-    # track picks the prefix-product variant, solve the joint-by-joint one
-    fused = ik._fuse(CANONICAL.output, CANONICAL.jacobian, sequential=True)
-    assert fused.both.__func__ is SerialChain._output_and_jacobian_prefix
-    assert ik._fuse(CANONICAL.output, CANONICAL.jacobian).both.__func__ is (
-        SerialChain.output_and_jacobian)
-    # the same trajectory through _track with each variant: a non-redundant arm (q follows from
-    # the pose) agrees to round-off; the redundant Panda in its poses and iteration counts
-    # (its q may move along the null space of J by round-off, see docs/performance.md, IK)
+    # the CPU strategy (prefix-product kinematics, J in row blocks, chunked points) and the
+    # plain one (joint-by-joint kinematics, J whole, one scan) on the same trajectory: a
+    # non-redundant arm (q follows from the pose) agrees to round-off; the redundant Panda in
+    # its poses and iteration counts (its q may move along the null space of J by round-off)
     for chain, atol_q in ((MIXED, 1e-10), (panda(), None)):
-        f, jac = chain.output, chain.jacobian
+        kin = ik.ChainKinematics(chain)
         n = chain.n_joints
         q0 = jnp.asarray(random_q(chain, 4)[1] if atol_q else PANDA_READY)
         s = jnp.linspace(0.0, 1.0, 60)[:, None]
         q_path = q0[None] + 0.2 * jnp.sin(2 * jnp.pi * s * (1 + jnp.arange(n) / n))
         xs = jax.vmap(chain.output)(q_path)
         for warm in ("previous", "linear"):
-            lm = ik.LevenbergMarquardt(tol=1e-9)
-            args = (q0, xs, ik._as_int(30), ik._as_int(30), ik._as_int(0), ik.pose_errors, warm)
-            qa, ra = ik._track(lm, f, ik._fuse(f, jac), *args)
-            qb, rb = lm.track(f, jac, q0, xs, 30, warm_start=warm)
+            qa, ra = ik.LevenbergMarquardt(tol=1e-9, execution=ik.Plain()).track(kin, q0, xs, 30, warm_start=warm)
+            qb, rb = ik.LevenbergMarquardt(tol=1e-9, execution=ik.SequentialCPU()).track(kin, q0, xs, 30,
+                                                                                          warm_start=warm)
             assert float(jnp.max(ra.residual)) <= 1e-9 and float(jnp.max(rb.residual)) <= 1e-9
             np.testing.assert_array_equal(np.asarray(ra.iterations), np.asarray(rb.iterations))
             np.testing.assert_allclose(np.asarray(rb.x), np.asarray(ra.x), rtol=0, atol=1e-12)
@@ -569,3 +569,56 @@ def test_bad_input_messages():
         SerialChain([[0, 0, 1]], np.zeros((1, 3)), tool_rotation=2 * np.eye(3))
     with pytest.raises(ValueError, match="lower <= upper"):
         SerialChain([[0, 0, 1]], np.zeros((1, 3)), lower=[1.0], upper=[0.0])
+
+
+def _while_bodies(text):
+    """(thunk-like instructions, largest buffer in bytes) of every while-loop body of an optimised
+    HLO module's text: fusions, custom calls, dots, copies and nested control flow count as
+    kernels; the buffers are the arrays of every instruction's result (tuples element by
+    element)."""
+    import re
+
+    comps, cur = {}, None
+    for line in text.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m:
+            cur = comps.setdefault(m.group(1), [])
+        elif cur is not None:
+            cur.append(line)
+    nbytes = {"f64": 8, "s64": 8, "u64": 8, "f32": 4, "s32": 4, "u32": 4, "pred": 1, "s8": 1, "u8": 1}
+    out = []
+    for body in re.findall(r"while\(.*?body=%?([\w.\-]+)", text):
+        sizes, kernels = [0], 0
+        for line in comps[body]:
+            if " = " not in line:
+                continue
+            shape, op = line.split(" = ", 1)[1].split(" ", 1) if " " in line.split(" = ", 1)[1] else ("", "")
+            kernels += bool(re.match(r"(fusion|custom-call|dot|copy|while|conditional)\(", op))
+            for dt, dims in re.findall(r"\b(f64|s64|u64|f32|s32|u32|pred|s8|u8)\[([\d,]*)\]", shape):
+                sizes.append(int(np.prod([int(d) for d in dims.split(",") if d])) * nbytes[dt])
+        out.append((kernels, max(sizes)))
+    return out
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU strategy's property is one of XLA:CPU")
+def test_cpu_strategy_keeps_every_busy_loop_body_sequential():
+    # XLA:CPU runs a loop body's kernels in sequence when every buffer is <= 512 B or when it has
+    # at most 8 kernels; otherwise as a dataflow graph. The CPU strategy's LM track (Panda, J of
+    # 12 × 7 = 672 B) meets one of the two in every loop body; the plain strategy (J carried
+    # whole) does not — so the check can fail
+    from banach.kinematics import ik, panda
+    from banach.kinematics.robots import PANDA_READY
+
+    chain = panda()
+    q0 = jnp.asarray(PANDA_READY)
+    xs = jax.vmap(chain.output)(q0[None] + jnp.linspace(0.0, 0.1, 30)[:, None])
+
+    def bodies(execution):
+        lm = ik.LevenbergMarquardt(tol=1e-9, execution=execution)
+        text = jax.jit(lambda xs: lm.track(ik.ChainKinematics(chain), q0, xs, 30)[0]).lower(xs).compile().as_text()
+        return _while_bodies(text)
+
+    cpu = bodies(ik.SequentialCPU())
+    assert len(cpu) >= 2 and all(k <= 8 or size <= ik.SMALL_BYTES for k, size in cpu), cpu
+    assert any(k > 8 and size > ik.SMALL_BYTES for k, size in bodies(ik.Plain()))
+    assert ik.default_execution() == ik.SequentialCPU()

@@ -20,6 +20,9 @@ import scipy.optimize
 import banach  # noqa: F401  (float64)
 from banach.fpt import phi_atanh, phi_linear, sigma_iterate, spectral_radius
 from banach.kinematics import ik
+from banach.kinematics.ik import linalg as ik_linalg
+from banach.kinematics.ik.base import as_count
+from banach.solve import Result, iterate_from, report_fields
 
 # --------------------------------------------------------------------------------------------
 # Inline arms
@@ -91,12 +94,18 @@ def spatial3(axis_angles=None, scale=1.0):
     return f
 
 
+def jacobian_of(f):
+    """q -> ∂f/∂q by forward-mode autodiff, as a plain function (``jax.jacfwd`` of an equinox
+    module as a field of ``ik.Functions`` would make equinox warn about a transformed callable)."""
+    return lambda q: jax.jacfwd(f)(q)
+
+
 F2 = planar2()
-J2 = jax.jacfwd(F2)
+J2 = jacobian_of(F2)
 F3 = planar3()
-J3 = jax.jacfwd(F3)
+J3 = jacobian_of(F3)
 F12 = spatial3()
-J12 = jax.jacfwd(F12)
+J12 = jacobian_of(F12)
 
 Q_STAR2 = jnp.array([0.7, 1.1])
 Q0_2 = jnp.array([0.2, 0.4])
@@ -115,7 +124,7 @@ Q0_2 = jnp.array([0.2, 0.4])
 def test_baselines_reach_target_and_agree_with_scipy(solver):
     # square 2-DoF: unique local solution, so q must agree with scipy's
     xt = F2(Q_STAR2)
-    q, rep = solver.solve(F2, J2, Q0_2, xt, 200)
+    q, rep = solver.solve(ik.Functions(F2, J2), Q0_2, xt, 200)
     ref = scipy.optimize.least_squares(
         lambda q: np.asarray(F2(jnp.asarray(q)) - xt), np.asarray(Q0_2), method="lm",
         xtol=1e-15, ftol=1e-15, gtol=1e-15,
@@ -131,7 +140,7 @@ def test_baselines_reach_target_and_agree_with_scipy(solver):
     qs = jnp.array([0.5, -0.4, 0.9])
     xt12 = F12(qs)
     q0 = jnp.array([0.3, -0.2, 0.6])
-    q12, rep12 = solver.solve(F12, J12, q0, xt12, 200)
+    q12, rep12 = solver.solve(ik.Functions(F12, J12), q0, xt12, 200)
     ref12 = scipy.optimize.least_squares(
         lambda q: np.asarray(F12(jnp.asarray(q)) - xt12), np.asarray(q0), method="lm",
         xtol=1e-15, ftol=1e-15, gtol=1e-15,
@@ -145,7 +154,7 @@ def test_baselines_reach_target_and_agree_with_scipy(solver):
         return  # (time budget: the redundant case runs for LM)
     q3s = jnp.array([0.4, 0.9, -0.6])
     xt3 = F3(q3s)
-    _, rep3 = solver.solve(F3, J3, jnp.array([0.1, 0.5, 0.2]), xt3, 200)
+    _, rep3 = solver.solve(ik.Functions(F3, J3), jnp.array([0.1, 0.5, 0.2]), xt3, 200)
     ref3 = scipy.optimize.least_squares(
         lambda q: np.asarray(F3(jnp.asarray(q)) - xt3), np.array([0.1, 0.5, 0.2]), method="trf",
         xtol=1e-15, ftol=1e-15, gtol=1e-15,
@@ -157,11 +166,11 @@ def test_baselines_reach_target_and_agree_with_scipy(solver):
 def test_lm_tolerance_stops_early_and_never_increases_residual():
     xt = F12(jnp.array([0.5, -0.4, 0.9]))
     lm = ik.LevenbergMarquardt(tol=1e-10)
-    _, rep = lm.solve(F12, J12, jnp.array([0.0, 0.0, 0.0]), xt, 200)
+    _, rep = lm.solve(ik.Functions(F12, J12), jnp.array([0.0, 0.0, 0.0]), xt, 200)
     assert float(rep.residual) <= 1e-10
     assert int(rep.iterations) < 30  # measured: a handful
     # monotone residual: the first k iterations for k = 0…15 (n_iter is an array: one compile)
-    res = [float(lm.solve(F12, J12, jnp.zeros(3), xt, k)[1].residual) for k in range(16)]
+    res = [float(lm.solve(ik.Functions(F12, J12), jnp.zeros(3), xt, k)[1].residual) for k in range(16)]
     assert all(b <= a for a, b in itertools.pairwise(res))
 
 
@@ -175,7 +184,7 @@ def test_fpt_jt_spec_notes_31_and_suggest_A():
     xt = F2(Q_STAR2)
 
     def final(A):
-        return float(ik.FPTJacobianTranspose(A=A).solve(F2, J2, Q0_2, xt, 300)[1].residual)
+        return float(ik.FPTJacobianTranspose(A=A, tol=0.0).solve(ik.Functions(F2, J2), Q0_2, xt, 300)[1].residual)
 
     r_m3, r_m1, r_m03 = final(-3.0), final(-1.0), final(-0.3)
     assert r_m3 > 0.1  # A = −3: no convergence (measured 0.69, bounded oscillation)
@@ -201,7 +210,7 @@ def test_fpt_jt_linear_rate_matches_prediction(phi, A):
     assert predicted == pytest.approx(slow, rel=1e-12)  # the slow mode dominates here
     solver = ik.FPTJacobianTranspose(A=A, phi=phi)
     q0 = jnp.array([0.6, 1.2])
-    res = {k: float(solver.solve(F2, J2, q0, xt, k)[1].residual) for k in (60, 100)}
+    res = {k: float(solver.solve(ik.Functions(F2, J2), q0, xt, k)[1].residual) for k in (60, 100)}
     measured = (res[100] / res[60]) ** (1 / 40)
     # measured 0.94164 vs 0.94173 (linear, A = suggest_A), 0.914635 vs 0.914652 (atanh, A = −1)
     assert measured == pytest.approx(predicted, rel=2e-4)
@@ -213,19 +222,19 @@ def test_fpt_jt_stagnates_at_singular_targets_with_bounded_steps():
     q0 = jnp.array([0.3, 0.8])
     # outstretched (reachable, singular): sublinear creep, no blow-up
     xt = jnp.array([2.0, 0.0])
-    _, r1 = fpt.solve(F2, J2, q0, xt, 100)
-    q, r2 = fpt.solve(F2, J2, q0, xt, 3000)
+    _, r1 = fpt.solve(ik.Functions(F2, J2), q0, xt, 100)
+    q, r2 = fpt.solve(ik.Functions(F2, J2), q0, xt, 3000)
     assert np.all(np.isfinite(np.asarray(q))) and not bool(r2.diverged)
     assert float(r2.inner_step_max) < 0.81
     assert float(r2.residual) < float(r1.residual)  # still creeping (measured 0.034 → 0.0020)
     assert float(r2.residual) > 1e-4  # but not converged: stagnation, not linear convergence
     # unreachable along the singular direction: FPT settles at the best reachable point (0.5 off)
     xt = jnp.array([2.5, 0.0])
-    q, r = fpt.solve(F2, J2, q0, xt, 1000)
+    q, r = fpt.solve(ik.Functions(F2, J2), q0, xt, 1000)
     assert float(r.residual) == pytest.approx(0.5, abs=1e-9)
     assert float(r.inner_step_max) < 0.81
     # ... where the undamped pseudo-inverse takes huge joint steps (measured > 1e3 rad)
-    _, rp = ik.PseudoInverse().solve(F2, J2, q0, xt, 300)
+    _, rp = ik.PseudoInverse().solve(ik.Functions(F2, J2), q0, xt, 300)
     assert float(rp.inner_step_max) > 100.0
 
 
@@ -236,14 +245,14 @@ def test_fpt_jt_stagnates_at_singular_targets_with_bounded_steps():
 
 def test_adaptive_reduces_to_plain_and_keeps_the_exact_fixed_point():
     xt = F2(Q_STAR2)
-    plain = ik.FPTJacobianTranspose(A=-1.0)
-    frozen = ik.AdaptiveAbstractRotation(A=-1.0, lam_a=0.0)
-    qp, _ = plain.solve(F2, J2, Q0_2, xt, 80)
-    qa, ra = frozen.solve(F2, J2, Q0_2, xt, 80)
+    plain = ik.FPTJacobianTranspose(A=-1.0, tol=0.0)
+    frozen = ik.AdaptiveAbstractRotation(A=-1.0, lam_a=0.0, tol=0.0)
+    qp, _ = plain.solve(ik.Functions(F2, J2), Q0_2, xt, 80)
+    qa, ra = frozen.solve(ik.Functions(F2, J2), Q0_2, xt, 80)
     np.testing.assert_allclose(np.asarray(qa), np.asarray(qp), atol=1e-14)
     assert float(ra.rotation) == 0.0 and float(ra.xi) == 0.0
     # learning on: T_N(0) = 0, so the exact solution is still reached to round-off
-    qa, ra = ik.AdaptiveAbstractRotation(A=-1.0, R_a=3.0, lam_a=1.0).solve(F2, J2, Q0_2, xt, 300)
+    qa, ra = ik.AdaptiveAbstractRotation(A=-1.0, R_a=3.0, lam_a=1.0, tol=0.0).solve(ik.Functions(F2, J2), Q0_2, xt, 300)
     assert float(ra.residual) < 1e-12
     assert float(ra.rotation) > 1e-3  # it did rotate
 
@@ -253,15 +262,16 @@ def test_adaptive_learning_step_matches_the_model_prediction():
     f_true = planar2(1.1, 0.9, 0.6, 0.4)
     xt = f_true(Q_STAR2)
     solver = ik.AdaptiveAbstractRotation(A=-0.5, R_a=3.0, lam_a=1.0)
-    s0 = solver.init(f_true, J2, Q0_2, xt)
-    s1, info = eqx.filter_jit(solver.step)(f_true, J2, xt, s0)
+    problem = ik.IKProblem(ik.Functions(f_true, J2), xt)
+    s0 = solver.init(problem, Q0_2, Q0_2)
+    s1 = eqx.filter_jit(solver.step)(problem, Q0_2, s0)
     Jm = J2(Q0_2)
     b_raw = Jm.T @ (s1.x - s0.x)
     a_raw = Jm.T @ (Jm @ (s1.q - s0.q))
-    np.testing.assert_allclose(np.asarray(solver._T(s1.aux, b_raw)), np.asarray(a_raw), atol=1e-12)
-    N = np.asarray(s1.aux)
+    np.testing.assert_allclose(np.asarray(solver._T(s1.aux.N, b_raw)), np.asarray(a_raw), atol=1e-12)
+    N = np.asarray(s1.aux.N)
     np.testing.assert_allclose(N.T @ N, np.eye(3), atol=1e-13)
-    assert float(info.xi) > 0.0
+    assert float(s1.aux.xi) > 0.0
 
 
 def _batch(f_true, n=24, seed=0):
@@ -272,7 +282,7 @@ def _batch(f_true, n=24, seed=0):
 
 
 def _success(solver, f_true, jac, q0, xt, n_iter, tol=1e-8):
-    run = jax.vmap(lambda a, b: solver.solve(f_true, jac, a, b, n_iter)[1])
+    run = jax.vmap(lambda a, b: solver.solve(ik.Functions(f_true, jac), a, b, n_iter)[1])
     rep = run(q0, xt)
     assert np.all(np.isfinite(np.asarray(rep.q)))
     return float(np.mean(np.asarray(rep.residual) < tol))
@@ -319,8 +329,8 @@ def test_adaptive_bad_input():
         ik.AdaptiveAbstractRotation(F=[1.0, 0.0])
     with pytest.raises(ValueError, match=r"W\[0\]"):
         ik.AdaptiveAbstractRotation(W=[1.5, 1.0])
-    with pytest.raises(ValueError, match="F must hold the 2"):
-        ik.AdaptiveAbstractRotation(F=[1.0, 1.0, 1.0]).solve(F2, J2, Q0_2, F2(Q_STAR2), 5)
+    with pytest.raises(ValueError, match="F has shape .3,.: must hold the 2"):
+        ik.AdaptiveAbstractRotation(F=[1.0, 1.0, 1.0]).solve(ik.Functions(F2, J2), Q0_2, F2(Q_STAR2), 5)
 
 
 def test_adaptive_weights_block_joints():
@@ -329,8 +339,8 @@ def test_adaptive_weights_block_joints():
     q0 = jnp.array([0.1, 0.5, 0.2])
     free = ik.AdaptiveAbstractRotation(A=-0.5, W=[1.0, 1.0, 1.0])
     blocked = ik.AdaptiveAbstractRotation(A=-0.5, W=[1.0, 1.0, 0.01])
-    qf, rf = free.solve(F3, J3, q0, xt, 1000)
-    qb, rb = blocked.solve(F3, J3, q0, xt, 1000)
+    qf, rf = free.solve(ik.Functions(F3, J3), q0, xt, 1000)
+    qb, rb = blocked.solve(ik.Functions(F3, J3), q0, xt, 1000)
     assert float(rf.residual) < 1e-8 and float(rb.residual) < 1e-8
     assert abs(float(qb[2] - q0[2])) <= 0.1 * abs(float(qf[2] - q0[2]))
 
@@ -350,7 +360,7 @@ def nominal_2dof(n_points):
 def test_sigma_square_only():
     sig = ik.SigmaJacobianFree()
     with pytest.raises(ValueError, match=r"dim q = 3 but dim x = 2"):
-        sig.solve(F3, None, jnp.zeros(3), jnp.array([1.0, 1.0]), 10)
+        sig.solve(ik.Functions(F3, None), jnp.zeros(3), jnp.array([1.0, 1.0]), 10)
     with pytest.raises(ValueError, match="smoothing"):
         ik.SigmaJacobianFree(smoothing="sometimes")
 
@@ -360,7 +370,7 @@ def test_sigma_resets_per_point_and_matches_sigma_iterate():
     q_nom, x_nom = nominal_2dof(401)  # 400 targets: the same shapes as the next test (one compile)
     sig = ik.SigmaJacobianFree(smoothing=None)
     q_ini = q_nom[0] + 0.05
-    qs, rep = sig.track(F2, None, q_ini, x_nom[1:], 15)
+    qs, rep = sig.track(ik.Functions(F2, None), q_ini, x_nom[1:], 15)
     reference = jax.jit(lambda q, t: sigma_iterate(F2, q, t, -3.0, 15, phi_atanh))
     q = q_ini
     for k in range(40):
@@ -377,9 +387,9 @@ def test_sigma_smoothing_bounds_joint_steps():
     raw = ik.SigmaJacobianFree(smoothing=None)
     per_point = ik.SigmaJacobianFree()
     per_step = ik.SigmaJacobianFree(smoothing="per_step")
-    _, r_raw = raw.track(F2, None, q_nom[0], x_nom, 15)
-    _, r_pp = per_point.track(F2, None, q_nom[0], x_nom, 15)
-    _, r_ps = per_step.track(F2, None, q_nom[0], x_nom, 15)
+    _, r_raw = raw.track(ik.Functions(F2, None), q_nom[0], x_nom, 15)
+    _, r_pp = per_point.track(ik.Functions(F2, None), q_nom[0], x_nom, 15)
+    _, r_ps = per_step.track(ik.Functions(F2, None), q_nom[0], x_nom, 15)
     dq_max = 8e-3
     assert float(jnp.max(r_raw.joint_step)) > dq_max  # the bound is active
     assert float(jnp.max(r_raw.inner_step_max)) < 0.81
@@ -402,12 +412,12 @@ def test_track_warm_start_and_iteration_schedule():
     x_path = jnp.stack([1.2 + 0.3 * jnp.cos(angle), 0.5 + 0.3 * jnp.sin(angle)], 1)
     q_ini = jnp.array([0.0, 1.0])
     fpt = ik.FPTJacobianTranspose(A=-1.0)
-    qs, rep = fpt.track(F2, J2, q_ini, x_path, 10, n_iter_first=60, n_first=5)
+    qs, rep = fpt.track(ik.Functions(F2, J2), q_ini, x_path, 10, n_iter_first=60, n_first=5)
     np.testing.assert_array_equal(np.asarray(rep.iterations), [60] * 5 + [10] * 25)
     # warm start: the same as chaining single solves from the previous q
     q = q_ini
     for k in range(30):
-        q, _ = fpt.solve(F2, J2, q, x_path[k], 60 if k < 5 else 10)
+        q, _ = fpt.solve(ik.Functions(F2, J2), q, x_path[k], 60 if k < 5 else 10)
         np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(q), atol=1e-13)
     np.testing.assert_allclose(
         np.asarray(rep.joint_step[1:]),
@@ -417,7 +427,7 @@ def test_track_warm_start_and_iteration_schedule():
     # 10 inner steps leave a lag well below the point spacing 2π·0.3/29 = 0.065 (measured 0.015)
     assert float(jnp.max(rep.pos_err)) < 0.02
     # LM with a tolerance: every point to 1e-10 in a few iterations
-    _, rl = ik.LevenbergMarquardt(tol=1e-10).track(F2, J2, q_ini, x_path, 50)
+    _, rl = ik.LevenbergMarquardt(tol=1e-10).track(ik.Functions(F2, J2), q_ini, x_path, 50)
     assert float(jnp.max(rl.residual)) <= 1e-10
     assert int(jnp.max(rl.iterations[1:])) <= 10
 
@@ -425,9 +435,9 @@ def test_track_warm_start_and_iteration_schedule():
 def test_vmap_batch_equals_per_element_solves():
     q0, xt = _batch(F2)  # 24 targets (the shapes of the adaptive test: shared compiles)
     for solver in [ik.LevenbergMarquardt(tol=1e-12), ik.FPTJacobianTranspose(A=-1.0)]:
-        rb = jax.vmap(lambda a, t, solver=solver: solver.solve(F2, J2, a, t, 40)[1])(q0, xt)
+        rb = jax.vmap(lambda a, t, solver=solver: solver.solve(ik.Functions(F2, J2), a, t, 40)[1])(q0, xt)
         for i in range(0, 24, 4):
-            qi, ri = solver.solve(F2, J2, q0[i], xt[i], 40)
+            qi, ri = solver.solve(ik.Functions(F2, J2), q0[i], xt[i], 40)
             np.testing.assert_allclose(np.asarray(rb.q[i]), np.asarray(qi), atol=1e-13)
             assert int(rb.iterations[i]) == int(ri.iterations)
 
@@ -440,7 +450,7 @@ def test_divergence_is_flagged_never_nan():
     def errors(x, x_target):  # a user-defined error split
         return jnp.abs(x[0] - x_target[0]), jnp.abs(x[1] - x_target[1])
 
-    qs, rep = ik.PseudoInverse().track(f_bad, J2, jnp.array([0.2, 0.8]), x_path, 5, errors=errors)
+    qs, rep = ik.PseudoInverse().track(ik.Functions(f_bad, J2), jnp.array([0.2, 0.8]), x_path, 5, errors=errors)
     np.testing.assert_allclose(
         np.asarray(rep.pos_err), np.abs(np.asarray(rep.x[:, 0] - x_path[:, 0]))
     )
@@ -448,7 +458,7 @@ def test_divergence_is_flagged_never_nan():
     assert d.any() and not d[0]
     first = int(np.argmax(d))
     assert d[first:].all()
-    for field in rep:
+    for field in report_fields(rep).values():
         assert np.all(np.isfinite(np.asarray(field, dtype=float)))
     assert np.all(np.asarray(rep.iterations[first + 1:]) == 0)
     np.testing.assert_allclose(
@@ -476,14 +486,22 @@ def test_orientation_error_against_acos_and_small_angles():
 
 
 def test_bad_input_messages():
-    with pytest.raises(ValueError, match="x_target must have 2 entries"):
-        ik.PseudoInverse().solve(F2, J2, Q0_2, jnp.zeros(3), 5)
-    with pytest.raises(ValueError, match="needs jac_model"):
-        ik.FPTJacobianTranspose().solve(F2, None, Q0_2, jnp.zeros(2), 5)
-    with pytest.raises(ValueError, match=r"x_targets must have shape \(S, m\)"):
-        ik.LevenbergMarquardt().track(F2, J2, Q0_2, jnp.zeros(2), 5)
-    with pytest.raises(ValueError, match="damping > 0"):
+    with pytest.raises(ValueError, match=r"PseudoInverse: x_target has shape \(3,\): must have 2 entries"):
+        ik.PseudoInverse().solve(ik.Functions(F2, J2), Q0_2, jnp.zeros(3), 5)
+    with pytest.raises(ValueError, match="kinematics has no Jacobian"):
+        ik.FPTJacobianTranspose().solve(ik.Functions(F2, None), Q0_2, jnp.zeros(2), 5)
+    with pytest.raises(ValueError, match=r"track: x_targets has shape \(2,\): must have shape \(S, m\)"):
+        ik.LevenbergMarquardt().track(ik.Functions(F2, J2), Q0_2, jnp.zeros(2), 5)
+    with pytest.raises(ValueError, match="DampedLeastSquares: damping=0.0: must be a number > 0"):
         ik.DampedLeastSquares(0.0)
+    with pytest.raises(ValueError, match=r"solve: n_iter=-1: must be an integer >= 0"):
+        ik.PseudoInverse().solve(ik.Functions(F2, J2), Q0_2, F2(Q0_2), -1)
+    with pytest.raises(ValueError, match=r"tol=-1.0: must be a finite scalar >= 0"):
+        ik.LevenbergMarquardt(tol=-1.0)
+    with pytest.raises(TypeError, match="Functions: f=3: must be a callable"):
+        ik.Functions(3)
+    with pytest.raises(TypeError, match="ChainKinematics: chain=Planar2: must be a banach.kinematics.SerialChain"):
+        ik.ChainKinematics(F2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,7 +516,7 @@ def test_spd_solve_against_numpy(n):
     J = rng.standard_normal((n + 4, n))
     A = J.T @ J + 1e-3 * np.eye(n)
     b = rng.standard_normal(n)
-    x = np.asarray(ik._spd_solve(jnp.asarray(A), jnp.asarray(b)))
+    x = np.asarray(ik_linalg.spd_solve(jnp.asarray(A), jnp.asarray(b)))
     ref = np.linalg.solve(A, b)
     np.testing.assert_allclose(x, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
     # the LM matrix of a rank-deficient J (12 × n with rank < n, as for the 12-row output)
@@ -511,7 +529,7 @@ def test_spd_solve_against_numpy(n):
     for mu in (1e-3, 1e-8, 1e-12):
         A = JtJ + mu * np.max(np.diag(JtJ)) * np.eye(n)
         b = J.T @ rng.standard_normal(12)
-        x = np.asarray(ik._spd_solve(jnp.asarray(A), jnp.asarray(b)))
+        x = np.asarray(ik_linalg.spd_solve(jnp.asarray(A), jnp.asarray(b)))
         ref = np.linalg.solve(A, b)
         for _ in range(3):  # iterative refinement, residuals in long double
             res = b.astype(np.longdouble) - A.astype(np.longdouble) @ ref.astype(np.longdouble)
@@ -528,23 +546,23 @@ def test_spd_solve_with_a_and_b_apart_is_the_augmented_elimination(n, monkeypatc
     J = rng.standard_normal((12, n))
     A = jnp.asarray(J.T @ J + 1e-6 * np.eye(n))
     b = jnp.asarray(rng.standard_normal(n))
-    apart = np.asarray(ik._spd_solve(A, b))
-    monkeypatch.setattr(ik, "_SMALL_BYTES", 10**6)
-    together = np.asarray(ik._spd_solve(A, b))
+    apart = np.asarray(ik_linalg.spd_solve(A, b))
+    monkeypatch.setattr(ik_linalg, "SMALL_BYTES", 10**6)
+    together = np.asarray(ik_linalg.spd_solve(A, b))
     np.testing.assert_allclose(apart, together, rtol=0, atol=1e-15 * np.abs(together).max())
 
 
 def test_spd_solve_singular_pivot_is_not_finite_and_normal_equations():
-    x = ik._spd_solve(jnp.zeros((4, 4)), jnp.ones(4))
+    x = ik_linalg.spd_solve(jnp.zeros((4, 4)), jnp.ones(4))
     assert not np.all(np.isfinite(np.asarray(x)))
     J = np.random.default_rng(0).standard_normal((12, 7))
     r = np.random.default_rng(1).standard_normal(12)
-    JtJ, g = ik._normal_equations(jnp.asarray(J), jnp.asarray(r))
+    JtJ, g = ik_linalg.normal_equations(jnp.asarray(J), jnp.asarray(r))
     np.testing.assert_allclose(np.asarray(JtJ), J.T @ J, rtol=1e-14, atol=1e-14)
     np.testing.assert_allclose(np.asarray(g), J.T @ r, rtol=1e-14, atol=1e-14)
     # DLS in the smaller dimension, both shapes, against the closed forms
     for Jm in (J, J[:2]):
-        d = np.asarray(ik._dls_direction(jnp.asarray(Jm), jnp.asarray(r[: Jm.shape[0]]), 1e-2))
+        d = np.asarray(ik_linalg.dls_direction(jnp.asarray(Jm), jnp.asarray(r[: Jm.shape[0]]), 1e-2))
         ref = -np.linalg.solve(Jm.T @ Jm + 1e-2 * np.eye(7), Jm.T @ r[: Jm.shape[0]])
         np.testing.assert_allclose(d, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
 
@@ -568,26 +586,49 @@ class _Arm(eqx.Module):
         return self.f(q), jax.jacfwd(self.f)(q)
 
 
-def test_lm_uses_output_and_jacobian_of_one_object_and_agrees():
+def test_the_kinematics_object_alone_decides_what_is_evaluated():
+    # LM evaluates kinematics.pose_and_jacobian; Functions calls its two functions, whatever
+    # they are: bound methods and lambdas around them give the same numbers, bit for bit
     arm = _Arm(planar2(1.0, 0.8, 0.1, -0.2))
-    other = _Arm(planar2(1.0, 0.8, 0.1, -0.2))
-    assert isinstance(ik._fuse(arm.output, arm.jacobian), ik._WithValue)
-    assert ik._fuse(arm.output, other.jacobian) is not None
-    assert not isinstance(ik._fuse(arm.output, other.jacobian), ik._WithValue)
-    assert not isinstance(ik._fuse(arm.f, J2), ik._WithValue)
     s = jnp.linspace(0.0, 1.0, 40)
     x_path = jnp.stack([1.2 + 0.3 * jnp.cos(2 * jnp.pi * s), 0.5 + 0.3 * jnp.sin(2 * jnp.pi * s)], 1)
     lm = ik.LevenbergMarquardt(tol=1e-11)
     _FUSED_TRACES.clear()
-    qs, rep = lm.track(arm.output, arm.jacobian, jnp.array([0.0, 1.0]), x_path, 30)
-    assert _FUSED_TRACES  # the fused path was traced
+    qs, rep = lm.track(_ArmKinematics(arm), jnp.array([0.0, 1.0]), x_path, 30)
+    assert _FUSED_TRACES  # the one-pass path of the object was traced
     _FUSED_TRACES.clear()
-    qs2, rep2 = lm.track(lambda q: arm.output(q), lambda q: arm.jacobian(q),
+    qs1, rep1 = lm.track(ik.Functions(arm.output, arm.jacobian), jnp.array([0.0, 1.0]), x_path, 30)
+    qs2, rep2 = lm.track(ik.Functions(lambda q: arm.output(q), lambda q: arm.jacobian(q)),
                          jnp.array([0.0, 1.0]), x_path, 30)
     assert not _FUSED_TRACES
+    np.testing.assert_array_equal(np.asarray(qs1), np.asarray(qs2))
     np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-14)
     np.testing.assert_array_equal(np.asarray(rep.iterations), np.asarray(rep2.iterations))
     assert float(jnp.max(rep.residual)) <= 1e-11
+    with pytest.raises(TypeError, match="track: kinematics=<BoundMethod>: must be a kinematics object: .*Functions"):
+        lm.track(arm.output, jnp.array([0.0, 1.0]), x_path, 30)
+    with pytest.raises(TypeError, match="Functions: jac="):
+        ik.Functions(arm.output, 3.0)
+
+
+class _ArmKinematics(ik.AbstractKinematics):
+    arm: _Arm
+
+    def pose(self, q):
+        return self.arm.output(q)
+
+    def jacobian(self, q):
+        return self.arm.jacobian(q)
+
+    def pose_and_jacobian(self, q):
+        return self.arm.output_and_jacobian(q)
+
+    def sequential(self):
+        return self
+
+    @property
+    def has_jacobian(self):
+        return True
 
 
 def _circle(S=60):
@@ -600,33 +641,33 @@ def test_linear_warm_start_is_the_first_order_prediction():
     q_ini = jnp.array([0.0, 1.0])
     # FPT-Jᵀ carries no state: point s of the linear warm start is a solve from the prediction
     fpt = ik.FPTJacobianTranspose(A=-1.0)
-    qs, rep = fpt.track(F2, J2, q_ini, x_path, 10, warm_start="linear")
-    qs_prev, _ = fpt.track(F2, J2, q_ini, x_path, 10)
+    qs, rep = fpt.track(ik.Functions(F2, J2), q_ini, x_path, 10, warm_start="linear")
+    qs_prev, _ = fpt.track(ik.Functions(F2, J2), q_ini, x_path, 10)
     np.testing.assert_allclose(np.asarray(qs[:2]), np.asarray(qs_prev[:2]), atol=1e-15)
     for k in range(2, 60, 7):
-        q, _ = fpt.solve(F2, J2, 2 * qs[k - 1] - qs[k - 2], x_path[k], 10)
+        q, _ = fpt.solve(ik.Functions(F2, J2), 2 * qs[k - 1] - qs[k - 2], x_path[k], 10)
         np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(q), atol=1e-13)
     # joint_step is still the increment from the previous point
     np.testing.assert_allclose(np.asarray(rep.joint_step[1:]),
                                np.max(np.abs(np.diff(np.asarray(qs), axis=0)), 1), atol=1e-15)
     with pytest.raises(ValueError, match="warm_start"):
-        fpt.track(F2, J2, q_ini, x_path, 10, warm_start="quadratic")
+        fpt.track(ik.Functions(F2, J2), q_ini, x_path, 10, warm_start="quadratic")
 
 
 def test_linear_warm_start_saves_lm_iterations_at_the_same_tolerance():
     x_path = _circle(200)
     q_ini = jnp.array([0.0, 1.0])
     lm = ik.LevenbergMarquardt(tol=1e-9)
-    _, prev = lm.track(F2, J2, q_ini, x_path, 50)
-    _, lin = lm.track(F2, J2, q_ini, x_path, 50, warm_start="linear")
-    _, default = lm.track(F2, J2, q_ini, x_path, 50, warm_start="previous")
+    _, prev = lm.track(ik.Functions(F2, J2), q_ini, x_path, 50)
+    _, lin = lm.track(ik.Functions(F2, J2), q_ini, x_path, 50, warm_start="linear")
+    _, default = lm.track(ik.Functions(F2, J2), q_ini, x_path, 50, warm_start="previous")
     np.testing.assert_array_equal(np.asarray(prev.q), np.asarray(default.q))  # the default
     assert float(jnp.max(lin.residual)) <= 1e-9 and float(jnp.max(prev.residual)) <= 1e-9
     assert float(jnp.mean(lin.iterations[2:])) < float(jnp.mean(prev.iterations[2:]))
     assert not bool(jnp.any(lin.diverged))
     # the σ solver's per-point smoothing still bounds the increment from the previous point
     sig = ik.SigmaJacobianFree(A=-0.5, dq_max=0.05)
-    qs, rep = sig.track(F2, None, q_ini, _circle(), 20, warm_start="linear")
+    qs, rep = sig.track(ik.Functions(F2, None), q_ini, _circle(), 20, warm_start="linear")
     assert float(jnp.max(rep.joint_step)) < 0.05
 
 
@@ -638,8 +679,8 @@ def test_linear_warm_start_drops_a_prediction_where_f_is_undefined():
     path_q = [jnp.array([0.2 + 0.06 * k, 0.8]) for k in range(14)] + [jnp.array([0.98, 0.8])] * 3
     x_path = jnp.stack([F2(q) for q in path_q])
     for solver in (ik.LevenbergMarquardt(tol=1e-10), ik.PseudoInverse(tol=1e-10)):
-        qs, rep = solver.track(f_bad, J2, path_q[0], x_path, 20, warm_start="linear")
-        for field in rep:
+        qs, rep = solver.track(ik.Functions(f_bad, J2), path_q[0], x_path, 20, warm_start="linear")
+        for field in report_fields(rep).values():
             assert np.all(np.isfinite(np.asarray(field, dtype=float)))
         assert not bool(jnp.any(rep.diverged))
         assert float(jnp.max(rep.residual)) <= 1e-10
@@ -650,13 +691,13 @@ def test_lm_checks_its_whole_state_at_the_start():
     def jac_bad(q):
         return jnp.where(q[0] < 0.5, J2(q), jnp.nan)
 
-    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(F2, jac_bad, jnp.array([0.6, 0.8]),
+    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(ik.Functions(F2, jac_bad), jnp.array([0.6, 0.8]),
                                                     F2(Q_STAR2), 20)
     assert bool(rep.diverged) and int(rep.iterations) == 0
     np.testing.assert_array_equal(np.asarray(q), [0.6, 0.8])
     # the same along a trajectory (track checks the start once): every point flagged, no
     # iterations, q0 kept
-    qs, rep = ik.LevenbergMarquardt(tol=1e-10).track(F2, jac_bad, jnp.array([0.6, 0.8]),
+    qs, rep = ik.LevenbergMarquardt(tol=1e-10).track(ik.Functions(F2, jac_bad), jnp.array([0.6, 0.8]),
                                                      jnp.stack([F2(Q_STAR2)] * 13), 20)
     assert np.all(rep.diverged) and not np.any(rep.iterations)
     np.testing.assert_array_equal(np.asarray(qs), np.tile([0.6, 0.8], (13, 1)))
@@ -664,30 +705,30 @@ def test_lm_checks_its_whole_state_at_the_start():
     def f_bad(q):
         return jnp.where(q[0] < 1.0, F2(q), jnp.nan)
 
-    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(f_bad, J2, Q0_2, F2(Q_STAR2), 60)
+    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(ik.Functions(f_bad, J2), Q0_2, F2(Q_STAR2), 60)
     assert np.all(np.isfinite(np.asarray(q))) and not bool(rep.diverged)
     assert float(rep.residual) <= 1e-10
 
 
 def test_all_finite_is_one_test_of_every_float_leaf():
     ok = {"a": jnp.ones(3), "b": (jnp.zeros((2, 2)), jnp.asarray(7)), "c": 2.0}
-    assert bool(ik._all_finite(ok)) and bool(ik._all_finite())
-    assert bool(ik._all_finite(jnp.asarray([1, 2])))  # integers are not tested
+    assert bool(ik_linalg.all_finite(ok)) and bool(ik_linalg.all_finite())
+    assert bool(ik_linalg.all_finite(jnp.asarray([1, 2])))  # integers are not tested
     for bad in (jnp.nan, jnp.inf, -jnp.inf):
-        assert not bool(ik._all_finite(ok, {"d": jnp.ones((2, 3)).at[1, 2].set(bad)}))
-        assert not bool(jax.jit(ik._all_finite)(jnp.ones(4), jnp.asarray(bad)))
+        assert not bool(ik_linalg.all_finite(ok, {"d": jnp.ones((2, 3)).at[1, 2].set(bad)}))
+        assert not bool(jax.jit(ik_linalg.all_finite)(jnp.ones(4), jnp.asarray(bad)))
 
 
 @pytest.mark.parametrize("shape", [(12, 7), (12, 8), (12, 2), (2, 2), (12, 70), (3, 1)])
 def test_row_blocks_are_small_and_stack_to_the_jacobian(shape):
     J = jnp.asarray(np.random.default_rng(0).standard_normal(shape))
-    blocks = ik._row_blocks(J)
+    blocks = ik.SequentialCPU().carry_jacobian(J)
     np.testing.assert_array_equal(np.concatenate([np.asarray(b) for b in blocks]), np.asarray(J))
     # ≤ _SMALL_BYTES each, unless a single row is larger (then one row per block)
-    limit = max(ik._SMALL_BYTES, shape[1] * J.dtype.itemsize)
+    limit = max(ik.SMALL_BYTES, shape[1] * J.dtype.itemsize)
     assert all(b.size * b.dtype.itemsize <= limit for b in blocks)
     r = jnp.asarray(np.random.default_rng(1).standard_normal(shape[0]))
-    JtJ, g = ik._normal_equations_blocks(blocks, r)
+    JtJ, g = ik.SequentialCPU().normal_equations(blocks, r)
     np.testing.assert_allclose(np.asarray(JtJ), np.asarray(J.T @ J), rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(np.asarray(g), np.asarray(J.T @ r), rtol=1e-13, atol=1e-13)
 
@@ -695,22 +736,24 @@ def test_row_blocks_are_small_and_stack_to_the_jacobian(shape):
 @eqx.filter_jit
 def _lm_point(lm, state, x_target, q_last):
     """One trajectory point of ``track`` by hand: retarget, then the inner loop."""
-    state = lm.retarget(F2, J2, state, x_target)
-    return lm._point(F2, J2, state, x_target, ik._as_int(30), q_last)
+    problem = ik.IKProblem(ik.Functions(F2, J2), x_target)
+    state = lm.retarget(problem, state)
+    state, k, result, _ = iterate_from(lm, problem, q_last, state, max_steps=jnp.array(30), record=False)
+    return lm.end_point(problem, q_last, state, k, result)
 
 
 @pytest.mark.parametrize("S", [1, 9, 10, 11, 70])
 def test_track_in_chunks_equals_chained_solves(S):
     # track runs the points in chunks of K = 512 B / (8 B · max(m, n + F)) = 10 for this arm
-    # (n = 2 joints, F = 4 scalar fields for LM; padded at the end): the same as chaining
+    # (n = 2 joints, F = 5 scalar fields for LM; padded at the end): the same as chaining
     # single solves from the previous result
     x_path = _circle(70)[:S]
     q_ini = jnp.array([0.0, 1.0])
     lm = ik.LevenbergMarquardt(tol=1e-10)
-    qs, rep = lm.track(F2, J2, q_ini, x_path, 30)
-    assert qs.shape == (S, 2) and all(np.shape(f)[0] == S for f in rep)
+    qs, rep = lm.track(ik.Functions(F2, J2), q_ini, x_path, 30)
+    assert qs.shape == (S, 2) and all(np.shape(f)[0] == S for f in report_fields(rep).values())
     q = q_ini
-    state = lm.init(F2, J2, q_ini, x_path[0])
+    state = lm.init(ik.IKProblem(ik.Functions(F2, J2), x_path[0]), q_ini, q_ini)
     for k in range(S):
         state, fields = _lm_point(lm, state, x_path[k], q)
         np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(state.q), atol=1e-13)
@@ -743,16 +786,16 @@ def test_iteration_counts_are_data_not_recompiled():
 
     lm = ik.LevenbergMarquardt(tol=1e-10)
     x_path, q_ini = _circle(7), jnp.array([0.0, 1.0])
-    lm.track(f, J2, q_ini, x_path, 5)
+    lm.track(ik.Functions(f, J2), q_ini, x_path, 5)
     n = len(traces)
-    lm.track(f, J2, q_ini, x_path, 7, n_iter_first=9, n_first=2)
-    lm.track(f, J2, q_ini, x_path, np.int64(3))
+    lm.track(ik.Functions(f, J2), q_ini, x_path, 7, n_iter_first=9, n_first=2)
+    lm.track(ik.Functions(f, J2), q_ini, x_path, np.int64(3))
     assert len(traces) == n  # traced once for all three counts
-    lm.solve(f, J2, q_ini, x_path[0], 4)
+    lm.solve(ik.Functions(f, J2), q_ini, x_path[0], 4)
     m = len(traces)
-    lm.solve(f, J2, q_ini, x_path[0], 6)
+    lm.solve(ik.Functions(f, J2), q_ini, x_path[0], 6)
     assert len(traces) == m > n
-    assert isinstance(ik._as_int(5), np.ndarray) and ik._as_int(5).dtype == jnp.array(0).dtype
+    assert isinstance(as_count("t", "n", 5), np.ndarray) and as_count("t", "n", 5).dtype == jnp.array(0).dtype
     # inside a user's jit the count may itself be traced
-    qs = jax.jit(lambda k: lm.track(F2, J2, q_ini, x_path, k)[0])(5)
-    np.testing.assert_array_equal(np.asarray(qs), np.asarray(lm.track(F2, J2, q_ini, x_path, 5)[0]))
+    qs = jax.jit(lambda k: lm.track(ik.Functions(F2, J2), q_ini, x_path, k)[0])(5)
+    np.testing.assert_array_equal(np.asarray(qs), np.asarray(lm.track(ik.Functions(F2, J2), q_ini, x_path, 5)[0]))

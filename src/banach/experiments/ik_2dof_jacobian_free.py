@@ -33,7 +33,8 @@ from ..kinematics.chain import (
     planar_jacobian,
     planar_position,
 )
-from ..kinematics.ik import FPTJacobianTranspose, SigmaJacobianFree, suggest_A
+from ..kinematics.ik import FPTJacobianTranspose, Functions, SigmaJacobianFree, suggest_A
+from ..solve import report_fields
 from .base import Experiment, ExperimentResult, Param, RunResult, claim
 
 RUNS = ("L1.0-raw", "L1.0-smooth", "L1.5-smooth", "L0.5-smooth", "L0.5-smooth-200",
@@ -123,15 +124,15 @@ class Ik2DofJacobianFree(Experiment):
             x_nom = np.asarray(jax.vmap(f)(jnp.asarray(q_nom)))
             if kind == "jacobian":
                 A = float(suggest_A(jac(jnp.asarray(q_nom[0])), phi_atanh, p["A_jacobian_fraction"]))
-                solver = FPTJacobianTranspose(A=A, phi=phi_atanh)
+                solver = FPTJacobianTranspose(A=A, phi=phi_atanh, tol=0.0)
                 jac_arg = jac
             else:
                 A = p["A"]
                 solver = SigmaJacobianFree(A=A, phi=phi_atanh, dq_max=p["dq_max"],
-                                           smoothing="per_point" if kind == "smooth" else None)
+                                           smoothing="per_point" if kind == "smooth" else None, tol=0.0)
                 jac_arg = None
             t0 = time.perf_counter()
-            qs, rep = solver.track(f, jac_arg, q_nom[0], x_nom, n_iter)
+            qs, rep = solver.track(Functions(f, jac_arg), q_nom[0], x_nom, n_iter)
             qs.block_until_ready()
             dt = time.perf_counter() - t0
             if kind in seen:
@@ -139,7 +140,7 @@ class Ik2DofJacobianFree(Experiment):
             else:
                 compile_s += dt  # first run of a structure includes its compile
                 seen.add(kind)
-            rep = {k: np.asarray(getattr(rep, k)) for k in rep._fields}
+            rep = {k: np.asarray(v) for k, v in report_fields(rep).items()}
             crit = np.asarray(planar_critical_distance(x_nom, p["L1"], L2))
             raw[name] = dict(rep, x_nom=x_nom, crit=crit, L2=L2, kind=kind, n_iter=n_iter, A=A)
             diverged = bool(rep["diverged"][-1])

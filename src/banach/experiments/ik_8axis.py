@@ -26,7 +26,8 @@ import xarray as xr
 from .. import plotting
 from ..fpt import phi_atanh
 from ..kinematics.chain import eight_axis_canonical, eight_axis_exact
-from ..kinematics.ik import AdaptiveAbstractRotation, suggest_A
+from ..kinematics.ik import AdaptiveAbstractRotation, Functions, suggest_A
+from ..solve import report_fields
 from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
 
 RUNS = ("identity", "pose-half", "block-q7q8")
@@ -107,9 +108,9 @@ class Ik8Axis(Experiment):
         progress.start(len(plans), "ik-8axis runs")
         for k, (name, (F, W)) in enumerate(plans.items()):
             solver = AdaptiveAbstractRotation(A=A, phi=phi_atanh, R_a=p["R_a"], lam_a=p["lam_a"],
-                                              F=F, W=W)
+                                              F=F, W=W, tol=0.0)
             t0 = time.perf_counter()
-            qs, rep = solver.track(f_meas, jac, q_ini, x_nom, p["n_iter"], p["n_iter_first"],
+            qs, rep = solver.track(Functions(f_meas, jac), q_ini, x_nom, p["n_iter"], p["n_iter_first"],
                                    p["n_first"])
             qs.block_until_ready()
             dt = time.perf_counter() - t0
@@ -117,7 +118,7 @@ class Ik8Axis(Experiment):
                 compile_s += dt  # the first run includes the compile (one structure for all)
             else:
                 run_s += dt
-            rep = {f: np.asarray(getattr(rep, f)) for f in rep._fields}
+            rep = {f: np.asarray(v) for f, v in report_fields(rep).items()}
             raw[name] = rep
             diverged = bool(rep["diverged"][-1])
             runs[name] = RunResult(

@@ -66,8 +66,10 @@ from ..kinematics.chain import (
 )
 from ..kinematics.ik import (
     AdaptiveAbstractRotation,
+    ChainKinematics,
     DampedLeastSquares,
     FPTJacobianTranspose,
+    Functions,
     LevenbergMarquardt,
     PseudoInverse,
     suggest_A,
@@ -75,6 +77,7 @@ from ..kinematics.ik import (
 from ..kinematics.lie import geodesic_angle, so3_exp, so3_log
 from ..kinematics.robots import PANDA_READY, ROBOTS, panda
 from ..kinematics.urdf import chain_from_urdf
+from ..solve import report_fields
 from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
 
 SOLVERS = ("pinv", "dls", "lm", "fpt-jt", "adaptive")
@@ -277,11 +280,12 @@ def make_solver(name: str, A: float, p, n: int):
 
 def track(solver, model, exact, loop, q_a, x_nom, p):
     """One run; returns the report as NumPy arrays with the errors *measured on the exact arm*."""
-    f = model.output if loop == "open" else exact.output
-    qs, rep = solver.track(f, model.jacobian, q_a, x_nom, p["n_iter"], p["n_iter_first"],
+    # open loop: the model measures its own pose; closed loop: the exact arm does
+    kinematics = ChainKinematics(model) if loop == "open" else Functions(exact.output, model.jacobian)
+    qs, rep = solver.track(kinematics, q_a, x_nom, p["n_iter"], p["n_iter_first"],
                            p["n_first"])
     qs.block_until_ready()
-    rep = {k: np.asarray(getattr(rep, k)) for k in rep._fields}
+    rep = {k: np.asarray(v) for k, v in report_fields(rep).items()}
     x, pos, ori = _measure(exact, jnp.asarray(rep["q"]), jnp.asarray(x_nom))
     rep["model_residual"] = rep["residual"]
     rep["x"], rep["pos_err"], rep["ori_err"] = np.asarray(x), np.asarray(pos), np.asarray(ori)

@@ -67,7 +67,7 @@ __all__ = [
 
 #: joints per group of :meth:`SerialChain._kinematics_prefix`: a group's (g, 3, 3) float64
 #: rotations stay ≤ 512 B, the size up to which XLA:CPU runs a loop body's kernels in sequence
-#: (``banach.kinematics.ik._SMALL_BYTES``)
+#: (``banach.kinematics.ik.SMALL_BYTES``)
 _PREFIX_GROUP = 7
 
 
@@ -291,10 +291,10 @@ class SerialChain(eqx.Module):
         P_i = B·O_1⋯O_i by ⌈log₂ n⌉ batched 3×3 products (Hillis–Steele: P_i ← P_{i−d}·P_i for
         i ≥ d, d = 1, 2, 4, …), and the origins o_i as masked sums of the shifts P_{i−1}·r^(i)
         (and q_j·ω_j of the prismatic joints j < i). Joints go in groups of at most
-        ``_PREFIX_GROUP`` (each (g, 3, 3) array ≤ 512 B, see ``ik._SMALL_BYTES``), a group
+        ``_PREFIX_GROUP`` (each (g, 3, 3) array ≤ 512 B, see ``banach.kinematics.ik.SMALL_BYTES``), a group
         starting from the last product of the one before. About half the kernels of the
         joint-by-joint product, the same values up to the association of the products
-        (≈ 1e-15). Faster in a sequential loop on CPU (``IKSolver.track``, the trajectory points
+        (≈ 1e-15). Faster in a sequential loop on CPU (``AbstractIKSolver.track`` under the CPU strategy, the points
         one after the other), slower under ``vmap`` (B × (n, 3, 3) broadcast products): so
         ``track`` evaluates :meth:`_output_and_jacobian_prefix`, while ``solve`` (vmapped over
         targets by users) and every public method keep :meth:`_kinematics`.
@@ -323,10 +323,9 @@ class SerialChain(eqx.Module):
                 P = jnp.sum(left[:, :, :, None] * P[:, None, :, :], axis=2)
                 d *= 2
             P_prev = jnp.concatenate([R[None], P[:-1]])  # P_{i−1} (g, 3, 3)
-            # the axes in the base frame W and the rotated shifts U (g, 3) as one reduction
-            # (one kernel, P_prev fused into it)
-            WU = jnp.sum(P_prev[:, :, :, None] * jnp.stack([a, r], -1)[:, None, :, :], axis=2)
-            W, U = WU[..., 0], WU[..., 1]
+            # the axes in the base frame W = P_{i−1}·e^(i) and the rotated shifts U = P_{i−1}·r^(i)
+            W = jnp.sum(P_prev * a[:, None, :], axis=2)
+            U = jnp.sum(P_prev * r[:, None, :], axis=2)
             if not rev.all():  # a prismatic joint j moves every later origin by q_j·ω_j
                 U = U + jnp.concatenate([jnp.zeros_like(W[:1]),
                                          (_select(rev, 0.0, qg)[:, None] * W)[:-1]])
@@ -339,10 +338,8 @@ class SerialChain(eqx.Module):
             Os.append(O)
             R, o_last = P[-1], O[-1]
         p = o_last if rev_all[-1] else o_last + q[-1] * Ws[-1][-1]
-        # the tool transform: R·[R̃ | r̃] (3, 4) as one reduction (one kernel, not two)
-        tool = jnp.concatenate([self.tool_rotation, self.tool_point[:, None]], axis=1)
-        RT = jnp.sum(R[:, :, None] * tool[None], axis=1)
-        return RT[:, :3], p + RT[:, 3], jnp.concatenate(Ws).T, jnp.concatenate(Os).T
+        # the tool transform (R̃, r̃)
+        return mat3(R, self.tool_rotation), p + matvec3(R, self.tool_point), jnp.concatenate(Ws).T, jnp.concatenate(Os).T
 
     def forward(self, q):
         """Forward kinematics (4.7): the end link's rotation R (3, 3) and location p (3,)."""
@@ -411,7 +408,7 @@ class SerialChain(eqx.Module):
 
     def _output_and_jacobian_prefix(self, q):
         """:meth:`output_and_jacobian` from :meth:`_kinematics_prefix` (equal to round-off):
-        the variant ``IKSolver.track`` uses, where the points run one after the other.
+        the variant ``AbstractIKSolver.track`` uses on CPU (``ChainKinematics.sequential()``).
 
         For n > 7 joints the rotation columns vec(Ω_i·R) are formed as nine (n,) rows, not as
         one (3, 3, n) cross product: that array would exceed 512 B and keep XLA:CPU from
