@@ -29,6 +29,14 @@ seed 0), each solved from the ready pose by LM (≤ 100 iterations, tol 1e-9), w
 over the targets in one call against a Python loop of the same jitted single solve; success =
 position error ≤ 1e-6 m and orientation error ≤ 1e-6 rad. Reported: poses per second, success
 rate, ratio vmap/loop.
+
+Anderson acceleration of FPT-Jᵀ (``ik-anderson-panda``): the Panda trajectory above, every waypoint
+solved to ‖f(q) − x‖ ≤ 1e-6 (hence position error ≤ 1e-6 m) from the previous waypoint's result,
+by plain FPT-Jᵀ (A from ``suggest_A`` at the ready pose, φ_atanh) and by
+``banach.solve.Anderson`` (memory m = 5, its safeguard) around the same solver, both through
+``banach.solve.iterate_from`` in one jitted ``lax.scan`` over the waypoints (budget
+``ANDERSON_BUDGET`` iterations per waypoint), and LM's ``track`` at the same tolerance. Reported:
+µs and mean iterations per waypoint, largest position error, plain/Anderson time ratio.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from banach.experiments.ik_compare import Q_INI_8AXIS
 from banach.fpt import phi_atanh
 from banach.kinematics import eight_axis_canonical, ik, panda
 from banach.kinematics.robots import PANDA_READY
+from banach.solve import Anderson, iterate_from
 
 from .common import Result, blocked, measure
 
@@ -58,6 +67,9 @@ PRECISION = 1e-6
 RTB_US = 9.6
 TARGET_US = 10.0
 BATCH = 1000
+ANDERSON_TOL = 1e-6
+ANDERSON_BUDGET = 5000
+ANDERSON_MEMORY = 5
 
 
 def trajectory(chain, q0, waypoints=WAYPOINTS):
@@ -208,8 +220,59 @@ def batch(repeat):
                "reference_ms": t_l * 1e3})]
 
 
+def waypoint_solves(solver, kinematics, q_ini, xs, budget):
+    """Every waypoint of ``xs`` solved by ``solver`` (any iteration on the IK protocol, e.g.
+    ``Anderson(FPTJacobianTranspose(...))``) from the previous waypoint's result, in one
+    ``lax.scan``: returns (q (S, n), iterations (S,), position errors (S,))."""
+
+    def one(q, x):
+        problem = ik.IKProblem(kinematics, x)
+        state = solver.init(problem, q, q)
+        state, k, result, _ = iterate_from(solver, problem, q, state, max_steps=budget, record=False)
+        q, rep = solver.postprocess(problem, q, state, k, result, None)
+        return q, (q, rep.iterations, rep.pos_err)
+
+    return jax.lax.scan(one, q_ini, xs)[1]
+
+
+def anderson(repeat):
+    chain = panda()
+    q_ref, x = trajectory(chain, PANDA_READY)
+    xs, q_ini = jnp.asarray(x), jnp.asarray(q_ref[0])
+    kin = ik.ChainKinematics(chain)
+    A = float(ik.suggest_A(chain.jacobian(q_ini), phi_atanh))
+    fpt = ik.FPTJacobianTranspose(A=A, phi=phi_atanh, tol=ANDERSON_TOL)
+    budget = jnp.asarray(ANDERSON_BUDGET)
+    runs = {
+        "fpt-jt": jax.jit(lambda xs: waypoint_solves(fpt, kin, q_ini, xs, budget)),
+        "fpt-jt+anderson": jax.jit(lambda xs: waypoint_solves(Anderson(fpt, memory=ANDERSON_MEMORY), kin, q_ini,
+                                                              xs, budget)),
+        "lm": jax.jit(lambda xs: (lambda r: (r.q, r.iterations, r.pos_err))(
+            ik.LevenbergMarquardt(tol=ANDERSON_TOL).track(kin, q_ini, xs, MAX_ITER)[1])),
+    }
+    out = {}
+    for key, fn in runs.items():
+        _, its, err = jax.block_until_ready(fn(xs))
+        out[key] = {"mean_iterations": float(np.mean(np.asarray(its))),
+                    "max_iterations": int(np.max(np.asarray(its))), "max_pos_err_m": float(np.max(np.asarray(err)))}
+    times = measure({key: blocked(lambda fn=fn: fn(xs)[2]) for key, fn in runs.items()}, max(1, repeat // 2),
+                    min_sample_s=0.05)
+    for key in runs:
+        out[key]["us_per_waypoint"] = times[key]["median_s"] / WAYPOINTS * 1e6
+    a, p, lm = out["fpt-jt+anderson"], out["fpt-jt"], out["lm"]
+    text = "; ".join(f"{k}: {v['us_per_waypoint']:.3g} us, {v['mean_iterations']:.1f} it (max {v['max_iterations']}), "
+                     f"max {v['max_pos_err_m']:.1e} m" for k, v in out.items())
+    return [Result(
+        "ik-anderson-panda", a["us_per_waypoint"], "us/waypoint", "plain FPT-Jt, same driver and tolerance",
+        p["us_per_waypoint"] / a["us_per_waypoint"],
+        note=(f"every waypoint to residual <= {ANDERSON_TOL:g} from the previous one, budget {ANDERSON_BUDGET}; "
+              f"Anderson m = {ANDERSON_MEMORY}; A = {A:.4g}; " + text),
+        extra={"runs": out, "A": A, "lm_ratio": a["us_per_waypoint"] / lm["us_per_waypoint"]})]
+
+
 def run(repeat: int) -> list[Result]:
     rows = work_precision("8axis", eight_axis_canonical(), Q_INI_8AXIS, repeat)
     rows += work_precision("panda", panda(), PANDA_READY, repeat)
     rows += batch(repeat)
+    rows += anderson(repeat)
     return rows

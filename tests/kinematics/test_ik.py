@@ -799,3 +799,35 @@ def test_iteration_counts_are_data_not_recompiled():
     # inside a user's jit the count may itself be traced
     qs = jax.jit(lambda k: lm.track(ik.Functions(F2, J2), q_ini, x_path, k)[0])(5)
     np.testing.assert_array_equal(np.asarray(qs), np.asarray(lm.track(ik.Functions(F2, J2), q_ini, x_path, 5)[0]))
+
+
+def test_fpt_jt_is_a_fixed_point_iteration_that_anderson_accelerates():
+    # the protocol's driver gives solve's numbers; Anderson (banach.solve) around FPT-Jᵀ reaches
+    # the same tolerance on the 12-row spatial arm in far fewer iterations, at the same solution
+    from banach.solve import Anderson, iterate
+
+    qs = jnp.array([0.5, -0.4, 0.9])
+    xt, q0 = F12(qs), jnp.array([0.3, -0.2, 0.6])
+    kin = ik.Functions(F12, J12)
+    fpt = ik.FPTJacobianTranspose(A=float(ik.suggest_A(J12(q0), phi_atanh)), tol=1e-10)
+    problem = ik.IKProblem(kin, xt)
+    q_it, rep_it = jax.jit(lambda q0: iterate(fpt, problem, q0, q0, max_steps=3000))(q0)
+    q_s, rep_s = fpt.solve(kin, q0, xt, 3000)
+    np.testing.assert_array_equal(np.asarray(q_it), np.asarray(q_s))
+    assert int(rep_it.iterations) == int(rep_s.iterations) and int(rep_s.status) == Result.CONVERGED
+    q_a, rep_a = jax.jit(lambda q0: iterate(Anderson(fpt, memory=5), problem, q0, q0, max_steps=3000))(q0)
+    assert int(rep_a.status) == Result.CONVERGED and float(rep_a.residual) <= 1e-10
+    assert int(rep_a.iterations) * 5 < int(rep_s.iterations)  # measured: 21 against 446
+    np.testing.assert_allclose(np.asarray(q_a), np.asarray(qs), atol=1e-8)
+
+
+def test_status_codes_and_tolerance_default():
+    xt = F2(Q_STAR2)
+    assert float(ik.LevenbergMarquardt().tol) == ik.DEFAULT_TOL == 1e-10
+    _, rep = ik.LevenbergMarquardt().solve(ik.Functions(F2, J2), Q0_2, xt, 200)
+    assert int(rep.status) == Result.CONVERGED and float(rep.residual) <= 1e-10 and int(rep.iterations) < 20
+    _, rep = ik.LevenbergMarquardt(tol=0.0).solve(ik.Functions(F2, J2), Q0_2, xt, 50)
+    assert int(rep.status) == Result.MAX_ITER and int(rep.iterations) == 50
+    # a pose undefined at the start: diverged at once
+    _, rep = ik.PseudoInverse().solve(ik.Functions(lambda q: F2(q) * jnp.nan, J2), Q0_2, xt, 5)
+    assert int(rep.status) == Result.DIVERGED and bool(rep.diverged) and int(rep.iterations) == 0
