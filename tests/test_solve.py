@@ -91,6 +91,34 @@ def test_budget_divergence_and_a_start_that_has_converged():
     assert int(rep.status) == Result.MAX_ITER and int(rep.iterations) == 0
 
 
+def test_iterate_from_a_state_without_history_and_with_a_budget_as_data():
+    from banach.solve import iterate_from
+
+    solver, f = Picard(), jnp.cos
+    y_ref, rep = iterate(solver, f, None, 1.0, max_steps=200)
+    traces = []
+
+    @jax.jit
+    def run(budget):
+        traces.append(1)
+        return iterate_from(solver, f, None, solver.init(f, None, 1.0), max_steps=budget, record=False)
+
+    state, k, result, history = run(jnp.asarray(200))
+    assert history is None and float(state.y) == float(y_ref)
+    assert int(k) == int(rep.iterations) and int(result) == Result.CONVERGED
+    state5, k5, result5, _ = run(jnp.asarray(5))
+    assert len(traces) == 1 and int(k5) == 5 and int(result5) == Result.MAX_ITER
+    # a warm start: from the state five iterations in, the remaining iterations of the run
+    _, k_rest, result_rest, _ = iterate_from(solver, f, None, state5, max_steps=200, record=False)
+    assert int(k_rest) == int(rep.iterations) - 5 and int(result_rest) == Result.CONVERGED
+    with pytest.raises(ValueError, match="record=False"):
+        iterate_from(solver, f, None, state5, max_steps=jnp.asarray(5))
+    with pytest.raises(ValueError, match="max_steps=-1: must be an integer >= 0"):
+        iterate_from(solver, f, None, state5, max_steps=-1, record=False)
+    with pytest.raises(ValueError, match="max_steps=.*scalar integer array"):
+        iterate_from(solver, f, None, state5, max_steps=jnp.asarray(5.0), record=False)
+
+
 def test_tolerance_is_data():
     traces = []
 

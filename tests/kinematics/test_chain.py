@@ -262,7 +262,7 @@ def test_ik_chain_kinematics_and_two_functions_agree():
     np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-10)
 
 
-# The prefix-product forward kinematics that IKSolver.track evaluates
+# The prefix-product forward kinematics that AbstractIKSolver.track evaluates on CPU
 # (SerialChain._kinematics_prefix): the same pose, origins and Jacobian as the joint-by-joint
 # product of _kinematics, up to the association of the 3×3 products
 

@@ -400,8 +400,8 @@ class SerialChain(eqx.Module):
     def output_and_jacobian(self, q):
         """(:meth:`output`, :meth:`jacobian`) at q from one forward-kinematics pass — the same
         values as the two calls, which each run the pass (≈ 1.8 µs for both here against
-        ≈ 2.6 µs for the two calls, Panda on CPU). The IK solvers use it when given
-        ``chain.output`` and ``chain.jacobian`` (:mod:`banach.kinematics.ik`)."""
+        ≈ 2.6 µs for the two calls, Panda on CPU). The IK solvers evaluate it through
+        ``banach.kinematics.ik.ChainKinematics(chain)``."""
         kin = self._kinematics(q)
         dR, dp, _ = self._columns(q, kin)
         return pose_output(kin[0], kin[1]), jnp.concatenate([dR, dp], axis=0)
