@@ -14,8 +14,9 @@ carry and how the points of a trajectory are looped over:
 - :class:`Plain` (the default on other backends): the Jacobian as one array, ``lax.scan`` over
   the points, the kinematics as given.
 
-``tests/kinematics/test_ik.py`` checks on CPU that the LM loop body of :class:`SequentialCPU`
-has no buffer above :data:`SMALL_BYTES` (and that :class:`Plain`'s has one).
+``tests/kinematics/test_chain.py`` checks on CPU that every LM loop body of :class:`SequentialCPU`
+with more than 8 kernels has no buffer above :data:`SMALL_BYTES` (and that one of
+:class:`Plain`'s has both).
 """
 
 from __future__ import annotations
