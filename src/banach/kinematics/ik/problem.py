@@ -105,11 +105,8 @@ class IKReport(eqx.Module):
     diverged: jax.Array  # bool: a non-finite value appeared (here or at an earlier point)
 
 
-def check_problem(where, kinematics, q0, x_target, needs_jacobian: bool):
+def check_problem(where, kinematics: AbstractKinematics, q0, x_target, needs_jacobian: bool):
     """Shape checks at the boundary (static, so they work under jit). Returns (n, m)."""
-    if not isinstance(kinematics, AbstractKinematics):
-        raise TypeError(f"{where}: kinematics={type(kinematics).__name__}: must be a kinematics object "
-                        "(banach.kinematics.ik.Functions(f, jac) or ChainKinematics(chain))")
     q0 = jnp.asarray(q0)
     if q0.ndim != 1:
         raise ValueError(f"{where}: q0 has shape {q0.shape}: must be a 1-D joint vector")
