@@ -235,6 +235,10 @@ def waypoint_solves(solver, kinematics, q_ini, xs, budget):
     return jax.lax.scan(one, q_ini, xs)[1]
 
 
+def _fields(report):
+    return report.q, report.iterations, report.pos_err
+
+
 def anderson(repeat):
     chain = panda()
     q_ref, x = trajectory(chain, PANDA_READY)
@@ -247,8 +251,7 @@ def anderson(repeat):
         "fpt-jt": jax.jit(lambda xs: waypoint_solves(fpt, kin, q_ini, xs, budget)),
         "fpt-jt+anderson": jax.jit(lambda xs: waypoint_solves(Anderson(fpt, memory=ANDERSON_MEMORY), kin, q_ini,
                                                               xs, budget)),
-        "lm": jax.jit(lambda xs: (lambda r: (r.q, r.iterations, r.pos_err))(
-            ik.LevenbergMarquardt(tol=ANDERSON_TOL).track(kin, q_ini, xs, MAX_ITER)[1])),
+        "lm": jax.jit(lambda xs: _fields(ik.LevenbergMarquardt(tol=ANDERSON_TOL).track(kin, q_ini, xs, MAX_ITER)[1])),
     }
     out = {}
     for key, fn in runs.items():

@@ -597,7 +597,7 @@ def test_the_kinematics_object_alone_decides_what_is_evaluated():
     qs, rep = lm.track(_ArmKinematics(arm), jnp.array([0.0, 1.0]), x_path, 30)
     assert _FUSED_TRACES  # the one-pass path of the object was traced
     _FUSED_TRACES.clear()
-    qs1, rep1 = lm.track(ik.Functions(arm.output, arm.jacobian), jnp.array([0.0, 1.0]), x_path, 30)
+    qs1, _ = lm.track(ik.Functions(arm.output, arm.jacobian), jnp.array([0.0, 1.0]), x_path, 30)
     qs2, rep2 = lm.track(ik.Functions(lambda q: arm.output(q), lambda q: arm.jacobian(q)),
                          jnp.array([0.0, 1.0]), x_path, 30)
     assert not _FUSED_TRACES

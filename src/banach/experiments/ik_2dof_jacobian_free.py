@@ -33,7 +33,12 @@ from ..kinematics.chain import (
     planar_jacobian,
     planar_position,
 )
-from ..kinematics.ik import FPTJacobianTranspose, Functions, SigmaJacobianFree, suggest_A
+from ..kinematics.ik import (
+    FPTJacobianTranspose,
+    Functions,
+    SigmaJacobianFree,
+    suggest_A,
+)
 from ..solve import report_fields
 from .base import Experiment, ExperimentResult, Param, RunResult, claim
 

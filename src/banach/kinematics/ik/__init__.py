@@ -38,8 +38,19 @@ execution strategies), :mod:`.linalg` (the small dense algebra of the loops).
 
 from .base import DEFAULT_TOL, AbstractIKSolver
 from .baselines import DampedLeastSquares, LevenbergMarquardt, PseudoInverse
-from .execution import SMALL_BYTES, AbstractExecution, Plain, SequentialCPU, default_execution
-from .fixed_point import AdaptiveAbstractRotation, FPTJacobianTranspose, SigmaJacobianFree, suggest_A
+from .execution import (
+    SMALL_BYTES,
+    AbstractExecution,
+    Plain,
+    SequentialCPU,
+    default_execution,
+)
+from .fixed_point import (
+    AdaptiveAbstractRotation,
+    FPTJacobianTranspose,
+    SigmaJacobianFree,
+    suggest_A,
+)
 from .kinematics import AbstractKinematics, ChainKinematics, Functions
 from .problem import IKProblem, IKReport, IKState, orientation_error, pose_errors
 

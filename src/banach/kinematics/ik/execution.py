@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from .kinematics import AbstractKinematics
 from .linalg import SMALL_BYTES, normal_equations
 
-__all__ = ["AbstractExecution", "Plain", "SMALL_BYTES", "SequentialCPU", "default_execution"]
+__all__ = ["SMALL_BYTES", "AbstractExecution", "Plain", "SequentialCPU", "default_execution"]
 
 
 class AbstractExecution(eqx.Module):

@@ -12,14 +12,30 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ..._checks import as_f64, check, checker, is_concrete, nonzero, positive
-from ...fpt import Phi, abstract_rotation, augment, dineva_jt_step, dineva_step, phi_atanh, phi_linear, rotate, sigma_rule
+from ..._checks import as_f64, check, checker, nonzero, positive
+from ...fpt import (
+    Phi,
+    abstract_rotation,
+    augment,
+    dineva_jt_step,
+    dineva_step,
+    phi_atanh,
+    phi_linear,
+    rotate,
+    sigma_rule,
+)
 from ...fpt import safe_norm as _norm
 from ...solve import AbstractFixedPointIteration
 from ..lie import rotation_angle
-from .base import DEFAULT_TOL, AbstractIKSolver, moved_state, new_point, start_state, tolerance
+from .base import (
+    DEFAULT_TOL,
+    AbstractIKSolver,
+    moved_state,
+    new_point,
+    start_state,
+    tolerance,
+)
 from .execution import AbstractExecution, default_execution
 from .linalg import all_finite, tree_where
 from .problem import check_problem
