@@ -7,17 +7,17 @@ import jax
 import jax.numpy as jnp
 
 from ..._checks import as_f64, checker, positive
-from .base import (
-    DEFAULT_TOL,
-    AbstractIKSolver,
+from .base import DEFAULT_TOL, AbstractIKSolver, tolerance
+from .execution import AbstractExecution, default_execution
+from .linalg import all_finite, dls_direction, spd_solve, tree_where
+from .problem import (
+    IKProblem,
+    IKState,
+    check_problem,
     moved_state,
     new_point,
     start_state,
-    tolerance,
 )
-from .execution import AbstractExecution, default_execution
-from .linalg import all_finite, dls_direction, spd_solve, tree_where
-from .problem import IKProblem, IKState, check_problem
 
 __all__ = ["DampedLeastSquares", "LevenbergMarquardt", "PseudoInverse"]
 

@@ -28,17 +28,10 @@ from ...fpt import (
 from ...fpt import safe_norm as _norm
 from ...solve import AbstractFixedPointIteration
 from ..lie import rotation_angle
-from .base import (
-    DEFAULT_TOL,
-    AbstractIKSolver,
-    moved_state,
-    new_point,
-    start_state,
-    tolerance,
-)
+from .base import DEFAULT_TOL, AbstractIKSolver, tolerance
 from .execution import AbstractExecution, default_execution
 from .linalg import all_finite, tree_where
-from .problem import check_problem
+from .problem import check_problem, moved_state, new_point, start_state
 
 __all__ = ["AdaptiveAbstractRotation", "FPTJacobianTranspose", "SigmaJacobianFree", "suggest_A"]
 

@@ -1,4 +1,5 @@
-"""An IK problem, the state of its iteration, its report, and the pose errors.
+"""An IK problem, the state of its iteration (and the updates every solver shares: at the start,
+at a new trajectory point, after an inner step), its report, and the pose errors.
 
 The problem is the kinematics and the target (:class:`IKProblem`): find q with
 ``kinematics.pose(q) = target``. The context ``ctx`` of the protocol (:mod:`banach.solve`) is
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 from ...fpt import safe_norm
 from ..lie import geodesic_angle
 from .kinematics import AbstractKinematics
+from .linalg import all_finite, residual_norm, tree_where
 
 __all__ = ["IKProblem", "IKReport", "IKState", "orientation_error", "pose_errors"]
 
@@ -79,6 +81,35 @@ class IKState(eqx.Module):
     step_max: jax.Array
     step_norm: jax.Array
     diverged: jax.Array
+
+
+def start_state(problem: IKProblem, q, x, aux, *, check_aux: bool) -> IKState:
+    """The state at the start of a solve: ``diverged`` where the pose (with ``check_aux``: the
+    whole state) is not finite there."""
+    zero = jnp.zeros((), q.dtype)
+    bad = ~(all_finite(q, x, aux) if check_aux else all_finite(q, x))
+    return IKState(q, x, residual_norm(x, problem.target), aux, zero, zero, bad)
+
+
+def new_point(problem: IKProblem, state: IKState, aux) -> IKState:
+    """``state`` at the start of a new trajectory point: the residual to the new target, the
+    inner-step maxima reset, the solver data ``aux``."""
+    zero = jnp.zeros((), state.q.dtype)
+    return IKState(state.q, state.x, residual_norm(state.x, problem.target), aux, zero, zero, state.diverged)
+
+
+def moved_state(problem: IKProblem, state: IKState, q, x, aux, *, checked: bool) -> IKState:
+    """The state after an inner step to q (pose x, data aux). ``checked``: the step is known to
+    keep the state finite (it rejects non-finite trials itself); otherwise a step to a non-finite
+    q, x or aux is rejected — the state stays, ``diverged`` is raised."""
+    if checked:
+        ok = jnp.array(True)
+    else:
+        ok = all_finite(q, x, aux)
+        q, x, aux = tree_where(ok, (q, x, aux), (state.q, state.x, state.aux))
+    d = q - state.q  # finite: a non-finite step is never taken
+    return IKState(q, x, residual_norm(x, problem.target), aux, jnp.maximum(state.step_max, jnp.max(jnp.abs(d))),
+                   jnp.maximum(state.step_norm, jnp.sqrt(jnp.sum(d * d))), state.diverged | ~ok)
 
 
 class IKReport(eqx.Module):
