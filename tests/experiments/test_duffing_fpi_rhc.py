@@ -95,8 +95,10 @@ def test_quick_run_computes_every_claim(quick):
 def test_the_eight_runs_share_one_executable(quick):
     _, _, result, _ = quick
     compile_s = [result.runs[n].metrics["compile_s"] for n in RUNS]
-    assert compile_s[0] > 1.0  # the first run compiled ...
-    assert max(compile_s[1:]) < 1.0, compile_s  # ... the other seven found its executable
+    # the first run compiled; the other seven found its executable: a recompile would cost about
+    # as much as the first (relative, so that a loaded machine does not fail the test)
+    assert compile_s[0] > 0.5
+    assert max(compile_s[1:]) < 0.2 * compile_s[0], compile_s
 
 
 def test_acceleration_form_stability_and_stagnation(quick):
