@@ -27,12 +27,11 @@ initial iterates of a sample of horizons: its spread, its signs and the share of
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import plotting
+from ..batch import batched
 from ..control.adaptive import AdaptiveController
 from ..control.fpi import FPISigma, Recorded
 from ..control.horizon import HorizonContext, HorizonProblem
@@ -88,10 +87,13 @@ def spectrum_metrics(w: np.ndarray, A: float, slope: float, n_iter: int) -> dict
     return {f"spectrum_{k}": _med(v) for k, v in rows.items()} | {"spectrum_dim": float(w.shape[1])}
 
 
-@eqx.filter_jit
-def _eigenvalues(problem, t0, x0, y_nom, z):
-    """All eigenvalues of ∇∇Φ at the points ``z`` of the horizons (t0, x0, y_nom) — dense, a diagnostic."""
-    return jax.vmap(lambda *a: jnp.linalg.eigvalsh(problem.hessian(a[3], HorizonContext(*a[:3]))))(t0, x0, y_nom, z)
+def _hessian_eigenvalues(problem, t0, x0, y_nom, z):
+    """All eigenvalues of ∇∇Φ at the point ``z`` of the horizon (t0, x0, y_nom) — dense, a diagnostic."""
+    return jnp.linalg.eigvalsh(problem.hessian(z, HorizonContext(t0, x0, y_nom)))
+
+
+#: the eigenvalues over many horizons, in chunks that keep jaxlib's batched eigh inline (banach.batch)
+_eigenvalues = batched(_hessian_eigenvalues, in_axes=(None, 0, 0, 0, 0))
 
 
 def sample_spectrum(problem, rep: dict, valid_h: np.ndarray, n_sample: int) -> tuple[np.ndarray, np.ndarray]:

@@ -56,6 +56,7 @@ import scipy.optimize
 import xarray as xr
 
 from .. import plotting
+from ..batch import batched
 from ..fpt import phi_atanh
 from ..kinematics.chain import (
     EIGHT_AXIS_ANGLES,
@@ -105,9 +106,12 @@ def task_rank(n: int) -> int:
     return min(6, n)
 
 
-@eqx.filter_jit
-def _singular_values(chain: SerialChain, qs):
-    return jax.vmap(lambda q: jnp.linalg.svd(chain.jacobian(q), compute_uv=False))(qs)
+def _jacobian_singular_values(chain: SerialChain, q):
+    return jnp.linalg.svd(chain.jacobian(q), compute_uv=False)
+
+
+#: over many joint vectors, in chunks that keep jaxlib's batched SVD inline (banach.batch)
+_singular_values = batched(_jacobian_singular_values, in_axes=(None, 0))
 
 
 def sigma_min(chain: SerialChain, qs) -> np.ndarray:
