@@ -428,7 +428,7 @@ def _tally(outdir: str, summary: dict) -> str:
 @click.option("--force", is_flag=True,
               help="Replace DIR even if it holds a run with different parameters.")
 @click.option("--dt-check", is_flag=True,
-              help="Also run at dt/2 (SPEC §6: same horizon duration, Riemann-sum costs; the s "
+              help="Also run at dt/2 (thesis §1.3: same horizon duration, Riemann-sum costs; the s "
                    "step for IK) and record the key metrics' largest relative change.")
 @click.option("--cohort", metavar="N", help="Cohort size (sets the experiment's `cohort` parameter).")
 @click.option("--seed", metavar="S", help="Random seed (sets the experiment's `seed` parameter).")

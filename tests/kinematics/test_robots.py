@@ -75,6 +75,7 @@ def test_loads_from_an_installed_wheel(tmp_path):
         assert "banach/kinematics/robots/panda/panda.urdf" in names
         assert "banach/kinematics/robots/panda/LICENSE" in names
         assert "banach/kinematics/robots/panda/NOTICE" in names
+        assert "banach/summary.schema.json" in names  # banach report validates with it
         z.extractall(site)
     code = ("import banach, banach.kinematics.robots as r; "
             "print(banach.__file__); c = r.panda(); print(c.n_joints)")

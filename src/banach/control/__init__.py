@@ -1,0 +1,30 @@
+"""Control: the adaptive tracker, the horizon problem and its solvers, the receding-horizon loops.
+
+The public names of the submodules (``banach.control.adaptive``, ``.horizon``, ``.solvers``,
+``.fpi``, ``.rhc``), importable from here as well; docs/architecture.md says how they fit.
+"""
+
+from .adaptive import AdaptiveController as AdaptiveController
+from .adaptive import AdaptiveState as AdaptiveState
+from .adaptive import StepRecord as StepRecord
+from .adaptive import nominal_derivatives as nominal_derivatives
+from .adaptive import simulate_tracking as simulate_tracking
+from .fpi import FPIJacobianTranspose as FPIJacobianTranspose
+from .fpi import FPIReport as FPIReport
+from .fpi import FPISigma as FPISigma
+from .fpi import FPISolver as FPISolver
+from .fpi import Recorded as Recorded
+from .fpi import WithReference as WithReference
+from .fpi import compare_with_reference as compare_with_reference
+from .fpi import hessian_spectrum as hessian_spectrum
+from .fpi import stagnation_floor as stagnation_floor
+from .horizon import BoundedMap as BoundedMap
+from .horizon import HorizonContext as HorizonContext
+from .horizon import HorizonProblem as HorizonProblem
+from .horizon import IdentityMap as IdentityMap
+from .rhc import OutputInjection as OutputInjection
+from .rhc import RecedingHorizon as RecedingHorizon
+from .rhc import RHCResult as RHCResult
+from .rhc import scan_horizons as scan_horizons
+from .solvers import ReferenceNLP as ReferenceNLP
+from .solvers import SolverReport as SolverReport

@@ -1,4 +1,4 @@
-"""Inverse kinematics solvers (thesis Chapter 4; SPEC §5.3, SPEC-NOTES §3).
+"""Inverse kinematics solvers (thesis Chapter 4).
 
 A solver drives an explicit kinematics object (:mod:`.kinematics`): :class:`Functions` ``(f,
 jac)`` — the pose *measured on the arm* and the Jacobian of the model the controller *knows*
@@ -11,10 +11,10 @@ of :mod:`banach.solve` (:class:`AbstractIKSolver`, :mod:`.base`), named after it
 :class:`PseudoInverse`          (4.1) as an SVD pseudo-inverse with a stated ``rcond``
 :class:`DampedLeastSquares`     (4.2) with a fixed damping μ
 :class:`LevenbergMarquardt`     DLS with adaptive damping, accept/reject steps (the fast one)
-:class:`FPTJacobianTranspose`   Csanádi's inversion-free Jᵀ form, (3.11)/(4.6) — SPEC §1.2; a
+:class:`FPTJacobianTranspose`   Csanádi's inversion-free Jᵀ form, (3.11)/(4.6); a
                                 fixed-point iteration (``banach.solve.Anderson`` accelerates it)
 :class:`AdaptiveAbstractRotation`  approximate Jacobian + abstract rotations, (4.3)/(4.11) —
-                                **our reconstruction** (SPEC-NOTES §3.2), see the class
+                                **our reconstruction** (the thesis leaves it open), see the class
 :class:`SigmaJacobianFree`      Jacobian-free σ form (3.12), §4.4–4.5, square tasks only
 ==============================  ==============================================================
 

@@ -2,7 +2,7 @@
 (4.6), the adaptive form with abstract rotations (4.3), (4.4)–(4.5), (4.11), and the
 Jacobian-free σ form (3.12) of §4.4–4.5.
 
-Sign rule (SPEC §1.1): near the solution the Jᵀ-form error maps by I + φ'(ξ*)·A·JᵀJ with JᵀJ
+Sign rule (thesis §2.3, (2.12)): near the solution the Jᵀ-form error maps by I + φ'(ξ*)·A·JᵀJ with JᵀJ
 positive semi-definite, so choose A·φ'(ξ*) < 0 and |A| < 2/(|φ'(ξ*)|·λ_max(JᵀJ));
 :func:`suggest_A` picks A = −1/(φ'(ξ*)·λ_max).
 """
@@ -39,7 +39,7 @@ _A = checker("FPT solver", "A", nonzero, "a finite number != 0 (A·φ'(ξ*) < 0 
 
 
 def suggest_A(J, phi: Phi = phi_linear, fraction: float = 1.0):
-    """A for the Jᵀ-form FPT from the largest eigenvalue of JᵀJ (SPEC §1.2, SPEC-NOTES §3.1).
+    """A for the Jᵀ-form FPT from the largest eigenvalue of JᵀJ (thesis (3.11), §4.2; docs/decisions.md, "ik-8axis: A from suggest_A at q_ini, φ_atanh").
 
         A = −fraction / (φ'(ξ*) · λ_max(JᵀJ)),    λ_max(JᵀJ) = σ_max(J)²
 
@@ -71,7 +71,7 @@ def _plain_move(problem, state, q):
 
 
 class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
-    """Csanádi's inversion-free FPT in the Jᵀ form (thesis (3.11), (4.6); SPEC §1.2).
+    """Csanádi's inversion-free FPT in the Jᵀ form (thesis (3.11), (4.6)).
 
         h = Jᵀ(q)·(f(q) − x_target),   q ← q + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖   (``dineva_jt_step``)
 
@@ -81,7 +81,7 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
     redundancy) give stagnation along their directions, never large steps: with ``phi_atanh`` every
     inner step is bounded by ≈ 0.81 in norm whatever J does. With an approximate model Jacobian J̌
     the error maps by I + A·φ'·J̌ᵀJ, which still converges while the eigenvalues of J̌ᵀJ keep
-    positive real parts (small mismatch). SPEC-NOTES §3.1: on the 2-DoF arm L1 = L2 = 1 with
+    positive real parts (small mismatch). Csanádi's analysis of this form: on the 2-DoF arm L1 = L2 = 1 with
     φ_atanh, A = −3 does not converge (λ_max(JᵀJ) up to 4 puts 1 + Aφ'λ below −1).
 
     A fixed-point iteration (:class:`banach.solve.AbstractFixedPointIteration`): ``map`` is the
@@ -152,7 +152,7 @@ class _Rotation(eqx.Module):
 class AdaptiveAbstractRotation(AbstractIKSolver):
     """Adaptive FPT with an approximate Jacobian and abstract rotations ((4.3), (4.11)).
 
-    **This is our reconstruction** (SPEC-NOTES §3.2 marks what the thesis leaves open): the thesis
+    **This is our reconstruction** (the thesis leaves it open; docs/decisions.md): the thesis
     gives the equation W·𝒩(n+1)·J̌ᵀ·F·x^N = W·𝒩(n+1)·J̌ᵀ·F·f(q), the primitive (4.4)–(4.5) and
     R_a = 100, λ_a = 5e-4, but not what the rotation acts on. What we built:
 
@@ -307,14 +307,14 @@ class _Sigma(eqx.Module):
 
 
 class SigmaJacobianFree(AbstractIKSolver):
-    """Jacobian-free FPT with σ switching (thesis (3.12), §4.4–4.5; SPEC §1.3, SPEC-NOTES §3.3).
+    """Jacobian-free FPT with σ switching (thesis (3.12), §4.4–4.5).
 
         h_i = σ_i·(f(q_i) − x_target),   q_{i+1} = dineva_step(q_i, h_i, A, φ),
         σ_{i+1} = +1 if (q_{i+1} − q_i)ᵀ(f(q_{i+1}) − f(q_i)) ≥ 0 else −1   (``sigma_rule``)
 
     For square tasks only (dim q = dim x, e.g. the 2-DoF arm's planar position): ``check`` raises
     a ``ValueError`` naming both dimensions otherwise. No Jacobian is used (``Functions(f)``,
-    without ``jac``, will do). σ resets to +1 at every trajectory point (a decision, SPEC §1.3). With
+    without ``jac``, will do). σ resets to +1 at every trajectory point (a decision, docs/decisions.md). With
     φ_atanh every inner step has norm < 0.81 (the step factor is bounded to ≈ (−0.81, 0.29)).
 
     Joint-step smoothing (§4.4): Δq ← Δq_max·tanh(Δq/Δq_max) per component, Δq_max = ``dq_max``

@@ -26,7 +26,7 @@ __all__ = ["IKProblem", "IKReport", "IKState", "orientation_error", "pose_errors
 def orientation_error(R_flat, R_target_flat):
     """Geodesic angle between two rotations given by their 9 entries (row-major), in [0, π].
 
-    θ = acos((tr(R_tᵀR) − 1)/2) (SPEC §5.1), evaluated by
+    θ = acos((tr(R_tᵀR) − 1)/2) (thesis §4.2), evaluated by
     :func:`banach.kinematics.lie.geodesic_angle` (atan2 form: full relative precision at small
     angles, where the acos form bottoms out at ≈ 1e-8 rad, and near π; no acos of a number just
     outside [−1, 1] for slightly non-orthogonal measured entries; finite gradient at θ = 0).
@@ -38,7 +38,7 @@ def orientation_error(R_flat, R_target_flat):
 def pose_errors(x, x_target):
     """Default error split ``(position error, orientation error)`` of a measured pose.
 
-    For the 12-row output (9 rotation entries row-major, then 3 position entries; SPEC §5.1):
+    For the 12-row output (9 rotation entries row-major, then 3 position entries; thesis §4.2):
     the position error ‖p − p_t‖ of rows 10–12 and the geodesic angle
     :func:`orientation_error` of rows 1–9. For any other output size: ‖x − x_t‖ and 0 (no
     orientation in the output). The choice is made from the static shape.
