@@ -15,6 +15,7 @@ import numpy as np
 import xarray as xr
 
 from .. import plotting
+from .._checks import as_f64
 from ..batch import batched
 from ..control.fpi import (
     compare_with_reference,
@@ -60,8 +61,7 @@ def generator_params() -> tuple[Param, ...]:
     )
 
 
-def f64(v):
-    return jnp.asarray(v, dtype=jnp.float64)
+f64 = as_f64  # the one float64 converter (banach._checks)
 
 
 def comparison_batch(problem, solver, rep: dict, reference: ReferenceNLP):
@@ -107,7 +107,8 @@ def _max(x) -> float:
     return float(np.max(x)) if x.size else float("nan")
 
 
-def _ratio(a, b):
+def ratio(a, b):
+    """a/b as a float, None where either is not finite or b ≤ 0 (a claim then cannot be evaluated)."""
     return float(a / b) if np.isfinite(a) and np.isfinite(b) and b > 0 else None
 
 

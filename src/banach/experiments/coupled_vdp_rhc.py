@@ -44,7 +44,7 @@ from ..models.coupled_vdp import CoupledVanDerPol
 from ..models.vanderpol import VDP_APPROX, VDP_EXACT, VDP_GENERATOR
 from ..tracking import TrackingLaw
 from .base import BadInput, Experiment, ExperimentResult, Param, claim
-from .common import PHIS, _med, _ratio, evaluate_run, f64, fig_reference, fig_tracking
+from .common import PHIS, _med, evaluate_run, f64, fig_reference, fig_tracking, ratio
 from .vdp_sigma_rhc import EXPERIMENT as VDP_SIGMA
 
 RUNS = ("coupled-sigma", "single-sigma")
@@ -222,7 +222,7 @@ class CoupledVdpRhc(Experiment):
             "the sigma form reduces ||grad Phi|| less on the coupled oscillators than on the single one: measured: median "
             "||grad Phi||_last/||grad Phi||_first of coupled-sigma over that of single-sigma",
             "§3.6", "extended ... for two coupled van der Pol oscillators and found to be less successful",
-            _ratio(cs["grad_last_over_first"], ss["grad_last_over_first"]), ">", 1.0,
+            ratio(cs["grad_last_over_first"], ss["grad_last_over_first"]), ">", 1.0,
             note=f"median ||grad Phi|| first -> last: coupled {red(cs)}, single {red(ss)}; sigma changes: coupled "
                  f"{cs['sigma_changes_total']:g}, single {ss['sigma_changes_total']:g}. Run status: "
                  + ", ".join(f"{n} {st[n]}" for n in RUNS)))

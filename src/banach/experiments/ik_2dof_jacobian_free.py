@@ -41,6 +41,7 @@ from ..kinematics.ik import (
 )
 from ..solve import report_fields
 from .base import Experiment, ExperimentResult, Param, RunResult, claim
+from .common import ratio
 
 RUNS = ("L1.0-raw", "L1.0-smooth", "L1.5-smooth", "L0.5-smooth", "L0.5-smooth-200",
         "L1.0-jacobian")
@@ -180,7 +181,7 @@ class Ik2DofJacobianFree(Experiment):
             "L2 = 0.5, smoothed: the median position error with 200 inner steps is below that with "
             "15; measured: median(200)/median(15)",
             "§4.5, Figs 4.15-4.16", "increasing the number of inner iterations improves the precision",
-            _ratio(a, b), "<", 1.0,
+            ratio(a, b), "<", 1.0,
             note=f"median position error: 200 steps {a:.4g} m, 15 steps {b:.4g} m"))
         return out
 
@@ -276,8 +277,6 @@ def _comparison_figures(raw, s, q_nom, params, outdir):
     return figs
 
 
-def _ratio(a, b):
-    return float(a / b) if np.isfinite(a) and np.isfinite(b) and b > 0 else None
 
 
 def _metrics(rep, crit, p) -> dict:

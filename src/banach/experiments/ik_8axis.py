@@ -29,6 +29,7 @@ from ..kinematics.chain import eight_axis_canonical, eight_axis_exact
 from ..kinematics.ik import AdaptiveAbstractRotation, Functions, suggest_A
 from ..solve import report_fields
 from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
+from .common import ratio
 
 RUNS = ("identity", "pose-half", "block-q7q8")
 ROW_UNITS = "1 (rows 0-8: rotation entries, row-major), m (rows 9-11: position)"
@@ -142,7 +143,7 @@ class Ik8Axis(Experiment):
             f"run identity: position error at s = {params['s_relax']:g} is at most 0.1 x the error "
             "at s = 0 (after the first point's inner steps); measured: their ratio",
             "§4.2, Figs 4.3-4.5", "the initial error caused by the r̃ mismatch relaxes",
-            _ratio(i["pos_err_at_s_relax"], i["pos_err_s0"]), "<=", 0.1,
+            ratio(i["pos_err_at_s_relax"], i["pos_err_s0"]), "<=", 0.1,
             note=f"position error at s = 0: {i['pos_err_s0']:.4g} m (before any step: "
                  f"{i['pos_err_initial']:.4g} m); at s = {params['s_relax']:g}: "
                  f"{i['pos_err_at_s_relax']:.4g} m"))
@@ -151,18 +152,18 @@ class Ik8Axis(Experiment):
             "median orientation error (geodesic angle) with F_ii = 0.5 on the 9 rotation rows is "
             "larger than with F = I; measured: median(pose-half)/median(identity)",
             "§4.2, Figs 4.7-4.8", "reducing the weight of the pose rows degrades the orientation",
-            _ratio(m["pose-half"]["ori_err_median"], i["ori_err_median"]), ">", 1.0,
+            ratio(m["pose-half"]["ori_err_median"], i["ori_err_median"]), ">", 1.0,
             note=f"median orientation error: identity {i['ori_err_median']:.4g} rad, pose-half "
                  f"{m['pose-half']['ori_err_median']:.4g} rad"))
         rng_i = np.ptp(raw["identity"]["q"][:, 6:8], axis=0)
         rng_b = np.ptp(raw["block-q7q8"]["q"][:, 6:8], axis=0)
-        ratio = float(np.max(rng_b / rng_i)) if np.all(rng_i > 0) else None
+        q_ratio = float(np.max(rng_b / rng_i)) if np.all(rng_i > 0) else None
         out.append(claim(
             "small-W-blocks-q7-q8",
             "with W_77 = W_88 = 0.01 the range (max - min over s) of q7 and of q8 is at most 0.1 x "
             "its range in the W = I run; measured: the larger of the two ratios",
             "§4.2, Figs 4.9-4.10", "small W_ii values block the motion of the given joints",
-            ratio, "<=", 0.1,
+            q_ratio, "<=", 0.1,
             note=f"ranges W = I: q7 {rng_i[0]:.4g}, q8 {rng_i[1]:.4g} rad; W small: q7 "
                  f"{rng_b[0]:.4g}, q8 {rng_b[1]:.4g} rad"))
         return out
@@ -234,8 +235,6 @@ class Ik8Axis(Experiment):
         return figs
 
 
-def _ratio(a, b):
-    return float(a / b) if np.isfinite(a) and np.isfinite(b) and b > 0 else None
 
 
 def _metrics(rep, s, p, init_err) -> dict:

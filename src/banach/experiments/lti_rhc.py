@@ -14,7 +14,6 @@ thesis does in Ch. 3); the horizon problem solved to its optimum by the referenc
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
@@ -29,6 +28,7 @@ from ..models.lti import FirstOrderLTI
 from ..tracking import TrackingLaw
 from .. import plotting
 from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
+from .common import f64, ratio
 
 THESIS = "§2.3.1"
 
@@ -116,7 +116,6 @@ class LtiRhc(Experiment):
         # classic and adaptive loops share one structure (and one compiled executable): the
         # classic loop carries the controller with adaptive=False
         law = TrackingLaw(p["Lambda"], order=1, integral=p["tracking_law"] == "PI")
-        f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)
         rfpt = RFPT(K_c=f64(p["K_c"] if K_c is None else K_c), B_c=f64(p["B_c"]),
                     A_c=f64(p["A_c"] if A_c is None else A_c))
         exact = FirstOrderLTI(c=p["c_exact"], d=p["d_exact"])
@@ -173,17 +172,17 @@ class LtiRhc(Experiment):
             out.append(claim(
                 f"adaptive-beats-classic-{s}",
                 f"RMS(x_opt - x) of classic RHC is at least 5x that of adaptive RHC ({label})",
-                ref, says, _ratio(m[f"classic-{s}"]["rms_opt"], m[f"adaptive-{s}"]["rms_opt"]), ">=", 5.0))
+                ref, says, ratio(m[f"classic-{s}"]["rms_opt"], m[f"adaptive-{s}"]["rms_opt"]), ">=", 5.0))
             out.append(claim(
                 f"classic-error-grows-within-horizon-{s}",
                 f"classic RHC: RMS(x_opt - x) over the second half of the horizons exceeds that over the first half ({label}); measured: their ratio",
-                ref, says, _ratio(m[f"classic-{s}"]["rms_opt_second_half"], m[f"classic-{s}"]["rms_opt_first_half"]), ">", 1.0))
+                ref, says, ratio(m[f"classic-{s}"]["rms_opt_second_half"], m[f"classic-{s}"]["rms_opt_first_half"]), ">", 1.0))
         kc = [m[k]["rms_opt"] for k in ("adaptive-under", "adaptive-under-Kc1e2", "adaptive-under-Kc1e3")]
         out.append(claim(
             "rfpt-robust-to-Kc-Ac",
             "adaptive RMS(x_opt - x) of (K_c, A_c) = (1e4, 1.3e-4), (1e2, 1.3e-2), (1e3, 1.3e-3) agree within a factor 2; measured: max/min",
             "§2.3.1, last paragraph", "for the alternative adaptive parameter settings quite similar results were obtained",
-            _ratio(max(kc), min(kc)) if all(np.isfinite(kc)) else None, "<=", 2.0, kind="check",
+            ratio(max(kc), min(kc)) if all(np.isfinite(kc)) else None, "<=", 2.0, kind="check",
             note="a check, not a test of the thesis's statement: the three settings share K_c·A_c = 1.3, "
                  "the product that sets the RFPT's correction near its fixed point, so they agree by arithmetic"))
         sweep = result.extra["sweep"]
@@ -194,12 +193,12 @@ class LtiRhc(Experiment):
         out.append(claim(
             "adaptive-longer-horizon-more-precise",
             f"adaptive RHC: the longest horizon (N={sweep[-1]}) tracks x_opt more precisely than the shortest (N={sweep[0]}); measured: RMS(N={sweep[0]})/RMS(N={sweep[-1]})",
-            "Chapter 2 introduction", says_h, _ratio(a[0], a[-1]), ">", 1.0,
+            "Chapter 2 introduction", says_h, ratio(a[0], a[-1]), ">", 1.0,
             note="RMS(x_opt - x) by horizon: " + ", ".join(f"N={n}: {v:.3g} m" for n, v in zip(sweep, a))))
         out.append(claim(
             "classic-shorter-horizon-more-precise",
             f"classic RHC: the shortest horizon (N={sweep[0]}) tracks x_opt more precisely than the longest (N={sweep[-1]}); measured: RMS(N={sweep[-1]})/RMS(N={sweep[0]})",
-            "Chapter 2 introduction", says_h, _ratio(c[-1], c[0]), ">", 1.0,
+            "Chapter 2 introduction", says_h, ratio(c[-1], c[0]), ">", 1.0,
             note="RMS(x_opt - x) by horizon: " + ", ".join(f"N={n}: {v:.3g} m" for n, v in zip(sweep, c))))
         return out
 
@@ -221,8 +220,6 @@ class LtiRhc(Experiment):
         return figs
 
 
-def _ratio(a, b):
-    return float(a / b) if np.isfinite(a) and np.isfinite(b) and b > 0 else None
 
 
 def _rms(x):

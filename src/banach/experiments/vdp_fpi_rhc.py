@@ -47,7 +47,7 @@ from .base import BadInput, Experiment, ExperimentResult, Param, claim
 from .common import (
     DERIVATIVES,
     PHIS,
-    _ratio,
+    ratio,
     evaluate_run,
     f64,
     fig_derivatives,
@@ -170,7 +170,7 @@ class VdpFpiRhc(Experiment):
         slow, fast, nonad = m["aopt-1e-5"], m["aopt-1e-2"], m["aopt-1e-2-nonadaptive"]
         out = []
         fl = fast.get("stagnation_floor", float("nan"))
-        r = _ratio(fast["grad_norm_last"], fl)
+        r = ratio(fast["grad_norm_last"], fl)
         out.append(claim(
             "aopt-1e-2-reaches-stagnation-floor",
             "A_opt = -1e-2: the median final ||grad Phi|| is within a factor 1.5 of the median stagnation floor; "
@@ -180,7 +180,7 @@ class VdpFpiRhc(Experiment):
             None if r is None else max(r, 1 / r), "<=", 1.5,
             note=f"median ||grad Phi||: first {fast['grad_norm_first']:.3g}, last {fast['grad_norm_last']:.3g}, "
                  f"floor {fl:.3g} (thesis: 15 -> 0.13)"))
-        rr = _ratio(fast["grad_reduction"], slow["grad_reduction"])
+        rr = ratio(fast["grad_reduction"], slow["grad_reduction"])
         out.append(claim(
             "aopt-1e-2-reduces-5x-more-than-1e-5",
             "the median reduction factor ||grad Phi||_first/||grad Phi||_last of A_opt = -1e-2 is at least 5x that of "
@@ -199,7 +199,7 @@ class VdpFpiRhc(Experiment):
             "A_opt = -1e-2: the median over horizons of lambda_min/lambda_max of J^T J at the FPI point is below 1e-6",
             "§3.4, Fig 3.5 (LHS)", "the minimal eigenvalue is 0", fast.get("jtj_condition"), "<", 1e-6,
             note=f"median lambda_max(J^T J) = {fast.get('jtj_eig_max_median', float('nan')):.3g}"))
-        ra = _ratio(nonad["opt_tracking_rms"], fast["opt_tracking_rms"])
+        ra = ratio(nonad["opt_tracking_rms"], fast["opt_tracking_rms"])
         out.append(claim(
             "adaptive-beats-nonadaptive",
             "A_opt = -1e-2: the realised trajectory follows x_opt more closely with the adaptive deformation than "

@@ -47,7 +47,7 @@ from .base import BadInput, Experiment, ExperimentResult, Param, claim
 from .common import (
     DERIVATIVES,
     PHIS,
-    _ratio,
+    ratio,
     evaluate_run,
     f64,
     fig_derivatives,
@@ -176,7 +176,7 @@ class VdpSigmaRhc(Experiment):
         listing = ", ".join(f"alpha_x={a:g}: {dev[n]:.3g} m (residual {m[n]['constraint_residual_max']:.3g} m)"
                             for n, a in ALPHAS.items())
         out = []
-        steps = [_ratio(b, a) for a, b in itertools.pairwise(devs)]
+        steps = [ratio(b, a) for a, b in itertools.pairwise(devs)]
         out.append(claim(
             "max-deviation-nonincreasing-in-alpha",
             "max |x_N - x_opt| does not increase with alpha_x (1.01, 1.8, 2, 6); measured: the largest ratio "
@@ -211,7 +211,7 @@ class VdpSigmaRhc(Experiment):
             "G = 24 reduces ||grad Phi|| more than G = 12 (alpha_x = 6): measured: median ||grad Phi||_last/||grad Phi||_first "
             "of G = 24 over that of G = 12",
             "§3.7, Fig 3.18", "the higher grid-length resulted in more considerable reduction in |grad Phi|",
-            _ratio(g24["grad_last_over_first"], g12["grad_last_over_first"]), "<", 1.0,
+            ratio(g24["grad_last_over_first"], g12["grad_last_over_first"]), "<", 1.0,
             note=f"median last/first: G = 12 {g12['grad_last_over_first']:.3g}, G = 24 {g24['grad_last_over_first']:.3g}; "
                  f"median per-component RMS of the final grad Phi: G = 12 {g12.get('grad_rms_per_component_last', float('nan')):.3g}, "
                  f"G = 24 {g24.get('grad_rms_per_component_last', float('nan')):.3g}; max |x_N - x_opt|: "
@@ -222,7 +222,7 @@ class VdpSigmaRhc(Experiment):
             "grad Phi (||grad Phi||/sqrt(dim z)) of G = 24 is not larger; measured: G = 24 over G = 12",
             "§3.7, Fig 3.18", "the doubled horizon length results about doubled number of the components of approximately "
             "the same values in grad Phi",
-            _ratio(g24.get("grad_rms_per_component_last", float("nan")), g12.get("grad_rms_per_component_last", float("nan"))),
+            ratio(g24.get("grad_rms_per_component_last", float("nan")), g12.get("grad_rms_per_component_last", float("nan"))),
             "<=", 1.0,
             note=f"median per-component RMS of the final grad Phi: G = 12 {g12.get('grad_rms_per_component_last', float('nan')):.3g}, "
                  f"G = 24 {g24.get('grad_rms_per_component_last', float('nan')):.3g}; of the first: G = 12 "
@@ -233,7 +233,7 @@ class VdpSigmaRhc(Experiment):
             "jt-lower-final-grad-than-sigma-ax2",
             "alpha_x = 2: the J^T form ends with a lower median ||grad Phi|| than the sigma form; measured: sigma over J^T",
             "§3.7, Fig 3.19", "the original algorithm provided more precise results",
-            _ratio(sg["grad_norm_last"], jt["grad_norm_last"]), ">", 1.0,
+            ratio(sg["grad_norm_last"], jt["grad_norm_last"]), ">", 1.0,
             note=f"median final ||grad Phi||: sigma {sg['grad_norm_last']:.3g}, J^T {jt['grad_norm_last']:.3g}; median max "
                  f"eig of J^T J at the FPI point: sigma run {sg.get('jtj_eig_max_median', float('nan')):.3g}, "
                  f"J^T run {jt.get('jtj_eig_max_median', float('nan')):.3g} (thesis: squares 16-36 and about 35)"))
@@ -241,7 +241,7 @@ class VdpSigmaRhc(Experiment):
             "jt-lower-rms-than-sigma-ax2",
             "alpha_x = 2: the J^T form tracks the nominal by x_opt more precisely; measured: RMS(x_N - x_opt) sigma over J^T",
             "§3.7, Fig 3.19", "the original algorithm provided more precise results",
-            _ratio(sg["nominal_opt_rms"], jt["nominal_opt_rms"]), ">", 1.0,
+            ratio(sg["nominal_opt_rms"], jt["nominal_opt_rms"]), ">", 1.0,
             note=f"RMS(x_N - x_opt): sigma {sg['nominal_opt_rms']:.3g} m, J^T {jt['nominal_opt_rms']:.3g} m"))
         return out
 
