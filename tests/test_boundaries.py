@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import banach  # noqa: F401  (float64)
-from banach.control.adaptive import AdaptiveController, nominal_derivatives, simulate_tracking
+from banach.control.adaptive import AdaptiveController, diverged_at, nominal_derivatives, simulate_tracking
 from banach.fpt import RFPT, RFPTMIMO, Dineva, PhiAtanh, PhiLinear, phi_custom, sigma_iterate
 from banach.integrate import euler_step, rk4_step, simulate_open_loop
 from banach.kinematics import SerialChain
@@ -333,15 +333,24 @@ def test_underactuated_loop_warns_at_the_entry():
         simulate_tracking(c, plant, jnp.zeros(4), nominal(n=2), DT)
 
 
-def test_divergence_inside_the_loop_is_returned_not_raised():
-    """Finite inputs, an unstable loop (B_c of the wrong sign and a large gain): the trajectory
-    becomes non-finite and is returned; the step where it happened can be read off."""
+def test_divergence_inside_the_loop_is_reported_not_raised():
+    """Finite inputs, an unstable loop (B_c of the wrong sign and a large gain): the run is not an
+    error; it stops at the step where the state would become non-finite, the state freezes there
+    (no NaN in the trajectory) and ``record.valid`` says where, as in the receding-horizon loop."""
     c = vdp_controller(RFPT(B_c=1.0, A_c=1e-2))
-    xs, _ = jax.jit(lambda x0: simulate_tracking(c, VDP_EXACT, x0, nominal(T=2000), DT))(jnp.zeros(2))
-    finite = np.all(np.isfinite(np.asarray(xs)), axis=1)
-    assert finite[0] and not finite[-1]
-    first = int(np.argmin(finite))
-    assert 0 < first and finite[:first].all()
+    xs, rec = jax.jit(lambda x0: simulate_tracking(c, VDP_EXACT, x0, nominal(T=2000), DT))(jnp.zeros(2))
+    xs, valid = np.asarray(xs), np.asarray(rec.valid)
+    assert np.all(np.isfinite(xs)) and valid[0] and not valid[-1]
+    first = diverged_at(rec)
+    assert 0 < first and valid[:first].all() and not valid[first:].any()
+    np.testing.assert_array_equal(xs[first + 1:], np.broadcast_to(xs[first], xs[first + 1:].shape))
+    # a bound on the position error stops it earlier, while the state is still finite
+    _, rec_b = jax.jit(lambda x0: simulate_tracking(c, VDP_EXACT, x0, nominal(T=2000), DT, max_error=1.0))(jnp.zeros(2))
+    assert 0 < diverged_at(rec_b) < first
+    _, ok = jax.jit(lambda x0: simulate_tracking(vdp_controller(), VDP_EXACT, x0, nominal(T=200), DT))(jnp.zeros(2))
+    assert diverged_at(ok) is None
+    with pytest.raises(ValueError, match="max_error=-1.0"):
+        simulate_tracking(c, VDP_EXACT, jnp.zeros(2), nominal(T=20), DT, max_error=-1.0)
 
 
 # ------------------------------------------------------------------------------------------------

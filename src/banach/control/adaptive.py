@@ -43,12 +43,22 @@ class AdaptiveState(NamedTuple):
 
 
 class StepRecord(NamedTuple):
-    """Per-step signals of the adaptive loop (thesis §2.3: desired, deformed, realised)."""
+    """Per-step signals of the adaptive loop (thesis §2.3: desired, deformed, realised), and
+    ``valid``: False from the step at which the loop diverged on (see :func:`simulate_tracking`;
+    :func:`diverged_at` gives that step)."""
 
     u: jax.Array
     r_des: jax.Array
     r_def: jax.Array
     r_real: jax.Array
+    valid: jax.Array
+
+
+def diverged_at(record: StepRecord) -> int | None:
+    """The index of the first step at which a :func:`simulate_tracking` run diverged (its
+    ``record.valid`` turned False), or None if it did not."""
+    valid = np.asarray(record.valid)
+    return None if valid.all() else int(np.argmin(valid))
 
 
 class AdaptiveController(eqx.Module):
@@ -147,7 +157,7 @@ def nominal_derivatives(x_nom, dt, order):
 
 
 def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal, dt,
-                      *, adaptive_from: int = 0, t0=0.0, step=euler_step):
+                      *, adaptive_from: int = 0, t0=0.0, step=euler_step, max_error=jnp.inf):
     """Run the adaptive (or non-adaptive) closed loop over the whole nominal, in one ``lax.scan``.
 
     ``nominal`` has shape (T, k + 1, n_dof) (see :func:`nominal_derivatives`); the deformation is
@@ -157,9 +167,13 @@ def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal,
     Checked at the entry, before the loop: the plant and the controller's model agree in
     ``order``, ``n_dof`` and ``n_u``; ``x0`` has shape (n_state,) and ``nominal`` the shape
     above; ``x0``, ``nominal`` are finite and ``dt`` > 0 (``ValueError``; ``equinox.error_if`` at
-    run time when traced). Nothing is checked inside the loop: a state or signal that becomes
-    non-finite there is a divergence, returned as it is (find its step with
-    ``jnp.argmin(jnp.all(jnp.isfinite(x), axis=1))``), not an error.
+    run time when traced).
+
+    **Divergence is a result, not an error** (as in the receding-horizon loop): a step whose new
+    state, input or realised response is not finite, or whose position error
+    max|x − x_N| exceeds ``max_error`` (data, default ∞: off), ends the run there — the state
+    and the controller's state freeze at the last valid step, ``record.valid`` is False from
+    that step on (:func:`diverged_at` gives it), and no NaN reaches ``x``.
     """
     where = "simulate_tracking"
     if not isinstance(controller, AdaptiveController):
@@ -191,15 +205,23 @@ def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal,
     if is_concrete(adaptive_from) and (np.ndim(adaptive_from) or np.asarray(adaptive_from).dtype.kind not in "iu"):
         raise TypeError(f"{where}: adaptive_from={show(adaptive_from)}: must be an int step index")
 
+    max_error = check(where, "max_error", jnp.asarray(max_error, dtype=jnp.float64), lambda v: v > 0,
+                      "a number > 0 (inf: off)", finite=False)
+
     def body(carry, inputs):
-        x, state = carry
+        x, state, alive = carry
         n, nom = inputs
         t = t0 + n * dt
-        u, r_des, r_def, state = controller.control(t, x, nom, state, dt, n >= adaptive_from)
+        u, r_des, r_def, new = controller.control(t, x, nom, state, dt, n >= adaptive_from)
         r_real = plant.response(t, x, u)
         x_next = step(plant, t, x, u, dt)
-        return (x_next, controller.observe(state, r_real)), (x_next, StepRecord(u, r_des, r_def, r_real))
+        ok = alive & jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(r_real))
+        ok = ok & (jnp.max(jnp.abs(x_next[:n_dof] - nom[0])) <= max_error)
+        keep = lambda a, b: jax.tree_util.tree_map(lambda p, q: jnp.where(ok, p, q), a, b)  # noqa: E731
+        x_next, new = keep(x_next, x), keep(controller.observe(new, r_real), state)
+        return (x_next, new, ok), (x_next, StepRecord(u, r_des, r_def, r_real, ok))
 
+    n_dof = plant.n_dof
     steps = jnp.arange(nominal.shape[0])
-    _, (xs, rec) = jax.lax.scan(body, (x0, controller.init()), (steps, nominal))
+    _, (xs, rec) = jax.lax.scan(body, (x0, controller.init(), jnp.array(True)), (steps, nominal))
     return jnp.concatenate([x0[None], xs]), rec
