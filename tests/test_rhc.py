@@ -281,3 +281,28 @@ def test_bad_run_arguments():
             loop.run(x0, y, 2)
     with pytest.raises(ValueError, match="n_horizons=0"):
         loop.run([0.0], y, 0)
+
+
+def test_adaptive_from_time_and_restart_adaptation():
+    """The deformation stays off before ``adaptive_from_time`` (r_def = r_des, step by step, also
+    inside a horizon), and with ``restart_adaptation`` each horizon's first step is non-adaptive
+    (the deformation has no previous pair), while the carried state deforms it."""
+    def run(**kw):
+        lp = RecedingHorizon(LTI_EXACT, problem(LTI_APPROX_UNDER), SOLVER, controller(LTI_APPROX_UNDER),
+                             adaptive_from=0, **kw)
+        return lp.run(X0, Y_NOM, H)
+
+    t_on = 1.5 * N * DT  # in the middle of the second horizon
+    timed = run(adaptive_from_time=t_on)
+    before = timed.t <= t_on
+    np.testing.assert_array_equal(timed.r_def[before], timed.r_des[before])
+    assert np.any(timed.r_def[~before] != timed.r_des[~before])
+    carried, restarted = run(), run(restart_adaptation=True)
+    first = restarted.step_in_horizon == 1
+    np.testing.assert_array_equal(restarted.r_def[first], restarted.r_des[first])
+    assert np.any(carried.r_def[first][1:] != carried.r_des[first][1:])
+    assert np.any(restarted.r_def[~first] != restarted.r_des[~first])
+    with pytest.raises(ValueError, match="adaptive_from_time=nan"):
+        RecedingHorizon(LTI_EXACT, problem(LTI_APPROX_UNDER), SOLVER, adaptive_from_time=float("nan"))
+    with pytest.raises(TypeError, match="restart_adaptation=1"):
+        RecedingHorizon(LTI_EXACT, problem(LTI_APPROX_UNDER), SOLVER, restart_adaptation=1)

@@ -7,6 +7,7 @@ The public names of the submodules (``banach.control.adaptive``, ``.horizon``, `
 from .adaptive import AdaptiveController as AdaptiveController
 from .adaptive import AdaptiveState as AdaptiveState
 from .adaptive import StepRecord as StepRecord
+from .adaptive import diverged_at as diverged_at
 from .adaptive import nominal_derivatives as nominal_derivatives
 from .adaptive import simulate_tracking as simulate_tracking
 from .fpi import FPIJacobianTranspose as FPIJacobianTranspose

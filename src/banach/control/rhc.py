@@ -94,6 +94,14 @@ class RecedingHorizon(eqx.Module):
     ``adaptive`` and ``adaptive_from`` are data, not structure: a classic, an adaptive and a
     non-adaptive loop (``adaptive_from`` beyond the last horizon) that share a controller type
     compile to one executable (the classic one still runs the controller, unused).
+    ``adaptive_from_time`` (static, default None: off) also holds the deformation off before that
+    time, step by step — a switch-on at the same *time* for loops of different horizon lengths,
+    where ``adaptive_from`` counts horizons. ``restart_adaptation`` (static, default False): restart the
+    controller's adaptive state (:meth:`AdaptiveController.init`: the deformation's memory and
+    the tracking law's integral) at every horizon start instead of carrying it over the horizon
+    boundary — the thesis does not say which of the two it used (docs/decisions.md, "lti-rhc:
+    the horizon claim is measured at the ends of the sweep"). Both are structure: a loop that
+    does not use them compiles to the program it always had.
 
     ``observer`` (optional): what the controller knows of the state. None — the whole state is
     measured. Otherwise the controller keeps an estimate x̂, propagated with the *approximate*
@@ -119,6 +127,8 @@ class RecedingHorizon(eqx.Module):
     adaptive: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=bool), default=True)
     apply_steps: int | None = eqx.field(static=True, default=None)
     adaptive_from: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.int64), default=1)
+    adaptive_from_time: float | None = eqx.field(static=True, default=None)
+    restart_adaptation: bool = eqx.field(static=True, default=False)
     step: Callable = eqx.field(static=True, default=euler_step)
     observer: eqx.Module | None = None
     warm_start: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=bool), default=True)
@@ -135,6 +145,11 @@ class RecedingHorizon(eqx.Module):
         if self.M % self.problem.control_block:
             raise ValueError(f"apply_steps={self.M}: must be a multiple of the problem's "
                              f"control_block={self.problem.control_block}")
+        t_on = self.adaptive_from_time
+        if t_on is not None and (isinstance(t_on, bool) or not isinstance(t_on, (int, float)) or t_on != t_on):
+            raise ValueError(f"RecedingHorizon: adaptive_from_time={t_on!r}: must be None or a number (s)")
+        if not isinstance(self.restart_adaptation, bool):
+            raise TypeError(f"RecedingHorizon: restart_adaptation={self.restart_adaptation!r}: must be a bool")
 
     def init(self, x0, u_init):
         """Initial carry: state x0 (also the controller's first estimate), controls guess u_init
@@ -167,6 +182,9 @@ class RecedingHorizon(eqx.Module):
         z, rep = self.solver.solve(P, ctx, z0)
         states, u_opt, nominal = P.trajectory(z, ctx)
         adaptive_on = h >= self.adaptive_from
+        ad_start = carry.ad_state
+        if self.controller is not None and self.restart_adaptation:
+            ad_start = self.controller.init()
 
         def inner(c, j):
             x, x_hat, ad = c
@@ -174,7 +192,8 @@ class RecedingHorizon(eqx.Module):
             u = u_opt[j]
             r_des = r_def = nominal[j, -1]
             if self.controller is not None:
-                u_ad, r_des_ad, r_def_ad, ad = self.controller.control(t, x, nominal[j], ad, dt, adaptive_on)
+                on = adaptive_on if self.adaptive_from_time is None else adaptive_on & (t >= self.adaptive_from_time)
+                u_ad, r_des_ad, r_def_ad, ad = self.controller.control(t, x, nominal[j], ad, dt, on)
                 u, r_des, r_def = (jnp.where(self.adaptive, a, b) for a, b in
                                    ((u_ad, u), (r_des_ad, r_des), (r_def_ad, r_def)))
             r_real = self.plant.response(t, x, u)
@@ -185,7 +204,7 @@ class RecedingHorizon(eqx.Module):
             y_ref = jax.lax.dynamic_index_in_dim(y_nom_full, i0 + j + 1, keepdims=False)
             return (x_next, x_hat_next, ad), (x_next, states[j + 1], u, r_des, r_def, r_real, y_ref, u_opt[j])
 
-        (x_end, x_hat_end, ad_end), out = jax.lax.scan(inner, (carry.x, x_meas, carry.ad_state), jnp.arange(M))
+        (x_end, x_hat_end, ad_end), out = jax.lax.scan(inner, (carry.x, x_meas, ad_start), jnp.arange(M))
         xs = out[0]
         finite_steps = jnp.all(jnp.isfinite(xs), axis=1) & jnp.all(jnp.isfinite(out[2]), axis=1)
         solver_ok = (rep.status != DIVERGED) & jnp.all(jnp.isfinite(z))

@@ -82,6 +82,8 @@ class LtiRhc(Experiment):
         Param("mpc", False, "", "standard MPC: apply only the first move of each horizon and recede"),
         Param("integrator", "euler", "", "plant integrator", choices=("euler", "rk4")),
         Param("sweep_horizons", "10,20,40,80", "steps", "horizon lengths of the horizon sweep"),
+        Param("sweep_adaptive_from_s", 0.01, "s", "the sweep's adaptive runs switch the deformation on at this time, "
+              "the same for every N (default: the shortest horizon's 2nd horizon)", low=0),
         Param("max_iter", 50, "", "reference NLP solver: Newton iterations per horizon", low=1, high=1000),
         Param("cost_scale", 1.0, "", "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann sums)", low=0, low_inclusive=False),
     )
@@ -106,7 +108,7 @@ class LtiRhc(Experiment):
                            f"(horizon·dt = {params['horizon'] * params['dt']:g} s)")
 
     # ------------------------------------------------------------------------------------
-    def _loop(self, p, approx, horizon, adaptive, K_c=None, A_c=None):
+    def _loop(self, p, approx, horizon, adaptive, K_c=None, A_c=None, from_time=None, restart=False):
         problem = HorizonProblem(
             model=approx, dt=p["dt"], horizon=horizon,
             tracking=Power(p["A_1"], p["alpha_1"], eps=p["cost_eps"]),
@@ -121,8 +123,10 @@ class LtiRhc(Experiment):
         exact = FirstOrderLTI(c=p["c_exact"], d=p["d_exact"])
         return RecedingHorizon(exact, problem, ReferenceNLP(max_iter=p["max_iter"]),
                                AdaptiveController(approx, law, rfpt), adaptive=adaptive,
-                               apply_steps=1 if p["mpc"] else None, adaptive_from=p["adaptive_from"],
-                               step=get_integrator(p["integrator"]))
+                               apply_steps=1 if p["mpc"] else None,
+                               adaptive_from=p["adaptive_from"] if from_time is None else 0,
+                               adaptive_from_time=None if from_time is None else float(from_time),
+                               restart_adaptation=restart, step=get_integrator(p["integrator"]))
 
     def run(self, params, quick, progress):
         p = params
@@ -134,21 +138,25 @@ class LtiRhc(Experiment):
         under = FirstOrderLTI(c=p["c_under"], d=p["d_under"])
         over = FirstOrderLTI(c=p["c_over"], d=p["d_over"])
         plans = {
-            "classic-under": (under, p["horizon"], False, None, None),
-            "adaptive-under": (under, p["horizon"], True, None, None),
-            "classic-over": (over, p["horizon"], False, None, None),
-            "adaptive-over": (over, p["horizon"], True, None, None),
-            "adaptive-under-Kc1e2": (under, p["horizon"], True, 1e2, 1.3e-2),
-            "adaptive-under-Kc1e3": (under, p["horizon"], True, 1e3, 1.3e-3),
+            "classic-under": (under, p["horizon"], False, {}),
+            "adaptive-under": (under, p["horizon"], True, {}),
+            "classic-over": (over, p["horizon"], False, {}),
+            "adaptive-over": (over, p["horizon"], True, {}),
+            "adaptive-under-Kc1e2": (under, p["horizon"], True, {"K_c": 1e2, "A_c": 1.3e-2}),
+            "adaptive-under-Kc1e3": (under, p["horizon"], True, {"K_c": 1e3, "A_c": 1.3e-3}),
         }
+        # the sweep switches adaptivity on at one time for every N, and runs both conventions for
+        # the adaptive state at a horizon start: carried over (as the other runs) and restarted
+        on = {"from_time": p["sweep_adaptive_from_s"]}
         for n in sweep:
-            plans[f"sweep-classic-under-N{n}"] = (under, n, False, None, None)
-            plans[f"sweep-adaptive-under-N{n}"] = (under, n, True, None, None)
+            plans[f"sweep-classic-under-N{n}"] = (under, n, False, {})
+            plans[f"sweep-adaptive-under-N{n}"] = (under, n, True, on)
+            plans[f"sweep-adaptive-restarted-under-N{n}"] = (under, n, True, on | {"restart": True})
         runs, raw = {}, {}
         compile_s = run_s = 0.0
         progress.start(len(plans), "lti-rhc runs")
-        for name, (approx, horizon, adaptive, K_c, A_c) in plans.items():
-            loop = self._loop(p, approx, horizon, adaptive, K_c, A_c)
+        for name, (approx, horizon, adaptive, options) in plans.items():
+            loop = self._loop(p, approx, horizon, adaptive, **options)
             res = loop.run(np.array([p["x0"]]), x_ref, max(n_steps // loop.M, 1))
             compile_s += res.compile_s
             run_s += res.run_s
@@ -189,12 +197,22 @@ class LtiRhc(Experiment):
         says_h = ("in contrast to the traditional RHC, in which decreasing horizon length improves the "
                   "tracking precision, in my case some increase in the horizon length improves the precision")
         a = [m[f"sweep-adaptive-under-N{n}"]["rms_opt"] for n in sweep]
+        r = [m[f"sweep-adaptive-restarted-under-N{n}"]["rms_opt"] for n in sweep]
         c = [m[f"sweep-classic-under-N{n}"]["rms_opt"] for n in sweep]
-        out.append(claim(
-            "adaptive-longer-horizon-more-precise",
-            f"adaptive RHC: the longest horizon (N={sweep[-1]}) tracks x_opt more precisely than the shortest (N={sweep[0]}); measured: RMS(N={sweep[0]})/RMS(N={sweep[-1]})",
-            "Chapter 2 introduction", says_h, ratio(a[0], a[-1]), ">", 1.0,
-            note="RMS(x_opt - x) by horizon: " + ", ".join(f"N={n}: {v:.3g} m" for n, v in zip(sweep, a))))
+        t_on = params["sweep_adaptive_from_s"]
+        for cid, label, v, other in (
+                ("adaptive-longer-horizon-more-precise", "the adaptive state carried over horizon boundaries", a,
+                 "restarted at every horizon start (the other convention: claim adaptive-longer-horizon-more-precise-restarted)"),
+                ("adaptive-longer-horizon-more-precise-restarted", "the adaptive state restarted at every horizon start", r,
+                 "carried over the boundaries (claim adaptive-longer-horizon-more-precise)")):
+            out.append(claim(
+                cid,
+                f"adaptive RHC ({label}; adaptivity on from t = {t_on:g} s for every N): the longest horizon "
+                f"(N={sweep[-1]}) tracks x_opt more precisely than the shortest (N={sweep[0]}); "
+                f"measured: RMS(N={sweep[0]})/RMS(N={sweep[-1]})",
+                "Chapter 2 introduction", says_h, ratio(v[0], v[-1]), ">", 1.0,
+                note="RMS(x_opt - x) by horizon: " + ", ".join(f"N={n}: {x:.3g} m" for n, x in zip(sweep, v))
+                     + f"; the thesis does not say whether its adaptive state was carried over or {other}"))
         out.append(claim(
             "classic-shorter-horizon-more-precise",
             f"classic RHC: the shortest horizon (N={sweep[0]}) tracks x_opt more precisely than the longest (N={sweep[-1]}); measured: RMS(N={sweep[-1]})/RMS(N={sweep[0]})",
