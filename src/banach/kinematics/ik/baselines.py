@@ -9,6 +9,7 @@ import jax.numpy as jnp
 from ..._checks import as_f64, checker, positive
 from .base import DEFAULT_TOL, AbstractIKSolver, tolerance
 from .execution import AbstractExecution, default_execution
+from .limits import check_bounds, limits_option, project
 from .linalg import all_finite, dls_direction, spd_solve, tree_where
 from .problem import (
     IKProblem,
@@ -22,22 +23,41 @@ from .problem import (
 __all__ = ["DampedLeastSquares", "LevenbergMarquardt", "PseudoInverse"]
 
 
+def _limited(solver, problem, q):
+    """q projected onto the joint limits with ``limits="clip"``, q itself with ``"none"``."""
+    return q if solver.limits == "none" else project(problem.kinematics, q)
+
+
+def _limits_field(where):
+    return eqx.field(static=True, default="none", kw_only=True, converter=limits_option(where))
+
+
 class _Plain(AbstractIKSolver):
     """The common part of the solvers whose state is q and its pose alone (``aux = ()``): each
-    inner step evaluates the model's Jacobian at q and the pose at the new q."""
+    inner step evaluates the model's Jacobian at q and the pose at the new q. With
+    ``limits="clip"`` the start and every new q are projected onto the joint limits."""
 
     def check(self, problem, q0):
-        return check_problem(type(self).__name__, problem.kinematics, q0, problem.target, True)
+        n, m = check_problem(type(self).__name__, problem.kinematics, q0, problem.target, True)
+        check_bounds(type(self).__name__, self.limits, problem.kinematics, n)
+        return n, m
 
     def init(self, problem, ctx, q0):
+        q0 = _limited(self, problem, q0)
         return start_state(problem, q0, problem.kinematics.pose(q0), (), check_aux=False)
 
     def retarget(self, problem, state):
         return new_point(problem, state, state.aux)
 
     def move_to(self, problem, state, q):
+        q = _limited(self, problem, q)
         return new_point(problem, eqx.tree_at(lambda s: (s.q, s.x), state, (q, problem.kinematics.pose(q))),
                          state.aux)
+
+    def moved(self, problem, state, q):
+        """The state after the inner step to q (projected with ``limits="clip"``)."""
+        q = _limited(self, problem, q)
+        return moved_state(problem, state, q, problem.kinematics.pose(q), (), checked=False)
 
     def finish(self, problem, ctx, state):
         return state
@@ -56,12 +76,16 @@ class PseudoInverse(_Plain):
     away from a singularity; near a singularity the step grows like 1/σ_min until σ_min drops
     below rcond·s_max — the classical failure the FPT solvers avoid. Undamped Gauss–Newton:
     quadratic convergence at regular solutions.
+
+    ``limits="clip"``: q ← P(q − J⁺·r), P the projection onto the joint limits
+    (:mod:`banach.kinematics.ik.limits`); the start is projected too. Default ``"none"``.
     """
 
     rcond: jax.Array = eqx.field(converter=checker("PseudoInverse", "rcond", lambda v: v >= 0, "a number >= 0",
                                                    convert=as_f64), default=1e-10)
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
+    limits: str = _limits_field("PseudoInverse")
 
     def step(self, problem, ctx, state):
         J = problem.kinematics.jacobian(state.q)
@@ -69,7 +93,7 @@ class PseudoInverse(_Plain):
         keep = s > self.rcond * s[0]
         s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
         q = state.q - Vt.T @ (s_inv * (U.T @ (state.x - problem.target)))
-        return moved_state(problem, state, q, problem.kinematics.pose(q), (), checked=False)
+        return self.moved(problem, state, q)
 
 
 class DampedLeastSquares(_Plain):
@@ -79,17 +103,21 @@ class DampedLeastSquares(_Plain):
     The fixed point is still f(q) = x_target (Jᵀr = 0), reached linearly with the rate
     μ/(σ_min² + μ); at a singularity the step stays bounded (≤ ‖r‖/(2√μ)). μ is in the units of
     JᵀJ (m² for position rows); default 1e-4.
+
+    ``limits="clip"``: q ← P(q + Δq), P the projection onto the joint limits
+    (:mod:`banach.kinematics.ik.limits`); the start is projected too. Default ``"none"``.
     """
 
     damping: jax.Array = eqx.field(converter=checker("DampedLeastSquares", "damping", positive, "a number > 0",
                                                      convert=as_f64), default=1e-4)
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
+    limits: str = _limits_field("DampedLeastSquares")
 
     def step(self, problem, ctx, state):
         J = problem.kinematics.jacobian(state.q)
         q = state.q + dls_direction(J, state.x - problem.target, self.damping)
-        return moved_state(problem, state, q, problem.kinematics.pose(q), (), checked=False)
+        return self.moved(problem, state, q)
 
 
 class _LMData(eqx.Module):
@@ -119,17 +147,32 @@ class LevenbergMarquardt(AbstractIKSolver):
 
     A trial is accepted only where q_new, x_new and J_new are finite, and μ, ν stay clipped: a
     finite state stays finite, so the whole state is checked once, at the start.
+
+    ``limits="clip"`` (projected LM; default ``"none"``): the start is projected onto the joint
+    limits, and the trial point is q_new = P(q + Δq), P the projection
+    (:mod:`banach.kinematics.ik.limits`); the gain ratio uses the predicted decrease of the step
+    actually taken, d = q_new − q: pred = ‖r‖² − ‖r + Jd‖² = −2dᵀJᵀr − dᵀJᵀJd (equal to the
+    formula above where nothing is clipped). So every iterate lies within the limits and the
+    residual still never increases. A step whose projection vanishes (a joint at its limit and
+    the step pushing outward) is rejected and μ grows: the step turns towards −Jᵀr, whose
+    projection moves the free joints. At a point where the projected gradient vanishes the
+    solve stalls (a local solution on the boundary): random restarts
+    (:func:`banach.kinematics.ik.solve_with_restarts`) are the remedy.
     """
 
     tau: jax.Array = eqx.field(converter=checker("LevenbergMarquardt", "tau", positive, "a number > 0",
                                                  convert=as_f64), default=1e-3)
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
+    limits: str = _limits_field("LevenbergMarquardt")
 
     def check(self, problem, q0):
-        return check_problem("LevenbergMarquardt", problem.kinematics, q0, problem.target, True)
+        n, m = check_problem("LevenbergMarquardt", problem.kinematics, q0, problem.target, True)
+        check_bounds("LevenbergMarquardt", self.limits, problem.kinematics, n)
+        return n, m
 
     def init(self, problem, ctx, q0):
+        q0 = _limited(self, problem, q0)
         x, J = problem.kinematics.pose_and_jacobian(q0)
         mu = self.tau * jnp.max(jnp.sum(J * J, axis=0))
         return start_state(problem, q0, x, _LMData(mu, jnp.asarray(2.0, q0.dtype), self.execution.carry_jacobian(J)),
@@ -139,6 +182,7 @@ class LevenbergMarquardt(AbstractIKSolver):
         return new_point(problem, state, eqx.tree_at(lambda a: a.nu, state.aux, jnp.asarray(2.0, state.q.dtype)))
 
     def move_to(self, problem, state, q):
+        q = _limited(self, problem, q)
         x, J = problem.kinematics.pose_and_jacobian(q)
         moved = eqx.tree_at(lambda s: (s.q, s.x), state, (q, x))
         return new_point(problem, moved, eqx.tree_at(lambda a: a.J, state.aux, self.execution.carry_jacobian(J)))
@@ -156,11 +200,17 @@ class LevenbergMarquardt(AbstractIKSolver):
         n = state.q.shape[0]
         dq = -spd_solve(JtJ + mu * jnp.eye(n, dtype=r.dtype), g)
         q_new = state.q + dq
+        if self.limits != "none":
+            q_new = _limited(self, problem, q_new)
+            dq = q_new - state.q
         x_new, J_new = problem.kinematics.pose_and_jacobian(q_new)
         J_new = self.execution.carry_jacobian(J_new)
         r_new = x_new - problem.target
         actual = jnp.sum(r * r) - jnp.sum(r_new * r_new)
-        pred = jnp.sum(dq * (mu * dq - g))  # = ‖r‖² − ‖r + JΔq‖² ≥ 0
+        if self.limits == "none":
+            pred = jnp.sum(dq * (mu * dq - g))  # = ‖r‖² − ‖r + JΔq‖² ≥ 0
+        else:  # the projected step: no longer the LM equation's solution
+            pred = -(2.0 * jnp.sum(dq * g) + dq @ (JtJ @ dq))
         rho = actual / jnp.where(pred > 0, pred, 1.0)
         # ρ > 0 (not NaN, not −inf) needs a finite ``actual``, hence a finite x_new (it holds
         # ‖x_new − x_target‖²), and pred > 0 with ρ > 0 a finite ``pred``, hence a finite Δq:

@@ -30,6 +30,7 @@ from ...solve import AbstractFixedPointIteration
 from ..lie import rotation_angle
 from .base import DEFAULT_TOL, AbstractIKSolver, tolerance
 from .execution import AbstractExecution, default_execution
+from .limits import check_bounds, limits_option, project
 from .linalg import all_finite, tree_where
 from .problem import check_problem, moved_state, new_point, start_state
 
@@ -90,35 +91,50 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
 
         problem = IKProblem(kinematics, x_target)
         q, report = iterate(Anderson(FPTJacobianTranspose(A, tol=1e-8)), problem, q0, q0, max_steps=1000)
+
+    ``limits="clip"`` (default ``"none"``): the map is P∘G, P the projection onto the joint limits
+    (:mod:`banach.kinematics.ik.limits`) — a fixed point of P∘G inside the box is one of G —, and
+    the start and every point ``restart`` receives (an Anderson mix may leave the box) are
+    projected too.
     """
 
     A: jax.Array = eqx.field(converter=_A, default=-1.0)
     phi: Phi = phi_atanh
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
+    limits: str = eqx.field(static=True, default="none", kw_only=True,
+                            converter=limits_option("FPTJacobianTranspose"))
+
+    def _limited(self, problem, q):
+        return q if self.limits == "none" else project(problem.kinematics, q)
 
     def check(self, problem, q0):
-        return check_problem("FPTJacobianTranspose", problem.kinematics, q0, problem.target, True)
+        n, m = check_problem("FPTJacobianTranspose", problem.kinematics, q0, problem.target, True)
+        check_bounds("FPTJacobianTranspose", self.limits, problem.kinematics, n)
+        return n, m
 
     def init(self, problem, ctx, q0):
+        q0 = self._limited(problem, q0)
         return start_state(problem, q0, problem.kinematics.pose(q0), (), check_aux=False)
 
     def map(self, problem, ctx, state):
-        """G(q) = q + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖, h = J(q)ᵀ(f(q) − x_target)."""
-        return dineva_jt_step(state.q, state.x - problem.target, problem.kinematics.jacobian(state.q), self.A,
-                              self.phi)
+        """G(q) = q + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖, h = J(q)ᵀ(f(q) − x_target) (P∘G with
+        ``limits="clip"``)."""
+        return self._limited(problem, dineva_jt_step(state.q, state.x - problem.target,
+                                                     problem.kinematics.jacobian(state.q), self.A, self.phi))
 
     def point(self, state):
         return state.q
 
     def restart(self, problem, ctx, state, z):
+        z = self._limited(problem, z)
         return moved_state(problem, state, z, problem.kinematics.pose(z), (), checked=False)
 
     def retarget(self, problem, state):
         return new_point(problem, state, ())
 
     def move_to(self, problem, state, q):
-        return _plain_move(problem, state, q)
+        return _plain_move(problem, state, self._limited(problem, q))
 
     def finish(self, problem, ctx, state):
         return state
