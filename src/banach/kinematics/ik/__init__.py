@@ -30,10 +30,18 @@ point and the largest inner joint step (max-abs and 2-norm), the inner iteration
 :class:`banach.solve.Result` status, the σ changes (σ solver), the abstract-rotation angles
 (adaptive solver) and the divergence flag.
 
-Modules: :mod:`.kinematics` (the kinematics interface), :mod:`.problem` (problem, state, report,
-pose errors), :mod:`.base` (the solver interface, ``solve`` and ``track``), :mod:`.baselines`
-(pinv, DLS, LM), :mod:`.fixed_point` (the FPT solvers, :func:`suggest_A`), :mod:`.execution` (the
-execution strategies), :mod:`.linalg` (the small dense algebra of the loops).
+Joint limits: PseudoInverse, DampedLeastSquares, LevenbergMarquardt and FPTJacobianTranspose take
+``limits="clip"`` (default ``"none"``): every iterate is projected onto the kinematics' box
+``bounds()`` (:mod:`.limits`). Global solves: :func:`solve_with_restarts` (one pose, random starts
+within the limits in one batched call) and :func:`solve_batch_with_restarts` (many poses, each
+restarted while unsolved) keep the first start that converged within the limits.
+
+Modules: :mod:`.kinematics` (the kinematics interface), :mod:`.limits` (the ``limits`` option:
+joint limits enforced by projection), :mod:`.restarts` (random restarts for global solves),
+:mod:`.problem` (problem, state, report, pose errors), :mod:`.base` (the solver interface,
+``solve`` and ``track``), :mod:`.baselines` (pinv, DLS, LM), :mod:`.fixed_point` (the FPT
+solvers, :func:`suggest_A`), :mod:`.execution` (the execution strategies), :mod:`.linalg` (the
+small dense algebra of the loops).
 """
 
 from .base import DEFAULT_TOL, AbstractIKSolver
@@ -52,10 +60,13 @@ from .fixed_point import (
     suggest_A,
 )
 from .kinematics import AbstractKinematics, ChainKinematics, Functions
+from .limits import LIMITS, project, within_limits
 from .problem import IKProblem, IKReport, IKState, orientation_error, pose_errors
+from .restarts import RestartInfo, random_starts, solve_batch_with_restarts, solve_with_restarts
 
 __all__ = [
     "DEFAULT_TOL",
+    "LIMITS",
     "SMALL_BYTES",
     "AbstractExecution",
     "AbstractIKSolver",
@@ -71,10 +82,16 @@ __all__ = [
     "LevenbergMarquardt",
     "Plain",
     "PseudoInverse",
+    "RestartInfo",
     "SequentialCPU",
     "SigmaJacobianFree",
     "default_execution",
     "orientation_error",
     "pose_errors",
+    "project",
+    "random_starts",
+    "solve_batch_with_restarts",
+    "solve_with_restarts",
     "suggest_A",
+    "within_limits",
 ]

@@ -78,7 +78,10 @@ class PseudoInverse(_Plain):
     quadratic convergence at regular solutions.
 
     ``limits="clip"``: q ← P(q − J⁺·r), P the projection onto the joint limits
-    (:mod:`banach.kinematics.ik.limits`); the start is projected too. Default ``"none"``.
+    (:mod:`banach.kinematics.ik.limits`); the start is projected too. Default ``"none"``. The
+    projected Gauss–Newton step is no descent step in general: far from a solution the iteration
+    can stall at the boundary (use :class:`LevenbergMarquardt`, whose projected steps are judged
+    by their decrease).
     """
 
     rcond: jax.Array = eqx.field(converter=checker("PseudoInverse", "rcond", lambda v: v >= 0, "a number >= 0",
@@ -105,7 +108,9 @@ class DampedLeastSquares(_Plain):
     JᵀJ (m² for position rows); default 1e-4.
 
     ``limits="clip"``: q ← P(q + Δq), P the projection onto the joint limits
-    (:mod:`banach.kinematics.ik.limits`); the start is projected too. Default ``"none"``.
+    (:mod:`banach.kinematics.ik.limits`); the start is projected too. Default ``"none"``. As
+    for :class:`PseudoInverse`, the projected step need not decrease the residual, and the
+    iteration can stall at the boundary far from a solution.
     """
 
     damping: jax.Array = eqx.field(converter=checker("DampedLeastSquares", "damping", positive, "a number > 0",
