@@ -30,6 +30,20 @@ over the targets in one call against a Python loop of the same jitted single sol
 position error ≤ 1e-6 m and orientation error ≤ 1e-6 rad. Reported: poses per second, success
 rate, ratio vmap/loop.
 
+Global solves within the joint limits (``ik-restarts-panda-lm``, issue 14 §2): 1000 random
+reachable Panda poses (the output at joints uniform within the limits, seed 1), solved by
+``solve_batch_with_restarts`` with LM ``limits="clip"`` (tol 1e-8, at most 30 iterations per
+start, at most 50 starts: the ready pose first, then uniform within the limits; key 0), batched
+over the targets, each restarted while unsolved. Success = position error ≤ 1e-6 m, orientation
+error ≤ 1e-6 rad (recomputed from the returned q) and every joint within its limits. Reported:
+µs per pose (wall, median; the CPU time in ``extra``), success rate, mean starts used. Reference:
+roboticstoolbox's C++ ``ik_LM`` (``ETS.ik_LM``, ``joint_limits=True``, its random restarts:
+``ilimit`` 30, ``slimit`` 100, on rtb's own ``models.ETS.Panda`` with the same joint limits, its
+targets its own pose at the same joint vectors) when ``roboticstoolbox`` imports, one pose after
+the other in the same process: at its default ``tol=1e-6`` (on its E = ½eᵀWe, which lets
+position errors ≈ 1e-3 m pass) and at ``tol=1e-12`` (≈ our 1e-6 criterion), both scored by our
+criterion; else the issue's published 276 µs/pose and 100 % (not measured here).
+
 Anderson acceleration of FPT-Jᵀ (``ik-anderson-panda``): the Panda trajectory above, every waypoint
 solved to ‖f(q) − x‖ ≤ 1e-6 (hence position error ≤ 1e-6 m) from the previous waypoint's result,
 by plain FPT-Jᵀ (A from ``suggest_A`` at the ready pose, φ_atanh) and by
@@ -71,6 +85,10 @@ BATCH = 1000
 ANDERSON_TOL = 1e-6
 ANDERSON_BUDGET = 5000
 ANDERSON_MEMORY = 5
+RESTART_TOL = 1e-8
+RESTART_ITER = 30
+RESTARTS = 50
+RTB_RESTARTS_US = 276.0
 
 
 def trajectory(chain, q0, waypoints=WAYPOINTS):
@@ -219,6 +237,81 @@ def batch(repeat):
                "reference_ms": t_l * 1e3})]
 
 
+def _rtb_ik(q_rand, lo, hi, repeat):
+    """roboticstoolbox's C++ ``ik_LM`` with restarts on the poses of ``q_rand``, or None when
+    roboticstoolbox does not import: {tol: (µs per pose, success by our criterion, rtb's own
+    success, mean searches)}."""
+    try:
+        import roboticstoolbox as rtb
+    except ImportError:
+        return None
+    from banach.kinematics.lie import geodesic_angle
+
+    ets = rtb.models.ETS.Panda().ets()
+    ets.qlim = np.array([lo, hi])
+    targets = [ets.eval(q) for q in q_rand]
+    out = {}
+    for tol in (1e-6, 1e-12):
+        def loop(tol=tol):
+            return [ets.ik_LM(T, tol=tol, ilimit=30, slimit=100, joint_limits=True) for T in targets]
+
+        sols = loop()
+        t = measure({"rtb": loop}, max(1, repeat // 2), min_sample_s=0.05)["rtb"]["median_s"]
+        ok = []
+        for T, sol in zip(targets, sols):
+            Tq = ets.eval(sol.q)
+            ori = float(geodesic_angle(jnp.asarray(T[:3, :3]), jnp.asarray(Tq[:3, :3])))
+            ok.append(bool(sol.success) and np.linalg.norm(Tq[:3, 3] - T[:3, 3]) <= PRECISION
+                      and ori <= PRECISION and bool(np.all((sol.q >= lo) & (sol.q <= hi))))
+        out[tol] = (t / len(targets) * 1e6, float(np.mean(ok)), float(np.mean([s.success for s in sols])),
+                    float(np.mean([s.searches for s in sols])))
+    return out
+
+
+def restarts(repeat):
+    chain = panda()
+    lo, hi = np.asarray(chain.lower), np.asarray(chain.upper)
+    q_rand = np.random.default_rng(1).uniform(lo, hi, (BATCH, 7))
+    xs = jax.vmap(chain.output)(jnp.asarray(q_rand))
+    kin = ik.ChainKinematics(chain)
+    solver = ik.LevenbergMarquardt(tol=RESTART_TOL, limits="clip")
+
+    def solve():
+        return ik.solve_batch_with_restarts(solver, kin, xs, jax.random.key(0), RESTARTS, RESTART_ITER,
+                                            q0=PANDA_READY)
+
+    q, _, info = solve()  # compile every round size + accuracy
+    pos, ori = jax.vmap(ik.pose_errors)(jax.vmap(chain.output)(q), xs)
+    inside = np.all((np.asarray(q) >= lo) & (np.asarray(q) <= hi), axis=1)
+    pose_ok = (np.asarray(pos) <= PRECISION) & (np.asarray(ori) <= PRECISION)
+    ok = pose_ok & inside
+    t = measure({"banach": lambda: jax.block_until_ready(solve()[0])}, max(1, repeat // 2),
+                min_sample_s=0.05)["banach"]["median_s"]
+    cpu = cpu_seconds(lambda: jax.block_until_ready(solve()[0]), max(1, repeat // 2))
+    us = t / BATCH * 1e6
+    rtb_runs = _rtb_ik(q_rand, lo, hi, repeat)
+    if rtb_runs is None:
+        ref_us, ref = RTB_RESTARTS_US, f"rtb C++ ik_LM with restarts ({RTB_RESTARTS_US:g} us/pose, 100 %: issue 14, not measured here)"
+        rtb_text = "roboticstoolbox not importable: reference not measured here"
+    else:
+        ref_us = rtb_runs[1e-12][0]
+        ref = "rtb C++ ik_LM with restarts, tol 1e-12, same process"
+        rtb_text = "; ".join(f"rtb tol {tol:g}: {u:.3g} us/pose, success (ours) {s:.3f}, rtb's own {o:.3f}, "
+                             f"{n:.2f} searches" for tol, (u, s, o, n) in rtb_runs.items())
+    return [Result(
+        "ik-restarts-panda-lm", us, "us/pose", ref, ref_us / us,
+        target=">= 0.99 within limits, faster per pose than rtb with restarts",
+        target_met=bool(ok.mean() >= 0.99 and us < ref_us),
+        note=(f"success within limits (pos <= 1e-6 m, ori <= 1e-6 rad, every joint in its limits) {ok.mean():.3f} "
+              f"of {BATCH} random poses (pose alone {pose_ok.mean():.3f}); LM limits='clip', tol {RESTART_TOL:g}, "
+              f"<= {RESTART_ITER} it per start, <= {RESTARTS} starts (ready pose first), mean starts "
+              f"{float(np.mean(info.restarts)):.2f}, max {int(np.max(info.restarts))}; cpu {cpu / BATCH * 1e6:.3g} us/pose; "
+              + rtb_text),
+        extra={"success_rate": float(ok.mean()), "pose_success_rate": float(pose_ok.mean()),
+               "mean_restarts": float(np.mean(info.restarts)), "cpu_us_per_pose": cpu / BATCH * 1e6,
+               "rtb": None if rtb_runs is None else {f"{k:g}": v for k, v in rtb_runs.items()}})]
+
+
 def waypoint_solves(solver, kinematics, q_ini, xs, budget):
     """Every waypoint of ``xs`` solved by ``solver`` (any iteration on the IK protocol, e.g.
     ``Anderson(FPTJacobianTranspose(...))``) from the previous waypoint's result, in one
@@ -276,5 +369,6 @@ def run(repeat: int) -> list[Result]:
     rows = work_precision("8axis", eight_axis_canonical(), Q_INI_8AXIS, repeat)
     rows += work_precision("panda", panda(), PANDA_READY, repeat)
     rows += batch(repeat)
+    rows += restarts(repeat)
     rows += anderson(repeat)
     return rows
