@@ -197,11 +197,16 @@ def work_precision(arm, chain, q0, repeat):
     return rows
 
 
+def random_poses(chain, seed):
+    """(joints (BATCH, n) uniform within the chain's limits, their outputs (BATCH, 12))."""
+    lo, hi = np.asarray(chain.lower), np.asarray(chain.upper)
+    q_rand = np.random.default_rng(seed).uniform(lo, hi, (BATCH, lo.size))
+    return q_rand, jax.vmap(chain.output)(jnp.asarray(q_rand))
+
+
 def batch(repeat):
     chain = panda()
-    lo, hi = np.asarray(chain.lower), np.asarray(chain.upper)
-    q_rand = np.random.default_rng(0).uniform(lo, hi, (BATCH, 7))
-    xs = jax.vmap(chain.output)(jnp.asarray(q_rand))
+    _, xs = random_poses(chain, 0)
     solver = ik.LevenbergMarquardt(tol=1e-9)
     kin = ik.ChainKinematics(chain)
     q0 = jnp.asarray(PANDA_READY)
@@ -271,8 +276,7 @@ def _rtb_ik(q_rand, lo, hi, repeat):
 def restarts(repeat):
     chain = panda()
     lo, hi = np.asarray(chain.lower), np.asarray(chain.upper)
-    q_rand = np.random.default_rng(1).uniform(lo, hi, (BATCH, 7))
-    xs = jax.vmap(chain.output)(jnp.asarray(q_rand))
+    q_rand, xs = random_poses(chain, 1)
     kin = ik.ChainKinematics(chain)
     solver = ik.LevenbergMarquardt(tol=RESTART_TOL, limits="clip")
 
