@@ -26,6 +26,7 @@ run: $(STAMP)
 # the slow full-mode claim tests are `make test-full`
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/python -m pytest -q -n 2 -m "not slow" --durations=15
 
 test-full: $(STAMP)

@@ -155,14 +155,19 @@ def run(repeat: int) -> list[Result]:
     t = np.arange(STEPS + 2) * DT
     x_nom = 0.5 * np.sin(2.0 * t)[:, None]
     nominal = nominal_derivatives(x_nom, DT, 2)  # (T, 3, 1)
-    controller = AdaptiveController(VDP_APPROX, TrackingLaw(LAMBDA, order=2, integral=True),
-                                    RFPT(K_C, B_C, A_C))
+    controller = AdaptiveController(
+        VDP_APPROX, TrackingLaw(LAMBDA, order=2, integral=True), RFPT(K_C, B_C, A_C)
+    )
     x0 = jnp.asarray(X0, dtype=jnp.float64)
 
     # the references return the states only, so banach does too (XLA then drops the unused
     # per-step records); the run with every record is reported as an extra column
-    sim = blocked(jax.jit(lambda nom, x0: simulate_tracking(controller, VDP_EXACT, x0, nom, DT)[:1]))
-    sim_records = blocked(jax.jit(lambda nom, x0: simulate_tracking(controller, VDP_EXACT, x0, nom, DT)))
+    sim = blocked(
+        jax.jit(lambda nom, x0: simulate_tracking(controller, VDP_EXACT, x0, nom, DT)[:1])
+    )
+    sim_records = blocked(
+        jax.jit(lambda nom, x0: simulate_tracking(controller, VDP_EXACT, x0, nom, DT))
+    )
     sim_args = blocked(eqx.filter_jit(simulate_tracking))
 
     nom_np = np.ascontiguousarray(np.asarray(nominal)[:, :, 0])
@@ -189,7 +194,9 @@ def run(repeat: int) -> list[Result]:
     qs, qds = python_loop(nom_list, *args)
     diff_py = float(np.max(np.abs(x_banach - np.column_stack([qs, qds]))))
     diff_nb = float(np.max(np.abs(x_banach - numba_loop(nom_np, *args)))) if numba_loop else None
-    track_err = float(np.max(np.abs(x_banach[-STEPS // 10:, 0] - x_nom[STEPS - STEPS // 10 + 1:STEPS + 1, 0])))
+    track_err = float(
+        np.max(np.abs(x_banach[-STEPS // 10 :, 0] - x_nom[STEPS - STEPS // 10 + 1 : STEPS + 1, 0]))
+    )
 
     tb = times["banach"]["median_s"]
     common = {
@@ -198,7 +205,9 @@ def run(repeat: int) -> list[Result]:
         "banach_with_records_ms": ms(times["banach_records"]["median_s"]),
         "banach_modules_as_args_ms": ms(times["banach_args"]["median_s"]),
         "diagnostic_scalar_scan_ms": ms(times["scalar_scan"]["median_s"]),
-        "diagnostic_scalar_scan_max_abs_x_diff": float(np.max(np.abs(x_banach - np.asarray(scan(nom_scan, q0, qd0))))),
+        "diagnostic_scalar_scan_max_abs_x_diff": float(
+            np.max(np.abs(x_banach - np.asarray(scan(nom_scan, q0, qd0))))
+        ),
         "ns_per_step": tb / STEPS * 1e9,
         "steps": STEPS,
         "repeat": repeat,
@@ -206,23 +215,61 @@ def run(repeat: int) -> list[Result]:
     }
     ok_py = diff_py <= TOL
     r_py = times["python"]["median_s"] / tb
-    out = [Result(
-        NAME, ms(tb), "ms", "plain Python floats, same arithmetic", r_py,
-        target=f">= {TARGET:g}", target_met=target_met(r_py, TARGET, ok_py),
-        note="" if ok_py else f"ACCURACY CHECK FAILED: max|dx| = {diff_py:.3g} > {TOL:g}",
-        extra=common | {"reference_ms": ms(times["python"]["median_s"]),
-                        "reference_spread_ms": [ms(times["python"]["min_s"]), ms(times["python"]["max_s"])],
-                        "max_abs_x_diff": diff_py, "accuracy_tol": TOL, "accuracy_ok": ok_py})]
+    out = [
+        Result(
+            NAME,
+            ms(tb),
+            "ms",
+            "plain Python floats, same arithmetic",
+            r_py,
+            target=f">= {TARGET:g}",
+            target_met=target_met(r_py, TARGET, ok_py),
+            note="" if ok_py else f"ACCURACY CHECK FAILED: max|dx| = {diff_py:.3g} > {TOL:g}",
+            extra=common
+            | {
+                "reference_ms": ms(times["python"]["median_s"]),
+                "reference_spread_ms": [ms(times["python"]["min_s"]), ms(times["python"]["max_s"])],
+                "max_abs_x_diff": diff_py,
+                "accuracy_tol": TOL,
+                "accuracy_ok": ok_py,
+            },
+        )
+    ]
     if numba_loop is None:
-        out.append(Result(NAME + "/numba", ms(tb), "ms", "numba @njit loop", None,
-                          note="skipped: numba is not installed (pip install numba)", extra=common))
+        out.append(
+            Result(
+                NAME + "/numba",
+                ms(tb),
+                "ms",
+                "numba @njit loop",
+                None,
+                note="skipped: numba is not installed (pip install numba)",
+                extra=common,
+            )
+        )
     else:
         ok_nb = diff_nb <= TOL
-        out.append(Result(
-            NAME + "/numba", ms(tb), "ms", f"numba {numba_version} @njit loop (serial-latency limit)",
-            times["numba"]["median_s"] / tb, target=None, target_met=None,
-            note="" if ok_nb else f"ACCURACY CHECK FAILED: max|dx| = {diff_nb:.3g} > {TOL:g}",
-            extra=common | {"reference_ms": ms(times["numba"]["median_s"]),
-                            "reference_spread_ms": [ms(times["numba"]["min_s"]), ms(times["numba"]["max_s"])],
-                            "max_abs_x_diff": diff_nb, "accuracy_tol": TOL, "accuracy_ok": ok_nb}))
+        out.append(
+            Result(
+                NAME + "/numba",
+                ms(tb),
+                "ms",
+                f"numba {numba_version} @njit loop (serial-latency limit)",
+                times["numba"]["median_s"] / tb,
+                target=None,
+                target_met=None,
+                note="" if ok_nb else f"ACCURACY CHECK FAILED: max|dx| = {diff_nb:.3g} > {TOL:g}",
+                extra=common
+                | {
+                    "reference_ms": ms(times["numba"]["median_s"]),
+                    "reference_spread_ms": [
+                        ms(times["numba"]["min_s"]),
+                        ms(times["numba"]["max_s"]),
+                    ],
+                    "max_abs_x_diff": diff_nb,
+                    "accuracy_tol": TOL,
+                    "accuracy_ok": ok_nb,
+                },
+            )
+        )
     return out

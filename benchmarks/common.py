@@ -29,8 +29,9 @@ def blocked(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapped
 
 
-def measure(fns: dict[str, Callable[[], Any]], repeat: int, min_sample_s: float = 0.05,
-            warmup: int = 1) -> dict[str, dict]:
+def measure(
+    fns: dict[str, Callable[[], Any]], repeat: int, min_sample_s: float = 0.05, warmup: int = 1
+) -> dict[str, dict]:
     """Median seconds per call of each zero-argument function, timed alternately.
 
     Each function is first called ``warmup`` times (compilation, caches), then ``number`` calls
@@ -55,9 +56,16 @@ def measure(fns: dict[str, Callable[[], Any]], repeat: int, min_sample_s: float 
             for _ in range(n):
                 fn()
             samples[name].append((time.perf_counter() - t0) / n)
-    return {name: {"median_s": statistics.median(s), "min_s": min(s), "max_s": max(s),
-                   "number": number[name], "samples_s": s}
-            for name, s in samples.items()}
+    return {
+        name: {
+            "median_s": statistics.median(s),
+            "min_s": min(s),
+            "max_s": max(s),
+            "number": number[name],
+            "samples_s": s,
+        }
+        for name, s in samples.items()
+    }
 
 
 @dataclass

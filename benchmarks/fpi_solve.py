@@ -111,8 +111,11 @@ class Case:
         p = self.problem
         off = self.offset if offset is None else offset
         x0 = self.nominal[index] + np.array([off, dv])
-        return HorizonContext(jnp.float64(index * float(p.dt)), jnp.asarray(x0, dtype=jnp.float64),
-                              jnp.asarray(self.nominal[index: index + p.horizon + p.order, :1], dtype=jnp.float64))
+        return HorizonContext(
+            jnp.float64(index * float(p.dt)),
+            jnp.asarray(x0, dtype=jnp.float64),
+            jnp.asarray(self.nominal[index : index + p.horizon + p.order, :1], dtype=jnp.float64),
+        )
 
     def start(self, ctx: HorizonContext):
         p = self.problem
@@ -120,10 +123,14 @@ class Case:
         return p.join(p.shoot(v0, ctx), v0, jnp.zeros((p.horizon, p.n), dtype=jnp.float64))
 
     def jt(self, **kw):
-        return FPIJacobianTranspose(jnp.float64(self.A_opt), phi=self.phi, n_iter=kw.pop("n_iter", self.n_iter), **kw)
+        return FPIJacobianTranspose(
+            jnp.float64(self.A_opt), phi=self.phi, n_iter=kw.pop("n_iter", self.n_iter), **kw
+        )
 
     def sigma(self, **kw):
-        return FPISigma(jnp.float64(self.A_opt), phi=self.phi, n_iter=kw.pop("n_iter", self.n_iter), **kw)
+        return FPISigma(
+            jnp.float64(self.A_opt), phi=self.phi, n_iter=kw.pop("n_iter", self.n_iter), **kw
+        )
 
 
 def build_case(name: str) -> Case:
@@ -134,11 +141,18 @@ def build_case(name: str) -> Case:
     if name.startswith("vdp"):
         from banach.experiments.vdp_fpi_rhc import EXPERIMENT as VDP_FPI
         from banach.experiments.common import PHIS, generator_nominal
+
         if name == "vdp-G10":
             p = VDP_FPI.resolve({})
-            problem, A, n, src = VDP_FPI.problem(p), p["A_opt"], p["n_iter"], "vdp-fpi-rhc run aopt-1e-2"
+            problem, A, n, src = (
+                VDP_FPI.problem(p),
+                p["A_opt"],
+                p["n_iter"],
+                "vdp-fpi-rhc run aopt-1e-2",
+            )
         else:
             from banach.experiments.vdp_sigma_rhc import EXPERIMENT as VDP_SIGMA
+
             p = VDP_SIGMA.resolve({})
             N = p["horizon"] if name == "vdp-G12" else p["horizon_long"]
             problem = VDP_SIGMA.problem(p, N, 6.0, True)
@@ -149,12 +163,22 @@ def build_case(name: str) -> Case:
     if name == "duffing-G6":
         mod = importlib.import_module("banach.experiments.duffing_fpi_rhc")
         from banach.experiments.common import PHIS
+
         E = mod.EXPERIMENT
         p = E.resolve({})
         problem = E.problem(p, p["A_x_loose"], p["alpha_x_sharp"])
         nominal = E.nominal(p, T0_INDEX + BATCH * problem.horizon + problem.horizon + 4)
-        return Case(name, problem, nominal, -0.5 * p["A_x_loose"], p["u_ini"], p["A_opt"], p["n_iter"],
-                    PHIS[p["phi"]], "duffing-fpi-rhc run duffing-fast-loose-sharp")
+        return Case(
+            name,
+            problem,
+            nominal,
+            -0.5 * p["A_x_loose"],
+            p["u_ini"],
+            p["A_opt"],
+            p["n_iter"],
+            PHIS[p["phi"]],
+            "duffing-fpi-rhc run duffing-fast-loose-sharp",
+        )
     raise ValueError(f"case={name!r}: must be one of {', '.join(CASES)}")
 
 
@@ -172,14 +196,16 @@ class Slsqp:
         a, b, _ = problem.sizes
         N = problem.horizon
         lam0 = jnp.zeros((N, problem.n))
-        split = lambda w: (w[:a].reshape(N, problem.n), w[a:a + b].reshape(N, problem.n_u))
+        split = lambda w: (w[:a].reshape(N, problem.n), w[a : a + b].reshape(N, problem.n_u))
         full = lambda w: problem.join(*split(w), lam0)
         obj = lambda w: problem.objective(full(w), ctx)
         con = lambda w: jnp.ravel(problem.constraints(full(w), ctx))
 
         def gnorm(w):
             q, v = split(w)
-            return jnp.linalg.norm(problem.grad(problem.join(q, v, problem.multipliers(q, v, ctx)), ctx))
+            return jnp.linalg.norm(
+                problem.grad(problem.join(q, v, problem.multipliers(q, v, ctx)), ctx)
+            )
 
         self.fobj, self.fgrad = jax.jit(obj), jax.jit(jax.grad(obj))
         self.fcon, self.fjac, self.gnorm = jax.jit(con), jax.jit(jax.jacfwd(con)), jax.jit(gnorm)
@@ -188,15 +214,26 @@ class Slsqp:
             jax.block_until_ready(fn(self.w0))  # compile outside the timing
 
     def solve(self, maxiter: int, callback=None):
-        cons = {"type": "eq", "fun": lambda w: np.asarray(self.fcon(w)), "jac": lambda w: np.asarray(self.fjac(w))}
+        cons = {
+            "type": "eq",
+            "fun": lambda w: np.asarray(self.fcon(w)),
+            "jac": lambda w: np.asarray(self.fjac(w)),
+        }
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            return scipy.optimize.minimize(lambda w: float(self.fobj(w)), self.w0,
-                                           jac=lambda w: np.asarray(self.fgrad(w)), constraints=[cons],
-                                           method="SLSQP", callback=callback,
-                                           options={"ftol": SLSQP_FTOL, "maxiter": maxiter})
+            return scipy.optimize.minimize(
+                lambda w: float(self.fobj(w)),
+                self.w0,
+                jac=lambda w: np.asarray(self.fgrad(w)),
+                constraints=[cons],
+                method="SLSQP",
+                callback=callback,
+                options={"ftol": SLSQP_FTOL, "maxiter": maxiter},
+            )
 
-    def iterations_to(self, targets: dict[str, float]) -> tuple[dict[str, int | None], list[float], object]:
+    def iterations_to(
+        self, targets: dict[str, float]
+    ) -> tuple[dict[str, int | None], list[float], object]:
         """{key: first iteration (≥ 1) whose ‖∇Φ‖ ≤ target, or None}, the recorded norms, the result."""
         hist: list[float] = []
         lowest = min(targets.values())
@@ -207,7 +244,9 @@ class Slsqp:
                 raise StopIteration  # every target reached (SciPy ≥ 1.11 stops cleanly)
 
         res = self.solve(SLSQP_MAXITER, callback=record)
-        first = {k: next((i + 1 for i, g in enumerate(hist) if g <= t), None) for k, t in targets.items()}
+        first = {
+            k: next((i + 1 for i, g in enumerate(hist) if g <= t), None) for k, t in targets.items()
+        }
         return first, hist, res
 
 
@@ -220,27 +259,41 @@ def _reference(case: Case, gtol: float):
     the FPI's)."""
     if "reference" not in case._jitted:
         problem = case.problem
-        case._jitted["reference"] = blocked(jax.jit(
-            lambda ctx, z0, g: ReferenceNLP(max_iter=REF_MAX_ITER, gtol=g).solve(problem, ctx, z0)))
+        case._jitted["reference"] = blocked(
+            jax.jit(
+                lambda ctx, z0, g: ReferenceNLP(max_iter=REF_MAX_ITER, gtol=g).solve(
+                    problem, ctx, z0
+                )
+            )
+        )
     f, g = case._jitted["reference"], jnp.float64(gtol)
     return lambda ctx, z0: f(ctx, z0, g)
 
 
 def _report(rep) -> dict:
-    return {"iterations": int(rep.iterations), "status": STATUS_NAMES[int(rep.status)],
-            "grad_norm_first": float(rep.grad_norm_first), "grad_norm": float(rep.grad_norm),
-            "objective": float(rep.objective), "constraint_residual": float(rep.constraint_residual)}
+    return {
+        "iterations": int(rep.iterations),
+        "status": STATUS_NAMES[int(rep.status)],
+        "grad_norm_first": float(rep.grad_norm_first),
+        "grad_norm": float(rep.grad_norm),
+        "objective": float(rep.objective),
+        "constraint_residual": float(rep.constraint_residual),
+    }
 
 
-def solver_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sigma")) -> list[Result]:
+def solver_rows(
+    case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sigma")
+) -> list[Result]:
     """Rows of items 1 and 2 for one case (``forms``: which FPI solvers)."""
     problem = case.problem
     ctx = case.context()
     z0 = case.start(ctx)
     base = f"{NAME}/{case.name}"
     fpi = {k: v for k, v in (("jt", case.jt()), ("sigma", case.sigma())) if k in forms}
-    fpi_tol = {"jt": case.jt(n_iter=budget, tol=TOL, loop="while"),
-               "sigma": case.sigma(n_iter=budget, tol=TOL, loop="while")}
+    fpi_tol = {
+        "jt": case.jt(n_iter=budget, tol=TOL, loop="while"),
+        "sigma": case.sigma(n_iter=budget, tol=TOL, loop="while"),
+    }
     fpi_tol = {k: fpi_tol[k] for k in fpi}
     fns, reps = {}, {}
     for key, s in fpi.items():
@@ -263,46 +316,92 @@ def solver_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sig
             fns[f"slsqp_{key}"] = partial(sl.solve, k)
     times = measure(fns, repeat)
     t = {k: v["median_s"] for k, v in times.items()}
-    common = {"case": case.name, "source": case.source, "variables": problem.size, "repeat": repeat,
-              "A_opt": float(case.A_opt), "n_iter": case.n_iter, "offset": case.offset, "u_ini": case.u_ini,
-              "spread_ms": {k: [ms(v["min_s"]), ms(v["max_s"])] for k, v in times.items()}}
+    common = {
+        "case": case.name,
+        "source": case.source,
+        "variables": problem.size,
+        "repeat": repeat,
+        "A_opt": float(case.A_opt),
+        "n_iter": case.n_iter,
+        "offset": case.offset,
+        "u_ini": case.u_ini,
+        "spread_ms": {k: [ms(v["min_s"]), ms(v["max_s"])] for k, v in times.items()},
+    }
     labels = {"jt": "FPI-Jt", "sigma": "FPI-sigma"}
     out = []
 
     def ref_ok(key):
         r = reps[f"ref_{key}"]
-        return r["status"] == STATUS_NAMES[CONVERGED] and r["grad_norm"] <= targets[key] * (1 + 1e-9)
+        return r["status"] == STATUS_NAMES[CONVERGED] and r["grad_norm"] <= targets[key] * (
+            1 + 1e-9
+        )
 
     for key in fpi:
         rep, ref = reps[key], reps[f"ref_{key}"]
         ok = ref_ok(key)
-        note = (f"{labels[key]} {case.n_iter} it.: norm(gradPhi) {rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g} "
-                f"(residual {rep['constraint_residual']:.2g}); ReferenceNLP {ref['iterations']} Newton it. "
-                f"(from {ref['grad_norm_first']:.3g}, feasible start, adjoint multipliers)")
+        note = (
+            f"{labels[key]} {case.n_iter} it.: norm(gradPhi) {rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g} "
+            f"(residual {rep['constraint_residual']:.2g}); ReferenceNLP {ref['iterations']} Newton it. "
+            f"(from {ref['grad_norm_first']:.3g}, feasible start, adjoint multipliers)"
+        )
         if ref["iterations"] == 0:
             note += " - reached at the start point: the adjoint multipliers alone do better than the FPI budget"
         if not ok:
             note += f"; REFERENCE DID NOT REACH THE TARGET: {ref['status']}, norm(gradPhi) {ref['grad_norm']:.3g}"
         ratio = t[f"ref_{key}"] / t[key]
-        out.append(Result(f"{base}/{key}", ms(t[key]), "ms", "ReferenceNLP to the same norm(gradPhi)", ratio,
-                          target_met=None, note=note,
-                          extra=common | {"banach_ms": ms(t[key]), "reference_ms": ms(t[f"ref_{key}"]),
-                                          "banach_report": rep, "reference_report": ref, "target_grad_norm": targets[key],
-                                          "accuracy_ok": ok}))
+        out.append(
+            Result(
+                f"{base}/{key}",
+                ms(t[key]),
+                "ms",
+                "ReferenceNLP to the same norm(gradPhi)",
+                ratio,
+                target_met=None,
+                note=note,
+                extra=common
+                | {
+                    "banach_ms": ms(t[key]),
+                    "reference_ms": ms(t[f"ref_{key}"]),
+                    "banach_report": rep,
+                    "reference_report": ref,
+                    "target_grad_norm": targets[key],
+                    "accuracy_ok": ok,
+                },
+            )
+        )
         k = sl_first[key]
         if k is None:
-            out.append(Result(f"{base}/{key}-vs-slsqp", ms(t[key]), "ms", "SLSQP, same jitted derivatives", None,
-                              note=f"SLSQP did not reach norm(gradPhi) <= {targets[key]:.3g} in {len(sl_hist)} iterations "
-                                   f"(lowest {min(sl_hist, default=float('nan')):.3g}; {sl_res.message})",
-                              extra=common | {"banach_ms": ms(t[key]), "slsqp_history": sl_hist}))
+            out.append(
+                Result(
+                    f"{base}/{key}-vs-slsqp",
+                    ms(t[key]),
+                    "ms",
+                    "SLSQP, same jitted derivatives",
+                    None,
+                    note=f"SLSQP did not reach norm(gradPhi) <= {targets[key]:.3g} in {len(sl_hist)} iterations "
+                    f"(lowest {min(sl_hist, default=float('nan')):.3g}; {sl_res.message})",
+                    extra=common | {"banach_ms": ms(t[key]), "slsqp_history": sl_hist},
+                )
+            )
         else:
-            out.append(Result(f"{base}/{key}-vs-slsqp", ms(t[key]), "ms",
-                              f"scipy {scipy.__version__} SLSQP, same jitted derivatives, {k} it.",
-                              t[f"slsqp_{key}"] / t[key],
-                              note=f"SLSQP's iterate {k} is the first with norm(gradPhi) {sl_hist[k - 1]:.3g} <= "
-                                   f"{targets[key]:.3g} (adjoint multipliers, residual included)",
-                              extra=common | {"banach_ms": ms(t[key]), "reference_ms": ms(t[f"slsqp_{key}"]),
-                                              "reference_iterations": k, "reference_grad_norm": sl_hist[k - 1]}))
+            out.append(
+                Result(
+                    f"{base}/{key}-vs-slsqp",
+                    ms(t[key]),
+                    "ms",
+                    f"scipy {scipy.__version__} SLSQP, same jitted derivatives, {k} it.",
+                    t[f"slsqp_{key}"] / t[key],
+                    note=f"SLSQP's iterate {k} is the first with norm(gradPhi) {sl_hist[k - 1]:.3g} <= "
+                    f"{targets[key]:.3g} (adjoint multipliers, residual included)",
+                    extra=common
+                    | {
+                        "banach_ms": ms(t[key]),
+                        "reference_ms": ms(t[f"slsqp_{key}"]),
+                        "reference_iterations": k,
+                        "reference_grad_norm": sl_hist[k - 1],
+                    },
+                )
+            )
     # item 2: time to norm(gradPhi) <= TOL
     ref = reps["ref_tol"]
     ref_reached = ref_ok("tol")
@@ -312,27 +411,60 @@ def solver_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sig
         if reached:
             note = f"{labels[key]} reached {TOL:g} in {rep['iterations']} iterations"
         else:
-            note = (f"{labels[key]}: not reached in {budget} iterations ({rep['status']}; norm(gradPhi) "
-                    f"{rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g}); value = time of the {rep['iterations']} iterations")
+            note = (
+                f"{labels[key]}: not reached in {budget} iterations ({rep['status']}; norm(gradPhi) "
+                f"{rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g}); value = time of the {rep['iterations']} iterations"
+            )
         note += f"; ReferenceNLP: {ref['iterations']} Newton it., {ref['status']}, norm(gradPhi) {ref['grad_norm']:.2g}"
         ratio = t["ref_tol"] / t[f"{key}_tol"] if reached and ref_reached else None
-        out.append(Result(f"{base}/to-1e-6/{key}", ms(t[f"{key}_tol"]), "ms", f"ReferenceNLP to {TOL:g}", ratio,
-                          note=note, extra=common | {"banach_ms": ms(t[f"{key}_tol"]), "reference_ms": ms(t["ref_tol"]),
-                                                     "banach_report": rep, "reference_report": ref, "reached": reached,
-                                                     "budget": budget}))
+        out.append(
+            Result(
+                f"{base}/to-1e-6/{key}",
+                ms(t[f"{key}_tol"]),
+                "ms",
+                f"ReferenceNLP to {TOL:g}",
+                ratio,
+                note=note,
+                extra=common
+                | {
+                    "banach_ms": ms(t[f"{key}_tol"]),
+                    "reference_ms": ms(t["ref_tol"]),
+                    "banach_report": rep,
+                    "reference_report": ref,
+                    "reached": reached,
+                    "budget": budget,
+                },
+            )
+        )
     k = sl_first["tol"]
     note = f"ReferenceNLP: {ref['iterations']} Newton it. to norm(gradPhi) {ref['grad_norm']:.2g} ({ref['status']})"
     if k is None:
-        note += (f"; SLSQP did not reach {TOL:g} in {len(sl_hist)} iterations (lowest "
-                 f"{min(sl_hist, default=float('nan')):.3g}; {sl_res.message})")
+        note += (
+            f"; SLSQP did not reach {TOL:g} in {len(sl_hist)} iterations (lowest "
+            f"{min(sl_hist, default=float('nan')):.3g}; {sl_res.message})"
+        )
         ratio, ref_ms = None, None
     else:
         note += f"; SLSQP: {k} iterations (norm(gradPhi) {sl_hist[k - 1]:.2g})"
         ratio, ref_ms = (t["slsqp_tol"] / t["ref_tol"] if ref_reached else None), ms(t["slsqp_tol"])
-    out.append(Result(f"{base}/to-1e-6/reference", ms(t["ref_tol"]), "ms",
-                      f"scipy {scipy.__version__} SLSQP to {TOL:g}, same jitted derivatives", ratio, note=note,
-                      extra=common | {"banach_ms": ms(t["ref_tol"]), "reference_ms": ref_ms, "banach_report": ref,
-                                      "reached": ref_reached, "reference_iterations": k}))
+    out.append(
+        Result(
+            f"{base}/to-1e-6/reference",
+            ms(t["ref_tol"]),
+            "ms",
+            f"scipy {scipy.__version__} SLSQP to {TOL:g}, same jitted derivatives",
+            ratio,
+            note=note,
+            extra=common
+            | {
+                "banach_ms": ms(t["ref_tol"]),
+                "reference_ms": ref_ms,
+                "banach_report": ref,
+                "reached": ref_reached,
+                "reference_iterations": k,
+            },
+        )
+    )
     return out
 
 
@@ -389,43 +521,94 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
     times = measure(fns, repeat)
     t = {k: v["median_s"] for k, v in times.items()}
     gn = np.asarray(rb.grad_norm)
-    common = {"case": case.name, "batch": batch, "repeat": repeat, "n_iter": case.n_iter,
-              "banach_ms": ms(t["vmap"]), "banach_us_per_horizon": ms(t["vmap"]) * 1e3 / batch,
-              "max_abs_z_diff": diff, "accuracy_ok": ok,
-              "grad_norm_median": float(np.median(gn)), "grad_norm_first_median": float(np.median(rb.grad_norm_first)),
-              "diverged": int(np.sum(status_seq == DIVERGED)),
-              "spread_ms": {k: [ms(v["min_s"]), ms(v["max_s"])] for k, v in times.items()}}
+    common = {
+        "case": case.name,
+        "batch": batch,
+        "repeat": repeat,
+        "n_iter": case.n_iter,
+        "banach_ms": ms(t["vmap"]),
+        "banach_us_per_horizon": ms(t["vmap"]) * 1e3 / batch,
+        "max_abs_z_diff": diff,
+        "accuracy_ok": ok,
+        "grad_norm_median": float(np.median(gn)),
+        "grad_norm_first_median": float(np.median(rb.grad_norm_first)),
+        "diverged": int(np.sum(status_seq == DIVERGED)),
+        "spread_ms": {k: [ms(v["min_s"]), ms(v["max_s"])] for k, v in times.items()},
+    }
     nd = common["diverged"]
-    notes = [(f"{batch} horizons x {case.n_iter} it., {ms(t['vmap']) * 1e3 / batch:.3g} us per horizon batched, "
-              f"{ms(t['sequential']) * 1e3 / batch:.3g} us sequential")]
+    notes = [
+        (
+            f"{batch} horizons x {case.n_iter} it., {ms(t['vmap']) * 1e3 / batch:.3g} us per horizon batched, "
+            f"{ms(t['sequential']) * 1e3 / batch:.3g} us sequential"
+        )
+    ]
     if nd:
-        notes.append(f"{nd} of {batch} horizons diverged (caught, status diverged; their remaining iterations "
-                     "are skipped when sequential, masked when batched)")
+        notes.append(
+            f"{nd} of {batch} horizons diverged (caught, status diverged; their remaining iterations "
+            "are skipped when sequential, masked when batched)"
+        )
     if not ok:
-        notes.append(f"RESULTS DIFFER: max |dz| {diff:.2g} over the non-diverged horizons, or the statuses")
+        notes.append(
+            f"RESULTS DIFFER: max |dz| {diff:.2g} over the non-diverged horizons, or the statuses"
+        )
     note = "; ".join(notes)
     r1 = t["sequential"] / t["vmap"]
     out = [
-        Result(f"{NAME}/batch/{case.name}", ms(t["vmap"]), "ms",
-               f"{batch} sequential jitted FPI-Jt solves from Python", r1, target=f">= {TARGET_BATCH:g}",
-               target_met=target_met(r1, TARGET_BATCH, ok), note=note,
-               extra=common | {"reference_ms": ms(t["sequential"]),
-                               "reference_us_per_horizon": ms(t["sequential"]) * 1e3 / batch})]
+        Result(
+            f"{NAME}/batch/{case.name}",
+            ms(t["vmap"]),
+            "ms",
+            f"{batch} sequential jitted FPI-Jt solves from Python",
+            r1,
+            target=f">= {TARGET_BATCH:g}",
+            target_met=target_met(r1, TARGET_BATCH, ok),
+            note=note,
+            extra=common
+            | {
+                "reference_ms": ms(t["sequential"]),
+                "reference_us_per_horizon": ms(t["sequential"]) * 1e3 / batch,
+            },
+        )
+    ]
     if sharded is not None:
         r2 = t["sequential"] / t["sharded"]
-        out.append(Result(f"{NAME}/batch/{case.name}/sharded", ms(t["sharded"]), "ms",
-                          f"{batch} sequential jitted FPI-Jt solves from Python (the batch split over "
-                          f"{n_dev} CPU devices, banach.batch)", r2, target=f">= {TARGET_BATCH:g}",
-                          target_met=target_met(r2, TARGET_BATCH, ok), note=note,
-                          extra=common | {"devices": n_dev, "banach_ms": ms(t["sharded"]),
-                                          "banach_us_per_horizon": ms(t["sharded"]) * 1e3 / batch,
-                                          "reference_ms": ms(t["sequential"]),
-                                          "reference_us_per_horizon": ms(t["sequential"]) * 1e3 / batch}))
+        out.append(
+            Result(
+                f"{NAME}/batch/{case.name}/sharded",
+                ms(t["sharded"]),
+                "ms",
+                f"{batch} sequential jitted FPI-Jt solves from Python (the batch split over "
+                f"{n_dev} CPU devices, banach.batch)",
+                r2,
+                target=f">= {TARGET_BATCH:g}",
+                target_met=target_met(r2, TARGET_BATCH, ok),
+                note=note,
+                extra=common
+                | {
+                    "devices": n_dev,
+                    "banach_ms": ms(t["sharded"]),
+                    "banach_us_per_horizon": ms(t["sharded"]) * 1e3 / batch,
+                    "reference_ms": ms(t["sequential"]),
+                    "reference_us_per_horizon": ms(t["sequential"]) * 1e3 / batch,
+                },
+            )
+        )
     if lax_map:
-        out.append(Result(f"{NAME}/batch/{case.name}/lax-map", ms(t["vmap"]), "ms",
-                          f"lax.map over the {batch} solves in one jit", t["lax_map"] / t["vmap"], note=note,
-                          extra=common | {"reference_ms": ms(t["lax_map"]),
-                                          "reference_us_per_horizon": ms(t["lax_map"]) * 1e3 / batch}))
+        out.append(
+            Result(
+                f"{NAME}/batch/{case.name}/lax-map",
+                ms(t["vmap"]),
+                "ms",
+                f"lax.map over the {batch} solves in one jit",
+                t["lax_map"] / t["vmap"],
+                note=note,
+                extra=common
+                | {
+                    "reference_ms": ms(t["lax_map"]),
+                    "reference_us_per_horizon": ms(t["lax_map"]) * 1e3 / batch,
+                },
+            )
+        )
     return out
 
 
@@ -453,12 +636,29 @@ def hvp_rows(case: Case, repeat: int) -> list[Result]:
     ok = diff <= 1e-9 * max(float(jnp.max(jnp.abs(z1))), 1.0)
     times = measure({"hvp": lambda: f_hvp(ctx, z0), "dense": lambda: f_dense(ctx, z0)}, repeat)
     th, td = times["hvp"]["median_s"], times["dense"]["median_s"]
-    return [Result(f"{NAME}/hvp/{case.name}", ms(th), "ms", "the same loop with the dense autodiff Hessian", td / th,
-                   note=f"{s.n_iter} it., {problem.size} variables" + ("" if ok else f"; RESULTS DIFFER: max |dz| {diff:.2g}"),
-                   extra={"case": case.name, "banach_ms": ms(th), "reference_ms": ms(td), "max_abs_z_diff": diff,
-                          "accuracy_ok": ok, "variables": problem.size, "n_iter": s.n_iter,
-                          "us_per_iteration": ms(th) * 1e3 / s.n_iter,
-                          "dense_us_per_iteration": ms(td) * 1e3 / s.n_iter, "repeat": repeat})]
+    return [
+        Result(
+            f"{NAME}/hvp/{case.name}",
+            ms(th),
+            "ms",
+            "the same loop with the dense autodiff Hessian",
+            td / th,
+            note=f"{s.n_iter} it., {problem.size} variables"
+            + ("" if ok else f"; RESULTS DIFFER: max |dz| {diff:.2g}"),
+            extra={
+                "case": case.name,
+                "banach_ms": ms(th),
+                "reference_ms": ms(td),
+                "max_abs_z_diff": diff,
+                "accuracy_ok": ok,
+                "variables": problem.size,
+                "n_iter": s.n_iter,
+                "us_per_iteration": ms(th) * 1e3 / s.n_iter,
+                "dense_us_per_iteration": ms(td) * 1e3 / s.n_iter,
+                "repeat": repeat,
+            },
+        )
+    ]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -467,7 +667,9 @@ def hvp_rows(case: Case, repeat: int) -> list[Result]:
 ANDERSON_MEMORY = 5
 
 
-def anderson_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sigma")) -> list[Result]:
+def anderson_rows(
+    case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "sigma")
+) -> list[Result]:
     """Plain vs Anderson-accelerated FPI on the case's horizon, each stopped at the same ‖∇Φ‖.
 
     Two accuracies: the plain solver's own ‖∇Φ‖ after the experiment's budget (what the thesis
@@ -481,38 +683,77 @@ def anderson_rows(case: Case, repeat: int, budget: int = BUDGET, forms=("jt", "s
     for form in forms:
         make = case.jt if form == "jt" else case.sigma
         thesis = _report(case.jitted(form, make())(ctx, z0)[1])
-        for label, target in (("budget", thesis["grad_norm"]), ("budget-tenth", thesis["grad_norm"] / 10)):
+        for label, target in (
+            ("budget", thesis["grad_norm"]),
+            ("budget-tenth", thesis["grad_norm"] / 10),
+        ):
             plain_s = make(n_iter=budget, tol=target, loop="while")
             acc_s = Anderson(make(n_iter=budget, tol=target, loop="while"), memory=ANDERSON_MEMORY)
             f_plain = case.jitted(f"{form}-plain-{label}", plain_s)
             f_acc = case.jitted(f"{form}-anderson-{label}", acc_s)
             rp, ra = _report(f_plain(ctx, z0)[1]), _report(f_acc(ctx, z0)[1])
-            reached = {k: r["status"] == STATUS_NAMES[CONVERGED] for k, r in (("plain", rp), ("anderson", ra))}
-            times = measure({"plain": partial(f_plain, ctx, z0), "anderson": partial(f_acc, ctx, z0)}, repeat)
+            reached = {
+                k: r["status"] == STATUS_NAMES[CONVERGED]
+                for k, r in (("plain", rp), ("anderson", ra))
+            }
+            times = measure(
+                {"plain": partial(f_plain, ctx, z0), "anderson": partial(f_acc, ctx, z0)}, repeat
+            )
             tp, ta = times["plain"]["median_s"], times["anderson"]["median_s"]
-            note = (f"to norm(gradPhi) <= {target:.3g}: plain {rp['iterations']} it. ({rp['status']}), Anderson m = "
-                    f"{ANDERSON_MEMORY} {ra['iterations']} it. ({ra['status']})")
+            note = (
+                f"to norm(gradPhi) <= {target:.3g}: plain {rp['iterations']} it. ({rp['status']}), Anderson m = "
+                f"{ANDERSON_MEMORY} {ra['iterations']} it. ({ra['status']})"
+            )
             both = all(reached.values())
-            out.append(Result(f"{NAME}/anderson/{case.name}/{form}-{label}", ms(ta), "ms",
-                              f"the plain FPI-{form} to the same norm(gradPhi)", tp / ta if both else None,
-                              note=note if both else note + "; NOT BOTH REACHED THE TARGET: no ratio",
-                              extra={"case": case.name, "form": form, "target_grad_norm": target, "budget": budget,
-                                     "memory": ANDERSON_MEMORY, "banach_ms": ms(ta), "reference_ms": ms(tp),
-                                     "plain_report": rp, "anderson_report": ra, "reached": reached,
-                                     "repeat": repeat}))
+            out.append(
+                Result(
+                    f"{NAME}/anderson/{case.name}/{form}-{label}",
+                    ms(ta),
+                    "ms",
+                    f"the plain FPI-{form} to the same norm(gradPhi)",
+                    tp / ta if both else None,
+                    note=note if both else note + "; NOT BOTH REACHED THE TARGET: no ratio",
+                    extra={
+                        "case": case.name,
+                        "form": form,
+                        "target_grad_norm": target,
+                        "budget": budget,
+                        "memory": ANDERSON_MEMORY,
+                        "banach_ms": ms(ta),
+                        "reference_ms": ms(tp),
+                        "plain_report": rp,
+                        "anderson_report": ra,
+                        "reached": reached,
+                        "repeat": repeat,
+                    },
+                )
+            )
     return out
 
 
 # ------------------------------------------------------------------------------------------------
-def run(repeat: int, cases=CASES, batch: int = BATCH, budget: int = BUDGET,
-        batch_cases=("vdp-G10", "vdp-G12")) -> list[Result]:
+def run(
+    repeat: int,
+    cases=CASES,
+    batch: int = BATCH,
+    budget: int = BUDGET,
+    batch_cases=("vdp-G10", "vdp-G12"),
+) -> list[Result]:
     out = []
     for name in cases:
         try:
             case = build_case(name)
         except ImportError as exc:
-            out.append(Result(f"{NAME}/{name}", None, "", None, None,
-                              note=f"skipped: {exc} (the experiment's module is not there yet)"))
+            out.append(
+                Result(
+                    f"{NAME}/{name}",
+                    None,
+                    "",
+                    None,
+                    None,
+                    note=f"skipped: {exc} (the experiment's module is not there yet)",
+                )
+            )
             continue
         out += solver_rows(case, repeat, budget)
         out += hvp_rows(case, repeat)

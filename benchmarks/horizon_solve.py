@@ -60,11 +60,19 @@ TARGET_SLSQP, TARGET_IPOPT = 10.0, 2.0
 
 def build():
     """(problem, context, z0) of the benchmark."""
-    problem = HorizonProblem(model=VDP_APPROX, tracking=Power(A_X, ALPHA_X), control=Power(A_U, ALPHA_U),
-                             dt=DT, horizon=N, control_weight=B_U)
+    problem = HorizonProblem(
+        model=VDP_APPROX,
+        tracking=Power(A_X, ALPHA_X),
+        control=Power(A_U, ALPHA_U),
+        dt=DT,
+        horizon=N,
+        control_weight=B_U,
+    )
     t = T0 + DT * np.arange(N + problem.order)
     y_nom = AMPLITUDE * np.sin(OMEGA * t)[:, None]
-    x0 = jnp.array([AMPLITUDE * np.sin(OMEGA * T0) + OFFSET, AMPLITUDE * OMEGA * np.cos(OMEGA * T0)])
+    x0 = jnp.array(
+        [AMPLITUDE * np.sin(OMEGA * T0) + OFFSET, AMPLITUDE * OMEGA * np.cos(OMEGA * T0)]
+    )
     ctx = HorizonContext(jnp.float64(T0), x0, jnp.asarray(y_nom))
     v0 = jnp.full((N, 1), U_INIT)
     z0 = problem.join(problem.shoot(v0, ctx), v0, jnp.zeros((N, 1)))
@@ -91,8 +99,14 @@ def _slsqp(fobj, fgrad, fcon, fjac, w0, exact: bool):
         jac = None  # SciPy's forward differences
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return scipy.optimize.minimize(f, w0, jac=jac, constraints=[cons], method="SLSQP",
-                                       options={"ftol": SLSQP_FTOL, "maxiter": 5000})
+        return scipy.optimize.minimize(
+            f,
+            w0,
+            jac=jac,
+            constraints=[cons],
+            method="SLSQP",
+            options={"ftol": SLSQP_FTOL, "maxiter": 5000},
+        )
 
 
 def _casadi_solver(problem, ctx):
@@ -108,7 +122,9 @@ def _casadi_solver(problem, ctx):
     x0 = np.asarray(ctx.x0)
     y = np.asarray(ctx.y_nom)[:, 0]
     w = ca.SX.sym("w", 2 * N)
-    q = [ca.SX(x0[0]), ca.SX(x0[0] + dt * x0[1])] + [w[j] for j in range(N)]  # fixed_points, explicit Euler
+    q = [ca.SX(x0[0]), ca.SX(x0[0] + dt * x0[1])] + [
+        w[j] for j in range(N)
+    ]  # fixed_points, explicit Euler
     u = [w[N + j] for j in range(N)]
     g = []
     for j in range(N):
@@ -120,8 +136,9 @@ def _casadi_solver(problem, ctx):
         s = e / A
         return (s**2 + eps**2) ** (alpha / 2) - eps**alpha
 
-    J = sum(power(y[j + 2] - q[j + 2], A_X, ALPHA_X) for j in range(N)) \
-        + B_U * sum(power(u[j], A_U, ALPHA_U) for j in range(N))
+    J = sum(power(y[j + 2] - q[j + 2], A_X, ALPHA_X) for j in range(N)) + B_U * sum(
+        power(u[j], A_U, ALPHA_U) for j in range(N)
+    )
     opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False}
     solver = ca.nlpsol("ipopt_vdp", "ipopt", {"x": w, "f": J, "g": ca.vertcat(*g)}, opts)
     return (solver, ca.__version__), ""
@@ -170,9 +187,14 @@ def run(repeat: int) -> list[Result]:
         "gtol": GTOL,
         "repeat": repeat,
     }
-    conv_note = "" if converged else (
-        f"ReferenceNLP did not converge: status {STATUS_NAMES[int(rep.status)]}, "
-        f"grad_norm {float(rep.grad_norm):.3g} > {GTOL:g}")
+    conv_note = (
+        ""
+        if converged
+        else (
+            f"ReferenceNLP did not converge: status {STATUS_NAMES[int(rep.status)]}, "
+            f"grad_norm {float(rep.grad_norm):.3g} > {GTOL:g}"
+        )
+    )
 
     res_ex = _slsqp(fobj, fgrad, fcon, fjac, w0, True)
     res_fd = _slsqp(fobj, fgrad, fcon, fjac, w0, False)
@@ -180,33 +202,58 @@ def run(repeat: int) -> list[Result]:
     rel_between = _rel(res_fd.fun, res_ex.fun)
     out = []
     for key, res, rel, label, target in (
-            ("slsqp_exact", res_ex, rel_ex, "SLSQP, same jitted gradient + Jacobian", TARGET_SLSQP),
-            ("slsqp_fd", res_fd, rel_fd, "SLSQP, finite differences", None)):
+        ("slsqp_exact", res_ex, rel_ex, "SLSQP, same jitted gradient + Jacobian", TARGET_SLSQP),
+        ("slsqp_fd", res_fd, rel_fd, "SLSQP, finite differences", None),
+    ):
         ok = rel <= OBJ_RTOL and rel_between <= OBJ_RTOL and bool(res.success)
         notes = [conv_note] if conv_note else []
         if not ok:
-            notes.append(f"EQUAL ACCURACY NOT REACHED: objective {res.fun:.12g} vs ReferenceNLP "
-                         f"{obj_ref:.12g} (rel {rel:.2g}), SLSQP runs differ by {rel_between:.2g} "
-                         f"(tol {OBJ_RTOL:g}); SLSQP says: {res.message}")
+            notes.append(
+                f"EQUAL ACCURACY NOT REACHED: objective {res.fun:.12g} vs ReferenceNLP "
+                f"{obj_ref:.12g} (rel {rel:.2g}), SLSQP runs differ by {rel_between:.2g} "
+                f"(tol {OBJ_RTOL:g}); SLSQP says: {res.message}"
+            )
         ratio = times[key]["median_s"] / tb
-        out.append(Result(
-            NAME + ("" if key == "slsqp_exact" else "/slsqp-fd"), ms(tb), "ms",
-            f"scipy {scipy.__version__} {label} (ftol {SLSQP_FTOL:g})", ratio,
-            target=None if target is None else f">= {target:g}",
-            target_met=None if target is None else target_met(ratio, target, ok and converged),
-            note="; ".join(notes),
-            extra=common | {
-                "reference_ms": ms(times[key]["median_s"]),
-                "reference_spread_ms": [ms(times[key]["min_s"]), ms(times[key]["max_s"])],
-                "reference_iterations": int(res.nit), "reference_nfev": int(res.nfev),
-                "reference_njev": int(res.njev), "reference_objective": float(res.fun),
-                "reference_max_constraint": float(np.max(np.abs(np.asarray(fcon(res.x))))),
-                "objective_rel_diff": rel, "slsqp_runs_rel_diff": rel_between,
-                "accuracy_tol": OBJ_RTOL, "accuracy_ok": ok}))
+        out.append(
+            Result(
+                NAME + ("" if key == "slsqp_exact" else "/slsqp-fd"),
+                ms(tb),
+                "ms",
+                f"scipy {scipy.__version__} {label} (ftol {SLSQP_FTOL:g})",
+                ratio,
+                target=None if target is None else f">= {target:g}",
+                target_met=None if target is None else target_met(ratio, target, ok and converged),
+                note="; ".join(notes),
+                extra=common
+                | {
+                    "reference_ms": ms(times[key]["median_s"]),
+                    "reference_spread_ms": [ms(times[key]["min_s"]), ms(times[key]["max_s"])],
+                    "reference_iterations": int(res.nit),
+                    "reference_nfev": int(res.nfev),
+                    "reference_njev": int(res.njev),
+                    "reference_objective": float(res.fun),
+                    "reference_max_constraint": float(np.max(np.abs(np.asarray(fcon(res.x))))),
+                    "objective_rel_diff": rel,
+                    "slsqp_runs_rel_diff": rel_between,
+                    "accuracy_tol": OBJ_RTOL,
+                    "accuracy_ok": ok,
+                },
+            )
+        )
 
     if ipopt is None:
-        out.append(Result(NAME + "/ipopt", ms(tb), "ms", "CasADi + IPOPT", None,
-                          target=f">= {TARGET_IPOPT:g}", note=ipopt_note, extra=common))
+        out.append(
+            Result(
+                NAME + "/ipopt",
+                ms(tb),
+                "ms",
+                "CasADi + IPOPT",
+                None,
+                target=f">= {TARGET_IPOPT:g}",
+                note=ipopt_note,
+                extra=common,
+            )
+        )
     else:
         sol = S(x0=w0, lbg=0, ubg=0)
         st = S.stats()
@@ -216,19 +263,38 @@ def run(repeat: int) -> list[Result]:
         ratio = times["ipopt"]["median_s"] / tb
         notes = [conv_note] if conv_note else []
         if not ok:
-            notes.append(f"EQUAL ACCURACY NOT REACHED: IPOPT objective {f_ip:.12g} vs {obj_ref:.12g} "
-                         f"(rel {rel:.2g}), status {st['return_status']}")
-        out.append(Result(
-            NAME + "/ipopt", ms(tb), "ms",
-            f"CasADi {ca_version} + IPOPT (SX, exact Hessian, cold start, tol 1e-8)", ratio,
-            target=f">= {TARGET_IPOPT:g}", target_met=target_met(ratio, TARGET_IPOPT, ok and converged),
-            note="; ".join(notes),
-            extra=common | {
-                "reference_ms": ms(times["ipopt"]["median_s"]),
-                "reference_spread_ms": [ms(times["ipopt"]["min_s"]), ms(times["ipopt"]["max_s"])],
-                "reference_iterations": int(st["iter_count"]), "reference_objective": f_ip,
-                "reference_status": st["return_status"],
-                "reference_function_evals_ms": ms(sum(v for k, v in st.items() if k.startswith("t_wall_nlp_"))),
-                "reference_nlp_f_calls": int(st.get("n_call_nlp_f", -1)),
-                "objective_rel_diff": rel, "accuracy_tol": OBJ_RTOL, "accuracy_ok": ok}))
+            notes.append(
+                f"EQUAL ACCURACY NOT REACHED: IPOPT objective {f_ip:.12g} vs {obj_ref:.12g} "
+                f"(rel {rel:.2g}), status {st['return_status']}"
+            )
+        out.append(
+            Result(
+                NAME + "/ipopt",
+                ms(tb),
+                "ms",
+                f"CasADi {ca_version} + IPOPT (SX, exact Hessian, cold start, tol 1e-8)",
+                ratio,
+                target=f">= {TARGET_IPOPT:g}",
+                target_met=target_met(ratio, TARGET_IPOPT, ok and converged),
+                note="; ".join(notes),
+                extra=common
+                | {
+                    "reference_ms": ms(times["ipopt"]["median_s"]),
+                    "reference_spread_ms": [
+                        ms(times["ipopt"]["min_s"]),
+                        ms(times["ipopt"]["max_s"]),
+                    ],
+                    "reference_iterations": int(st["iter_count"]),
+                    "reference_objective": f_ip,
+                    "reference_status": st["return_status"],
+                    "reference_function_evals_ms": ms(
+                        sum(v for k, v in st.items() if k.startswith("t_wall_nlp_"))
+                    ),
+                    "reference_nlp_f_calls": int(st.get("n_call_nlp_f", -1)),
+                    "objective_rel_diff": rel,
+                    "accuracy_tol": OBJ_RTOL,
+                    "accuracy_ok": ok,
+                },
+            )
+        )
     return out

@@ -129,7 +129,11 @@ def _solvers(chain, q0):
         out["dls", tol] = (ik.DampedLeastSquares(damping=1e-6, tol=tol), MAX_ITER, "previous")
     for k in COUNTS:
         out["fpt-jt", k] = (ik.FPTJacobianTranspose(A=A, phi=phi_atanh, tol=0.0), k, "previous")
-        out["adaptive", k] = (ik.AdaptiveAbstractRotation(A=A, phi=phi_atanh, tol=0.0), k, "previous")
+        out["adaptive", k] = (
+            ik.AdaptiveAbstractRotation(A=A, phi=phi_atanh, tol=0.0),
+            k,
+            "previous",
+        )
     return out, A
 
 
@@ -140,8 +144,10 @@ def work_precision(arm, chain, q0, repeat):
     solvers, A = _solvers(chain, q0)
     fns, errs, iters = {}, {}, {}
     for key, (solver, n_iter, warm_start) in solvers.items():
+
         def run(solver=solver, n_iter=n_iter, warm_start=warm_start):
             return solver.track(kin, q_ref[0], xs, n_iter, warm_start=warm_start)[1].pos_err
+
         rep = solver.track(kin, q_ref[0], xs, n_iter, warm_start=warm_start)[1]
         err = np.asarray(rep.pos_err)  # compile + accuracy
         errs[key] = (float(np.max(err)), float(np.median(err)))
@@ -161,39 +167,66 @@ def work_precision(arm, chain, q0, repeat):
             if key[0] != name:
                 continue
             us = times[key]["median_s"] / WAYPOINTS * 1e6
-            curve.append({"setting": key[1], "us_per_waypoint": us,
-                          "cpu_us_per_waypoint": cpu[key] / WAYPOINTS * 1e6,
-                          "max_pos_err_m": errs[key][0], "median_pos_err_m": errs[key][1],
-                          "mean_iterations": iters[key]})
+            curve.append(
+                {
+                    "setting": key[1],
+                    "us_per_waypoint": us,
+                    "cpu_us_per_waypoint": cpu[key] / WAYPOINTS * 1e6,
+                    "max_pos_err_m": errs[key][0],
+                    "median_pos_err_m": errs[key][1],
+                    "mean_iterations": iters[key],
+                }
+            )
         ok = [c for c in curve if c["max_pos_err_m"] <= PRECISION]
         best = min(ok, key=lambda c: c["us_per_waypoint"]) if ok else None
         value = best["us_per_waypoint"] if best else None
         setting = "tol" if name in ("lm", "lm-linear", "pinv", "dls") else "inner steps"
-        text = ", ".join(f"{c['setting']:g}: {c['us_per_waypoint']:.3g} us (cpu "
-                         f"{c['cpu_us_per_waypoint']:.3g}), max {c['max_pos_err_m']:.1e} m, "
-                         f"{c['mean_iterations']:.2f} it"
-                         for c in curve)
+        text = ", ".join(
+            f"{c['setting']:g}: {c['us_per_waypoint']:.3g} us (cpu "
+            f"{c['cpu_us_per_waypoint']:.3g}), max {c['max_pos_err_m']:.1e} m, "
+            f"{c['mean_iterations']:.2f} it"
+            for c in curve
+        )
         note = f"{setting} -> {text}"
         if name == "lm-linear":
-            note = ("warm_start='linear' (first-order predictor q_{s-1} + (q_{s-1} - q_{s-2}), "
-                    "an explicit track option; 'lm' is the default warm start); " + note)
+            note = (
+                "warm_start='linear' (first-order predictor q_{s-1} + (q_{s-1} - q_{s-2}), "
+                "an explicit track option; 'lm' is the default warm start); " + note
+            )
         if name in ("fpt-jt", "adaptive"):
-            note += (f"; A = {A:.4g} = -1/(phi'·lambda_max), lambda_max(JtJ) = {lam_max:.4g}, "
-                     f"sigma_min = {sig_min:.3g} at q0: predicted rate {rate:.6f} per step")
+            note += (
+                f"; A = {A:.4g} = -1/(phi'·lambda_max), lambda_max(JtJ) = {lam_max:.4g}, "
+                f"sigma_min = {sig_min:.3g} at q0: predicted rate {rate:.6f} per step"
+            )
         is_lm_panda = name in ("lm", "lm-linear") and arm == "panda"
-        rows.append(Result(
-            f"{NAME}-{arm}-{name}", value, "us/waypoint",
-            f"rtb C++ ik_LM, trajectory-seeded ({RTB_US} us, not measured here)" if is_lm_panda else None,
-            RTB_US / value if (is_lm_panda and value) else None,
-            target=f"<= {TARGET_US:g} us at {PRECISION:g} m" if is_lm_panda else None,
-            target_met=(value is not None and value <= TARGET_US) if is_lm_panda else None,
-            note=("value: fastest setting with max position error <= 1e-6 m"
-                  + ("" if best else " (none reaches it)") + "; " + note),
-            extra={"curve": curve, "cpu_us_per_waypoint": best["cpu_us_per_waypoint"] if best else None, "A": A if name in ("fpt-jt", "adaptive") else None,
-                   "lambda_max_JtJ": lam_max, "sigma_min": sig_min,
-                   "setting": best["setting"] if best else None,
-                   "mean_iterations": best["mean_iterations"] if best else None},
-        ))
+        rows.append(
+            Result(
+                f"{NAME}-{arm}-{name}",
+                value,
+                "us/waypoint",
+                f"rtb C++ ik_LM, trajectory-seeded ({RTB_US} us, not measured here)"
+                if is_lm_panda
+                else None,
+                RTB_US / value if (is_lm_panda and value) else None,
+                target=f"<= {TARGET_US:g} us at {PRECISION:g} m" if is_lm_panda else None,
+                target_met=(value is not None and value <= TARGET_US) if is_lm_panda else None,
+                note=(
+                    "value: fastest setting with max position error <= 1e-6 m"
+                    + ("" if best else " (none reaches it)")
+                    + "; "
+                    + note
+                ),
+                extra={
+                    "curve": curve,
+                    "cpu_us_per_waypoint": best["cpu_us_per_waypoint"] if best else None,
+                    "A": A if name in ("fpt-jt", "adaptive") else None,
+                    "lambda_max_JtJ": lam_max,
+                    "sigma_min": sig_min,
+                    "setting": best["setting"] if best else None,
+                    "mean_iterations": best["mean_iterations"] if best else None,
+                },
+            )
+        )
     return rows
 
 
@@ -227,19 +260,35 @@ def batch(repeat):
             out = single(xs[i])
         return jax.block_until_ready(out)
 
-    times = measure({"vmap": blocked(lambda: batched(xs).pos_err), "loop": loop},
-                    max(1, repeat // 2), min_sample_s=0.05)
+    times = measure(
+        {"vmap": blocked(lambda: batched(xs).pos_err), "loop": loop},
+        max(1, repeat // 2),
+        min_sample_s=0.05,
+    )
     t_v, t_l = times["vmap"]["median_s"], times["loop"]["median_s"]
-    return [Result(
-        "ik-batch-panda-lm", BATCH / t_v, "poses/s", "sequential loop of the jitted solve",
-        t_l / t_v, note=(f"success (pos <= 1e-6 m, ori <= 1e-6 rad) {ok.mean():.3f} of {BATCH} "
-                         f"random poses from the ready pose; vmap {t_v * 1e3:.3g} ms "
-                         f"({t_v / BATCH * 1e6:.3g} us/pose), loop {t_l * 1e3:.3g} ms "
-                         f"({t_l / BATCH * 1e6:.3g} us/pose); iterations median "
-                         f"{np.median(np.asarray(rep.iterations)):.0f}, max "
-                         f"{np.max(np.asarray(rep.iterations))}"),
-        extra={"success_rate": float(ok.mean()), "vmap_ms": t_v * 1e3, "loop_ms": t_l * 1e3,
-               "reference_ms": t_l * 1e3})]
+    return [
+        Result(
+            "ik-batch-panda-lm",
+            BATCH / t_v,
+            "poses/s",
+            "sequential loop of the jitted solve",
+            t_l / t_v,
+            note=(
+                f"success (pos <= 1e-6 m, ori <= 1e-6 rad) {ok.mean():.3f} of {BATCH} "
+                f"random poses from the ready pose; vmap {t_v * 1e3:.3g} ms "
+                f"({t_v / BATCH * 1e6:.3g} us/pose), loop {t_l * 1e3:.3g} ms "
+                f"({t_l / BATCH * 1e6:.3g} us/pose); iterations median "
+                f"{np.median(np.asarray(rep.iterations)):.0f}, max "
+                f"{np.max(np.asarray(rep.iterations))}"
+            ),
+            extra={
+                "success_rate": float(ok.mean()),
+                "vmap_ms": t_v * 1e3,
+                "loop_ms": t_l * 1e3,
+                "reference_ms": t_l * 1e3,
+            },
+        )
+    ]
 
 
 def _rtb_ik(q_rand, lo, hi, repeat):
@@ -257,8 +306,11 @@ def _rtb_ik(q_rand, lo, hi, repeat):
     targets = [ets.eval(q) for q in q_rand]
     out = {}
     for tol in (1e-6, 1e-12):
+
         def loop(tol=tol):
-            return [ets.ik_LM(T, tol=tol, ilimit=30, slimit=100, joint_limits=True) for T in targets]
+            return [
+                ets.ik_LM(T, tol=tol, ilimit=30, slimit=100, joint_limits=True) for T in targets
+            ]
 
         sols = loop()
         t = measure({"rtb": loop}, max(1, repeat // 2), min_sample_s=0.05)["rtb"]["median_s"]
@@ -266,10 +318,18 @@ def _rtb_ik(q_rand, lo, hi, repeat):
         for T, sol in zip(targets, sols):
             Tq = ets.eval(sol.q)
             ori = float(geodesic_angle(jnp.asarray(T[:3, :3]), jnp.asarray(Tq[:3, :3])))
-            ok.append(bool(sol.success) and np.linalg.norm(Tq[:3, 3] - T[:3, 3]) <= PRECISION
-                      and ori <= PRECISION and bool(np.all((sol.q >= lo) & (sol.q <= hi))))
-        out[tol] = (t / len(targets) * 1e6, float(np.mean(ok)), float(np.mean([s.success for s in sols])),
-                    float(np.mean([s.searches for s in sols])))
+            ok.append(
+                bool(sol.success)
+                and np.linalg.norm(Tq[:3, 3] - T[:3, 3]) <= PRECISION
+                and ori <= PRECISION
+                and bool(np.all((sol.q >= lo) & (sol.q <= hi)))
+            )
+        out[tol] = (
+            t / len(targets) * 1e6,
+            float(np.mean(ok)),
+            float(np.mean([s.success for s in sols])),
+            float(np.mean([s.searches for s in sols])),
+        )
     return out
 
 
@@ -281,39 +341,62 @@ def restarts(repeat):
     solver = ik.LevenbergMarquardt(tol=RESTART_TOL, limits="clip")
 
     def solve():
-        return ik.solve_batch_with_restarts(solver, kin, xs, jax.random.key(0), RESTARTS, RESTART_ITER,
-                                            q0=PANDA_READY)
+        return ik.solve_batch_with_restarts(
+            solver, kin, xs, jax.random.key(0), RESTARTS, RESTART_ITER, q0=PANDA_READY
+        )
 
     q, _, info = solve()  # compile every round size + accuracy
     pos, ori = jax.vmap(ik.pose_errors)(jax.vmap(chain.output)(q), xs)
     inside = np.all((np.asarray(q) >= lo) & (np.asarray(q) <= hi), axis=1)
     pose_ok = (np.asarray(pos) <= PRECISION) & (np.asarray(ori) <= PRECISION)
     ok = pose_ok & inside
-    t = measure({"banach": lambda: jax.block_until_ready(solve()[0])}, max(1, repeat // 2),
-                min_sample_s=0.05)["banach"]["median_s"]
+    t = measure(
+        {"banach": lambda: jax.block_until_ready(solve()[0])},
+        max(1, repeat // 2),
+        min_sample_s=0.05,
+    )["banach"]["median_s"]
     cpu = cpu_seconds(lambda: jax.block_until_ready(solve()[0]), max(1, repeat // 2))
     us = t / BATCH * 1e6
     rtb_runs = _rtb_ik(q_rand, lo, hi, repeat)
     if rtb_runs is None:
-        ref_us, ref = RTB_RESTARTS_US, f"rtb C++ ik_LM with restarts ({RTB_RESTARTS_US:g} us/pose, 100 %: issue 14, not measured here)"
+        ref_us, ref = (
+            RTB_RESTARTS_US,
+            f"rtb C++ ik_LM with restarts ({RTB_RESTARTS_US:g} us/pose, 100 %: issue 14, not measured here)",
+        )
         rtb_text = "roboticstoolbox not importable: reference not measured here"
     else:
         ref_us = rtb_runs[1e-12][0]
         ref = "rtb C++ ik_LM with restarts, tol 1e-12, same process"
-        rtb_text = "; ".join(f"rtb tol {tol:g}: {u:.3g} us/pose, success (ours) {s:.3f}, rtb's own {o:.3f}, "
-                             f"{n:.2f} searches" for tol, (u, s, o, n) in rtb_runs.items())
-    return [Result(
-        "ik-restarts-panda-lm", us, "us/pose", ref, ref_us / us,
-        target=">= 0.99 within limits, faster per pose than rtb with restarts",
-        target_met=bool(ok.mean() >= 0.99 and us < ref_us),
-        note=(f"success within limits (pos <= 1e-6 m, ori <= 1e-6 rad, every joint in its limits) {ok.mean():.3f} "
-              f"of {BATCH} random poses (pose alone {pose_ok.mean():.3f}); LM limits='clip', tol {RESTART_TOL:g}, "
-              f"<= {RESTART_ITER} it per start, <= {RESTARTS} starts (ready pose first), mean starts "
-              f"{float(np.mean(info.restarts)):.2f}, max {int(np.max(info.restarts))}; cpu {cpu / BATCH * 1e6:.3g} us/pose; "
-              + rtb_text),
-        extra={"success_rate": float(ok.mean()), "pose_success_rate": float(pose_ok.mean()),
-               "mean_restarts": float(np.mean(info.restarts)), "cpu_us_per_pose": cpu / BATCH * 1e6,
-               "rtb": None if rtb_runs is None else {f"{k:g}": v for k, v in rtb_runs.items()}})]
+        rtb_text = "; ".join(
+            f"rtb tol {tol:g}: {u:.3g} us/pose, success (ours) {s:.3f}, rtb's own {o:.3f}, "
+            f"{n:.2f} searches"
+            for tol, (u, s, o, n) in rtb_runs.items()
+        )
+    return [
+        Result(
+            "ik-restarts-panda-lm",
+            us,
+            "us/pose",
+            ref,
+            ref_us / us,
+            target=">= 0.99 within limits, faster per pose than rtb with restarts",
+            target_met=bool(ok.mean() >= 0.99 and us < ref_us),
+            note=(
+                f"success within limits (pos <= 1e-6 m, ori <= 1e-6 rad, every joint in its limits) {ok.mean():.3f} "
+                f"of {BATCH} random poses (pose alone {pose_ok.mean():.3f}); LM limits='clip', tol {RESTART_TOL:g}, "
+                f"<= {RESTART_ITER} it per start, <= {RESTARTS} starts (ready pose first), mean starts "
+                f"{float(np.mean(info.restarts)):.2f}, max {int(np.max(info.restarts))}; cpu {cpu / BATCH * 1e6:.3g} us/pose; "
+                + rtb_text
+            ),
+            extra={
+                "success_rate": float(ok.mean()),
+                "pose_success_rate": float(pose_ok.mean()),
+                "mean_restarts": float(np.mean(info.restarts)),
+                "cpu_us_per_pose": cpu / BATCH * 1e6,
+                "rtb": None if rtb_runs is None else {f"{k:g}": v for k, v in rtb_runs.items()},
+            },
+        )
+    ]
 
 
 def waypoint_solves(solver, kinematics, q_ini, xs, budget):
@@ -324,7 +407,9 @@ def waypoint_solves(solver, kinematics, q_ini, xs, budget):
     def one(q, x):
         problem = ik.IKProblem(kinematics, x)
         state = solver.init(problem, q, q)
-        state, k, result, _ = iterate_from(solver, problem, q, state, max_steps=budget, record=False)
+        state, k, result, _ = iterate_from(
+            solver, problem, q, state, max_steps=budget, record=False
+        )
         q, rep = solver.postprocess(problem, q, state, k, result, None)
         return q, (q, rep.iterations, rep.pos_err)
 
@@ -345,28 +430,52 @@ def anderson(repeat):
     budget = jnp.asarray(ANDERSON_BUDGET)
     runs = {
         "fpt-jt": jax.jit(lambda xs: waypoint_solves(fpt, kin, q_ini, xs, budget)),
-        "fpt-jt+anderson": jax.jit(lambda xs: waypoint_solves(Anderson(fpt, memory=ANDERSON_MEMORY), kin, q_ini,
-                                                              xs, budget)),
-        "lm": jax.jit(lambda xs: _fields(ik.LevenbergMarquardt(tol=ANDERSON_TOL).track(kin, q_ini, xs, MAX_ITER)[1])),
+        "fpt-jt+anderson": jax.jit(
+            lambda xs: waypoint_solves(
+                Anderson(fpt, memory=ANDERSON_MEMORY), kin, q_ini, xs, budget
+            )
+        ),
+        "lm": jax.jit(
+            lambda xs: _fields(
+                ik.LevenbergMarquardt(tol=ANDERSON_TOL).track(kin, q_ini, xs, MAX_ITER)[1]
+            )
+        ),
     }
     out = {}
     for key, fn in runs.items():
         _, its, err = jax.block_until_ready(fn(xs))
-        out[key] = {"mean_iterations": float(np.mean(np.asarray(its))),
-                    "max_iterations": int(np.max(np.asarray(its))), "max_pos_err_m": float(np.max(np.asarray(err)))}
-    times = measure({key: blocked(lambda fn=fn: fn(xs)[2]) for key, fn in runs.items()}, max(1, repeat // 2),
-                    min_sample_s=0.05)
+        out[key] = {
+            "mean_iterations": float(np.mean(np.asarray(its))),
+            "max_iterations": int(np.max(np.asarray(its))),
+            "max_pos_err_m": float(np.max(np.asarray(err))),
+        }
+    times = measure(
+        {key: blocked(lambda fn=fn: fn(xs)[2]) for key, fn in runs.items()},
+        max(1, repeat // 2),
+        min_sample_s=0.05,
+    )
     for key in runs:
         out[key]["us_per_waypoint"] = times[key]["median_s"] / WAYPOINTS * 1e6
     a, p, lm = out["fpt-jt+anderson"], out["fpt-jt"], out["lm"]
-    text = "; ".join(f"{k}: {v['us_per_waypoint']:.3g} us, {v['mean_iterations']:.1f} it (max {v['max_iterations']}), "
-                     f"max {v['max_pos_err_m']:.1e} m" for k, v in out.items())
-    return [Result(
-        "ik-anderson-panda", a["us_per_waypoint"], "us/waypoint", "plain FPT-Jt, same driver and tolerance",
-        p["us_per_waypoint"] / a["us_per_waypoint"],
-        note=(f"every waypoint to residual <= {ANDERSON_TOL:g} from the previous one, budget {ANDERSON_BUDGET}; "
-              f"Anderson m = {ANDERSON_MEMORY}; A = {A:.4g}; " + text),
-        extra={"runs": out, "A": A, "lm_ratio": a["us_per_waypoint"] / lm["us_per_waypoint"]})]
+    text = "; ".join(
+        f"{k}: {v['us_per_waypoint']:.3g} us, {v['mean_iterations']:.1f} it (max {v['max_iterations']}), "
+        f"max {v['max_pos_err_m']:.1e} m"
+        for k, v in out.items()
+    )
+    return [
+        Result(
+            "ik-anderson-panda",
+            a["us_per_waypoint"],
+            "us/waypoint",
+            "plain FPT-Jt, same driver and tolerance",
+            p["us_per_waypoint"] / a["us_per_waypoint"],
+            note=(
+                f"every waypoint to residual <= {ANDERSON_TOL:g} from the previous one, budget {ANDERSON_BUDGET}; "
+                f"Anderson m = {ANDERSON_MEMORY}; A = {A:.4g}; " + text
+            ),
+            extra={"runs": out, "A": A, "lm_ratio": a["us_per_waypoint"] / lm["us_per_waypoint"]},
+        )
+    ]
 
 
 def run(repeat: int) -> list[Result]:

@@ -56,8 +56,23 @@ def run(repeat: int) -> list[Result]:
     value = common["warm_run_s_median"] if warm_run else first.run_s
     per_horizon = value / horizons * 1e3 if horizons else None
     return [
-        Result(NAME, value, "s", None, None, note=note,
-               extra=common | {"what": "run_s, warm (median of repeats)", "ms_per_horizon": per_horizon}),
-        Result(NAME + "/compile", first.compile_s, "s", None, None, note=note,
-               extra=common | {"what": "compile_s of the first run in the process"}),
+        Result(
+            NAME,
+            value,
+            "s",
+            None,
+            None,
+            note=note,
+            extra=common
+            | {"what": "run_s, warm (median of repeats)", "ms_per_horizon": per_horizon},
+        ),
+        Result(
+            NAME + "/compile",
+            first.compile_s,
+            "s",
+            None,
+            None,
+            note=note,
+            extra=common | {"what": "compile_s of the first run in the process"},
+        ),
     ]

@@ -55,11 +55,19 @@ def environment() -> dict:
                     mem = round(int(line.split()[1]) / 2**20, 1)
     except OSError:
         pass
-    env = {"cpu": cpu, "nproc": os.cpu_count(), "mem_gib": mem, "python": platform.python_version(),
-           "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": numpy.__version__,
-           "scipy": scipy.__version__, "backend": jax.default_backend(),
-           "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
-           "jax_devices": jax.local_device_count()}
+    env = {
+        "cpu": cpu,
+        "nproc": os.cpu_count(),
+        "mem_gib": mem,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "backend": jax.default_backend(),
+        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "jax_devices": jax.local_device_count(),
+    }
     for name in ("numba", "casadi"):
         try:
             env[name] = importlib.import_module(name).__version__
@@ -74,12 +82,21 @@ def _fmt(x, digits=3):
     if isinstance(x, float):
         if not math.isfinite(x):
             return str(x)
-        return f"{x:.0f}" if abs(x) >= 10 ** digits else f"{x:.{digits}g}"
+        return f"{x:.0f}" if abs(x) >= 10**digits else f"{x:.{digits}g}"
     return str(x)
 
 
 def table(results: list[Result]) -> str:
-    head = ("benchmark", "banach", "reference", "ref. time", "ratio", "target", "met", "accuracy / note")
+    head = (
+        "benchmark",
+        "banach",
+        "reference",
+        "ref. time",
+        "ratio",
+        "target",
+        "met",
+        "accuracy / note",
+    )
     rows = []
     for r in results:
         ex = r.extra
@@ -94,17 +111,21 @@ def table(results: list[Result]) -> str:
         if "first_compile_s" in ex and not r.name.endswith("compile"):
             acc = f"first run: run_s {ex['first_run_s']:.2f}, wall {ex['first_wall_s']:.1f} s"
         note = "; ".join(s for s in (acc, r.note) if s)
-        rows.append((
-            r.name,
-            f"{_fmt(r.value)} {r.unit}" if r.value is not None else "-",
-            r.reference or "-",
-            f"{_fmt(ref_t)} ms" if ref_t is not None else "-",
-            f"{r.ratio:.3g}x" if r.ratio is not None else "-",
-            r.target or "-",
-            {True: "yes", False: "NO", None: "-"}[r.target_met],
-            note,
-        ))
-    widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(head)]
+        rows.append(
+            (
+                r.name,
+                f"{_fmt(r.value)} {r.unit}" if r.value is not None else "-",
+                r.reference or "-",
+                f"{_fmt(ref_t)} ms" if ref_t is not None else "-",
+                f"{r.ratio:.3g}x" if r.ratio is not None else "-",
+                r.target or "-",
+                {True: "yes", False: "NO", None: "-"}[r.target_met],
+                note,
+            )
+        )
+    widths = [
+        max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(head)
+    ]
     line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
     out = [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
     out += [line(row) for row in rows]
@@ -114,15 +135,30 @@ def table(results: list[Result]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
-    ap.add_argument("--only", action="append", metavar="NAME", choices=sorted(BENCHMARKS),
-                    help="run only this benchmark (repeatable): " + ", ".join(BENCHMARKS))
-    ap.add_argument("--repeat", type=int, default=7, metavar="K",
-                    help="timed samples per function (median reported; default 7)")
+    ap.add_argument(
+        "--only",
+        action="append",
+        metavar="NAME",
+        choices=sorted(BENCHMARKS),
+        help="run only this benchmark (repeatable): " + ", ".join(BENCHMARKS),
+    )
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=7,
+        metavar="K",
+        help="timed samples per function (median reported; default 7)",
+    )
     ap.add_argument("--list", action="store_true", help="list the benchmark names and exit")
-    ap.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1, metavar="N",
-                    help="CPU devices JAX gets (banach.batch.use_cpu_cores; default one per core): "
-                         "batched rows with a '/sharded' suffix split their batch over them, every "
-                         "other row runs on device 0 as with one device")
+    ap.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=os.cpu_count() or 1,
+        metavar="N",
+        help="CPU devices JAX gets (banach.batch.use_cpu_cores; default one per core): "
+        "batched rows with a '/sharded' suffix split their batch over them, every "
+        "other row runs on device 0 as with one device",
+    )
     args = ap.parse_args(argv)
     if args.list:
         print("\n".join(BENCHMARKS))
@@ -148,10 +184,14 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as exc:  # a broken benchmark is a row, not a crash of the others
             failed = True
             traceback.print_exc(file=sys.stderr)
-            results.append(Result(name, None, "", None, None, note=f"ERROR: {type(exc).__name__}: {exc}"))
+            results.append(
+                Result(name, None, "", None, None, note=f"ERROR: {type(exc).__name__}: {exc}")
+            )
     if args.json:
         print(json.dumps([r.as_json() for r in results], indent=2, allow_nan=True))
     else:
         print(table(results))
-        print("ratio = reference time / banach time, same process, medians; >1 means banach is faster.")
+        print(
+            "ratio = reference time / banach time, same process, medians; >1 means banach is faster."
+        )
     return 1 if failed else 0

@@ -26,8 +26,12 @@ TARGET_S = 1.0
 
 def _wall(args: list[str]) -> float:
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "banach", *args], check=True, stdout=subprocess.DEVNULL,
-                   env={**os.environ, "BANACH_EXTRA_EXPERIMENTS": ""})
+    subprocess.run(
+        [sys.executable, "-m", "banach", *args],
+        check=True,
+        stdout=subprocess.DEVNULL,
+        env={**os.environ, "BANACH_EXTRA_EXPERIMENTS": ""},
+    )
     return time.perf_counter() - t0
 
 
@@ -41,8 +45,17 @@ def run(repeat: int) -> list[Result]:
     out = []
     for name, s in samples.items():
         median = statistics.median(s)
-        out.append(Result(f"{NAME}-{name}", median, "s", None, None, target=f"< {TARGET_S:g} s",
-                          target_met=median < TARGET_S,
-                          note=f"`banach {' '.join(COMMANDS[name])}` in a fresh process",
-                          extra={"min_s": min(s), "max_s": max(s), "samples_s": s}))
+        out.append(
+            Result(
+                f"{NAME}-{name}",
+                median,
+                "s",
+                None,
+                None,
+                target=f"< {TARGET_S:g} s",
+                target_met=median < TARGET_S,
+                note=f"`banach {' '.join(COMMANDS[name])}` in a fresh process",
+                extra={"min_s": min(s), "max_s": max(s), "samples_s": s},
+            )
+        )
     return out

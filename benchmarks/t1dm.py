@@ -73,8 +73,12 @@ NAME = "t1dm"
 RUNS = ("scenario1", "scenario1-long")
 N_HORIZONS = 200
 #: horizons the reference loops run in full mode (their time is scaled to N_HORIZONS)
-REF_HORIZONS = {("scenario1", "slsqp"): 200, ("scenario1", "slsqp-fd"): 200,
-                ("scenario1-long", "slsqp"): 20, ("scenario1-long", "slsqp-fd"): 3}
+REF_HORIZONS = {
+    ("scenario1", "slsqp"): 200,
+    ("scenario1", "slsqp-fd"): 200,
+    ("scenario1-long", "slsqp"): 20,
+    ("scenario1-long", "slsqp-fd"): 3,
+}
 SLSQP_FTOL = 1e-12
 OBJ_RTOL, OBJ_ATOL = 1e-6, 1e-9
 TARGETS = {"slsqp": 10.0, "slsqp-fd": 100.0}
@@ -116,14 +120,18 @@ def build(name: str, n_horizons: int = N_HORIZONS, overrides: dict | None = None
 @eqx.filter_jit
 def banach_run(case: Case):
     """The whole run (one jitted scan over horizons): (G per step, objective and status per horizon)."""
-    carry, (out, _valid, rep) = scan_horizons(case.loop, case.x0, case.y_nom, case.n_h, u_init=case.u_init)
+    carry, (out, _valid, rep) = scan_horizons(
+        case.loop, case.x0, case.y_nom, case.n_h, u_init=case.u_init
+    )
     return out[0][..., 4].reshape(-1), rep.objective, rep.status, rep.iterations, carry.dead
 
 
 # ---- the reference: SLSQP per horizon from Python, the plant in NumPy ----------------------
 def numpy_response(plant):
     """The T1DM right-hand side (2.1)–(2.7) in NumPy floats, from the plant's parameters."""
-    g = {a: float(getattr(plant, a)) for a in ("tau_D", "tau_S", "p1", "p2", "p3", "n", "G_B", "I_B")}
+    g = {
+        a: float(getattr(plant, a)) for a in ("tau_D", "tau_S", "p1", "p2", "p3", "n", "G_B", "I_B")
+    }
     gain, V_I = float(plant.meal_gain), float(plant.V_I)
     start, end = np.asarray(plant.meals.start), np.asarray(plant.meals.start + plant.meals.duration)
     rate = np.asarray(plant.meals.rate)
@@ -131,11 +139,17 @@ def numpy_response(plant):
     def f(t, x, u):
         D1, D2, S1, S2, G, X, I = x
         d = rate[(t >= start) & (t < end)].sum()
-        return np.array([-D1 / g["tau_D"] + gain * d, (D1 - D2) / g["tau_D"],
-                         -S1 / g["tau_S"] + u / V_I, (S1 - S2) / g["tau_S"],
-                         -(g["p1"] + X) * G + g["p1"] * g["G_B"] + D2 / g["tau_D"],
-                         -g["p2"] * X + g["p3"] * (I - g["I_B"]),
-                         -g["n"] * (I - g["I_B"]) + S2 / g["tau_S"]])
+        return np.array(
+            [
+                -D1 / g["tau_D"] + gain * d,
+                (D1 - D2) / g["tau_D"],
+                -S1 / g["tau_S"] + u / V_I,
+                (S1 - S2) / g["tau_S"],
+                -(g["p1"] + X) * G + g["p1"] * g["G_B"] + D2 / g["tau_D"],
+                -g["p2"] * X + g["p3"] * (I - g["I_B"]),
+                -g["n"] * (I - g["I_B"]) + S2 / g["tau_S"],
+            ]
+        )
 
     return f
 
@@ -181,16 +195,29 @@ def reference_loop(case: Case, n: int, exact: bool, functions=None) -> dict:
         x_meas = x.copy() if G_index is None else x_hat.copy()
         if G_index is not None:
             x_meas[list(G_index)] = x[list(G_index)]
-        args = (jnp.float64(i0 * dt), jnp.asarray(x_meas), jnp.asarray(y[i0:i0 + N1]))
+        args = (jnp.float64(i0 * dt), jnp.asarray(x_meas), jnp.asarray(y[i0 : i0 + N1]))
         v0 = np.concatenate([v[Mb:], v[:Mb] if roll else np.repeat(v[-1:], Mb)]) if warm else v_cold
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if exact:
-                res = scipy.optimize.minimize(value_grad, v0, args=args, jac=True, method="SLSQP", bounds=bounds,
-                                              options={"ftol": SLSQP_FTOL, "maxiter": 1000})
+                res = scipy.optimize.minimize(
+                    value_grad,
+                    v0,
+                    args=args,
+                    jac=True,
+                    method="SLSQP",
+                    bounds=bounds,
+                    options={"ftol": SLSQP_FTOL, "maxiter": 1000},
+                )
             else:
-                res = scipy.optimize.minimize(lambda w, *a: float(fo(w, *a)), v0, args=args, method="SLSQP",
-                                              bounds=bounds, options={"ftol": SLSQP_FTOL, "maxiter": 1000})
+                res = scipy.optimize.minimize(
+                    lambda w, *a: float(fo(w, *a)),
+                    v0,
+                    args=args,
+                    method="SLSQP",
+                    bounds=bounds,
+                    options={"ftol": SLSQP_FTOL, "maxiter": 1000},
+                )
         v = np.clip(res.x, lo, hi)
         objective.append(float(res.fun))
         nfev.append(int(res.nfev))
@@ -202,9 +229,16 @@ def reference_loop(case: Case, n: int, exact: bool, functions=None) -> dict:
             t = (i0 + j) * dt
             x, x_hat = x + dt * f_plant(t, x, u[j]), x_hat + dt * f_model(t, x_hat, u[j])
             G.append(x[4])
-    return {"wall_s": time.perf_counter() - t_wall, "cpu_s": time.process_time() - t_cpu,
-            "objective": np.array(objective), "nfev": np.array(nfev), "nit": np.array(nit),
-            "success": np.array(success), "G": np.array(G), "horizons": n}
+    return {
+        "wall_s": time.perf_counter() - t_wall,
+        "cpu_s": time.process_time() - t_cpu,
+        "objective": np.array(objective),
+        "nfev": np.array(nfev),
+        "nit": np.array(nit),
+        "success": np.array(success),
+        "G": np.array(G),
+        "horizons": n,
+    }
 
 
 def _timed(fn, k: int) -> dict:
@@ -216,32 +250,52 @@ def _timed(fn, k: int) -> dict:
         jax.block_until_ready(fn())
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    return {"median_s": statistics.median(wall), "min_s": min(wall), "max_s": max(wall),
-            "cpu_median_s": statistics.median(cpu), "samples_s": wall, "out": out}
+    return {
+        "median_s": statistics.median(wall),
+        "min_s": min(wall),
+        "max_s": max(wall),
+        "cpu_median_s": statistics.median(cpu),
+        "samples_s": wall,
+        "out": out,
+    }
 
 
-def scenario_rows(name: str, repeat: int, n_horizons: int = N_HORIZONS, ref_horizons: dict | None = None,
-                  overrides: dict | None = None) -> list[Result]:
+def scenario_rows(
+    name: str,
+    repeat: int,
+    n_horizons: int = N_HORIZONS,
+    ref_horizons: dict | None = None,
+    overrides: dict | None = None,
+) -> list[Result]:
     """The rows of one run: banach's whole loop against the two SLSQP reference loops."""
     t0 = time.perf_counter()
     case = build(name, n_horizons, overrides)
-    tb = _timed(lambda: banach_run(case), max(1, min(repeat, 3 if name.endswith("long") else repeat)))
+    tb = _timed(
+        lambda: banach_run(case), max(1, min(repeat, 3 if name.endswith("long") else repeat))
+    )
     first_call_s = time.perf_counter() - t0 - sum(tb["samples_s"])
     first = tb["out"]
     G_b, obj_b, status_b, iters_b, dead = (np.asarray(a) for a in first)
     ok_b = bool(np.all(np.isin(status_b, (CONVERGED, STALLED)))) and not bool(dead)
     fns = reduced_functions(case)
-    for exact in (True, False):  # compiles Ĵ and its gradient for the exact argument types of the loop
+    for exact in (
+        True,
+        False,
+    ):  # compiles Ĵ and its gradient for the exact argument types of the loop
         reference_loop(case, 1, exact, fns)
     common = {
-        "banach_ms": ms(tb["median_s"]), "banach_spread_ms": [ms(tb["min_s"]), ms(tb["max_s"])],
+        "banach_ms": ms(tb["median_s"]),
+        "banach_spread_ms": [ms(tb["min_s"]), ms(tb["max_s"])],
         "banach_cpu_ms": ms(tb["cpu_median_s"]),
-        "banach_first_call_s": first_call_s, "horizons": n_horizons,
+        "banach_first_call_s": first_call_s,
+        "horizons": n_horizons,
         "minutes": n_horizons * case.loop.M * float(case.loop.problem.dt),
         "banach_ms_per_horizon": ms(tb["median_s"]) / n_horizons,
-        "banach_iterations_median": float(np.median(iters_b)), "banach_iterations_max": int(np.max(iters_b)),
+        "banach_iterations_median": float(np.median(iters_b)),
+        "banach_iterations_max": int(np.max(iters_b)),
         "banach_solved_fraction": float(np.mean(np.isin(status_b, (CONVERGED, STALLED)))),
-        "variables": case.loop.problem.n_controls, "predicted_steps": case.loop.problem.horizon,
+        "variables": case.loop.problem.n_controls,
+        "predicted_steps": case.loop.problem.horizon,
         "repeat": len(tb["samples_s"]),
     }
     rows = []
@@ -251,7 +305,9 @@ def scenario_rows(name: str, repeat: int, n_horizons: int = N_HORIZONS, ref_hori
         scale = n_horizons / n_ref
         t_ref = ref["wall_s"] * scale
         ob = obj_b[:n_ref]
-        meaningful = ob > OBJ_ATOL  # near zero the ratio compares round-off (both at the optimum's floor)
+        meaningful = (
+            ob > OBJ_ATOL
+        )  # near zero the ratio compares round-off (both at the optimum's floor)
         rel = ref["objective"][meaningful] / ob[meaningful] if np.any(meaningful) else np.ones(1)
         med = float(np.median(rel))
         not_worse = float(np.mean(ob <= ref["objective"] * (1 + OBJ_RTOL) + OBJ_ATOL))
@@ -260,27 +316,45 @@ def scenario_rows(name: str, repeat: int, n_horizons: int = N_HORIZONS, ref_hori
         ratio = t_ref / tb["median_s"]
         notes = []
         if n_ref < n_horizons:
-            notes.append(f"reference timed on its first {n_ref} of {n_horizons} horizons, scaled x{scale:g}")
+            notes.append(
+                f"reference timed on its first {n_ref} of {n_horizons} horizons, scaled x{scale:g}"
+            )
         if not accurate:
-            notes.append(f"EQUAL OBJECTIVE NOT REACHED: median objective_ref/objective_banach {med:.9g}"
-                         + ("" if ok_b else "; banach solver not converged/stalled on every horizon"))
-        label = ("same jitted value+gradient" if exact else "finite differences (as Excel's Solver)")
-        rows.append(Result(
-            f"{NAME}/{name}/{key}", ms(tb["median_s"]), "ms",
-            f"scipy {scipy.__version__} SLSQP per horizon from Python, {label}, plant in NumPy", ratio,
-            target=f">= {TARGETS[key]:g}", target_met=target_met(ratio, TARGETS[key], accurate),
-            note="; ".join(notes),
-            extra=common | {
-                "reference_ms": ms(t_ref), "reference_ms_per_horizon": ms(ref["wall_s"]) / n_ref,
-                "reference_cpu_ms": ms(ref["cpu_s"] * scale), "reference_horizons_run": n_ref,
-                "cpu_ratio": ref["cpu_s"] * scale / tb["cpu_median_s"],
-                "objective_ratio_median": med, "objective_ratio_min": float(np.min(rel)),
-                "objective_ratio_max": float(np.max(rel)), "objective_ratio_horizons": int(np.sum(meaningful)),
-                "banach_not_worse_fraction": not_worse, "max_abs_G_diff": dG,
-                "reference_success_fraction": float(np.mean(ref["success"])),
-                "reference_nfev_median": float(np.median(ref["nfev"])),
-                "reference_nit_median": float(np.median(ref["nit"])), "accuracy_ok": accurate,
-            }))
+            notes.append(
+                f"EQUAL OBJECTIVE NOT REACHED: median objective_ref/objective_banach {med:.9g}"
+                + ("" if ok_b else "; banach solver not converged/stalled on every horizon")
+            )
+        label = "same jitted value+gradient" if exact else "finite differences (as Excel's Solver)"
+        rows.append(
+            Result(
+                f"{NAME}/{name}/{key}",
+                ms(tb["median_s"]),
+                "ms",
+                f"scipy {scipy.__version__} SLSQP per horizon from Python, {label}, plant in NumPy",
+                ratio,
+                target=f">= {TARGETS[key]:g}",
+                target_met=target_met(ratio, TARGETS[key], accurate),
+                note="; ".join(notes),
+                extra=common
+                | {
+                    "reference_ms": ms(t_ref),
+                    "reference_ms_per_horizon": ms(ref["wall_s"]) / n_ref,
+                    "reference_cpu_ms": ms(ref["cpu_s"] * scale),
+                    "reference_horizons_run": n_ref,
+                    "cpu_ratio": ref["cpu_s"] * scale / tb["cpu_median_s"],
+                    "objective_ratio_median": med,
+                    "objective_ratio_min": float(np.min(rel)),
+                    "objective_ratio_max": float(np.max(rel)),
+                    "objective_ratio_horizons": int(np.sum(meaningful)),
+                    "banach_not_worse_fraction": not_worse,
+                    "max_abs_G_diff": dG,
+                    "reference_success_fraction": float(np.mean(ref["success"])),
+                    "reference_nfev_median": float(np.median(ref["nfev"])),
+                    "reference_nit_median": float(np.median(ref["nit"])),
+                    "accuracy_ok": accurate,
+                },
+            )
+        )
     return rows
 
 
@@ -292,7 +366,15 @@ def build_cohort(t_end: float, overrides: dict | None = None) -> Case:
     x0, u_ss = EXPERIMENT._start(p, loop.plant)
     n_h = max(round(t_end / p["dt"]) // loop.M, 1)
     y_nom = jnp.full((n_h * loop.M + loop.problem.horizon + 3, 1), p["G_N"])
-    return Case(loop, x0, y_nom, tuple(float(b) for b in bounds), float(np.clip(u_ss, *bounds)), n_h, "cohort")
+    return Case(
+        loop,
+        x0,
+        y_nom,
+        tuple(float(b) for b in bounds),
+        float(np.clip(u_ss, *bounds)),
+        n_h,
+        "cohort",
+    )
 
 
 def _one_patient(c: Case, f):
@@ -304,7 +386,16 @@ def cohort_batched(c: Case, factors, chunk: int | None = None, workers: int | No
     jitted vmap per ``chunk`` patients, default all in one, the chunks run by ``workers`` threads,
     default one per core). A ``lax.map(batch_size=50)`` inside one call measured slower
     (docs/performance-log.md, t1dm, session 5)."""
-    return cohort_runs(c.loop, factors, c.x0, c.y_nom, c.n_h, c.u_init, chunk=chunk or len(factors), workers=workers)
+    return cohort_runs(
+        c.loop,
+        factors,
+        c.x0,
+        c.y_nom,
+        c.n_h,
+        c.u_init,
+        chunk=chunk or len(factors),
+        workers=workers,
+    )
 
 
 @eqx.filter_jit
@@ -313,9 +404,16 @@ def cohort_single(c: Case, f):
     return _one_patient(c, f)
 
 
-def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_END,
-                single_runs: int = COHORT_SINGLE_RUNS, overrides: dict | None = None, seed: int = 1,
-                chunk_size: int = COHORT_CHUNK, workers: int | None = None) -> list[Result]:
+def cohort_rows(
+    repeat: int,
+    sizes=COHORT_SIZES,
+    t_end: float | dict = COHORT_T_END,
+    single_runs: int = COHORT_SINGLE_RUNS,
+    overrides: dict | None = None,
+    seed: int = 1,
+    chunk_size: int = COHORT_CHUNK,
+    workers: int | None = None,
+) -> list[Result]:
     """One row per cohort size N (``t_end``: minutes, or {N: minutes}; ``workers``: threads
     running the chunks, default one per core; the sequential reference runs in one thread)."""
     t_ends = {n: float(t_end[n] if isinstance(t_end, dict) else t_end) for n in sizes}
@@ -337,7 +435,9 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
         t_single = statistics.median(single)
         t0 = time.perf_counter()
         chunk = chunk_size if n > chunk_size else None
-        threads = min(-(-n // (chunk or n)), workers or os.cpu_count() or 1)  # as cohort_runs picks them
+        threads = min(
+            -(-n // (chunk or n)), workers or os.cpu_count() or 1
+        )  # as cohort_runs picks them
         cohort_batched(c, EXPERIMENT.cohort_factors(n, seed), chunk, workers)
         first_s = time.perf_counter() - t0
         samples, iters, dead = [], None, None
@@ -354,25 +454,54 @@ def cohort_rows(repeat: int, sizes=COHORT_SIZES, t_end: float | dict = COHORT_T_
         scale_full = 2000.0 / (c.n_h * c.loop.M * float(c.loop.problem.dt))
         met = target_met(ratio, TARGET_COHORT) if n == 1000 else None
         minutes = c.n_h * c.loop.M * float(c.loop.problem.dt)
-        notes = [f"t_end {minutes:g} min ({c.n_h} horizons)" + ("" if minutes == 2000 else ", not 2000"),
-                 f"reference = N x median of {len(single)} single-patient runs"]
+        notes = [
+            f"t_end {minutes:g} min ({c.n_h} horizons)" + ("" if minutes == 2000 else ", not 2000"),
+            f"reference = N x median of {len(single)} single-patient runs",
+        ]
         if chunk:
-            notes.append(f"vmap over {chunk} patients at a time, {-(-n // chunk)} chunks (one call each) "
-                         f"run by {threads} threads")
+            notes.append(
+                f"vmap over {chunk} patients at a time, {-(-n // chunk)} chunks (one call each) "
+                f"run by {threads} threads"
+            )
         if n == 1000:
-            notes.append(f"N = 1000 in {tb:.1f} s at this t_end, ~{tb * scale_full:.0f} s estimated for 2000 min "
-                         f"({'under' if tb * scale_full < COHORT_LIMIT_S else 'NOT under'} {COHORT_LIMIT_S:g} s)")
-        rows.append(Result(
-            f"{NAME}/cohort/N={n}", n / tb, "patients/s", "N sequential single-patient runs (jitted, unbatched)",
-            ratio, target=f">= {TARGET_COHORT:g}" if n == 1000 else None, target_met=met, note="; ".join(notes),
-            extra={"banach_ms": ms(tb), "banach_spread_ms": [ms(min(samples)), ms(max(samples))],
-                   "reference_ms": ms(t_seq), "single_patient_ms": ms(t_single),
-                   "single_patient_samples_ms": [ms(s) for s in single], "first_call_s": first_s,
-                   "n": n, "chunk": chunk, "workers": threads, "t_end": c.n_h * c.loop.M * float(c.loop.problem.dt), "horizons": c.n_h,
-                   "estimated_2000min_s": tb * scale_full, "under_60s_2000min": tb * scale_full < COHORT_LIMIT_S,
-                   "diverged": int(np.sum(dead)), "finite": finite,
-                   "iterations_mean": float(np.mean(iters)), "iterations_max_mean_over_horizons":
-                   float(np.mean(np.max(iters.reshape(n, -1), axis=0))), "repeat": len(samples)}))
+            notes.append(
+                f"N = 1000 in {tb:.1f} s at this t_end, ~{tb * scale_full:.0f} s estimated for 2000 min "
+                f"({'under' if tb * scale_full < COHORT_LIMIT_S else 'NOT under'} {COHORT_LIMIT_S:g} s)"
+            )
+        rows.append(
+            Result(
+                f"{NAME}/cohort/N={n}",
+                n / tb,
+                "patients/s",
+                "N sequential single-patient runs (jitted, unbatched)",
+                ratio,
+                target=f">= {TARGET_COHORT:g}" if n == 1000 else None,
+                target_met=met,
+                note="; ".join(notes),
+                extra={
+                    "banach_ms": ms(tb),
+                    "banach_spread_ms": [ms(min(samples)), ms(max(samples))],
+                    "reference_ms": ms(t_seq),
+                    "single_patient_ms": ms(t_single),
+                    "single_patient_samples_ms": [ms(s) for s in single],
+                    "first_call_s": first_s,
+                    "n": n,
+                    "chunk": chunk,
+                    "workers": threads,
+                    "t_end": c.n_h * c.loop.M * float(c.loop.problem.dt),
+                    "horizons": c.n_h,
+                    "estimated_2000min_s": tb * scale_full,
+                    "under_60s_2000min": tb * scale_full < COHORT_LIMIT_S,
+                    "diverged": int(np.sum(dead)),
+                    "finite": finite,
+                    "iterations_mean": float(np.mean(iters)),
+                    "iterations_max_mean_over_horizons": float(
+                        np.mean(np.max(iters.reshape(n, -1), axis=0))
+                    ),
+                    "repeat": len(samples),
+                },
+            )
+        )
     return rows
 
 

@@ -43,8 +43,14 @@ def layout_problems(fig) -> list[str]:
         boxes["suptitle"] = fig._suptitle.get_window_extent(renderer)
     edge = fig.bbox
     px = lambda b: tuple(round(float(v)) for v in b.extents)  # noqa: E731
-    out = [f"{n!r} cut by the figure's edge ({px(b)} in {px(edge)}, px)" for n, b in boxes.items()
-           if b.x0 < edge.x0 - SLACK or b.y0 < edge.y0 - SLACK or b.x1 > edge.x1 + SLACK or b.y1 > edge.y1 + SLACK]
+    out = [
+        f"{n!r} cut by the figure's edge ({px(b)} in {px(edge)}, px)"
+        for n, b in boxes.items()
+        if b.x0 < edge.x0 - SLACK
+        or b.y0 < edge.y0 - SLACK
+        or b.x1 > edge.x1 + SLACK
+        or b.y1 > edge.y1 + SLACK
+    ]
     for (n1, b1), (n2, b2) in itertools.combinations(boxes.items(), 2):
         w = min(b1.x1, b2.x1) - max(b1.x0, b2.x0)
         h = min(b1.y1, b2.y1) - max(b1.y0, b2.y0)

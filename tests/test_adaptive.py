@@ -35,7 +35,9 @@ def sin_nominal(T=STEPS):
 @pytest.fixture(scope="module")
 def run():
     """One jitted closed loop; recompiles only for a new controller structure."""
-    return jax.jit(lambda controller, x0, nominal: simulate_tracking(controller, VDP_EXACT, x0, nominal, DT))
+    return jax.jit(
+        lambda controller, x0, nominal: simulate_tracking(controller, VDP_EXACT, x0, nominal, DT)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -90,9 +92,14 @@ def test_matches_python_float_loop(thesis_run, nominal):
     assert xs.shape == (STEPS + 1, 2) and rec.u.shape == (STEPS, 1)
     np.testing.assert_array_equal(xs[0], x0)
     tol = 1e-9
-    for name, got, want in [("q", xs[1:, 0], ref["q"]), ("qd", xs[1:, 1], ref["qd"]),
-                            ("u", rec.u[:, 0], ref["u"]), ("r_des", rec.r_des[:, 0], ref["r_des"]),
-                            ("r_def", rec.r_def[:, 0], ref["r_def"]), ("r_real", rec.r_real[:, 0], ref["r_real"])]:
+    for name, got, want in [
+        ("q", xs[1:, 0], ref["q"]),
+        ("qd", xs[1:, 1], ref["qd"]),
+        ("u", rec.u[:, 0], ref["u"]),
+        ("r_des", rec.r_des[:, 0], ref["r_des"]),
+        ("r_def", rec.r_def[:, 0], ref["r_def"]),
+        ("r_real", rec.r_real[:, 0], ref["r_real"]),
+    ]:
         err = np.max(np.abs(got - want))
         assert err <= tol, f"{name}: max abs difference {err:.3e} > {tol}"
     # the reference is not trivial: the deformation really acts
@@ -140,9 +147,11 @@ def test_non_adaptive_equals_adaptive_false(run, nominal):
     x0 = jnp.array([0.1, 0.0])
     nom = nominal[:2000]
     xs_none, rec_none = jax.jit(lambda c: simulate_tracking(c, VDP_EXACT, x0, nom, DT))(
-        AdaptiveController(VDP_APPROX, law, None))
-    xs_off, rec_off = jax.jit(lambda c: simulate_tracking(c, VDP_EXACT, x0, nom, DT, adaptive_from=10**6))(
-        AdaptiveController(VDP_APPROX, law, rfpt()))
+        AdaptiveController(VDP_APPROX, law, None)
+    )
+    xs_off, rec_off = jax.jit(
+        lambda c: simulate_tracking(c, VDP_EXACT, x0, nom, DT, adaptive_from=10**6)
+    )(AdaptiveController(VDP_APPROX, law, rfpt()))
     # different compiled programs: equal up to round-off (XLA may fuse differently)
     np.testing.assert_allclose(xs_none, xs_off, rtol=1e-12, atol=1e-14)
     np.testing.assert_array_equal(rec_none.r_def, rec_none.r_des)
@@ -178,9 +187,11 @@ def limit_runs():
     x0 = jnp.array([0.0, 1.0])
     loop = jax.jit(lambda c: simulate_tracking(c, VDP_EXACT, x0, nom, DT))
     out = {}
-    for name, c in (("free", AdaptiveController(VDP_APPROX, law, rfpt())),
-                    ("limited", AdaptiveController(VDP_APPROX, law, rfpt(), u_limits=(-U_MAX, U_MAX))),
-                    ("clip_only", ClipOnly(VDP_APPROX, law, rfpt(), u_limits=(-U_MAX, U_MAX)))):
+    for name, c in (
+        ("free", AdaptiveController(VDP_APPROX, law, rfpt())),
+        ("limited", AdaptiveController(VDP_APPROX, law, rfpt(), u_limits=(-U_MAX, U_MAX))),
+        ("clip_only", ClipOnly(VDP_APPROX, law, rfpt(), u_limits=(-U_MAX, U_MAX))),
+    ):
         xs, rec = loop(c)
         e = np.asarray(nom[:, 0, 0]) - np.asarray(xs[:-1, 0])
         out[name] = dict(e=e, u=np.asarray(rec.u[:, 0]), r_def=np.asarray(rec.r_def[:, 0]))
@@ -213,9 +224,11 @@ def test_recovery_after_saturation(limit_runs):
     free, lim = limit_runs["free"], limit_runs["limited"]
     last_sat = np.nonzero(np.abs(lim["u"]) == U_MAX)[0][-1]  # measured t = 4.03 s
     n_recover = 1500  # measured: |e| ≤ 3e-3 from 1.33 s after the last saturated step
-    after = lim["e"][last_sat + n_recover:]
+    after = lim["e"][last_sat + n_recover :]
     assert after.size > 1000
-    level = np.max(np.abs(free["e"][last_sat + n_recover:]))  # the unconstrained loop's level (1.4e-3)
+    level = np.max(
+        np.abs(free["e"][last_sat + n_recover :])
+    )  # the unconstrained loop's level (1.4e-3)
     assert np.max(np.abs(after)) <= 2.5 * level
 
 
@@ -248,7 +261,9 @@ def test_vmap_over_rfpt_gain_matches_per_element_runs(run):
     loop = jax.jit(lambda c: simulate_tracking(c, VDP_EXACT, x0, nom, DT))
 
     def final(A_c):
-        xs, rec = simulate_tracking(AdaptiveController(VDP_APPROX, law, rfpt(A_c)), VDP_EXACT, x0, nom, DT)
+        xs, rec = simulate_tracking(
+            AdaptiveController(VDP_APPROX, law, rfpt(A_c)), VDP_EXACT, x0, nom, DT
+        )
         return xs, rec.r_def
 
     xs_b, rdef_b = jax.jit(jax.vmap(final))(A_cs)

@@ -19,8 +19,10 @@ def _fn(a, tree):
 
 def _args(n):
     rng = np.random.default_rng(0)
-    return jnp.asarray(rng.normal(size=(n, 5))), {"w": jnp.asarray(rng.normal(size=(n, 5))),
-                                                   "c": jnp.asarray(rng.normal(size=n))}
+    return jnp.asarray(rng.normal(size=(n, 5))), {
+        "w": jnp.asarray(rng.normal(size=(n, 5))),
+        "c": jnp.asarray(rng.normal(size=n)),
+    }
 
 
 def _take(tree, i, j):
@@ -52,8 +54,10 @@ def test_chunks_are_the_vmap_of_each_chunk_bit_for_bit():
     assert got["e"].shape == (13, 5) and got["s"].shape == (13,)
     vm = jax.jit(jax.vmap(_eig))
     pad = lambda x: jnp.concatenate([x[12:], jnp.repeat(x[12:], 3, axis=0)])  # noqa: E731
-    parts = [vm(a[i:i + 4], _take(tree, i, i + 4)) for i in (0, 4, 8)]
-    parts.append(jax.tree_util.tree_map(lambda x: x[:1], vm(pad(a), jax.tree_util.tree_map(pad, tree))))
+    parts = [vm(a[i : i + 4], _take(tree, i, i + 4)) for i in (0, 4, 8)]
+    parts.append(
+        jax.tree_util.tree_map(lambda x: x[:1], vm(pad(a), jax.tree_util.tree_map(pad, tree)))
+    )
     _equal(got, jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *parts))
     _equal(batch.batched(_eig, chunk=4, workers=3)(a, tree), got)
     _equal(batch.batched(_eig, chunk=13)(a, tree), vm(a, tree))
@@ -66,7 +70,7 @@ def test_chunk_one_is_single_calls_and_shared_arguments():
     for i in range(6):
         row = lambda x, i=i: x[i]  # noqa: E731
         _equal(jax.tree_util.tree_map(row, got), one(a[i], jax.tree_util.tree_map(row, tree)))
-    scaled = batch.batched(lambda s, k, x: s * x ** k, in_axes=(None, None, 0), chunk=2)
+    scaled = batch.batched(lambda s, k, x: s * x**k, in_axes=(None, None, 0), chunk=2)
     np.testing.assert_array_equal(scaled(2.0, 2, jnp.arange(5.0)), 2.0 * jnp.arange(5.0) ** 2)
 
 
@@ -99,7 +103,10 @@ def test_lapack_chunk_limit_follows_jaxlibs_split_rule():
     def looped(m):
         def body(c):
             i, x = c
-            return i + 1, jax.lax.cond(i > 2, lambda: jnp.linalg.cholesky(x), lambda: jnp.linalg.eigh(x)[1])
+            return i + 1, jax.lax.cond(
+                i > 2, lambda: jnp.linalg.cholesky(x), lambda: jnp.linalg.eigh(x)[1]
+            )
+
         return jax.lax.while_loop(lambda c: c[0] < 5, body, (0, m))[1]
 
     assert batch.lapack_chunk_limit(looped, h) == 5
@@ -108,13 +115,20 @@ def test_lapack_chunk_limit_follows_jaxlibs_split_rule():
 
 def test_bad_input():
     a, tree = _args(4)
-    with pytest.raises(ValueError, match=r"same leading batch size, got 3 \(argument \[0\]\), 4 \(argument \[1\]\)"):
+    with pytest.raises(
+        ValueError, match=r"same leading batch size, got 3 \(argument \[0\]\), 4 \(argument \[1\]\)"
+    ):
         batch.batched(_fn)(a[:3], tree)
-    for kw, words in ((dict(chunk=0), "chunk=0 must be None"), (dict(chunk=True), "chunk=True"),
-                      (dict(chunk=2.5), "chunk=2.5"), (dict(workers=0), "workers=0 must be a positive"),
-                      (dict(in_axes=(0, 1)), r"in_axes=\(0, 1\) must be 0 or a tuple"),
-                      (dict(in_axes=None), "in_axes=None"), (dict(devices=[]), "devices=.. must name"),
-                      (dict(chunk=1, workers=2), "chunk=1 runs the items in sequence")):
+    for kw, words in (
+        (dict(chunk=0), "chunk=0 must be None"),
+        (dict(chunk=True), "chunk=True"),
+        (dict(chunk=2.5), "chunk=2.5"),
+        (dict(workers=0), "workers=0 must be a positive"),
+        (dict(in_axes=(0, 1)), r"in_axes=\(0, 1\) must be 0 or a tuple"),
+        (dict(in_axes=None), "in_axes=None"),
+        (dict(devices=[]), "devices=.. must name"),
+        (dict(chunk=1, workers=2), "chunk=1 runs the items in sequence"),
+    ):
         with pytest.raises(ValueError, match=words):
             batch.batched(_fn, **kw)
     with pytest.raises(ValueError, match="in_axes has 1 entries, the call 2 arguments"):
@@ -122,9 +136,13 @@ def test_bad_input():
     with pytest.raises(ValueError, match="marks no argument as batched"):
         batch.batched(_fn, in_axes=(None, None))(a, tree)
     if batch.LAPACK_SPLITS:
-        with pytest.raises(ValueError, match="chunk=4 exceeds 2, the largest chunk .* LAPACK call of _big inline"):
+        with pytest.raises(
+            ValueError, match="chunk=4 exceeds 2, the largest chunk .* LAPACK call of _big inline"
+        ):
+
             def _big(x):
                 return jnp.linalg.eigh(jnp.eye(32) * x)[0]  # 5 · 32³ = 163840: 2 per call
+
             batch.batched(_big, chunk=4)(jnp.ones(6))
         batch.batched(_big, chunk=4)(jnp.ones(2))  # 2 items: 2 per call, allowed
     with pytest.raises(ValueError, match="n=0"):
@@ -213,6 +231,8 @@ _VDP_1000 = textwrap.dedent("""
 def test_1000_vdp_horizons_complete():
     """The issue's case in a fresh interpreter under a hard timeout (a deadlock would sit at 0 %
     CPU forever): 1000 horizons of N = 20, two threads running the chunks."""
-    done = subprocess.run([sys.executable, "-c", _VDP_1000], capture_output=True, text=True, timeout=180)
+    done = subprocess.run(
+        [sys.executable, "-c", _VDP_1000], capture_output=True, text=True, timeout=180
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.startswith("ok"), done.stdout

@@ -21,7 +21,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # ``benchmarks`` is a top-level package of the repository, not installed
+if (
+    str(ROOT) not in sys.path
+):  # ``benchmarks`` is a top-level package of the repository, not installed
     sys.path.insert(0, str(ROOT))
 
 F = importlib.import_module("benchmarks.fpi_solve")
@@ -47,7 +49,12 @@ def test_solver_rows(case):
     rows = F.solver_rows(case, repeat=1, budget=50, forms=("jt",))
     base = f"{F.NAME}/vdp-G10"
     names = [r.name for r in rows]
-    assert names == [f"{base}/jt", f"{base}/jt-vs-slsqp", f"{base}/to-1e-6/jt", f"{base}/to-1e-6/reference"]
+    assert names == [
+        f"{base}/jt",
+        f"{base}/jt-vs-slsqp",
+        f"{base}/to-1e-6/jt",
+        f"{base}/to-1e-6/reference",
+    ]
     by = {r.name: r for r in rows}
     for r in rows:
         assert _finite(r.value) and r.unit == "ms", r
@@ -63,7 +70,11 @@ def test_solver_rows(case):
         assert _finite(by[f"{base}/{key}-vs-slsqp"].ratio)
         # 50 iterations cannot reach 1e-6: reported as not reached, without a ratio
         t = by[f"{base}/to-1e-6/{key}"]
-        assert t.extra["reached"] is False and t.ratio is None and "not reached in 50 iterations" in t.note
+        assert (
+            t.extra["reached"] is False
+            and t.ratio is None
+            and "not reached in 50 iterations" in t.note
+        )
     ref = by[f"{base}/to-1e-6/reference"]
     assert ref.extra["reached"] and ref.extra["banach_report"]["grad_norm"] <= F.TOL
     assert ref.ratio is None or _finite(ref.ratio)
@@ -82,13 +93,19 @@ def test_batch_rows(case):
 def test_batch_rows_sharded():
     """With two CPU devices (a fresh interpreter), the ``/sharded`` row: the batch split over
     them gives the sequential solves' results (``accuracy_ok``; an odd batch, padded)."""
-    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import banach.batch as b; b.use_cpu_cores(2); "
-            "import benchmarks.fpi_solve as F; rows = F.batch_rows(F.build_case('vdp-G10'), 1, batch=5, lax_map=False); "
-            "print([(r.name, r.extra['accuracy_ok'], r.extra.get('devices'), r.ratio > 0) for r in rows])")
+    code = (
+        f"import sys; sys.path.insert(0, {str(ROOT)!r}); import banach.batch as b; b.use_cpu_cores(2); "
+        "import benchmarks.fpi_solve as F; rows = F.batch_rows(F.build_case('vdp-G10'), 1, batch=5, lax_map=False); "
+        "print([(r.name, r.extra['accuracy_ok'], r.extra.get('devices'), r.ratio > 0) for r in rows])"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == str([(f"{F.NAME}/batch/vdp-G10", True, None, True),
-                                       (f"{F.NAME}/batch/vdp-G10/sharded", True, 2, True)])
+    assert done.stdout.strip() == str(
+        [
+            (f"{F.NAME}/batch/vdp-G10", True, None, True),
+            (f"{F.NAME}/batch/vdp-G10/sharded", True, 2, True),
+        ]
+    )
 
 
 def test_hvp_rows(case):

@@ -22,7 +22,9 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # ``benchmarks`` is a top-level package of the repository, not installed
+if (
+    str(ROOT) not in sys.path
+):  # ``benchmarks`` is a top-level package of the repository, not installed
     sys.path.insert(0, str(ROOT))
 
 T = importlib.import_module("benchmarks.t1dm")
@@ -43,19 +45,28 @@ def test_numpy_plant_matches_model():
     f = T.numpy_response(plant)
     x = np.asarray(case.x0) * 1.1 + 0.01
     for t in (0.0, 61.0, 300.0):
-        np.testing.assert_allclose(f(t, x, 3.0), np.asarray(plant.response(t, x, 3.0)), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(
+            f(t, x, 3.0), np.asarray(plant.response(t, x, 3.0)), rtol=1e-12, atol=1e-15
+        )
 
 
 def test_scenario_rows():
-    rows = T.scenario_rows("scenario1", 1, n_horizons=3,
-                           ref_horizons={("scenario1", "slsqp"): 3, ("scenario1", "slsqp-fd"): 2})
+    rows = T.scenario_rows(
+        "scenario1",
+        1,
+        n_horizons=3,
+        ref_horizons={("scenario1", "slsqp"): 3, ("scenario1", "slsqp-fd"): 2},
+    )
     assert [r.name for r in rows] == ["t1dm/scenario1/slsqp", "t1dm/scenario1/slsqp-fd"]
     for r in rows:
         assert _finite(r.value) and r.unit == "ms" and _finite(r.ratio), r
         ex = r.extra
         assert _finite(ex["banach_ms"]) and _finite(ex["reference_ms"]) and ex["horizons"] == 3
         assert ex["minutes"] == 30.0 and ex["variables"] == 10
-        assert math.isfinite(ex["objective_ratio_median"]) and 0 <= ex["banach_not_worse_fraction"] <= 1
+        assert (
+            math.isfinite(ex["objective_ratio_median"])
+            and 0 <= ex["banach_not_worse_fraction"] <= 1
+        )
         # the same controller on the same patient: the two closed loops agree
         assert ex["max_abs_G_diff"] < 1e-3
         assert r.target_met in (True, False)

@@ -53,8 +53,18 @@ class Dummy(Experiment):
             "mode",
             "ok",
             doc="what the dummy does",
-            choices=("ok", "diverge", "raise", "interrupt", "terminate", "fail_write",
-                     "interrupt_write", "no_units", "sleep", "finalizers"),
+            choices=(
+                "ok",
+                "diverge",
+                "raise",
+                "interrupt",
+                "terminate",
+                "fail_write",
+                "interrupt_write",
+                "no_units",
+                "sleep",
+                "finalizers",
+            ),
         ),
         Param("plot", True, doc="write the figure"),
         Param("marker", "", doc="a file touched when run starts (for the signal test)"),
@@ -103,8 +113,11 @@ class Dummy(Experiment):
             runs[run_name] = RunResult(
                 status=status,
                 diverged_at=at,
-                metrics={"rms": float(np.sqrt(np.mean(x**2))), "nan_metric": math.nan,
-                         "count": np.int64(n)},
+                metrics={
+                    "rms": float(np.sqrt(np.mean(x**2))),
+                    "nan_metric": math.nan,
+                    "count": np.int64(n),
+                },
                 data=ds,
             )
             progress.advance()
@@ -136,8 +149,15 @@ class Dummy(Experiment):
         c = result.runs["classic"].metrics["rms"]
         a = result.runs["adaptive"].metrics["rms"]
         return [
-            claim("adaptive-better", "adaptive beats classic", "§0.0", "it is better",
-                  c / a, ">=", 5.0),
+            claim(
+                "adaptive-better",
+                "adaptive beats classic",
+                "§0.0",
+                "it is better",
+                c / a,
+                ">=",
+                5.0,
+            ),
             claim("adaptive-tiny", "adaptive is tiny", "§0.0", "it is tiny", a, "<", 0.0),
             claim("not-evaluable", "a NaN measurement", "§0.0", "n/a", math.nan, "<=", 1.0),
         ]
@@ -208,7 +228,11 @@ def env_with_dummy() -> dict:
 def banach(*args, cwd) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "banach", *args],
-        cwd=cwd, env=env_with_dummy(), capture_output=True, text=True, timeout=120,
+        cwd=cwd,
+        env=env_with_dummy(),
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
 
 
@@ -269,7 +293,9 @@ BAD = [
 
 
 @pytest.mark.parametrize("args, words", BAD, ids=[" ".join(a[1:]) or "no-name" for a, _ in BAD])
-def test_bad_input_exit_2_one_line_nothing_written(dummy, runner, tmp_path, monkeypatch, args, words):
+def test_bad_input_exit_2_one_line_nothing_written(
+    dummy, runner, tmp_path, monkeypatch, args, words
+):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "out"
     extra = ["--out", str(out)] if len(args) > 1 and args[1] == NAME else []
@@ -303,8 +329,14 @@ def test_huge_integer_is_bad_input(dummy, runner, tmp_path, monkeypatch, how):
         (tmp_path / "c.toml").write_text(f"horizon = {HUGE}\n")
         args += ["--config", str(tmp_path / "c.toml")]
     else:
-        seeded = type("Seeded", (Dummy,), {"name": "seeded", "params": Dummy.params + (
-            Param("seed", 0, doc="random seed", low=0),)})()
+        seeded = type(
+            "Seeded",
+            (Dummy,),
+            {
+                "name": "seeded",
+                "params": Dummy.params + (Param("seed", 0, doc="random seed", low=0),),
+            },
+        )()
         monkeypatch.setattr(experiments, "_registered", {**experiments._registered})
         experiments.register(seeded)  # the copy above is dropped after the test
         args = ["run", "seeded", "--out", str(tmp_path / "out"), "--seed", HUGE]
@@ -312,7 +344,9 @@ def test_huge_integer_is_bad_input(dummy, runner, tmp_path, monkeypatch, how):
     r = invoke(runner, *args)
     assert r.exit_code == 2, r.stderr
     (line,) = r.stderr.splitlines()
-    assert line.startswith(f"banach: error: parameter {key}=999999") and f"must be {allowed}" in line
+    assert (
+        line.startswith(f"banach: error: parameter {key}=999999") and f"must be {allowed}" in line
+    )
     assert "characters)" in line and len(line) < 160
     assert not (tmp_path / "out").exists()
 
@@ -323,7 +357,7 @@ def test_bad_config_files(dummy, runner, tmp_path):
         "unknown.toml": ("foo = 1\n", "foo=1"),
         "table.toml": ("[lti]\ndt = 1e-3\n", "[lti] is a table"),
         "syntax.toml": ("dt = = 1\n", "not valid TOML"),
-        "type.toml": ('dt = [1, 2]\n', "dt=[1, 2]"),
+        "type.toml": ("dt = [1, 2]\n", "dt=[1, 2]"),
         "range.toml": ("horizon = 0\n", "horizon=0"),
     }
     for file, (text, word) in cases.items():
@@ -363,7 +397,8 @@ def test_config_summary_json_round_trips(dummy, runner, tmp_path):
     other.write_text(json.dumps({**s, "experiment": "lti-rhc"}))
     r = invoke(runner, "run", NAME, "--config", str(other), "--out", str(tmp_path / "x"))
     assert r.exit_code == 2 and r.stderr.splitlines() == [
-        f"banach: error: --config {other}: the summary of experiment 'lti-rhc', not of '{NAME}'"]
+        f"banach: error: --config {other}: the summary of experiment 'lti-rhc', not of '{NAME}'"
+    ]
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     r = invoke(runner, "run", NAME, "--config", str(bad), "--out", str(tmp_path / "x"))
@@ -388,16 +423,37 @@ def test_summary_has_every_field_and_is_strict_json(dummy, runner, tmp_path):
     from banach.results import summary_problem
 
     assert summary_problem(s) is None  # src/banach/summary.schema.json
-    for key in ("experiment", "thesis_section", "thesis_figures", "quick", "parameters",
-                "parameters_hash", "provenance", "runs", "key_metrics", "claims", "figures",
-                "timing", "dt_check", "cohort"):
+    for key in (
+        "experiment",
+        "thesis_section",
+        "thesis_figures",
+        "quick",
+        "parameters",
+        "parameters_hash",
+        "provenance",
+        "runs",
+        "key_metrics",
+        "claims",
+        "figures",
+        "timing",
+        "dt_check",
+        "cohort",
+    ):
         assert key in s, key
     assert s["experiment"] == NAME and s["thesis_section"] == "0.0"
     assert s["thesis_figures"] == ["0.1"] and s["quick"] is True
     assert s["parameters_hash"] == parameters_hash(s["parameters"])
     assert s["parameter_units"]["dt"] == "s"
-    assert set(s["provenance"]) >= {"banach", "git", "jax", "jaxlib", "x64", "python",
-                                    "machine", "started"}
+    assert set(s["provenance"]) >= {
+        "banach",
+        "git",
+        "jax",
+        "jaxlib",
+        "x64",
+        "python",
+        "machine",
+        "started",
+    }
     assert s["provenance"]["x64"] is True
     assert set(s["runs"]) == {"classic", "adaptive"}
     for run in s["runs"].values():
@@ -408,7 +464,16 @@ def test_summary_has_every_field_and_is_strict_json(dummy, runner, tmp_path):
     ids = [c["id"] for c in s["claims"]]
     assert ids == ["adaptive-better", "adaptive-tiny", "not-evaluable"]
     for c in s["claims"]:
-        assert set(c) == {"id", "statement", "thesis", "measured", "criterion", "holds", "note", "kind"}
+        assert set(c) == {
+            "id",
+            "statement",
+            "thesis",
+            "measured",
+            "criterion",
+            "holds",
+            "note",
+            "kind",
+        }
         assert set(c["thesis"]) == {"ref", "says"} and set(c["criterion"]) == {"op", "threshold"}
     assert [c["holds"] for c in s["claims"]] == [True, False, None]
     assert s["claims"][2]["measured"] is None and s["claims"][2]["note"]
@@ -530,8 +595,10 @@ def test_internal_failure_exit_3_nothing_written(dummy, runner, tmp_path, mode):
     assert entries(tmp_path) == []  # no DIR, no temporary directory
 
 
-@pytest.mark.parametrize("mode, code", [("fail_write", 3), ("interrupt", 130),
-                                        ("interrupt_write", 130), ("terminate", 143)])
+@pytest.mark.parametrize(
+    "mode, code",
+    [("fail_write", 3), ("interrupt", 130), ("interrupt_write", 130), ("terminate", 143)],
+)
 def test_failure_keeps_previous_dir(dummy, runner, tmp_path, mode, code):
     out = tmp_path / "out"
     run_ok(runner, out, "--set", "plot=false")
@@ -572,8 +639,10 @@ def test_full_disk_exit_4_one_line_old_output_intact(dummy, runner, tmp_path, mo
         monkeypatch.setattr(os, "fsync", _no_space)  # summary.json and report.html are fsync'ed
     r = invoke(runner, *args)
     assert r.exit_code == 4, r.stderr
-    assert r.stderr.splitlines() == [f"banach: error: {shown}: cannot write it: No space left on "
-                                     "device (ENOSPC); nothing was written, a previous one is left as it was"]
+    assert r.stderr.splitlines() == [
+        f"banach: error: {shown}: cannot write it: No space left on "
+        "device (ENOSPC); nothing was written, a previous one is left as it was"
+    ]
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
     assert entries(tmp_path) == ["out"] and not list(out.glob(".*"))
 
@@ -588,7 +657,10 @@ def test_subprocess_exit_codes_and_stderr(tmp_path):
     procs = {
         key: subprocess.Popen(
             [sys.executable, "-m", "banach", *args, "--out", str(tmp_path / key)],
-            cwd=tmp_path, env=env_with_dummy(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            cwd=tmp_path,
+            env=env_with_dummy(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
             text=True,
         )
         for key, (args, _) in cases.items()
@@ -598,23 +670,35 @@ def test_subprocess_exit_codes_and_stderr(tmp_path):
         assert rc == cases[key][1], (key, stderr)
 
     stdout, stderr, _ = done["nan"]
-    assert stderr.splitlines() == [
-        "banach: error: parameter dt=nan: must be a number > 0 (in s)"
-    ] and stdout == ""
+    assert (
+        stderr.splitlines() == ["banach: error: parameter dt=nan: must be a number > 0 (in s)"]
+        and stdout == ""
+    )
     stdout, stderr, _ = done["diverge"]
     out = tmp_path / "diverge"
-    assert stdout.splitlines() == [f"{out}: thesis: 1/3 reproduce (1 not evaluated); 1/2 runs diverged"]
+    assert stdout.splitlines() == [
+        f"{out}: thesis: 1/3 reproduce (1 not evaluated); 1/2 runs diverged"
+    ]
     assert stderr == ""  # no progress bar when stderr is not a terminal
     assert entries(tmp_path) == ["diverge"]  # nothing from the failed run
 
 
-def sigint_when_started(cmd, marker: pathlib.Path, *, cwd, env, delay: float = 0.0) -> tuple[int, str]:
+def sigint_when_started(
+    cmd, marker: pathlib.Path, *, cwd, env, delay: float = 0.0
+) -> tuple[int, str]:
     """Start ``cmd``, send SIGINT (a real Ctrl-C) ``delay`` s after it has written ``marker``;
     (status, stderr)."""
     # SIGINT at its default in the child, as under a terminal: a shell running this suite in the
     # background (no job control) starts it with SIGINT ignored, and Python keeps it ignored
-    p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    p = subprocess.Popen(
+        cmd,
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 180  # a loaded CI machine starts Python + JAX slowly
         while not marker.exists():
@@ -638,9 +722,24 @@ def test_subprocess_ctrl_c_leaves_previous_dir(dummy, runner, tmp_path):
     before = snapshot(out)
     marker = tmp_path / "started"
     returncode, stderr = sigint_when_started(
-        [sys.executable, "-m", "banach", "run", NAME, "--out", str(out), "--force",
-         "--set", "mode=sleep", "--set", f"marker={marker}"],
-        marker, cwd=tmp_path, env=env_with_dummy())
+        [
+            sys.executable,
+            "-m",
+            "banach",
+            "run",
+            NAME,
+            "--out",
+            str(out),
+            "--force",
+            "--set",
+            "mode=sleep",
+            "--set",
+            f"marker={marker}",
+        ],
+        marker,
+        cwd=tmp_path,
+        env=env_with_dummy(),
+    )
     assert returncode == 130, stderr
     assert stderr.splitlines() == ["banach: interrupted"]
     assert snapshot(out) == before
@@ -663,9 +762,27 @@ def test_subprocess_sigint_at_random_times_is_never_lost(dummy, runner, tmp_path
         marker = tmp_path / f"started{trial}"
         delay = rng.uniform(0.0, 1.5)
         returncode, stderr = sigint_when_started(
-            [sys.executable, "-m", "banach", "run", NAME, "--out", str(out), "--force",
-             "--set", "mode=finalizers", "--set", "plot=false", "--set", f"marker={marker}"],
-            marker, cwd=tmp_path, env=env_with_dummy(), delay=delay)
+            [
+                sys.executable,
+                "-m",
+                "banach",
+                "run",
+                NAME,
+                "--out",
+                str(out),
+                "--force",
+                "--set",
+                "mode=finalizers",
+                "--set",
+                "plot=false",
+                "--set",
+                f"marker={marker}",
+            ],
+            marker,
+            cwd=tmp_path,
+            env=env_with_dummy(),
+            delay=delay,
+        )
         assert returncode == 130, (trial, delay, stderr)
         assert stderr.splitlines() == ["banach: interrupted"], stderr  # no "Exception ignored"
         assert snapshot(out) == before, (trial, delay)
@@ -681,11 +798,15 @@ def test_quick_compilation_adds_its_flags_and_never_overrides_the_users(monkeypa
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     cli_module._quick_compilation()
     assert os.environ["XLA_FLAGS"].split() == list(cli_module.QUICK_XLA_FLAGS)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true --xla_force_host_platform_device_count=2")
+    monkeypatch.setenv(
+        "XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true --xla_force_host_platform_device_count=2"
+    )
     cli_module._quick_compilation()
-    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_use_fusion_emitters=true",
-                                               "--xla_force_host_platform_device_count=2",
-                                               "--xla_backend_optimization_level=0"]
+    assert os.environ["XLA_FLAGS"].split() == [
+        "--xla_cpu_use_fusion_emitters=true",
+        "--xla_force_host_platform_device_count=2",
+        "--xla_backend_optimization_level=0",
+    ]
     monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
     monkeypatch.setenv("XLA_FLAGS", "")
     cli_module._quick_compilation()
@@ -698,18 +819,38 @@ def test_t1dm_blow_up_is_a_reported_divergence(tmp_path):
     out = tmp_path / "t1dm"
     meals = json.dumps([{"start": 5, "duration": 15, "rate": 1e300}])
     p = subprocess.run(
-        [sys.executable, "-m", "banach", "run", "t1dm-rhc", "--quick", "--out", str(out),
-         "--set", "t_end=200", "--set", f"meals={meals}"],
-        cwd=tmp_path, env={**os.environ, "JAX_PLATFORMS": "cpu"}, capture_output=True, text=True,
-        timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "banach",
+            "run",
+            "t1dm-rhc",
+            "--quick",
+            "--out",
+            str(out),
+            "--set",
+            "t_end=200",
+            "--set",
+            f"meals={meals}",
+        ],
+        cwd=tmp_path,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr
     assert p.stderr == ""
     s = strict_json((out / "summary.json").read_text())
-    assert s["runs"] and all(r["status"] == "diverged" and r["diverged_at"] for r in s["runs"].values())
+    assert s["runs"] and all(
+        r["status"] == "diverged" and r["diverged_at"] for r in s["runs"].values()
+    )
     assert all(c["holds"] is None for c in s["claims"])
     from banach.report import tally
 
-    assert p.stdout.splitlines() == [f"{out}: {tally(s['claims'])}; {len(s['runs'])}/{len(s['runs'])} runs diverged"]
+    assert p.stdout.splitlines() == [
+        f"{out}: {tally(s['claims'])}; {len(s['runs'])}/{len(s['runs'])} runs diverged"
+    ]
     assert tally(s["claims"]).startswith("thesis: 0/") and "checks: 0/" in tally(s["claims"])
 
 
@@ -717,14 +858,22 @@ def test_t1dm_blow_up_is_a_reported_divergence(tmp_path):
 def test_list_and_help_do_not_import_jax(tmp_path):
     """`banach list` and `banach run NAME --help` read the experiments' catalogue, not their
     modules: JAX (seconds to import) is never imported (benchmarks/startup.py times them)."""
-    code = ("import sys\nfrom banach.cli import main\n"
-            "codes = [main(['list']), main(['list', '--names']), main(['run', 'lti-rhc', '--help']),"
-            " main(['run', 't1dm-rhc', '-h'])]\n"
-            "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'numpy')"
-            " or m.startswith('banach.experiments.') and m != 'banach.experiments._catalog'"
-            " and m != 'banach.experiments.base'))\n")
-    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
-                       timeout=120, env={k: v for k, v in os.environ.items() if k != "BANACH_EXTRA_EXPERIMENTS"})
+    code = (
+        "import sys\nfrom banach.cli import main\n"
+        "codes = [main(['list']), main(['list', '--names']), main(['run', 'lti-rhc', '--help']),"
+        " main(['run', 't1dm-rhc', '-h'])]\n"
+        "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'numpy')"
+        " or m.startswith('banach.experiments.') and m != 'banach.experiments._catalog'"
+        " and m != 'banach.experiments.base'))\n"
+    )
+    p = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={k: v for k, v in os.environ.items() if k != "BANACH_EXTRA_EXPERIMENTS"},
+    )
     assert p.returncode == 0, p.stderr
     last = p.stdout.splitlines()[-1]
     assert last == "[0, 0, 0, 0] []", last
@@ -754,13 +903,30 @@ def test_a_child_whose_parent_is_gone_writes_nothing(tmp_path):
     its parent any more) ends as terminated, writing nothing; without prctl a thread watching
     the parent's pid sends the same SIGTERM."""
     env = dict(env_with_dummy(), BANACH_PARENT_PID=str(os.getpid() + 10**6))
-    p = subprocess.run([sys.executable, "-m", "banach", "run", NAME, "--out", str(tmp_path / "out"),
-                        "--set", "plot=false"], cwd=tmp_path, env=env, capture_output=True, text=True,
-                       timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "banach",
+            "run",
+            NAME,
+            "--out",
+            str(tmp_path / "out"),
+            "--set",
+            "plot=false",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 143 and p.stderr.splitlines() == ["banach: terminated"], p.stderr
     assert entries(tmp_path) == []
-    code = ("import signal, sys, time\nfrom banach import cli\n"
-            "signal.signal(signal.SIGTERM, lambda *a: (print('terminated'), sys.exit(0)))\n"
-            "cli._watch_parent(-1, 0.01)\ntime.sleep(30)\nprint('still running')\n")
+    code = (
+        "import signal, sys, time\nfrom banach import cli\n"
+        "signal.signal(signal.SIGTERM, lambda *a: (print('terminated'), sys.exit(0)))\n"
+        "cli._watch_parent(-1, 0.01)\ntime.sleep(30)\nprint('still running')\n"
+    )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert p.stdout.split() == ["terminated"], p.stderr

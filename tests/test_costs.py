@@ -130,7 +130,7 @@ def test_power_bound_is_sharp_for_alpha_below_2(alpha):
     eps = 1e-6
     s = 1e3
     dev = float(Power(A=1.0, alpha=alpha, eps=eps)(s)) - s**alpha
-    assert -eps**alpha <= dev <= -0.99 * eps**alpha
+    assert -(eps**alpha) <= dev <= -0.99 * eps**alpha
 
 
 @pytest.mark.parametrize("alpha", POWER_ALPHAS)
@@ -224,8 +224,9 @@ def test_power_finite_at_zero(e, alpha, eps):
     assert np.all(np.atleast_1d(g)[np.atleast_1d(zero)] == 0.0)
     if eps == 0.0:  # exact limits: 2/A² for alpha = 2, 0 above
         want = 2 / A**2 if alpha == 2 else 0.0
-        np.testing.assert_allclose(np.atleast_1d(np.diag(np.atleast_2d(H)))[np.atleast_1d(zero)],
-                                   want, rtol=1e-14, atol=0)
+        np.testing.assert_allclose(
+            np.atleast_1d(np.diag(np.atleast_2d(H)))[np.atleast_1d(zero)], want, rtol=1e-14, atol=0
+        )
 
 
 @pytest.mark.parametrize("e", ZERO_INPUTS, ids=["scalar", "vector"])
@@ -383,8 +384,9 @@ def test_jit_and_vmap(term):
     np.testing.assert_allclose(np.asarray(jax.jit(lambda t, x: t(x))(term, e)), eager, rtol=1e-14)
     np.testing.assert_allclose(np.asarray(jax.vmap(term)(e)), eager, rtol=1e-14)
     g = jax.jit(jax.vmap(jax.grad(lambda x: jnp.sum(term(x)))))(e)
-    np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(lambda x: jnp.sum(term(x)))(e)),
-                               rtol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(g), np.asarray(jax.grad(lambda x: jnp.sum(term(x)))(e)), rtol=1e-14
+    )
     H = jax.jit(jax.hessian(lambda x: jnp.sum(term(x))))(e[0])
     assert_all_finite(H)
 
@@ -395,21 +397,27 @@ def test_closed_over_terms_match():
     e = jnp.array([0.0, 0.3, 0.0, -0.2])
     # (only Power branches on Python types; the Tamed pair checks constant folding of custom_jvp)
     terms = [Power(A=A, alpha=a) for a in (1.0, 1.01, 1.8, 2.0, 8.0)]
-    terms += [Power(A=A, alpha=6.1, eps=0.0), Tamed(A=A, alpha=1.0, soft_sign_derivative=True),
-              Tamed(A=A, alpha=1.8)]
+    terms += [
+        Power(A=A, alpha=6.1, eps=0.0),
+        Tamed(A=A, alpha=1.0, soft_sign_derivative=True),
+        Tamed(A=A, alpha=1.8),
+    ]
     for term in terms:
         f = lambda x: jnp.sum(term(x))  # noqa: E731
         v, g, H = jax.jit(lambda x: (term(x), jax.grad(f)(x), jax.hessian(f)(x)))(e)
         assert_all_finite(v, g, H)
         g_t, H_t = grad_hess(term, e)
-        np.testing.assert_allclose(np.asarray(v), np.asarray(jax.jit(lambda t, x: t(x))(term, e)),
-                                   rtol=1e-14, atol=0)
+        np.testing.assert_allclose(
+            np.asarray(v), np.asarray(jax.jit(lambda t, x: t(x))(term, e)), rtol=1e-14, atol=0
+        )
         np.testing.assert_allclose(np.asarray(g), g_t, rtol=1e-13, atol=0)
         # away from e = 0 the smoothed |e| (alpha = 1) has a curvature ε²/(A (e² + ε²)^{3/2})
         # ≈ 2e-11 that is the difference of terms of size 1/(A|e|) <= 8.3: its round-off is
         # ≈ 8.3 × 2.2e-16 absolute, and the two paths may round differently (XLA's code
         # generator decides; both are 2e-5 relative from the exact value here)
-        np.testing.assert_allclose(np.asarray(H), H_t, rtol=1e-13, atol=8.3 * 4 * np.finfo(float).eps)
+        np.testing.assert_allclose(
+            np.asarray(H), H_t, rtol=1e-13, atol=8.3 * 4 * np.finfo(float).eps
+        )
 
 
 @pytest.mark.parametrize("cls", [Power, Tamed])

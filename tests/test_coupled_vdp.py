@@ -22,8 +22,11 @@ from banach.models.coupled_vdp import (
 )
 from banach.models.vanderpol import VDP_APPROX, VDP_EXACT, VDP_GENERATOR
 
-SETS = {"exact": (COUPLED_VDP_EXACT, VDP_EXACT), "approx": (COUPLED_VDP_APPROX, VDP_APPROX),
-        "generator": (COUPLED_VDP_GENERATOR, VDP_GENERATOR)}
+SETS = {
+    "exact": (COUPLED_VDP_EXACT, VDP_EXACT),
+    "approx": (COUPLED_VDP_APPROX, VDP_APPROX),
+    "generator": (COUPLED_VDP_GENERATOR, VDP_GENERATOR),
+}
 rng = np.random.default_rng(7)
 STATES = rng.uniform(-2.5, 2.5, size=(20, 4))
 INPUTS = rng.uniform(-300, 300, size=(20, 2))
@@ -34,8 +37,22 @@ def _numpy_rhs(p, x, u):
     x1, x2, v1, v2 = x
     m, k, b, d, c, e = (np.broadcast_to(np.asarray(getattr(p, n)), (2,)) for n in "mkbdce")
     kap, gam = float(p.kappa), float(p.gamma)
-    a1 = (-k[0] * x1 - b[0] * (x1**2 - d[0]) * v1 - c[0] * x1**3 + kap * (x2 - x1) + gam * (x2 - x1) ** 3 + e[0] * u[0]) / m[0]
-    a2 = (-k[1] * x2 - b[1] * (x2**2 - d[1]) * v2 - c[1] * x2**3 + kap * (x1 - x2) + gam * (x1 - x2) ** 3 + e[1] * u[1]) / m[1]
+    a1 = (
+        -k[0] * x1
+        - b[0] * (x1**2 - d[0]) * v1
+        - c[0] * x1**3
+        + kap * (x2 - x1)
+        + gam * (x2 - x1) ** 3
+        + e[0] * u[0]
+    ) / m[0]
+    a2 = (
+        -k[1] * x2
+        - b[1] * (x2**2 - d[1]) * v2
+        - c[1] * x2**3
+        + kap * (x1 - x2)
+        + gam * (x1 - x2) ** 3
+        + e[1] * u[1]
+    ) / m[1]
     return np.array([a1, a2])
 
 
@@ -52,8 +69,16 @@ def test_response_matches_the_equations(name):
 @pytest.mark.parametrize("name", SETS)
 def test_uncoupled_limit_is_two_copies_of_3_4(name):
     coupled, single = SETS[name]
-    free = CoupledVanDerPol(m=coupled.m, k=coupled.k, b=coupled.b, d=coupled.d, c=coupled.c, e=coupled.e,
-                            kappa=0.0, gamma=0.0)
+    free = CoupledVanDerPol(
+        m=coupled.m,
+        k=coupled.k,
+        b=coupled.b,
+        d=coupled.d,
+        c=coupled.c,
+        e=coupled.e,
+        kappa=0.0,
+        gamma=0.0,
+    )
     for x, u in zip(STATES, INPUTS):
         got = np.asarray(free.response(0.0, jnp.asarray(x), jnp.asarray(u)))
         for i in range(2):
@@ -95,7 +120,9 @@ def test_inverse_model_round_trip(name):
     plant, _ = SETS[name]
     for x, u in zip(STATES, INPUTS):
         r = plant.response(0.0, jnp.asarray(x), jnp.asarray(u))
-        np.testing.assert_allclose(np.asarray(plant.inverse(0.0, jnp.asarray(x), r)), u, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(
+            np.asarray(plant.inverse(0.0, jnp.asarray(x), r)), u, rtol=1e-11, atol=1e-9
+        )
 
 
 def test_trajectory_against_solve_ivp():
@@ -103,10 +130,20 @@ def test_trajectory_against_solve_ivp():
     plant = COUPLED_VDP_GENERATOR
     F = np.array([300.0, 150.0])
     dt, T = 1e-4, 20000
-    xs = np.asarray(simulate_open_loop(plant, jnp.zeros(4), jnp.tile(jnp.asarray(F), (T, 1)), dt,
-                                       step=get_integrator("rk4")))
-    sol = solve_ivp(lambda t, x: np.concatenate([x[2:], _numpy_rhs(plant, x, F)]), (0.0, T * dt), np.zeros(4),
-                    method="DOP853", rtol=1e-11, atol=1e-12, t_eval=dt * np.arange(0, T + 1, 1000))
+    xs = np.asarray(
+        simulate_open_loop(
+            plant, jnp.zeros(4), jnp.tile(jnp.asarray(F), (T, 1)), dt, step=get_integrator("rk4")
+        )
+    )
+    sol = solve_ivp(
+        lambda t, x: np.concatenate([x[2:], _numpy_rhs(plant, x, F)]),
+        (0.0, T * dt),
+        np.zeros(4),
+        method="DOP853",
+        rtol=1e-11,
+        atol=1e-12,
+        t_eval=dt * np.arange(0, T + 1, 1000),
+    )
     np.testing.assert_allclose(xs[::1000], sol.y.T, rtol=0, atol=1e-7)
     # the generator under (300, 150) N: the oscillators move differently, so the coupling works
     assert np.max(np.abs(xs[:, 0] - xs[:, 1])) > 0.1
@@ -126,11 +163,15 @@ def test_two_dof_horizon_problem_on_the_coupled_model():
     from banach.costs import Power
 
     plant, dt, N = COUPLED_VDP_APPROX, 1e-3, 5
-    P = HorizonProblem(model=plant, dt=dt, horizon=N, tracking=Power(0.5, 2.0), control=Power(100.0, 2.0))
+    P = HorizonProblem(
+        model=plant, dt=dt, horizon=N, tracking=Power(0.5, 2.0), control=Power(100.0, 2.0)
+    )
     x0 = np.array([0.3, -0.2, 1.0, 0.5])
     ctx = HorizonContext(jnp.asarray(0.0), jnp.asarray(x0), jnp.zeros((N + 2, 2)))
     v = jnp.asarray(rng.uniform(-200, 200, size=(N, 2)))
-    q = np.concatenate([[x0[:2], x0[:2] + dt * x0[2:]], np.asarray(eqx.filter_jit(type(P).shoot)(P, v, ctx))])
+    q = np.concatenate(
+        [[x0[:2], x0[:2] + dt * x0[2:]], np.asarray(eqx.filter_jit(type(P).shoot)(P, v, ctx))]
+    )
     for j in range(N):
         state = np.concatenate([q[j], (q[j + 1] - q[j]) / dt])
         c = q[j + 2] - 2 * q[j + 1] + q[j] - dt**2 * _numpy_rhs(plant, state, np.asarray(v[j]))

@@ -181,7 +181,7 @@ def test_tolerance_stopping_at_the_predicted_iteration():
     first = int(np.argmax(expected <= tol))
     assert rep.status == CONVERGED and rep.iterations == first
     assert rep.grad_norm <= tol < rep.grad_norm_history[first - 1]
-    assert np.all(np.isnan(rep.grad_norm_history[first + 1:]))
+    assert np.all(np.isnan(rep.grad_norm_history[first + 1 :]))
     # already converged at the start: no step
     _, rep0 = solve(FPISigma(A, n_iter=5, tol=1e3, start_from="given"), P, z0)
     assert rep0.status == CONVERGED and rep0.iterations == 0
@@ -213,7 +213,9 @@ def test_stagnation_floor_is_the_projection_on_the_slow_eigenvectors():
 def test_spectrum_flag():
     eigs = np.array([-3.0, 0.01, 2.0])
     P, _H, _b, _ = quadratic(eigs, seed=5)
-    _, rep = solve(FPIJacobianTranspose(-0.01, n_iter=3, start_from="given", spectrum=True), P, np.zeros(3))
+    _, rep = solve(
+        FPIJacobianTranspose(-0.01, n_iter=3, start_from="given", spectrum=True), P, np.zeros(3)
+    )
     assert rep.hess_eig_min == pytest.approx(-3.0) and rep.hess_eig_max == pytest.approx(2.0)
     assert rep.jtj_eig_min == pytest.approx(1e-4) and rep.jtj_eig_max == pytest.approx(9.0)
     _, rep = solve(FPIJacobianTranspose(-0.01, n_iter=3, start_from="given"), P, np.zeros(3))
@@ -222,18 +224,30 @@ def test_spectrum_flag():
 
 def test_divergence_on_quadratic_is_caught_without_nan():
     P, _H, _b, _ = quadratic(np.array([1.0, 30.0]), seed=6)
-    z, rep = solve(FPISigma(-1.0, n_iter=4000, start_from="given"), P, np.ones(2))  # |1 − 0.5·30| = 14
+    z, rep = solve(
+        FPISigma(-1.0, n_iter=4000, start_from="given"), P, np.ones(2)
+    )  # |1 − 0.5·30| = 14
     assert rep.status == DIVERGED and 0 < rep.iterations < 4000
     assert np.all(np.isfinite(z)) and np.isfinite(rep.grad_norm) and np.isfinite(rep.objective)
     k = int(rep.iterations)
-    assert np.all(np.isfinite(rep.grad_norm_history[:k])) and np.all(np.isnan(rep.grad_norm_history[k:]))
+    assert np.all(np.isfinite(rep.grad_norm_history[:k])) and np.all(
+        np.isnan(rep.grad_norm_history[k:])
+    )
 
 
-@pytest.mark.parametrize("kwargs, words", [
-    ({"n_iter": 0}, "n_iter=0"), ({"n_iter": -3}, "n_iter=-3"), ({"n_iter": 2.5}, "n_iter=2.5"),
-    ({"n_iter": True}, "n_iter=True"), ({"tol": -1.0}, "tol=-1.0"), ({"tol": float("nan")}, "tol=nan"),
-    ({"start_from": "warm"}, "start_from='warm'"), ({"A_opt": float("nan")}, "A_opt=nan"),
-])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"n_iter": 0}, "n_iter=0"),
+        ({"n_iter": -3}, "n_iter=-3"),
+        ({"n_iter": 2.5}, "n_iter=2.5"),
+        ({"n_iter": True}, "n_iter=True"),
+        ({"tol": -1.0}, "tol=-1.0"),
+        ({"tol": float("nan")}, "tol=nan"),
+        ({"start_from": "warm"}, "start_from='warm'"),
+        ({"A_opt": float("nan")}, "A_opt=nan"),
+    ],
+)
 def test_bad_construction(kwargs, words):
     args = {"A_opt": -1e-2} | kwargs
     for cls in (FPIJacobianTranspose, FPISigma):
@@ -247,12 +261,23 @@ def test_bad_construction(kwargs, words):
 @pytest.fixture(scope="module")
 def vdp():
     """The §3.4 horizon at t0 = 0.3 s of the generator's nominal, state 0.3 m below it, u = 50 N."""
-    P = HorizonProblem(model=VDP_APPROX, dt=DT, horizon=N, tracking=Power(0.5, 6.1),
-                       control=Power(100.0, 8.0), control_weight=100.0)
-    xs = np.asarray(simulate_open_loop(VDP_GENERATOR, jnp.array([0.0, 0.0]), jnp.full((400, 1), 300.0), DT))
+    P = HorizonProblem(
+        model=VDP_APPROX,
+        dt=DT,
+        horizon=N,
+        tracking=Power(0.5, 6.1),
+        control=Power(100.0, 8.0),
+        control_weight=100.0,
+    )
+    xs = np.asarray(
+        simulate_open_loop(VDP_GENERATOR, jnp.array([0.0, 0.0]), jnp.full((400, 1), 300.0), DT)
+    )
     i0 = 300
-    ctx = HorizonContext(jnp.float64(i0 * DT), jnp.array([xs[i0, 0] - 0.3, xs[i0, 1]]),
-                         jnp.asarray(xs[i0:i0 + N + 2, :1]))
+    ctx = HorizonContext(
+        jnp.float64(i0 * DT),
+        jnp.array([xs[i0, 0] - 0.3, xs[i0, 1]]),
+        jnp.asarray(xs[i0 : i0 + N + 2, :1]),
+    )
     z0 = P.join(jnp.zeros((N, 1)), jnp.full((N, 1), 50.0), jnp.zeros((N, 1)))
     return P, ctx, z0
 
@@ -295,20 +320,32 @@ def test_issue_probe_on_the_vdp_horizon(vdp):
 
 def test_divergence_at_A_opt_minus_0_1_is_caught(vdp):
     P, ctx, z0 = vdp
-    z, rep = eqx.filter_jit(lambda c, z: FPIJacobianTranspose(-1e-1, n_iter=100).solve(P, c, z))(ctx, z0)
+    z, rep = eqx.filter_jit(lambda c, z: FPIJacobianTranspose(-1e-1, n_iter=100).solve(P, c, z))(
+        ctx, z0
+    )
     rep = jax.tree_util.tree_map(np.asarray, rep)
     assert rep.status == DIVERGED and 0 < rep.iterations < 100
     assert np.all(np.isfinite(np.asarray(z)))
     for f in ("grad_norm_first", "grad_norm", "objective", "constraint_residual"):
         assert np.isfinite(getattr(rep, f)), f
     k = int(rep.iterations)
-    assert np.all(np.isnan(rep.grad_norm_history[k:])) and np.all(np.isfinite(rep.grad_norm_history[:k]))
+    assert np.all(np.isnan(rep.grad_norm_history[k:])) and np.all(
+        np.isfinite(rep.grad_norm_history[:k])
+    )
 
 
 def test_divergence_inside_the_receding_horizon_loop_is_reported():
-    P = HorizonProblem(model=VDP_APPROX, dt=DT, horizon=N, tracking=Power(0.5, 6.1),
-                       control=Power(100.0, 8.0), control_weight=100.0)
-    xs = np.asarray(simulate_open_loop(VDP_GENERATOR, jnp.array([0.0, 0.0]), jnp.full((200, 1), 300.0), DT))
+    P = HorizonProblem(
+        model=VDP_APPROX,
+        dt=DT,
+        horizon=N,
+        tracking=Power(0.5, 6.1),
+        control=Power(100.0, 8.0),
+        control_weight=100.0,
+    )
+    xs = np.asarray(
+        simulate_open_loop(VDP_GENERATOR, jnp.array([0.0, 0.0]), jnp.full((200, 1), 300.0), DT)
+    )
     ctrl = AdaptiveController(VDP_APPROX, TrackingLaw(2.0, order=2), Dineva(jnp.asarray(-0.5)))
     loop = RecedingHorizon(VDP_EXACT, P, FPIJacobianTranspose(jnp.asarray(-1e-1), n_iter=100), ctrl)
     r = loop.run(jnp.array([0.3, 0.0]), xs[:, :1], 10, u_init=50.0)
@@ -345,7 +382,9 @@ def test_comparison_with_the_reference(vdp):
     rep = jax.tree_util.tree_map(np.asarray, rep)
     c = rep.comparison
     assert c.ref_status in (0, 2) and c.ref_constraint_residual < 1e-12 and c.ref_grad_norm < 1e-6
-    assert c.objective_gap == pytest.approx((rep.objective - c.ref_objective) / abs(c.ref_objective))
+    assert c.objective_gap == pytest.approx(
+        (rep.objective - c.ref_objective) / abs(c.ref_objective)
+    )
     # the issue's probe: the FPI point 0.21 m from the nominal at a 0.09 m residual, the optimum 0.30 m
     assert 0.17 < c.nominal_distance < 0.25 and 0.27 < c.ref_nominal_distance < 0.33
     assert c.nominal_distance < c.ref_nominal_distance
@@ -371,8 +410,14 @@ def test_recorded_report_holds_the_horizon(vdp):
 
 def test_difference_tracking(vdp):
     P, ctx, z0 = vdp
-    kw = {"model": VDP_APPROX, "dt": DT, "horizon": N, "tracking": Power(0.5, 6.1), "control": Power(100.0, 8.0),
-              "control_weight": 100.0}
+    kw = {
+        "model": VDP_APPROX,
+        "dt": DT,
+        "horizon": N,
+        "tracking": Power(0.5, 6.1),
+        "control": Power(100.0, 8.0),
+        "control_weight": 100.0,
+    }
     zs = FPISigma(-1e-2).start(P, ctx, z0)  # feasible: both conventions agree
     base = P.trajectory(zs, ctx)[2]
     diff = HorizonProblem(**kw, difference_tracking=True).trajectory(zs, ctx)[2]
@@ -381,7 +426,9 @@ def test_difference_tracking(vdp):
     d = np.asarray(HorizonProblem(**kw, difference_tracking=True).trajectory(z, ctx)[2])
     m = np.asarray(HorizonProblem(**kw, difference_tracking=False).trajectory(z, ctx)[2])
     np.testing.assert_array_equal(m, np.asarray(P.trajectory(z, ctx)[2]))
-    assert d[0, -1, 0] - np.asarray(P.trajectory(zs, ctx)[2])[0, -1, 0] == pytest.approx(0.01 / DT**2, rel=1e-6)
+    assert d[0, -1, 0] - np.asarray(P.trajectory(zs, ctx)[2])[0, -1, 0] == pytest.approx(
+        0.01 / DT**2, rel=1e-6
+    )
     np.testing.assert_array_equal(d[:, :2], m[:, :2])
 
 
@@ -409,14 +456,20 @@ def test_batched_solve_equals_the_solves_one_by_one(vdp):
     s = FPIJacobianTranspose(-1e-2)
     start = s.start(P, ctx, z0)
     g, h, _ = jax.jit(lambda z: s.evaluate(P, ctx, z, None))(start)
-    np.testing.assert_allclose(np.asarray(g), np.asarray(P.grad(start, ctx)), rtol=1e-13, atol=1e-15)
-    np.testing.assert_allclose(np.asarray(h), np.asarray(P.hvp(start, ctx, P.grad(start, ctx))), rtol=1e-12,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(g), np.asarray(P.grad(start, ctx)), rtol=1e-13, atol=1e-15
+    )
+    np.testing.assert_allclose(
+        np.asarray(h), np.asarray(P.hvp(start, ctx, P.grad(start, ctx))), rtol=1e-12, atol=1e-12
+    )
 
 
-@pytest.mark.parametrize("term", [Power(0.5, a) for a in (2.0, 3.0, 3.9, 6.0, 6.1, 8.0)]
-                         + [Power(0.5, 6.1, eps=1e-3), Tamed(0.6, 6.0), Tamed(0.6, 1.0), Tamed(0.6, 2.0)],
-                         ids=repr)
+@pytest.mark.parametrize(
+    "term",
+    [Power(0.5, a) for a in (2.0, 3.0, 3.9, 6.0, 6.1, 8.0)]
+    + [Power(0.5, 6.1, eps=1e-3), Tamed(0.6, 6.0), Tamed(0.6, 1.0), Tamed(0.6, 2.0)],
+    ids=repr,
+)
 def test_cost_forms_known_at_trace_time_equal_the_general_ones(term):
     """The forms the cost terms take when alpha (and eps) are known at trace time — Power's split
     of alpha/2 into an integer part by multiplications and one expm1/log1p, Tamed's
@@ -424,8 +477,12 @@ def test_cost_forms_known_at_trace_time_equal_the_general_ones(term):
     in the smoothed region |e| <= eps·A too and at e = 0."""
     e = jnp.array([0.0, 3e-7, -4e-7, 2e-6, 0.01, -0.2, 0.5, 1.3, -4.0])
     f = lambda t, x: jnp.sum(t(x))  # noqa: E731
-    known = jax.jit(lambda x: (term(x), jax.grad(lambda y: f(term, y))(x), jax.hessian(lambda y: f(term, y))(x)))(e)
-    general = jax.jit(lambda t, x: (t(x), jax.grad(lambda y: f(t, y))(x), jax.hessian(lambda y: f(t, y))(x)))(term, e)
+    known = jax.jit(
+        lambda x: (term(x), jax.grad(lambda y: f(term, y))(x), jax.hessian(lambda y: f(term, y))(x))
+    )(e)
+    general = jax.jit(
+        lambda t, x: (t(x), jax.grad(lambda y: f(t, y))(x), jax.hessian(lambda y: f(t, y))(x))
+    )(term, e)
     for a, b in zip(known, general):
         assert np.all(np.isfinite(np.asarray(a)))
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
@@ -446,11 +503,18 @@ def test_changing_A_opt_or_tol_does_not_recompile_and_tol_stops_the_run():
     for A in (-0.1, -0.2, -0.05):
         run(FPIJacobianTranspose(A, n_iter=40, start_from="given"), jnp.ones(2))
     for loop in ("scan", "while"):
-        full = run(FPIJacobianTranspose(-0.5, n_iter=40, start_from="given", loop=loop), jnp.ones(2))[1]
+        full = run(
+            FPIJacobianTranspose(-0.5, n_iter=40, start_from="given", loop=loop), jnp.ones(2)
+        )[1]
         hist = np.asarray(full.grad_norm_history)
         for tol in (hist[5], hist[12]):
-            _, rep = run(FPIJacobianTranspose(-0.5, n_iter=40, tol=tol, start_from="given", loop=loop), jnp.ones(2))
-            assert int(rep.status) == CONVERGED and int(rep.iterations) == int(np.argmax(hist <= tol))
+            _, rep = run(
+                FPIJacobianTranspose(-0.5, n_iter=40, tol=tol, start_from="given", loop=loop),
+                jnp.ones(2),
+            )
+            assert int(rep.status) == CONVERGED and int(rep.iterations) == int(
+                np.argmax(hist <= tol)
+            )
     assert len(traces) == 2  # one per loop kind
 
 
@@ -511,8 +575,14 @@ def test_anderson_beats_the_plain_budget_on_the_vdp_horizon(vdp):
     assert float(acc.grad_norm) < float(plain_long.grad_norm)
 
 
-@pytest.mark.parametrize("kwargs, words", [({"memory": -1}, "memory=-1"), ({"memory": 2.5}, "memory=2.5"),
-                                           ({"regularisation": -1.0}, "regularisation=-1.0")])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"memory": -1}, "memory=-1"),
+        ({"memory": 2.5}, "memory=2.5"),
+        ({"regularisation": -1.0}, "regularisation=-1.0"),
+    ],
+)
 def test_anderson_bad_arguments(kwargs, words):
     with pytest.raises(ValueError, match=words):
         Anderson(FPISigma(-0.1), **kwargs)

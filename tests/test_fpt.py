@@ -601,6 +601,7 @@ def test_parallel_vectors_give_identity_and_finite_gradients():
     assert float(xi) == 0.0
     np.testing.assert_array_equal(matrix_jit(e_a, e_b, xi), np.eye(4))
     np.testing.assert_array_equal(apply_jit(a, a, c, R_a, 5e-4), c)
+
     @jax.jit
     def grads(a_, b_):
         g_apply = jax.grad(

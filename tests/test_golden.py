@@ -34,8 +34,13 @@ def _full_mode_env() -> dict:
 
 def test_full_mode_matches_the_golden_file(tmp_path):
     out = tmp_path / "results"
-    proc = subprocess.run([sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--no-progress"],
-                          env=_full_mode_env(), capture_output=True, text=True, timeout=TIMEOUT_S)
+    proc = subprocess.run(
+        [sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--no-progress"],
+        env=_full_mode_env(),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     for summary in out.glob("*/summary.json"):
         flags = json.loads(summary.read_text())["provenance"]["xla_flags"] or ""
@@ -68,12 +73,18 @@ def test_each_kind_of_change_is_a_difference(golden):
     exp = "lti-rhc"
     cid = next(iter(golden[exp]["claims"]))
     run = next(iter(golden[exp]["runs"]))
-    metric = next(k for k, v in golden[exp]["runs"][run]["metrics"].items() if isinstance(v, float) and v)
+    metric = next(
+        k for k, v in golden[exp]["runs"][run]["metrics"].items() if isinstance(v, float) and v
+    )
     cases = {
         "holds": lambda g: g[exp]["claims"][cid].update(holds=not g[exp]["claims"][cid]["holds"]),
-        "measured": lambda g: g[exp]["claims"][cid].update(measured=g[exp]["claims"][cid]["measured"] * (1 + 1e-5)),
+        "measured": lambda g: g[exp]["claims"][cid].update(
+            measured=g[exp]["claims"][cid]["measured"] * (1 + 1e-5)
+        ),
         "status": lambda g: g[exp]["runs"][run].update(status="diverged"),
-        "metric": lambda g: g[exp]["runs"][run]["metrics"].update({metric: g[exp]["runs"][run]["metrics"][metric] * 1.001}),
+        "metric": lambda g: g[exp]["runs"][run]["metrics"].update(
+            {metric: g[exp]["runs"][run]["metrics"][metric] * 1.001}
+        ),
         "missing claim": lambda g: g[exp]["claims"].pop(cid),
         "missing experiment": lambda g: g.pop(exp),
     }

@@ -24,18 +24,30 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GUIDE = ROOT / "docs" / "guide"
 PAGES = sorted(GUIDE.glob("*.md"))
-BLOCK = re.compile(r"(?:^<!--\s*(not run[^>]*?)\s*-->\n)?^```([A-Za-z0-9_-]*)\n(.*?)^```\s*$", re.M | re.S)
+BLOCK = re.compile(
+    r"(?:^<!--\s*(not run[^>]*?)\s*-->\n)?^```([A-Za-z0-9_-]*)\n(.*?)^```\s*$", re.M | re.S
+)
 
 
 def blocks(page: pathlib.Path) -> list[tuple[str, str, str | None]]:
     """(language, code, not-run note or None) of every fenced block of ``page``."""
-    return [(m.group(2), m.group(3), m.group(1)) for m in BLOCK.finditer(page.read_text(encoding="utf-8"))]
+    return [
+        (m.group(2), m.group(3), m.group(1))
+        for m in BLOCK.finditer(page.read_text(encoding="utf-8"))
+    ]
 
 
 def test_guide_exists_and_every_block_is_checked():
     names = {p.name for p in PAGES}
-    assert {"README.md", "installation.md", "cli.md", "own-plant.md", "own-robot.md",
-            "methods.md", "report.md"} <= names
+    assert {
+        "README.md",
+        "installation.md",
+        "cli.md",
+        "own-plant.md",
+        "own-robot.md",
+        "methods.md",
+        "report.md",
+    } <= names
     fences = sum(p.read_text(encoding="utf-8").count("\n```") for p in PAGES)
     found = [b for p in PAGES for b in blocks(p)]
     assert 2 * len(found) == fences, "a fenced block was not recognised"
@@ -45,14 +57,17 @@ def test_guide_exists_and_every_block_is_checked():
         assert note is None or lang == "sh", "only shell blocks may be marked 'not run'"
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if any(b[0] == "python" for b in blocks(p))],
-                         ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "page", [p for p in PAGES if any(b[0] == "python" for b in blocks(p))], ids=lambda p: p.name
+)
 def test_python_blocks_run(page, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)
     namespace: dict = {"__name__": f"guide_{page.stem.replace('-', '_')}"}
     for i, (lang, code, _) in enumerate(blocks(page)):
         if lang == "python":
-            exec(compile(code, f"{page.name} (block {i + 1})", "exec", dont_inherit=True), namespace)
+            exec(
+                compile(code, f"{page.name} (block {i + 1})", "exec", dont_inherit=True), namespace
+            )
 
 
 def _env() -> dict:
@@ -101,7 +116,9 @@ def _check_banach_line(words: list[str], line: str) -> None:
 
 def _check_not_run(code: str) -> None:
     subprocess.run(["bash", "-n"], input=code, text=True, check=True)
-    targets = set(re.findall(r"^([A-Za-z][A-Za-z0-9_-]*):", (ROOT / "Makefile").read_text(), flags=re.M))
+    targets = set(
+        re.findall(r"^([A-Za-z][A-Za-z0-9_-]*):", (ROOT / "Makefile").read_text(), flags=re.M)
+    )
     for raw in code.splitlines():
         line = re.sub(r"\s+#.*$", "", raw).strip()
         if not line or line.startswith("#"):
@@ -119,14 +136,27 @@ def _check_not_run(code: str) -> None:
             _check_banach_line(words[1:], line)
 
 
-SH = [(p, i, code, note) for p in PAGES for i, (lang, code, note) in enumerate(blocks(p)) if lang == "sh"]
+SH = [
+    (p, i, code, note)
+    for p in PAGES
+    for i, (lang, code, note) in enumerate(blocks(p))
+    if lang == "sh"
+]
 
 
-@pytest.mark.parametrize("page, index, code, note", SH, ids=[f"{p.name}-{i + 1}" for p, i, _, _ in SH])
+@pytest.mark.parametrize(
+    "page, index, code, note", SH, ids=[f"{p.name}-{i + 1}" for p, i, _, _ in SH]
+)
 def test_shell_blocks(page, index, code, note, tmp_path):
     if note is not None:
         _check_not_run(code)
         return
-    proc = subprocess.run(["bash", "-euo", "pipefail", "-c", code], cwd=tmp_path, env=_env(),
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        ["bash", "-euo", "pipefail", "-c", code],
+        cwd=tmp_path,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, f"{page.name} block {index + 1}:\n{proc.stdout}\n{proc.stderr}"

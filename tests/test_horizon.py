@@ -65,8 +65,15 @@ N_LTI, N_VDP = 6, 8  # the vdP horizon has G = N + 2 = 10 grid points (thesis §
 
 @pytest.fixture(scope="module")
 def lti():
-    p = HorizonProblem(model=LTI_APPROX_UNDER, dt=DT, horizon=N_LTI, tracking=Power(1.1, 1.0),
-                       control=Power(5e-3, 2.0), terminal=Power(2.5e-2, 8.0), control_weight=1.0)
+    p = HorizonProblem(
+        model=LTI_APPROX_UNDER,
+        dt=DT,
+        horizon=N_LTI,
+        tracking=Power(1.1, 1.0),
+        control=Power(5e-3, 2.0),
+        terminal=Power(2.5e-2, 8.0),
+        control_weight=1.0,
+    )
     t = 0.3 + DT * np.arange(N_LTI + 1)
     ctx = HorizonContext(jnp.asarray(0.3), jnp.array([0.2]), jnp.asarray(np.sin(2 * t))[:, None])
     costs = dict(track=(1.1, 1.0), control=(5e-3, 2.0), terminal=(2.5e-2, 8.0), B=1.0)
@@ -74,24 +81,43 @@ def lti():
 
 
 def _vdp_problem(form):
-    return HorizonProblem(model=VDP_APPROX, dt=DT, horizon=N_VDP, tracking=Power(0.5, 6.1),
-                          control=Power(100.0, 8.0), control_weight=100.0, constraint_form=form)
+    return HorizonProblem(
+        model=VDP_APPROX,
+        dt=DT,
+        horizon=N_VDP,
+        tracking=Power(0.5, 6.1),
+        control=Power(100.0, 8.0),
+        control_weight=100.0,
+        constraint_form=form,
+    )
 
 
 @pytest.fixture(scope="module")
 def vdp_ctx():
     t = 0.1 + DT * np.arange(N_VDP + 2)
-    return HorizonContext(jnp.asarray(0.1), jnp.array([0.25, 1.5]), jnp.asarray(0.4 * np.sin(3 * t) + 0.1)[:, None])
+    return HorizonContext(
+        jnp.asarray(0.1), jnp.array([0.25, 1.5]), jnp.asarray(0.4 * np.sin(3 * t) + 0.1)[:, None]
+    )
 
 
 @pytest.fixture(scope="module")
 def vdp_pos(vdp_ctx):
-    return Case(_vdp_problem("position"), vdp_ctx, vdp_f_np, dict(track=(0.5, 6.1), control=(100.0, 8.0), B=100.0))
+    return Case(
+        _vdp_problem("position"),
+        vdp_ctx,
+        vdp_f_np,
+        dict(track=(0.5, 6.1), control=(100.0, 8.0), B=100.0),
+    )
 
 
 @pytest.fixture(scope="module")
 def vdp_der(vdp_ctx):
-    return Case(_vdp_problem("derivative"), vdp_ctx, vdp_f_np, dict(track=(0.5, 6.1), control=(100.0, 8.0), B=100.0))
+    return Case(
+        _vdp_problem("derivative"),
+        vdp_ctx,
+        vdp_f_np,
+        dict(track=(0.5, 6.1), control=(100.0, 8.0), B=100.0),
+    )
 
 
 def random_z(case, near_feasible=False):
@@ -118,7 +144,7 @@ def np_grid(case, z):
     p, ctx = case.p, case.ctx
     N, k = p.horizon, p.order
     z = np.asarray(z)
-    q_free, v, lam = z[:N], z[N:2 * N], z[2 * N:]
+    q_free, v, lam = z[:N], z[N : 2 * N], z[2 * N :]
     x0 = np.asarray(ctx.x0)
     fixed = [x0[0]] if k == 1 else [x0[0], x0[0] + DT * x0[1]]  # q_1 = q_0 + Δt q̇_0
     return np.concatenate([fixed, q_free]), v, lam
@@ -193,7 +219,7 @@ def test_fixed_points(lti, vdp_pos):
 def test_shoot_is_feasible(name, request):
     case = request.getfixturevalue(name)
     p, ctx = case.p, case.ctx
-    v = jnp.asarray(random_z(case)[p.sizes[0]:p.sizes[0] + p.sizes[1]].reshape(p.horizon, p.n_u))
+    v = jnp.asarray(random_z(case)[p.sizes[0] : p.sizes[0] + p.sizes[1]].reshape(p.horizon, p.n_u))
     q = case.shoot(v, ctx)
     assert q.shape == (p.horizon, p.n)
     z = p.join(q, v, jnp.zeros((p.horizon, p.n)))
@@ -224,10 +250,15 @@ def test_objective_and_lagrangian_vs_numpy(name, request):
         z = random_z(case)
         obj = float(case.objective(z, case.ctx))
         np.testing.assert_allclose(obj, np_objective(case, z), rtol=1e-12)
-        np.testing.assert_allclose(case.constraints(z, case.ctx)[:, 0], np_constraints(case, z, form),
-                                   rtol=1e-10, atol=1e-12 * (1e6 if form == "derivative" else 1.0))
-        np.testing.assert_allclose(float(case.lagrangian(z, case.ctx)), np_lagrangian(case, z, form),
-                                   rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(
+            case.constraints(z, case.ctx)[:, 0],
+            np_constraints(case, z, form),
+            rtol=1e-10,
+            atol=1e-12 * (1e6 if form == "derivative" else 1.0),
+        )
+        np.testing.assert_allclose(
+            float(case.lagrangian(z, case.ctx)), np_lagrangian(case, z, form), rtol=1e-11, atol=1e-9
+        )
         assert obj > 0
 
 
@@ -238,8 +269,11 @@ def test_terminal_convention(lti):
     q, _, _ = p.split(z)
     err = np.asarray(ctx.y_nom[1:, 0]) - np.asarray(q[:, 0])
     u = np.asarray(p.split(z)[1][:, 0])
-    expected = (np.sum(power_np(err[:-1], 1.1, 1.0)) + power_np(err[-1], 2.5e-2, 8.0)
-                + np.sum(power_np(u, 5e-3, 2.0)))
+    expected = (
+        np.sum(power_np(err[:-1], 1.1, 1.0))
+        + power_np(err[-1], 2.5e-2, 8.0)
+        + np.sum(power_np(u, 5e-3, 2.0))
+    )
     np.testing.assert_allclose(float(lti.objective(z, ctx)), expected, rtol=1e-12)
     # the smoothed power is |e/A|^α up to its documented bound ε^α per α = 1 term
     exact = np.sum(np.abs(err[:-1] / 1.1)) + np.abs(err[-1] / 2.5e-2) ** 8 + np.sum((u / 5e-3) ** 2)
@@ -257,7 +291,9 @@ def test_grad_vs_central_differences(name, request):
     np.testing.assert_allclose(g, g_fd, rtol=1e-6, atol=1e-6 * scale)
     # ∂Φ/∂λ is the constraint vector
     a, b, _ = case.p.sizes
-    np.testing.assert_allclose(g[a + b:], np.ravel(case.constraints(z, case.ctx)), rtol=1e-13, atol=1e-16)
+    np.testing.assert_allclose(
+        g[a + b :], np.ravel(case.constraints(z, case.ctx)), rtol=1e-13, atol=1e-16
+    )
 
 
 @pytest.mark.parametrize("name", ["lti", "vdp_pos"])
@@ -269,8 +305,12 @@ def test_hessian_and_hvp(name, request):
     np.testing.assert_allclose(H, H.T, rtol=1e-10, atol=1e-10 * np.max(np.abs(H)))
     for _ in range(3):
         w = jnp.asarray(RNG.normal(size=case.p.size))
-        np.testing.assert_allclose(case.hvp(z, case.ctx, w), H @ np.asarray(w), rtol=1e-10,
-                                   atol=1e-11 * np.max(np.abs(H)) * np.max(np.abs(np.asarray(w))))
+        np.testing.assert_allclose(
+            case.hvp(z, case.ctx, w),
+            H @ np.asarray(w),
+            rtol=1e-10,
+            atol=1e-11 * np.max(np.abs(H)) * np.max(np.abs(np.asarray(w))),
+        )
     # the Hessian against central differences of the autodiff gradient (columns)
     grad = lambda zz: np.asarray(case.grad(jnp.asarray(zz), case.ctx))
     z_np = np.asarray(z)
@@ -293,7 +333,9 @@ def test_multipliers_solve_the_adjoint(name, request):
     assert lam.shape == (p.horizon, p.n)
     g = np.asarray(case.grad(p.join(q, v, lam), ctx))
     a = p.sizes[0]
-    g_obj = np.asarray(case.grad(p.join(q, v, jnp.zeros_like(lam)), ctx))[:a]  # ∂J/∂q: the scale cancelled
+    g_obj = np.asarray(case.grad(p.join(q, v, jnp.zeros_like(lam)), ctx))[
+        :a
+    ]  # ∂J/∂q: the scale cancelled
     assert np.max(np.abs(g[:a])) <= 1e-10 * max(1.0, np.max(np.abs(g_obj)))
 
 
@@ -306,7 +348,9 @@ def test_constraint_forms_relate(vdp_pos, vdp_der, vdp_ctx):
         c_pos = np.asarray(vdp_pos.constraints(z, vdp_ctx))
         c_der = np.asarray(vdp_der.constraints(z, vdp_ctx))
         # derivative form = −(position form)/Δt^k, k = 2
-        np.testing.assert_allclose(c_der, -c_pos / DT**2, rtol=1e-9, atol=1e-9 * np.max(np.abs(c_der)))
+        np.testing.assert_allclose(
+            c_der, -c_pos / DT**2, rtol=1e-9, atol=1e-9 * np.max(np.abs(c_der))
+        )
         # position_residual is the position form whatever the problem's form
         r_pos = np.asarray(vdp_pos.position_residual(z, vdp_ctx))
         r_der = np.asarray(vdp_der.position_residual(z, vdp_ctx))
@@ -317,8 +361,15 @@ def test_constraint_forms_relate(vdp_pos, vdp_der, vdp_ctx):
 
 
 def test_lti_derivative_form_relation(lti):
-    p2 = HorizonProblem(model=lti.p.model, dt=DT, horizon=N_LTI, tracking=lti.p.tracking,
-                        control=lti.p.control, terminal=lti.p.terminal, constraint_form="derivative")
+    p2 = HorizonProblem(
+        model=lti.p.model,
+        dt=DT,
+        horizon=N_LTI,
+        tracking=lti.p.tracking,
+        control=lti.p.control,
+        terminal=lti.p.terminal,
+        constraint_form="derivative",
+    )
     z = random_z(lti)
     c_pos = np.asarray(lti.constraints(z, lti.ctx))
     c_der = np.asarray(p2.constraints(z, lti.ctx))
@@ -363,7 +414,19 @@ def test_trajectory(name, request):
 # ------------------------------------------------------------------------------------------------
 def test_bad_input_names_the_field():
     with pytest.raises(ValueError, match="horizon=0"):
-        HorizonProblem(model=LTI_APPROX_UNDER, dt=DT, horizon=0, tracking=Power(1.0, 2.0), control=Power(1.0, 2.0))
+        HorizonProblem(
+            model=LTI_APPROX_UNDER,
+            dt=DT,
+            horizon=0,
+            tracking=Power(1.0, 2.0),
+            control=Power(1.0, 2.0),
+        )
     with pytest.raises(ValueError, match="constraint_form='x'"):
-        HorizonProblem(model=LTI_APPROX_UNDER, dt=DT, horizon=3, tracking=Power(1.0, 2.0),
-                       control=Power(1.0, 2.0), constraint_form="x")
+        HorizonProblem(
+            model=LTI_APPROX_UNDER,
+            dt=DT,
+            horizon=3,
+            tracking=Power(1.0, 2.0),
+            control=Power(1.0, 2.0),
+            constraint_form="x",
+        )

@@ -39,7 +39,9 @@ RNG = np.random.default_rng(20240601)
 batch_response = jax.jit(jax.vmap(lambda p, x, u: p.response(0.5, x, u), in_axes=(None, 0, 0)))
 batch_dynamics = jax.jit(jax.vmap(lambda p, x, u: p.dynamics(0.5, x, u), in_axes=(None, 0, 0)))
 batch_inverse = jax.jit(jax.vmap(lambda p, x, r: p.inverse(0.5, x, r), in_axes=(None, 0, 0)))
-batch_generic_inverse = jax.jit(jax.vmap(lambda p, x, r: Plant.inverse(p, 0.5, x, r), in_axes=(None, 0, 0)))
+batch_generic_inverse = jax.jit(
+    jax.vmap(lambda p, x, r: Plant.inverse(p, 0.5, x, r), in_axes=(None, 0, 0))
+)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -52,7 +54,10 @@ TABLES = {
     # Table 3.1: m 1.0/2.0/3.0, k 100/130/140, b 1.2/1.5/2.0, d 1.0/1.3/3.0, c 0.5/0.8/0.6, e 2.0/1.5/1.0
     "VDP_EXACT": (VDP_EXACT, {"m": 1.0, "k": 100.0, "b": 1.2, "d": 1.0, "c": 0.5, "e": 2.0}),
     "VDP_APPROX": (VDP_APPROX, {"m": 2.0, "k": 130.0, "b": 1.5, "d": 1.3, "c": 0.8, "e": 1.5}),
-    "VDP_GENERATOR": (VDP_GENERATOR, {"m": 3.0, "k": 140.0, "b": 2.0, "d": 3.0, "c": 0.6, "e": 1.0}),
+    "VDP_GENERATOR": (
+        VDP_GENERATOR,
+        {"m": 3.0, "k": 140.0, "b": 2.0, "d": 3.0, "c": 0.6, "e": 1.0},
+    ),
     # Table 3.2: m 1.0/1.2/0.9, k 100/120/90, l 0.5/0.6/0.4, b 1.2/1.5/0.7
     "DUFFING_EXACT": (DUFFING_EXACT, {"m": 1.0, "k": 100.0, "l": 0.5, "b": 1.2}),
     "DUFFING_APPROX": (DUFFING_APPROX, {"m": 1.2, "k": 120.0, "l": 0.6, "b": 1.5}),
@@ -74,7 +79,12 @@ def test_thesis_parameter_sets(name):
 def test_structure_of_the_plants():
     assert (LTI_EXACT.order, LTI_EXACT.n_dof, LTI_EXACT.n_u, LTI_EXACT.n_state) == (1, 1, 1, 1)
     assert (VDP_EXACT.order, VDP_EXACT.n_dof, VDP_EXACT.n_u, VDP_EXACT.n_state) == (2, 1, 1, 2)
-    assert (DUFFING_EXACT.order, DUFFING_EXACT.n_dof, DUFFING_EXACT.n_u, DUFFING_EXACT.n_state) == (2, 1, 1, 2)
+    assert (DUFFING_EXACT.order, DUFFING_EXACT.n_dof, DUFFING_EXACT.n_u, DUFFING_EXACT.n_state) == (
+        2,
+        1,
+        1,
+        2,
+    )
     x = jnp.array([0.3, -0.7])
     np.testing.assert_array_equal(VDP_EXACT.position(x), [0.3])
     np.testing.assert_array_equal(VDP_EXACT.output(x), [0.3])
@@ -95,8 +105,14 @@ def duffing_np(p, q, qd, u):  # (3.6) m q̈ = −kq − l q³ − b q̇ + u
     return (-p["k"] * q - p["l"] * q**3 - p["b"] * qd + u) / p["m"]
 
 
-SECOND_ORDER = ["VDP_EXACT", "VDP_APPROX", "VDP_GENERATOR", "DUFFING_EXACT", "DUFFING_APPROX",
-                "DUFFING_GENERATOR"]
+SECOND_ORDER = [
+    "VDP_EXACT",
+    "VDP_APPROX",
+    "VDP_GENERATOR",
+    "DUFFING_EXACT",
+    "DUFFING_APPROX",
+    "DUFFING_GENERATOR",
+]
 
 
 def _samples(n=20):
@@ -123,7 +139,9 @@ def test_lti_response_matches_equation(name):
     assert got.shape == (len(s), 1)
     expected = [lti_np(p, x, u) for x, _, u in s]
     np.testing.assert_allclose(got[:, 0], expected, rtol=1e-14, atol=1e-12)
-    np.testing.assert_array_equal(batch_dynamics(plant, _states(plant, s), jnp.asarray(s[:, 2:])), got)
+    np.testing.assert_array_equal(
+        batch_dynamics(plant, _states(plant, s), jnp.asarray(s[:, 2:])), got
+    )
 
 
 @pytest.mark.parametrize("name", SECOND_ORDER)
@@ -153,8 +171,9 @@ def test_model_inverse_inverts_response(name):
     assert_close_scaled(u_back, u, 1e-12)
     # and the other way round: response(inverse(r)) == r
     r_des = jnp.asarray(10.0 * s[:, 1:2])
-    np.testing.assert_allclose(batch_response(plant, x, batch_inverse(plant, x, r_des)), r_des,
-                               rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(
+        batch_response(plant, x, batch_inverse(plant, x, r_des)), r_des, rtol=1e-12, atol=1e-10
+    )
 
 
 @pytest.mark.parametrize("name", sorted(TABLES))
@@ -204,11 +223,15 @@ def test_user_pendulum_gets_dynamics_and_inverse():
     smp = _samples(10)
     x, u = jnp.asarray(smp[:, :2]), jnp.asarray(smp[:, 2:])
     acc = -(g / L) * np.sin(smp[:, 0]) - beta * smp[:, 1] + smp[:, 2] / (m * L**2)
-    np.testing.assert_allclose(batch_dynamics(p, x, u), np.stack([smp[:, 1], acc], 1), rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(
+        batch_dynamics(p, x, u), np.stack([smp[:, 1], acc], 1), rtol=1e-13, atol=1e-12
+    )
     # default inverse (affine in u): u = mL²(r + (g/L) sin θ + β θ̇)
     r = 3.0 * smp[:, 1:2]
     u_ref = m * L**2 * (r[:, 0] + (g / L) * np.sin(smp[:, 0]) + beta * smp[:, 1])
-    np.testing.assert_allclose(batch_inverse(p, x, jnp.asarray(r))[:, 0], u_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        batch_inverse(p, x, jnp.asarray(r))[:, 0], u_ref, rtol=1e-12, atol=1e-12
+    )
 
 
 def test_user_two_dof_plant_inverse():
@@ -220,7 +243,9 @@ def test_user_two_dof_plant_inverse():
     np.testing.assert_allclose(batch_response(p, x, u), r, rtol=1e-12, atol=1e-12)
     B = np.array([[2.0, math.cos(0.4)], [0.5, 3.0]])
     f0 = -np.array([4.0, 9.0]) * np.array([0.4, -0.2]) - np.sin([1.1, 0.3])
-    np.testing.assert_allclose(u[0], np.linalg.solve(B, np.asarray(r[0]) - f0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        u[0], np.linalg.solve(B, np.asarray(r[0]) - f0), rtol=1e-12, atol=1e-12
+    )
     dx = batch_dynamics(p, x, u)
     np.testing.assert_array_equal(dx[0, :2], x[0, 2:])
 
@@ -270,7 +295,9 @@ def test_integrators_match_numpy_loops(method, vdp_inputs):
     assert xs.shape == (len(us) + 1, 2)
     np.testing.assert_allclose(xs, ref, rtol=1e-12, atol=1e-12)
     # one step alone, too
-    one = (euler_step if method == "euler" else rk4_step)(VDP_EXACT, 0.0, jnp.asarray(x0), jnp.array([us[0]]), dt)
+    one = (euler_step if method == "euler" else rk4_step)(
+        VDP_EXACT, 0.0, jnp.asarray(x0), jnp.array([us[0]]), dt
+    )
     np.testing.assert_allclose(one, ref[1], rtol=1e-14, atol=1e-15)
 
 
@@ -345,8 +372,12 @@ def test_jitted_simulation_does_not_recompile():
     assert sim._cache_size() == 1
     assert not np.allclose(a, b) and not np.allclose(b, c)
     # the answers are the un-jitted ones
-    np.testing.assert_allclose(b, simulate_open_loop(VDP_APPROX, jnp.array([-0.3, 2.0]), us * 3.0, 1e-3,
-                                                     step=rk4_step), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(
+        b,
+        simulate_open_loop(VDP_APPROX, jnp.array([-0.3, 2.0]), us * 3.0, 1e-3, step=rk4_step),
+        rtol=1e-13,
+        atol=1e-13,
+    )
     # Duffing is another structure: one more trace, and only one
     sim(DUFFING_EXACT, jnp.array([0.1, 0.0]), us)
     sim(Duffing(m=2.0, k=1.0, l=0.0, b=0.0), jnp.array([0.1, 0.0]), us)

@@ -19,7 +19,7 @@ def test_readme_python_blocks_run():
 
     def late_error(x):
         err = np.abs(np.asarray(x)[1:, 0] - nominal[:, 0, 0])
-        return err[len(err) // 2:].max()
+        return err[len(err) // 2 :].max()
 
     assert np.all(np.isfinite(ns["x"]))
     # the same law without the deformation (the non-adaptive loop) on the same model

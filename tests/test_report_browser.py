@@ -50,11 +50,28 @@ def _browser() -> str | None:
 def _render(browser: str, page, profile) -> tuple[list[dict], list[str]]:
     """(the images as the page saw them, the console lines) for ``page`` in headless Chromium."""
     proc = subprocess.run(
-        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", "--no-default-browser-check",
-         f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0",
-         "--virtual-time-budget=10000", "--dump-dom", page.as_uri()],
-        capture_output=True, text=True, timeout=90, check=False)
+        [
+            browser,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            "--no-default-browser-check",
+            f"--user-data-dir={profile}",
+            "--enable-logging=stderr",
+            "--v=0",
+            "--virtual-time-budget=10000",
+            "--dump-dom",
+            page.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     m = re.search(r'<pre id="banach-check">(.*?)</pre>', proc.stdout, flags=re.S)
     assert m, "the check script did not run (no banach-check element in the DOM)"
@@ -65,7 +82,9 @@ def _render(browser: str, page, profile) -> tuple[list[dict], list[str]]:
     return images, console
 
 
-@pytest.mark.skipif(_browser() is None, reason="no Chromium found (install Debian's chromium; .ci/run does)")
+@pytest.mark.skipif(
+    _browser() is None, reason="no Chromium found (install Debian's chromium; .ci/run does)"
+)
 def test_report_in_headless_chromium(dummies, tmp_path):  # noqa: F811
     out = tmp_path / "res"
     r = invoke("reproduce", "--out", str(out), "--quick")

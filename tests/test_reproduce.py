@@ -66,8 +66,12 @@ class Tiny(Experiment):
         runs = {}
         for run, scale in (("slow", 1.0), ("fast", 3.0)):
             x = params["a"] * np.sin(scale * t)
-            runs[run] = RunResult(metrics={"energy": float(np.sum(x[1:] ** 2) * params["dt"]),
-                                           "peak": float(np.max(np.abs(x)))})
+            runs[run] = RunResult(
+                metrics={
+                    "energy": float(np.sum(x[1:] ** 2) * params["dt"]),
+                    "peak": float(np.max(np.abs(x))),
+                }
+            )
             progress.advance()
         return ExperimentResult(runs=runs, extra={"t": t})
 
@@ -88,9 +92,11 @@ class Tiny(Experiment):
 
     def claims(self, result, params):
         e = result.runs["slow"].metrics["energy"]
-        return [claim("energy-positive", "energy > 0", "§9.9", "positive", e, ">", 0.0),
-                claim("energy-huge", "energy > 1e9", "§9.9", "huge", e, ">", 1e9),
-                claim("nan", "a NaN measurement", "§9.9", "n/a", math.nan, "<", 1.0)]
+        return [
+            claim("energy-positive", "energy > 0", "§9.9", "positive", e, ">", 0.0),
+            claim("energy-huge", "energy > 1e9", "§9.9", "huge", e, ">", 1e9),
+            claim("nan", "a NaN measurement", "§9.9", "n/a", math.nan, "<", 1.0),
+        ]
 
 
 EXPERIMENT = Tiny("tiny-sub")  # `BANACH_EXTRA_EXPERIMENTS=test_reproduce` (the subprocess test)
@@ -129,8 +135,14 @@ class _Report(html.parser.HTMLParser):
             self.sections[a["data-experiment"]] = a
             self._section = a["data-experiment"]
         if tag == "tr" and "data-claim" in a:
-            self._row = {"exp": a["data-experiment"], "id": a["data-claim"], "holds": a["data-holds"],
-                         "measured": None, "marked": False, "text": ""}
+            self._row = {
+                "exp": a["data-experiment"],
+                "id": a["data-claim"],
+                "holds": a["data-holds"],
+                "measured": None,
+                "marked": False,
+                "text": "",
+            }
             self.claims.append(self._row)
         if tag == "td" and self._row is not None:
             cls = a.get("class", "")
@@ -179,9 +191,13 @@ def check_report(out: pathlib.Path, names) -> _Report:
             srcs = rep.images.get((name, f["file"]))
             assert srcs, f"figure {name}/{f['file']} is missing from the report"
             data = (out / name / f["file"]).read_bytes()
-            assert any(src == "data:image/png;base64," + base64.b64encode(data).decode() for src in srcs)
+            assert any(
+                src == "data:image/png;base64," + base64.b64encode(data).decode() for src in srcs
+            )
     assert rep.scripts == 0
-    assert not [h for h in rep.links if re.match(r"(https?:)?//", h)], "the report links the network"
+    assert not [h for h in rep.links if re.match(r"(https?:)?//", h)], (
+        "the report links the network"
+    )
     return rep
 
 
@@ -221,10 +237,13 @@ def test_reproduce_only_and_report_marks_the_rest(dummies, tmp_path):
     check_report(out, dummies)
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--only", "nope"], ["--only nope", "unknown experiment", "tiny-a"]),
-    (["--only", ","], ["--only", "expected experiment names"]),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--only", "nope"], ["--only nope", "unknown experiment", "tiny-a"]),
+        (["--only", ","], ["--only", "expected experiment names"]),
+    ],
+)
 def test_reproduce_bad_only(dummies, tmp_path, args, words):
     out = tmp_path / "res"
     r = invoke("reproduce", "--out", str(out), *args)
@@ -288,8 +307,9 @@ def test_interrupted_reproduce_leaves_previous_results(dummies, tmp_path):
     now = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     # tiny-b and its part of the report are untouched; tiny-a (complete) was replaced and the
     # report rewritten to match; no temporary files are left
-    assert {k: v for k, v in now.items() if k.parts[0] == "tiny-b"} == \
-           {k: v for k, v in snap.items() if k.parts[0] == "tiny-b"}
+    assert {k: v for k, v in now.items() if k.parts[0] == "tiny-b"} == {
+        k: v for k, v in snap.items() if k.parts[0] == "tiny-b"
+    }
     assert not (out / "tiny-a" / "x.png").exists()
     assert not [p for p in out.rglob(".*")]
     rep = check_report(out, dummies)
@@ -330,13 +350,28 @@ def test_subprocess_ctrl_c_during_reproduce(tmp_path, monkeypatch):
         assert invoke("reproduce", "--out", str(out)).exit_code == 0
     finally:
         experiments.unregister(EXPERIMENT.name)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
-               BANACH_EXTRA_EXPERIMENTS="test_reproduce", JAX_PLATFORMS="cpu")
-    cmd = [sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--only", "tiny-sub", "--force"]
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
+        BANACH_EXTRA_EXPERIMENTS="test_reproduce",
+        JAX_PLATFORMS="cpu",
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "banach",
+        "reproduce",
+        "--out",
+        str(out),
+        "--only",
+        "tiny-sub",
+        "--force",
+    ]
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     marker = tmp_path / "started"
-    returncode, stderr = sigint_when_started(cmd, marker, cwd=tmp_path,
-                                             env=dict(env, **{SLEEP_MARKER: str(marker)}))
+    returncode, stderr = sigint_when_started(
+        cmd, marker, cwd=tmp_path, env=dict(env, **{SLEEP_MARKER: str(marker)})
+    )
     assert returncode == 130, stderr
     assert stderr.splitlines() == ["banach: interrupted"]
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
@@ -368,13 +403,16 @@ def test_report_command_rewrites(dummies, tmp_path):
     assert r.exit_code == 2 and "not a directory" in r.stderr
 
 
-@pytest.mark.parametrize("change, where", [
-    ({"claims": 5}, "claims: 5 is not of type 'array'"),
-    ({"claims": [1]}, "claims[0]: 1 is not of type 'object'"),
-    ({"runs": "x"}, "runs: 'x' is not of type 'object'"),
-    ({"figures": 7}, "figures: 7 is not of type 'array'"),
-    ({"parameters_hash": None}, "parameters_hash: None is not of type 'string'"),
-])
+@pytest.mark.parametrize(
+    "change, where",
+    [
+        ({"claims": 5}, "claims: 5 is not of type 'array'"),
+        ({"claims": [1]}, "claims[0]: 1 is not of type 'object'"),
+        ({"runs": "x"}, "runs: 'x' is not of type 'object'"),
+        ({"figures": 7}, "figures: 7 is not of type 'array'"),
+        ({"parameters_hash": None}, "parameters_hash: None is not of type 'string'"),
+    ],
+)
 def test_report_on_a_structurally_wrong_summary(dummies, tmp_path, change, where):
     """`banach report` checks each summary.json against its JSON Schema: exit 2, one line naming
     the file and what is wrong, no traceback, the report left as it was."""
@@ -385,8 +423,9 @@ def test_report_on_a_structurally_wrong_summary(dummies, tmp_path, change, where
     before = (out / "report.html").read_bytes()
     r = invoke("report", str(out))
     assert r.exit_code == 2, r.output
-    assert r.stderr.splitlines() == [f"banach: error: {path}: does not follow its schema "
-                                     f"(summary.schema.json): {where}"]
+    assert r.stderr.splitlines() == [
+        f"banach: error: {path}: does not follow its schema (summary.schema.json): {where}"
+    ]
     assert (out / "report.html").read_bytes() == before
 
 
@@ -406,14 +445,19 @@ def test_report_of_banach_run_outputs(dummies, tmp_path):
     assert invoke("run", "tiny-a", "--out", str(one)).exit_code == 0
     r = invoke("report", str(one))
     assert r.exit_code == 0, r.output
-    assert r.stdout.strip() == f"{one / 'report.html'}: 3 claims — thesis: 1/3 reproduce (1 not evaluated)"
+    assert (
+        r.stdout.strip()
+        == f"{one / 'report.html'}: 3 claims — thesis: 1/3 reproduce (1 not evaluated)"
+    )
     rep = parse_report(one / "report.html")
     assert list(rep.sections) == ["tiny-a"] and ("tiny-a", "x.png") in rep.images
     many = tmp_path / "many"
     for sub, name in (("first", "tiny-a"), ("second", "tiny-b")):
         assert invoke("run", name, "--out", str(many / sub)).exit_code == 0
     r = invoke("report", str(many))
-    assert r.exit_code == 0 and "6 claims" in r.stdout and "without results" not in r.stdout, r.output
+    assert r.exit_code == 0 and "6 claims" in r.stdout and "without results" not in r.stdout, (
+        r.output
+    )
     assert sorted(parse_report(many / "report.html").sections) == ["first", "second"]
     (tmp_path / "empty").mkdir()
     r = invoke("report", str(tmp_path / "empty"))
@@ -427,9 +471,13 @@ def test_report_messages_name_dir_not_out(dummies, tmp_path):
     (out / "report.html").unlink()
     (out / "report.html").mkdir()
     r = invoke("report", str(out))
-    assert r.stderr.splitlines() == [f"banach: error: DIR {out}: report.html exists and is not a file"]
+    assert r.stderr.splitlines() == [
+        f"banach: error: DIR {out}: report.html exists and is not a file"
+    ]
     r = invoke("report", str(tmp_path / "none"))
-    assert r.exit_code == 2 and r.stderr.startswith(f"banach: error: DIR {tmp_path / 'none'}: not a directory")
+    assert r.exit_code == 2 and r.stderr.startswith(
+        f"banach: error: DIR {tmp_path / 'none'}: not a directory"
+    )
 
 
 # ------------------------------------------------------------------------------ Δt/2 check
@@ -475,20 +523,28 @@ def test_dt_check_flags_a_step_dependent_metric(dummies):
     e = dummies["tiny-a"]
     p = e.resolve({})
     half = e.halve_dt(p)
-    runs = {"slow": RunResult(metrics={"energy": 1.0, "peak": 2.0}),
-            "fast": RunResult(metrics={"energy": 1.0, "peak": 0.0})}
-    half_runs = {"slow": RunResult(metrics={"energy": 1.2, "peak": 2.0}),
-                 "fast": RunResult(metrics={"energy": 1.01, "peak": 1.0})}
+    runs = {
+        "slow": RunResult(metrics={"energy": 1.0, "peak": 2.0}),
+        "fast": RunResult(metrics={"energy": 1.0, "peak": 0.0}),
+    }
+    half_runs = {
+        "slow": RunResult(metrics={"energy": 1.2, "peak": 2.0}),
+        "fast": RunResult(metrics={"energy": 1.01, "peak": 1.0}),
+    }
     chk = dt_check_block(e, p, half, runs, half_runs)
     assert chk["max_rel_change"]["energy"] == pytest.approx(0.2)
     assert chk["values"]["energy"] == {"run": "slow", "dt": 1.0, "dt_half": 1.2}
     # peak_fast is 0 at dt and 1 at dt/2: not comparable, flagged with a note
-    assert chk["max_rel_change"]["peak_fast"] is None and "not comparable" in chk["notes"]["peak_fast"]
+    assert (
+        chk["max_rel_change"]["peak_fast"] is None and "not comparable" in chk["notes"]["peak_fast"]
+    )
     assert chk["flagged"] == ["energy", "peak_fast"]
     # a metric non-finite in both (a run diverging either way) is skipped; in one only: flagged
     runs["slow"].metrics["energy"] = math.nan
     half_runs["slow"].metrics["energy"] = math.nan
-    assert dt_check_block(e, p, half, runs, half_runs)["max_rel_change"]["energy"] == pytest.approx(0.01)
+    assert dt_check_block(e, p, half, runs, half_runs)["max_rel_change"]["energy"] == pytest.approx(
+        0.01
+    )
     half_runs["fast"].metrics["energy"] = math.inf
     assert "energy" in dt_check_block(e, p, half, runs, half_runs)["flagged"]
 
@@ -501,10 +557,14 @@ def test_dt_check_leaves_diverged_runs_out(dummies):
     e = dummies["tiny-a"]
     p = e.resolve({})
     half = e.halve_dt(p)
-    runs = {"slow": RunResult(metrics={"energy": 1.0, "peak": 2.0}),
-            "fast": RunResult(status="diverged", metrics={"energy": 1e30, "peak": 1.0})}
-    half_runs = {"slow": RunResult(metrics={"energy": 1.01, "peak": 2.0}),
-                 "fast": RunResult(metrics={"energy": 3.0, "peak": 1.0})}
+    runs = {
+        "slow": RunResult(metrics={"energy": 1.0, "peak": 2.0}),
+        "fast": RunResult(status="diverged", metrics={"energy": 1e30, "peak": 1.0}),
+    }
+    half_runs = {
+        "slow": RunResult(metrics={"energy": 1.01, "peak": 2.0}),
+        "fast": RunResult(metrics={"energy": 3.0, "peak": 1.0}),
+    }
     chk = dt_check_block(e, p, half, runs, half_runs)
     assert chk["max_rel_change"]["energy"] == pytest.approx(0.01)
     assert chk["values"]["energy"]["run"] == "slow"
@@ -515,7 +575,9 @@ def test_dt_check_leaves_diverged_runs_out(dummies):
     runs["fast"].status, half_runs["fast"].status = "ok", "diverged"
     assert dt_check_block(e, p, half, runs, half_runs)["left_out"] == {"fast": "diverged at dt/2"}
     runs["fast"].status = "diverged"
-    assert dt_check_block(e, p, half, runs, half_runs)["left_out"] == {"fast": "diverged at dt and at dt/2"}
+    assert dt_check_block(e, p, half, runs, half_runs)["left_out"] == {
+        "fast": "diverged at dt and at dt/2"
+    }
 
 
 def test_dt_check_without_time_step_is_bad_input(dummies, tmp_path):
@@ -549,8 +611,10 @@ def test_run_help_lists_the_new_options(dummies):
 def test_cohort_options(dummies, tmp_path):
     r = invoke("run", "tiny-a", "--out", str(tmp_path / "x"), "--cohort", "10", "--seed", "1")
     assert r.exit_code == 2
-    assert r.stderr.strip() == ("banach: error: experiment tiny-a has no cohort (--cohort 10: only "
-                                "for experiments with a 'cohort' parameter, e.g. t1dm-rhc)")
+    assert r.stderr.strip() == (
+        "banach: error: experiment tiny-a has no cohort (--cohort 10: only "
+        "for experiments with a 'cohort' parameter, e.g. t1dm-rhc)"
+    )
     assert not (tmp_path / "x").exists()
 
 
@@ -560,13 +624,18 @@ def test_cohort_options_set_the_parameters(monkeypatch, tmp_path):
     class WithCohort(Tiny):
         def __init__(self):
             super().__init__("tiny-cohort")
-            self.params = self.params + (Param("cohort", 0, "", "patients", low=0, high=10_000),
-                                         Param("seed", 0, "", "seed", low=0))
+            self.params = self.params + (
+                Param("cohort", 0, "", "patients", low=0, high=10_000),
+                Param("seed", 0, "", "seed", low=0),
+            )
 
         def run(self, params, quick, progress):
             result = super().run(params, quick, progress)
-            result.cohort = {"n": params["cohort"], "seed": params["seed"], "metrics": {
-                "tir": {"median": 0.9, "p5": 0.7, "p95": 0.99, "worst": 0.5}}}
+            result.cohort = {
+                "n": params["cohort"],
+                "seed": params["seed"],
+                "metrics": {"tir": {"median": 0.9, "p5": 0.7, "p95": 0.99, "worst": 0.5}},
+            }
             return result
 
     monkeypatch.setattr(experiments, "BUILTIN", ())
@@ -591,15 +660,23 @@ def test_cohort_options_set_the_parameters(monkeypatch, tmp_path):
 
 
 # ------------------------------------------------------------------------------ the built-ins
-@pytest.mark.parametrize("heading, anchor", [
-    ("float64 at import", "float64-at-import"),
-    ("Horizon lengths: G = N + 2", "horizon-lengths-g--n--2"),
-    ('The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
-     "the-initial-iterate-of-a-horizon-the-controls-given-positions-shot-λ--0-initshoot"),
-    ("§3.7: tamed tracking term only", "37-tamed-tracking-term-only"),
-    ("Jᵀ step by a Hessian-vector product", "jᵀ-step-by-a-hessian-vector-product"),
-    ("ik-8axis: A from suggest_A at q_ini, φ_atanh", "ik-8axis-a-from-suggest_a-at-q_ini-φ_atanh"),
-])
+@pytest.mark.parametrize(
+    "heading, anchor",
+    [
+        ("float64 at import", "float64-at-import"),
+        ("Horizon lengths: G = N + 2", "horizon-lengths-g--n--2"),
+        (
+            'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+            "the-initial-iterate-of-a-horizon-the-controls-given-positions-shot-λ--0-initshoot",
+        ),
+        ("§3.7: tamed tracking term only", "37-tamed-tracking-term-only"),
+        ("Jᵀ step by a Hessian-vector product", "jᵀ-step-by-a-hessian-vector-product"),
+        (
+            "ik-8axis: A from suggest_A at q_ini, φ_atanh",
+            "ik-8axis-a-from-suggest_a-at-q_ini-φ_atanh",
+        ),
+    ],
+)
 def test_github_anchor(heading, anchor):
     from banach.report import github_anchor
 
@@ -663,7 +740,9 @@ def test_every_experiment_has_a_dt_check():
     unexpected = [n for n in missing if n not in DT_CHECK_PENDING]
     assert not unexpected, f"no Δt/2 check (define halve_dt or dt_param): {', '.join(unexpected)}"
     if missing:  # known and owned elsewhere: reported, not failed (remove the entry when done)
-        pytest.xfail("no Δt/2 check yet: " + "; ".join(f"{n} ({DT_CHECK_PENDING[n]})" for n in missing))
+        pytest.xfail(
+            "no Δt/2 check yet: " + "; ".join(f"{n} ({DT_CHECK_PENDING[n]})" for n in missing)
+        )
 
 
 DT_CHECK_PENDING: dict[str, str] = {}
@@ -688,15 +767,22 @@ def _nan(*shape):
 #: leaves it (NaN data); experiments not listed read only the runs
 _DIVERGED_EXTRA = {
     "lti-rhc": lambda p: {"sweep": [int(n) for n in p["sweep_horizons"].split(",")]},
-    "ik-8axis": lambda p: {"raw": {n: {"q": _nan(5, 8)} for n in ("identity", "pose-half", "block-q7q8")}},
-    "ik-compare": lambda p: {"paths": {"panda": {"model_err": _nan(5), "sigma_min_q_a": math.nan,
-                                                 "sigma_min_q_b": math.nan}},
-                             "sweep": [1.0, 5.0, 20.0]},
+    "ik-8axis": lambda p: {
+        "raw": {n: {"q": _nan(5, 8)} for n in ("identity", "pose-half", "block-q7q8")}
+    },
+    "ik-compare": lambda p: {
+        "paths": {
+            "panda": {"model_err": _nan(5), "sigma_min_q_a": math.nan, "sigma_min_q_b": math.nan}
+        },
+        "sweep": [1.0, 5.0, 20.0],
+    },
 }
 
 
 def _diverged() -> RunResult:
-    return RunResult(status="diverged", diverged_at={"horizon": 0, "step": 0}, metrics=_NaNMetrics())
+    return RunResult(
+        status="diverged", diverged_at={"horizon": 0, "step": 0}, metrics=_NaNMetrics()
+    )
 
 
 def _claims_with_every_run_diverged(exp):
@@ -705,7 +791,11 @@ def _claims_with_every_run_diverged(exp):
     yet is added (the KeyError names it) and the claims are called again."""
     params = exp.defaults()
     plans = getattr(exp, "plans", None) or getattr(exp, "plan", None)
-    names = plans(params) if plans is not None else getattr(sys.modules[type(exp).__module__], "RUNS", ())
+    names = (
+        plans(params)
+        if plans is not None
+        else getattr(sys.modules[type(exp).__module__], "RUNS", ())
+    )
     runs = {n: _diverged() for n in names}
     extra = _DIVERGED_EXTRA.get(exp.name, lambda p: {})(params)
     for _ in range(1000):
@@ -750,13 +840,26 @@ def test_t1dm_metrics_of_a_run_without_a_valid_step_have_every_key():
     p = exp.defaults()
     loop, bounds = exp._loop(p, 1, False, True, False, 1.0)
     n = 4
-    reports = {"status": np.array([3]), "iterations": np.array([7]), "constraint_residual": np.array([0.0])}
-    ok = SimpleNamespace(valid=np.ones(n, bool), x=np.full((n, 7), 100.0), t=np.arange(n, dtype=float),
-                         u=np.ones((n, 1)), reports=reports, compile_s=0.0, run_s=0.0)
+    reports = {
+        "status": np.array([3]),
+        "iterations": np.array([7]),
+        "constraint_residual": np.array([0.0]),
+    }
+    ok = SimpleNamespace(
+        valid=np.ones(n, bool),
+        x=np.full((n, 7), 100.0),
+        t=np.arange(n, dtype=float),
+        u=np.ones((n, 1)),
+        reports=reports,
+        compile_s=0.0,
+        run_s=0.0,
+    )
     dead = SimpleNamespace(**{**vars(ok), "valid": np.zeros(n, bool), "x": _nan(n, 7)})
     good, bad = (t1dm_rhc._metrics(r, loop.plant, bounds, p) for r in (ok, dead))
     assert set(bad) == set(good)
-    assert math.isnan(bad["min_G"]) and math.isnan(bad["time_in_range_pct"]) and good["min_G"] == 100.0
+    assert (
+        math.isnan(bad["min_G"]) and math.isnan(bad["time_in_range_pct"]) and good["min_G"] == 100.0
+    )
 
 
 # ------------------------------------------------------------------------------ --jobs
@@ -770,7 +873,9 @@ def _extra_modules(tmp_path, monkeypatch, **modules) -> None:
     for name, source in modules.items():
         (pkg / f"{name}.py").write_text(source)
     monkeypatch.setattr(experiments, "BUILTIN", ())
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(pkg), str(HERE), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv(
+        "PYTHONPATH", os.pathsep.join([str(pkg), str(HERE), os.environ.get("PYTHONPATH", "")])
+    )
     monkeypatch.setenv("BANACH_EXTRA_EXPERIMENTS", ",".join(modules))
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     monkeypatch.syspath_prepend(str(pkg))
@@ -797,8 +902,10 @@ def test_parallel_schedule_is_longest_first():
             super().__init__(name)
             self.typical_seconds = seconds
 
-    plans = [(Timed(n, t), None, None, n) for n, t in
-             (("a", 5.0), ("b", None), ("c", 50.0), ("d", 5.0), ("e", 20.0))]
+    plans = [
+        (Timed(n, t), None, None, n)
+        for n, t in (("a", 5.0), ("b", None), ("c", 50.0), ("d", 5.0), ("e", 20.0))
+    ]
     assert [p[3] for p in _longest_first(plans)] == ["b", "c", "e", "a", "d"]
 
 
@@ -814,14 +921,20 @@ def test_builtin_experiments_have_a_typical_time():
 def test_reproduce_bad_jobs(dummies, tmp_path, value):
     r = invoke("reproduce", "--out", str(tmp_path / "res"), "--jobs", value)
     assert r.exit_code == 2
-    assert r.stderr.strip() == f"banach: error: --jobs {value}: expected a positive integer or 'auto'"
+    assert (
+        r.stderr.strip() == f"banach: error: --jobs {value}: expected a positive integer or 'auto'"
+    )
     assert not (tmp_path / "res").exists()
 
 
 def test_reproduce_jobs_runs_children_side_by_side(tmp_path, monkeypatch):
     """`--jobs 2`: two `banach run` children write the same directories as `--jobs 1` does."""
-    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
-                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
+    _extra_modules(
+        tmp_path,
+        monkeypatch,
+        tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+        tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0),
+    )
     par, seq = tmp_path / "par", tmp_path / "seq"
     r = invoke("reproduce", "--out", str(par), "--quick", "--jobs", "2")
     assert r.exit_code == 0, r.output
@@ -842,8 +955,12 @@ def test_reproduce_jobs_runs_children_side_by_side(tmp_path, monkeypatch):
 def test_reproduce_jobs_child_failure(tmp_path, monkeypatch):
     """A child that fails (exit 3): the other experiment is written, the failed one's previous
     results stay, reproduce exits with the child's status and its message."""
-    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
-                   tiny_broken=BROKEN_MODULE)
+    _extra_modules(
+        tmp_path,
+        monkeypatch,
+        tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+        tiny_broken=BROKEN_MODULE,
+    )
     out = tmp_path / "res"
     r = invoke("reproduce", "--out", str(out), "--jobs", "2")
     assert r.exit_code == 3
@@ -856,15 +973,21 @@ def test_reproduce_jobs_child_failure(tmp_path, monkeypatch):
 
 def _two_tiny_results(tmp_path, monkeypatch):
     """``res/`` with the results of tiny-one and tiny-two (importable by children), and its files."""
-    _extra_modules(tmp_path, monkeypatch, tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
-                   tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0))
+    _extra_modules(
+        tmp_path,
+        monkeypatch,
+        tiny_one=TINY_MODULE.format(name="tiny-one", a=1.0),
+        tiny_two=TINY_MODULE.format(name="tiny-two", a=2.0),
+    )
     out = tmp_path / "res"
     assert invoke("reproduce", "--out", str(out), "--jobs", "1").exit_code == 0
     return out, {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
 
 
 @pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
-@pytest.mark.parametrize("sig, code, word", [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated")])
+@pytest.mark.parametrize(
+    "sig, code, word", [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated")]
+)
 def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word):
     """A real Ctrl-C (or SIGTERM) to `banach reproduce --jobs 2` while its children run: each
     child cleans up, the parent exits 130 (143) with one line, DIR exactly as before."""
@@ -873,14 +996,32 @@ def test_signal_during_parallel_reproduce(tmp_path, monkeypatch, sig, code, word
 
     out, before = _two_tiny_results(tmp_path, monkeypatch)
     marker = tmp_path / "started"
-    cmd = [sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force", "--jobs", "2",
-           "--only", "tiny-one,tiny-two"]  # the built-ins are visible to this process
+    cmd = [
+        sys.executable,
+        "-m",
+        "banach",
+        "reproduce",
+        "--out",
+        str(out),
+        "--force",
+        "--jobs",
+        "2",
+        "--only",
+        "tiny-one,tiny-two",
+    ]  # the built-ins are visible to this process
     if sig == "SIGINT":
-        returncode, stderr = sigint_when_started(cmd, marker, cwd=tmp_path,
-                                                 env=dict(os.environ, **{SLEEP_MARKER: str(marker)}))
+        returncode, stderr = sigint_when_started(
+            cmd, marker, cwd=tmp_path, env=dict(os.environ, **{SLEEP_MARKER: str(marker)})
+        )
     else:
-        p = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, **{SLEEP_MARKER: str(marker)}),
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(
+            cmd,
+            cwd=tmp_path,
+            env=dict(os.environ, **{SLEEP_MARKER: str(marker)}),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
             deadline = time.monotonic() + 180
             while not marker.exists():
@@ -926,10 +1067,25 @@ def test_children_die_with_a_killed_reproduce(tmp_path, monkeypatch):
 
     out, before = _two_tiny_results(tmp_path, monkeypatch)
     marker = tmp_path / "started"
-    p = subprocess.Popen([sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--force",
-                          "--jobs", "2", "--only", "tiny-one,tiny-two"], cwd=tmp_path,
-                         env=dict(os.environ, **{SLEEP_MARKER: str(marker)}),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "banach",
+            "reproduce",
+            "--out",
+            str(out),
+            "--force",
+            "--jobs",
+            "2",
+            "--only",
+            "tiny-one,tiny-two",
+        ],
+        cwd=tmp_path,
+        env=dict(os.environ, **{SLEEP_MARKER: str(marker)}),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 180
         while not marker.exists() or len(_children(p.pid)) < 2:
@@ -981,14 +1137,22 @@ def test_claims_are_counted_by_kind():
     from banach.experiments import claim
     from banach.report import _verdict, tally
 
-    claims = [claim("a", "", "", "", 2.0, ">", 1.0), claim("b", "", "", "", 0.0, ">", 1.0),
-              claim("c", "", "", "", float("nan"), ">", 1.0, kind="measured"),
-              claim("d", "", "", "", 2.0, ">", 1.0, kind="check")]
+    claims = [
+        claim("a", "", "", "", 2.0, ">", 1.0),
+        claim("b", "", "", "", 0.0, ">", 1.0),
+        claim("c", "", "", "", float("nan"), ">", 1.0, kind="measured"),
+        claim("d", "", "", "", 2.0, ">", 1.0, kind="check"),
+    ]
     assert [c["kind"] for c in claims] == ["thesis", "thesis", "measured", "check"]
-    assert tally(claims) == "thesis: 1/2 reproduce; measured: 0/1 reproduce (1 not evaluated); checks: 1/1 hold"
+    assert (
+        tally(claims)
+        == "thesis: 1/2 reproduce; measured: 0/1 reproduce (1 not evaluated); checks: 1/1 hold"
+    )
     assert tally([{"holds": True}]) == "thesis: 1/1 reproduce"  # a summary from before kinds
     assert tally([]) == "no claims"
-    assert ">reproduces<" in _verdict(True) and ">does not reproduce<" in _verdict(False, "measured")
+    assert ">reproduces<" in _verdict(True) and ">does not reproduce<" in _verdict(
+        False, "measured"
+    )
     assert ">holds<" in _verdict(True, "check") and ">fails<" in _verdict(False, "check")
     with pytest.raises(ValueError, match="kind='claim'"):
         claim("e", "", "", "", 1.0, ">", 0.0, kind="claim")

@@ -15,7 +15,15 @@ import numpy as np
 import pytest
 
 import banach.experiments as experiments
-from banach.experiments import BadInput, Experiment, ExperimentResult, NullProgress, Param, RunResult, claim
+from banach.experiments import (
+    BadInput,
+    Experiment,
+    ExperimentResult,
+    NullProgress,
+    Param,
+    RunResult,
+    claim,
+)
 from banach.results import (
     OutputError,
     check_output_dir,
@@ -35,25 +43,61 @@ def test_param_parse_types():
     assert Param("x", 1.0).parse("2") == 2.0 and isinstance(Param("x", 1.0).parse("2"), float)
     flag = Param("b", True)
     assert [flag.parse(t) for t in ("true", "False", "1", "0", "yes", "off")] == [
-        True, False, True, False, True, False]
+        True,
+        False,
+        True,
+        False,
+        True,
+        False,
+    ]
     assert Param("s", "a", choices=("a", "b")).parse("b") == "b"
 
 
 @pytest.mark.parametrize(
     "param, value, message",
     [
-        (Param("dt", 1e-3, unit="s", low=0.0, low_inclusive=False), "abc",
-         "parameter dt='abc': must be a number > 0 (in s)"),
-        (Param("dt", 1e-3, low=0.0, low_inclusive=False), "nan", "parameter dt=nan: must be a number > 0"),
+        (
+            Param("dt", 1e-3, unit="s", low=0.0, low_inclusive=False),
+            "abc",
+            "parameter dt='abc': must be a number > 0 (in s)",
+        ),
+        (
+            Param("dt", 1e-3, low=0.0, low_inclusive=False),
+            "nan",
+            "parameter dt=nan: must be a number > 0",
+        ),
         (Param("dt", 1e-3), "-inf", "parameter dt=-inf: must be a finite number"),
-        (Param("dt", 1e-3, low=0.0, low_inclusive=False), "-1", "parameter dt=-1.0: must be a number > 0"),
-        (Param("h", 20, low=1, high=10_000), "0", "parameter h=0: must be an integer in [1, 10000]"),
-        (Param("h", 20, low=1, high=10_000), "2.5", "parameter h=2.5: must be an integer in [1, 10000]"),
+        (
+            Param("dt", 1e-3, low=0.0, low_inclusive=False),
+            "-1",
+            "parameter dt=-1.0: must be a number > 0",
+        ),
+        (
+            Param("h", 20, low=1, high=10_000),
+            "0",
+            "parameter h=0: must be an integer in [1, 10000]",
+        ),
+        (
+            Param("h", 20, low=1, high=10_000),
+            "2.5",
+            "parameter h=2.5: must be an integer in [1, 10000]",
+        ),
         (Param("h", 20), "nan", "parameter h=nan: must be an integer"),
-        (Param("B_c", 1.0, low=0.0, low_inclusive=False), "0", "parameter B_c=0.0: must be a number > 0"),
-        (Param("B_c", -1.0, exclude=(0.0,)), "0", "parameter B_c=0.0: must be a finite number other than 0"),
-        (Param("a", 0.5, low=0.0, high=1.0, high_inclusive=False), "1",
-         "parameter a=1.0: must be a number in [0, 1)"),
+        (
+            Param("B_c", 1.0, low=0.0, low_inclusive=False),
+            "0",
+            "parameter B_c=0.0: must be a number > 0",
+        ),
+        (
+            Param("B_c", -1.0, exclude=(0.0,)),
+            "0",
+            "parameter B_c=0.0: must be a finite number other than 0",
+        ),
+        (
+            Param("a", 0.5, low=0.0, high=1.0, high_inclusive=False),
+            "1",
+            "parameter a=1.0: must be a number in [0, 1)",
+        ),
         (Param("a", 0.5, high=1.0), "2", "parameter a=2.0: must be a number <= 1"),
         (Param("s", "x", choices=("x", "y")), "z", "parameter s='z': must be one of 'x', 'y'"),
         (Param("b", False), "maybe", "parameter b='maybe': must be true or false"),
@@ -69,16 +113,19 @@ def test_param_rejects_with_one_line_message(param, value, message):
 HUGE = "9" * 400  # an integer of hundreds of digits: float() of it overflows
 
 
-@pytest.mark.parametrize("param, value, allowed", [
-    (Param("h", 20, low=1, high=10_000), HUGE, "an integer in [1, 10000]"),
-    (Param("h", 20, low=1, high=10_000), int(HUGE), "an integer in [1, 10000]"),
-    (Param("n", 0, low=0), HUGE, "an integer >= 0"),
-    (Param("n", 0, low=0), int(HUGE), "an integer >= 0"),
-    (Param("n", 0, low=0), 2**63, "an integer >= 0 (a 64-bit integer)"),
-    (Param("x", 1.0), int(HUGE), "a finite number"),
-    (Param("x", 1.0), HUGE, "a finite number"),
-    (Param("h", 20), "1" * 5000, "an integer"),  # beyond int()'s digit limit as well
-])
+@pytest.mark.parametrize(
+    "param, value, allowed",
+    [
+        (Param("h", 20, low=1, high=10_000), HUGE, "an integer in [1, 10000]"),
+        (Param("h", 20, low=1, high=10_000), int(HUGE), "an integer in [1, 10000]"),
+        (Param("n", 0, low=0), HUGE, "an integer >= 0"),
+        (Param("n", 0, low=0), int(HUGE), "an integer >= 0"),
+        (Param("n", 0, low=0), 2**63, "an integer >= 0 (a 64-bit integer)"),
+        (Param("x", 1.0), int(HUGE), "a finite number"),
+        (Param("x", 1.0), HUGE, "a finite number"),
+        (Param("h", 20), "1" * 5000, "an integer"),  # beyond int()'s digit limit as well
+    ],
+)
 def test_param_huge_integers_are_bad_input(param, value, allowed):
     with pytest.raises(BadInput) as e:
         param.validate(value)
@@ -117,7 +164,9 @@ def test_param_definition_errors():
 
 # ------------------------------------------------------------------------------ claim
 def test_claim_builds_the_contract_dict():
-    c = claim("a-beats-b", "a beats b", "§2.3.1, Fig 2.12", "a is better", np.float64(34.7), ">=", 5)
+    c = claim(
+        "a-beats-b", "a beats b", "§2.3.1, Fig 2.12", "a is better", np.float64(34.7), ">=", 5
+    )
     assert c == {
         "id": "a-beats-b",
         "statement": "a beats b",
@@ -146,9 +195,7 @@ def test_claim_not_evaluable():
 # ------------------------------------------------------------------------------ hash, provenance
 def test_parameters_hash_is_canonical_json_sha256():
     params = {"horizon": 20, "dt": 0.001, "mode": "ok", "plot": True}
-    reference = hashlib.sha256(
-        b'{"dt":0.001,"horizon":20,"mode":"ok","plot":true}'
-    ).hexdigest()
+    reference = hashlib.sha256(b'{"dt":0.001,"horizon":20,"mode":"ok","plot":true}').hexdigest()
     assert parameters_hash(params) == reference
     assert parameters_hash(dict(reversed(list(params.items())))) == reference
     assert parameters_hash({**params, "dt": np.float64(1e-3)}) == reference
@@ -160,7 +207,17 @@ def test_parameters_hash_is_canonical_json_sha256():
 
 def test_provenance_fields(monkeypatch):
     p = provenance()
-    assert set(p) == {"banach", "git", "jax", "jaxlib", "x64", "python", "machine", "xla_flags", "started"}
+    assert set(p) == {
+        "banach",
+        "git",
+        "jax",
+        "jaxlib",
+        "x64",
+        "python",
+        "machine",
+        "xla_flags",
+        "started",
+    }
     assert p["xla_flags"] == os.environ.get("XLA_FLAGS", "")
     assert p["x64"] is True and p["banach"] == "0.1.0"
     assert p["git"] is None or isinstance(p["git"], str)
@@ -180,8 +237,10 @@ class Tiny(Experiment):
     thesis_section = "9.9"
     thesis_figures = ()
     summary = "tiny"
-    params = (Param("dt", 0.5, unit="s", low=0.0, low_inclusive=False),
-              Param("n", 3, low=1, high=100))
+    params = (
+        Param("dt", 0.5, unit="s", low=0.0, low_inclusive=False),
+        Param("n", 3, low=1, high=100),
+    )
 
     def __init__(self, fail_in=None, units=True):
         self.fail_in = fail_in
@@ -197,10 +256,14 @@ class Tiny(Experiment):
 
         t = np.arange(params["n"]) * params["dt"]
         attrs = {"units": "m"} if self.units else {}
-        ds = xr.Dataset({"x": ("t", np.cos(t), attrs), "k": ("t", np.arange(params["n"]), {"units": "1"})})
+        ds = xr.Dataset(
+            {"x": ("t", np.cos(t), attrs), "k": ("t", np.arange(params["n"]), {"units": "1"})}
+        )
         return ExperimentResult(
-            runs={"only": RunResult(metrics={"m": np.float32(1.5), "bad": math.inf}, data=ds),
-                  "nodata": RunResult(status="diverged", diverged_at={"step": np.int64(2)})},
+            runs={
+                "only": RunResult(metrics={"m": np.float32(1.5), "bad": math.inf}, data=ds),
+                "nodata": RunResult(status="diverged", diverged_at={"step": np.int64(2)}),
+            },
             compile_s=0.0,
             run_s=np.float64(0.25),
         )
@@ -224,7 +287,9 @@ def test_resolve_defaults_overrides_unknown_and_check():
     exp = Tiny()
     assert exp.resolve({}) == {"dt": 0.5, "n": 3}
     assert exp.resolve({"n": "7", "dt": 0.25}) == {"dt": 0.25, "n": 7}
-    with pytest.raises(BadInput, match=r"unknown parameter foo=1 for experiment 'tiny': allowed keys: dt, n"):
+    with pytest.raises(
+        BadInput, match=r"unknown parameter foo=1 for experiment 'tiny': allowed keys: dt, n"
+    ):
         exp.resolve({"foo": 1})
     with pytest.raises(BadInput, match=r"n\*dt=15.0"):
         exp.resolve({"n": 30})
@@ -254,7 +319,9 @@ def test_registry_builtin_missing_module_is_skipped_other_errors_propagate(monke
     class Broken(importlib.abc.MetaPathFinder):  # a module that exists but imports a missing one
         def find_spec(self, name, path=None, target=None):
             if name == "banach.experiments.broken_one":
-                raise ModuleNotFoundError("No module named 'some_missing_dep'", name="some_missing_dep")
+                raise ModuleNotFoundError(
+                    "No module named 'some_missing_dep'", name="some_missing_dep"
+                )
             return None
 
     monkeypatch.setattr(sys, "meta_path", [Broken(), *sys.meta_path])
@@ -301,8 +368,12 @@ def test_write_experiment_contents(tmp_path):
     text = (out / "summary.json").read_text()
     json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON {c}"))
     assert summary["runs"]["only"]["metrics"] == {"m": 1.5, "bad": None}
-    assert summary["runs"]["nodata"] == {"status": "diverged", "diverged_at": {"step": 2},
-                                         "metrics": {}, "file": None}
+    assert summary["runs"]["nodata"] == {
+        "status": "diverged",
+        "diverged_at": {"step": 2},
+        "metrics": {},
+        "file": None,
+    }
     assert summary["figures"] == [{"file": "f.png", "thesis_figure": "9.9", "caption": "c"}]
     assert summary["claims"][0]["holds"] is True
     assert summary["timing"] == {"compile_s": 0.0, "run_s": 0.25}
@@ -319,8 +390,10 @@ def test_write_experiment_contents(tmp_path):
     assert sorted(p.name for p in out.parent.iterdir()) == ["out"]
 
 
-@pytest.mark.parametrize("fail_in, error", [("figures", RuntimeError), ("claims", RuntimeError),
-                                            ("interrupt", KeyboardInterrupt)])
+@pytest.mark.parametrize(
+    "fail_in, error",
+    [("figures", RuntimeError), ("claims", RuntimeError), ("interrupt", KeyboardInterrupt)],
+)
 def test_write_experiment_failure_leaves_old_dir(tmp_path, fail_in, error):
     out = tmp_path / "out"
     write(out)

@@ -18,7 +18,14 @@ import banach  # noqa: F401  (float64)
 from banach.control.adaptive import AdaptiveController
 from banach.control.horizon import HorizonProblem
 from banach.control.rhc import RecedingHorizon
-from banach.control.solvers import CONVERGED, DIVERGED, STALLED, ReferenceNLP, SolverReport, report_point
+from banach.control.solvers import (
+    CONVERGED,
+    DIVERGED,
+    STALLED,
+    ReferenceNLP,
+    SolverReport,
+    report_point,
+)
 from banach.costs import Power
 from banach.fpt import RFPT
 from banach.models import LTI_APPROX_UNDER, LTI_EXACT, FirstOrderLTI, Plant
@@ -34,26 +41,41 @@ Y_NOM = np.sin(np.pi * DT * np.arange(T + 40))  # the nominal output at t_i = i�
 
 
 def problem(model):
-    return HorizonProblem(model=model, dt=DT, horizon=N, tracking=Power(1.1, 1.0),
-                          control=Power(5e-3, 2.0), terminal=Power(2.5e-2, 8.0))
+    return HorizonProblem(
+        model=model,
+        dt=DT,
+        horizon=N,
+        tracking=Power(1.1, 1.0),
+        control=Power(5e-3, 2.0),
+        terminal=Power(2.5e-2, 8.0),
+    )
 
 
 def controller(model, B_c=-1.0):
     f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)
-    return AdaptiveController(model, TrackingLaw(12.0, order=1),
-                              RFPT(K_c=f64(1e4), B_c=f64(B_c), A_c=f64(1.3e-4)))
+    return AdaptiveController(
+        model, TrackingLaw(12.0, order=1), RFPT(K_c=f64(1e4), B_c=f64(B_c), A_c=f64(1.3e-4))
+    )
 
 
 def loop(plant, model, ctrl=True, adaptive=True, apply_steps=None):
-    return RecedingHorizon(plant, problem(model), SOLVER, controller(model) if ctrl else None,
-                           adaptive=adaptive, apply_steps=apply_steps)
+    return RecedingHorizon(
+        plant,
+        problem(model),
+        SOLVER,
+        controller(model) if ctrl else None,
+        adaptive=adaptive,
+        apply_steps=apply_steps,
+    )
 
 
 @pytest.fixture(scope="module")
 def classic():
     """controller=None: exact model = approximate model, and the under-estimated model."""
-    return {"perfect": loop(LTI_EXACT, LTI_EXACT, ctrl=False).run(X0, Y_NOM, H),
-            "under": loop(LTI_EXACT, LTI_APPROX_UNDER, ctrl=False).run(X0, Y_NOM, H)}
+    return {
+        "perfect": loop(LTI_EXACT, LTI_EXACT, ctrl=False).run(X0, Y_NOM, H),
+        "under": loop(LTI_EXACT, LTI_APPROX_UNDER, ctrl=False).run(X0, Y_NOM, H),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -64,16 +86,24 @@ def carrying():
     out["adaptive"] = loop(LTI_EXACT, LTI_APPROX_UNDER, adaptive=True).run(X0, Y_NOM, H)
     out["over"] = loop(LTI_EXACT, FirstOrderLTI(c=3.0, d=6.0), adaptive=True).run(X0, Y_NOM, H)
     # huge positive feedback: the measured state explodes (×6 per step) until the solver fails
-    out["blowup"] = loop(FirstOrderLTI(c=-5000.0, d=5.0), LTI_APPROX_UNDER, adaptive=False).run(X0, Y_NOM, H)
+    out["blowup"] = loop(FirstOrderLTI(c=-5000.0, d=5.0), LTI_APPROX_UNDER, adaptive=False).run(
+        X0, Y_NOM, H
+    )
     # so huge that the plant's state overflows inside the first horizon (solver still fine)
-    out["overflow"] = loop(FirstOrderLTI(c=-1e40, d=5.0), LTI_APPROX_UNDER, adaptive=False).run(X0, Y_NOM, H)
+    out["overflow"] = loop(FirstOrderLTI(c=-1e40, d=5.0), LTI_APPROX_UNDER, adaptive=False).run(
+        X0, Y_NOM, H
+    )
     return out
 
 
 @pytest.fixture(scope="module")
 def mpc():
-    return {"perfect": loop(LTI_EXACT, LTI_EXACT, adaptive=False, apply_steps=1).run(X0, Y_NOM, H),
-            "adaptive": loop(LTI_EXACT, LTI_APPROX_UNDER, adaptive=True, apply_steps=1).run(X0, Y_NOM, H)}
+    return {
+        "perfect": loop(LTI_EXACT, LTI_EXACT, adaptive=False, apply_steps=1).run(X0, Y_NOM, H),
+        "adaptive": loop(LTI_EXACT, LTI_APPROX_UNDER, adaptive=True, apply_steps=1).run(
+            X0, Y_NOM, H
+        ),
+    }
 
 
 # ------------------------------------------------------------------------------------------------
@@ -103,13 +133,18 @@ def test_adaptive_off_equals_classic(classic, carrying):
     # into up to ~1e-9 relative ones (measured 6.4e-10)
     off, ref = carrying["off"], classic["under"]
     for name in ("x", "x_opt", "u", "u_opt"):
-        np.testing.assert_allclose(getattr(off, name), getattr(ref, name), rtol=1e-8, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(
+            getattr(off, name), getattr(ref, name), rtol=1e-8, atol=1e-12, err_msg=name
+        )
     np.testing.assert_allclose(off.reports["objective"], ref.reports["objective"], rtol=1e-8)
 
 
 def test_adaptive_tracks_x_opt_better(carrying):
     """Thesis §2.3.1 (Fig 2.12): adaptive RHC follows x_opt much better than classic RHC."""
-    rms = {k: np.sqrt(np.mean((carrying[k].x - carrying[k].x_opt)[N:] ** 2)) for k in ("off", "adaptive")}
+    rms = {
+        k: np.sqrt(np.mean((carrying[k].x - carrying[k].x_opt)[N:] ** 2))
+        for k in ("off", "adaptive")
+    }
     assert rms["off"] / rms["adaptive"] >= 5, rms  # measured ≈ 19
     assert carrying["adaptive"].valid.all() and carrying["over"].valid.all()
 
@@ -124,9 +159,16 @@ def test_result_layout_and_time_convention(carrying):
     np.testing.assert_array_equal(res.horizon_index, np.repeat(np.arange(H), N))
     np.testing.assert_array_equal(res.step_in_horizon, np.tile(np.arange(1, N + 1), H))
     # y_ref is the nominal at t (after the step)
-    np.testing.assert_allclose(res.y_ref[:, 0], Y_NOM[1:T + 1], rtol=0, atol=0)
+    np.testing.assert_allclose(res.y_ref[:, 0], Y_NOM[1 : T + 1], rtol=0, atol=0)
     # reports per horizon
-    for k in ("iterations", "grad_norm_first", "grad_norm", "objective", "constraint_residual", "status"):
+    for k in (
+        "iterations",
+        "grad_norm_first",
+        "grad_norm",
+        "objective",
+        "constraint_residual",
+        "status",
+    ):
         assert res.reports[k].shape == (H,), k
     assert res.reports["grad_norm_history"].shape == (H, SOLVER.max_iter + 1)
     assert res.compile_s >= 0 and res.run_s > 0
@@ -139,7 +181,7 @@ def test_standard_mpc(mpc):
     np.testing.assert_array_equal(res.horizon_index, np.arange(H))
     np.testing.assert_array_equal(res.step_in_horizon, np.ones(H, dtype=int))
     np.testing.assert_allclose(res.x, res.x_opt, rtol=0, atol=1e-10)  # no model error
-    np.testing.assert_allclose(res.y_ref[:, 0], Y_NOM[1:H + 1], rtol=0, atol=0)
+    np.testing.assert_allclose(res.y_ref[:, 0], Y_NOM[1 : H + 1], rtol=0, atol=0)
     ad = mpc["adaptive"]
     assert ad.valid.all() and ad.x.shape == (H, 1) and np.all(np.isfinite(ad.x))
 
@@ -163,7 +205,9 @@ def test_divergence_is_reported(name, where, carrying):
     assert valid_h[:h].all() and not valid_h[h:].any()
     assert np.all(np.isfinite(res.x[res.valid])) and np.all(np.isfinite(res.u[res.valid]))
     assert not np.isnan(res.x[res.valid]).any()
-    if where == "solver":  # the measured state grew ×6 per step until the horizon problem overflowed
+    if (
+        where == "solver"
+    ):  # the measured state grew ×6 per step until the horizon problem overflowed
         assert h >= 1 and d["iteration"] is not None
         assert np.max(np.abs(res.x[res.valid])) > 1e10
     else:  # the plant overflowed inside horizon 0 at the reported step (0-based), solver fine
@@ -173,7 +217,10 @@ def test_divergence_is_reported(name, where, carrying):
 
 
 def test_equal_structures_share_one_compilation(carrying):
-    first, later = carrying["off"], [carrying[k] for k in ("adaptive", "over", "blowup", "overflow")]
+    first, later = (
+        carrying["off"],
+        [carrying[k] for k in ("adaptive", "over", "blowup", "overflow")],
+    )
     assert first.compile_s > 0.5  # the first run compiled (measured 3–5 s)
     for res in later:
         assert res.compile_s < 0.1 * first.compile_s, (res.compile_s, first.compile_s)
@@ -191,8 +238,15 @@ class ShootOnly(eqx.Module):
         z = problem.feasible_point(v, ctx)
         gn, obj, res = report_point(problem, ctx, z)
         status = jnp.where(jnp.isfinite(obj) & jnp.isfinite(gn), CONVERGED, DIVERGED)
-        return z, SolverReport(iterations=jnp.array(0), grad_norm_first=gn, grad_norm=gn, grad_norm_history=gn[None],
-                               objective=obj, constraint_residual=res, status=status)
+        return z, SolverReport(
+            iterations=jnp.array(0),
+            grad_norm_first=gn,
+            grad_norm=gn,
+            grad_norm_history=gn[None],
+            objective=obj,
+            constraint_residual=res,
+            status=status,
+        )
 
 
 class FailsLater(Plant):
@@ -206,8 +260,13 @@ class FailsLater(Plant):
 
 def test_divergence_after_the_last_requested_horizon_is_not_reported():
     n_short = 2
-    p = HorizonProblem(model=FirstOrderLTI(c=1.0, d=1.0), dt=DT, horizon=n_short,
-                       tracking=Power(1.0, 2.0), control=Power(1.0, 2.0))
+    p = HorizonProblem(
+        model=FirstOrderLTI(c=1.0, d=1.0),
+        dt=DT,
+        horizon=n_short,
+        tracking=Power(1.0, 2.0),
+        control=Power(1.0, 2.0),
+    )
     # 4 horizons requested in chunks of 3: the 2nd chunk runs horizons 3, 4, 5; the plant breaks at
     # the start of horizon 4, which the run was not asked for
     plant = FailsLater(t_bad=4 * n_short * DT - DT / 2)
@@ -224,19 +283,29 @@ def test_output_injection_observer():
     from banach.models.t1dm import T1DM, Meals
 
     model = T1DM(meals=Meals.periodic(5.0, 5.0, 10.0, 240.0, 400.0))
-    P = HorizonProblem(model=model, dt=1.0, horizon=10, tracking=Power(5.0, 4.0), control=Power(2.0, 4.0),
-                       terminal=Power(5.0, 4.0))
+    P = HorizonProblem(
+        model=model,
+        dt=1.0,
+        horizon=10,
+        tracking=Power(5.0, 4.0),
+        control=Power(2.0, 4.0),
+        terminal=Power(5.0, 4.0),
+    )
     solver = ReferenceNLP(derivatives="shooting", lower=0.0, upper=20.0)
     x0, u_ss = model.steady_state(jnp.asarray(90.0))
     y = np.full((80, 1), 90.0)
     full = RecedingHorizon(model, P, solver).run(x0, y, 6, u_init=float(u_ss))
-    obs = RecedingHorizon(model, P, solver, observer=OutputInjection((4,))).run(x0, y, 6, u_init=float(u_ss))
+    obs = RecedingHorizon(model, P, solver, observer=OutputInjection((4,))).run(
+        x0, y, 6, u_init=float(u_ss)
+    )
     np.testing.assert_allclose(obs.x, full.x, rtol=1e-12)
     # a patient more sensitive to insulin: the observer's hidden states (X, I, ...) are the
     # model's, so its run differs from full-state feedback on the same patient (same executables)
     patient = eqx.tree_at(lambda m: m.p3, model, model.p3 * 1.3)
     full_p = RecedingHorizon(patient, P, solver).run(x0, y, 6, u_init=float(u_ss))
-    obs_p = RecedingHorizon(patient, P, solver, observer=OutputInjection((4,))).run(x0, y, 6, u_init=float(u_ss))
+    obs_p = RecedingHorizon(patient, P, solver, observer=OutputInjection((4,))).run(
+        x0, y, 6, u_init=float(u_ss)
+    )
     np.testing.assert_allclose(obs_p.x[:10], full_p.x[:10], rtol=1e-12)  # the first horizon: x̂ = x
     assert np.max(np.abs(obs_p.u - full_p.u)) > 1e-3
     assert np.max(np.abs(obs_p.x[:, 4] - full_p.x[:, 4])) > 1e-4  # measured 5.3e-4 mg/dL in 60 min
@@ -247,12 +316,19 @@ def test_warm_roll_rotates_the_previous_controls(apply_steps):
     """warm_start shifts the previous controls by apply_steps; the vacated tail repeats the last
     one (default) or, with warm_roll, holds the previous horizon's first controls (a rotation).
     ShootOnly exerts its start, so the exerted inputs show the guesses."""
-    p = HorizonProblem(model=FirstOrderLTI(c=1.0, d=1.0), dt=DT, horizon=8,
-                       tracking=Power(1.0, 2.0), control=Power(1.0, 2.0))
+    p = HorizonProblem(
+        model=FirstOrderLTI(c=1.0, d=1.0),
+        dt=DT,
+        horizon=8,
+        tracking=Power(1.0, 2.0),
+        control=Power(1.0, 2.0),
+    )
     u0 = np.arange(1.0, 9.0)[:, None]
     M = 8 if apply_steps is None else apply_steps
     shift = RecedingHorizon(FirstOrderLTI(c=1.0, d=1.0), p, ShootOnly(), apply_steps=apply_steps)
-    roll = RecedingHorizon(FirstOrderLTI(c=1.0, d=1.0), p, ShootOnly(), apply_steps=apply_steps, warm_roll=True)
+    roll = RecedingHorizon(
+        FirstOrderLTI(c=1.0, d=1.0), p, ShootOnly(), apply_steps=apply_steps, warm_roll=True
+    )
     a, b = (loop.run(X0, Y_NOM, 3, u_init=u0).u[:, 0] for loop in (shift, roll))
     shifted, rolled = [u0[:, 0]], [u0[:, 0]]  # the guesses; the first horizon's is u_init's
     for _ in range(3):
@@ -262,18 +338,40 @@ def test_warm_roll_rotates_the_previous_controls(apply_steps):
     np.testing.assert_array_equal(b, np.concatenate([g[:M] for g in rolled[1:]]))
 
 
-@pytest.mark.parametrize("kwargs, words", [({"dt": -1e-3}, "dt=-0.001"), ({"dt": float("nan")}, "dt=nan"),
-                                           ({"horizon": 0}, "horizon=0"), ({"horizon": 2.0}, "horizon=2.0"),
-                                           ({"control_weight": -1.0}, "control_weight=-1.0"),
-                                           ({"running_cost_scale": 0.0}, "running_cost_scale=0.0")])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"dt": -1e-3}, "dt=-0.001"),
+        ({"dt": float("nan")}, "dt=nan"),
+        ({"horizon": 0}, "horizon=0"),
+        ({"horizon": 2.0}, "horizon=2.0"),
+        ({"control_weight": -1.0}, "control_weight=-1.0"),
+        ({"running_cost_scale": 0.0}, "running_cost_scale=0.0"),
+    ],
+)
 def test_bad_horizon_problem(kwargs, words):
-    args = dict(model=LTI_APPROX_UNDER, dt=1e-3, horizon=5, tracking=Power(1.1, 1.0), control=Power(5e-3, 2.0)) | kwargs
+    args = (
+        dict(
+            model=LTI_APPROX_UNDER,
+            dt=1e-3,
+            horizon=5,
+            tracking=Power(1.1, 1.0),
+            control=Power(5e-3, 2.0),
+        )
+        | kwargs
+    )
     with pytest.raises(ValueError, match=words):
         HorizonProblem(**args)
 
 
 def test_bad_run_arguments():
-    P = HorizonProblem(model=LTI_APPROX_UNDER, dt=1e-3, horizon=5, tracking=Power(1.1, 1.0), control=Power(5e-3, 2.0))
+    P = HorizonProblem(
+        model=LTI_APPROX_UNDER,
+        dt=1e-3,
+        horizon=5,
+        tracking=Power(1.1, 1.0),
+        control=Power(5e-3, 2.0),
+    )
     loop = RecedingHorizon(LTI_EXACT, P, ShootOnly())
     y = np.zeros((40, 1))
     for x0, words in (([0.0, 0.0], r"x0 has shape \(2,\)"), ([np.nan], "x0=nan")):
@@ -287,9 +385,16 @@ def test_adaptive_from_time_and_restart_adaptation():
     """The deformation stays off before ``adaptive_from_time`` (r_def = r_des, step by step, also
     inside a horizon), and with ``restart_adaptation`` each horizon's first step is non-adaptive
     (the deformation has no previous pair), while the carried state deforms it."""
+
     def run(**kw):
-        lp = RecedingHorizon(LTI_EXACT, problem(LTI_APPROX_UNDER), SOLVER, controller(LTI_APPROX_UNDER),
-                             adaptive_from=0, **kw)
+        lp = RecedingHorizon(
+            LTI_EXACT,
+            problem(LTI_APPROX_UNDER),
+            SOLVER,
+            controller(LTI_APPROX_UNDER),
+            adaptive_from=0,
+            **kw,
+        )
         return lp.run(X0, Y_NOM, H)
 
     t_on = 1.5 * N * DT  # in the middle of the second horizon
@@ -303,6 +408,8 @@ def test_adaptive_from_time_and_restart_adaptation():
     assert np.any(carried.r_def[first][1:] != carried.r_des[first][1:])
     assert np.any(restarted.r_def[~first] != restarted.r_des[~first])
     with pytest.raises(ValueError, match="adaptive_from_time=nan"):
-        RecedingHorizon(LTI_EXACT, problem(LTI_APPROX_UNDER), SOLVER, adaptive_from_time=float("nan"))
+        RecedingHorizon(
+            LTI_EXACT, problem(LTI_APPROX_UNDER), SOLVER, adaptive_from_time=float("nan")
+        )
     with pytest.raises(TypeError, match="restart_adaptation=1"):
         RecedingHorizon(LTI_EXACT, problem(LTI_APPROX_UNDER), SOLVER, restart_adaptation=1)

@@ -11,7 +11,14 @@ import optimistix as optx
 import pytest
 
 import banach  # noqa: F401  (float64)
-from banach.solve import RUNNING, AbstractIterativeSolver, Result, iterate, report_fields, result_name
+from banach.solve import (
+    RUNNING,
+    AbstractIterativeSolver,
+    Result,
+    iterate,
+    report_fields,
+    result_name,
+)
 
 
 class PicardState(eqx.Module):
@@ -40,8 +47,11 @@ class Picard(AbstractIterativeSolver):
         return PicardState(y, jnp.abs(problem(y) - y))
 
     def terminate(self, problem, ctx, state):
-        status = jnp.where(~jnp.isfinite(state.change), Result.DIVERGED,
-                           jnp.where(state.change <= self.tol, Result.CONVERGED, RUNNING))
+        status = jnp.where(
+            ~jnp.isfinite(state.change),
+            Result.DIVERGED,
+            jnp.where(state.change <= self.tol, Result.CONVERGED, RUNNING),
+        )
         return status != RUNNING, status
 
     def monitor(self, state):
@@ -52,17 +62,25 @@ class Picard(AbstractIterativeSolver):
 
 
 def test_while_and_scan_agree_with_optimistix():
-    y_w, rep_w = jax.jit(lambda y: iterate(Picard(), jnp.cos, None, y, max_steps=200, loop="while"))(1.0)
-    y_s, rep_s = jax.jit(lambda y: iterate(Picard(), jnp.cos, None, y, max_steps=200, loop="scan"))(1.0)
-    ref = optx.fixed_point(lambda y, args: jnp.cos(y), optx.FixedPointIteration(rtol=0.0, atol=1e-12),
-                           jnp.array(1.0), max_steps=200)
+    y_w, rep_w = jax.jit(
+        lambda y: iterate(Picard(), jnp.cos, None, y, max_steps=200, loop="while")
+    )(1.0)
+    y_s, rep_s = jax.jit(lambda y: iterate(Picard(), jnp.cos, None, y, max_steps=200, loop="scan"))(
+        1.0
+    )
+    ref = optx.fixed_point(
+        lambda y, args: jnp.cos(y),
+        optx.FixedPointIteration(rtol=0.0, atol=1e-12),
+        jnp.array(1.0),
+        max_steps=200,
+    )
     assert float(y_w) == pytest.approx(float(ref.value), abs=1e-11)
     assert int(rep_w.status) == int(rep_s.status) == Result.CONVERGED
     assert int(rep_w.iterations) == int(rep_s.iterations) > 10
     assert float(y_w) == float(y_s)
     np.testing.assert_array_equal(np.asarray(rep_w.history), np.asarray(rep_s.history))
     k = int(rep_w.iterations)
-    assert np.all(np.isfinite(rep_w.history[: k + 1])) and np.all(np.isnan(rep_w.history[k + 1:]))
+    assert np.all(np.isfinite(rep_w.history[: k + 1])) and np.all(np.isnan(rep_w.history[k + 1 :]))
     assert np.all(np.diff(np.asarray(rep_w.history[: k + 1])) < 0)  # a contraction
 
 
@@ -101,7 +119,9 @@ def test_iterate_from_a_state_without_history_and_with_a_budget_as_data():
     @jax.jit
     def run(budget):
         traces.append(1)
-        return iterate_from(solver, f, None, solver.init(f, None, 1.0), max_steps=budget, record=False)
+        return iterate_from(
+            solver, f, None, solver.init(f, None, 1.0), max_steps=budget, record=False
+        )
 
     state, k, result, history = run(jnp.asarray(200))
     assert history is None and float(state.y) == float(y_ref)
@@ -133,14 +153,27 @@ def test_tolerance_is_data():
 
 def test_batched_runs_end_one_by_one():
     ys = jnp.array([1.0, 0.2, 1e3])
-    y, rep = jax.vmap(lambda y0: iterate(Picard(), lambda y: jnp.where(y0 > 100, y * y + 2.0, jnp.cos(y)),
-                                         None, y0, max_steps=100))(ys)
+    y, rep = jax.vmap(
+        lambda y0: iterate(
+            Picard(),
+            lambda y: jnp.where(y0 > 100, y * y + 2.0, jnp.cos(y)),
+            None,
+            y0,
+            max_steps=100,
+        )
+    )(ys)
     assert [result_name(s) for s in rep.status] == ["converged", "converged", "diverged"]
 
 
-@pytest.mark.parametrize("kwargs, words", [({"max_steps": -1}, "max_steps=-1"), ({"max_steps": 2.0}, "max_steps=2.0"),
-                                           ({"max_steps": True}, "max_steps=True"),
-                                           ({"max_steps": 3, "loop": "for"}, "loop='for'")])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"max_steps": -1}, "max_steps=-1"),
+        ({"max_steps": 2.0}, "max_steps=2.0"),
+        ({"max_steps": True}, "max_steps=True"),
+        ({"max_steps": 3, "loop": "for"}, "loop='for'"),
+    ],
+)
 def test_bad_driver_arguments(kwargs, words):
     with pytest.raises(ValueError, match=words):
         iterate(Picard(), jnp.cos, None, 1.0, **kwargs)
@@ -151,5 +184,11 @@ def test_result_names_and_report_fields():
     assert result_name(7) == "?"
     inner = PicardReport(iterations=1, status=0, history=2)
     fields = report_fields(PicardReport(iterations=3, status=1, history=4, extra=inner))
-    assert fields == {"iterations": 3, "status": 1, "history": 4, "extra.iterations": 1, "extra.status": 0,
-                      "extra.history": 2}
+    assert fields == {
+        "iterations": 3,
+        "status": 1,
+        "history": 4,
+        "extra.iterations": 1,
+        "extra.status": 0,
+        "extra.history": 2,
+    }

@@ -19,7 +19,15 @@ import scipy.optimize
 
 import banach  # noqa: F401  (float64)
 from banach.control.horizon import HorizonContext, HorizonProblem
-from banach.control.solvers import CONVERGED, DIVERGED, MAX_ITER, STALLED, STATUS_NAMES, ReferenceNLP, report_point
+from banach.control.solvers import (
+    CONVERGED,
+    DIVERGED,
+    MAX_ITER,
+    STALLED,
+    STATUS_NAMES,
+    ReferenceNLP,
+    report_point,
+)
 from banach.costs import Power
 from banach.models import LTI_APPROX_UNDER, VDP_APPROX
 
@@ -61,11 +69,19 @@ class Setup:
     def slsqp(self, ctx):
         y0 = np.concatenate([np.ravel(self.shoot(self.v0, ctx)), np.ravel(self.v0)])
         res = scipy.optimize.minimize(
-            lambda y: tuple(np.asarray(t) for t in self.J(jnp.asarray(y), ctx)), y0, jac=True,
+            lambda y: tuple(np.asarray(t) for t in self.J(jnp.asarray(y), ctx)),
+            y0,
+            jac=True,
             method="SLSQP",
-            constraints=[{"type": "eq", "fun": lambda y: np.asarray(self.C(jnp.asarray(y), ctx)),
-                          "jac": lambda y: np.asarray(self.CJ(jnp.asarray(y), ctx))}],
-            options={"ftol": 1e-15, "maxiter": 500})
+            constraints=[
+                {
+                    "type": "eq",
+                    "fun": lambda y: np.asarray(self.C(jnp.asarray(y), ctx)),
+                    "jac": lambda y: np.asarray(self.CJ(jnp.asarray(y), ctx)),
+                }
+            ],
+            options={"ftol": 1e-15, "maxiter": 500},
+        )
         return res
 
 
@@ -76,7 +92,9 @@ def lti_ctx(t0, x0):
 
 def vdp_ctx(t0, x0, offset):
     t = t0 + DT * np.arange(N_VDP + 2)
-    return HorizonContext(jnp.asarray(t0), jnp.asarray(x0), jnp.asarray(offset + 0.1 * np.sin(3 * t))[:, None])
+    return HorizonContext(
+        jnp.asarray(t0), jnp.asarray(x0), jnp.asarray(offset + 0.1 * np.sin(3 * t))[:, None]
+    )
 
 
 # The LTI thesis cost (Table 2.3), incl. the smoothed α = 1 kink (ε = 1e-6): measured states below
@@ -88,15 +106,27 @@ VDP_CONTEXTS = {"rest": (0.0, [0.0, 0.0], 0.6), "moving": (0.3, [0.2, -1.0], 0.8
 
 @pytest.fixture(scope="module")
 def lti_setup():
-    p = HorizonProblem(model=LTI_APPROX_UNDER, dt=DT, horizon=N_LTI, tracking=Power(1.1, 1.0),
-                       control=Power(5e-3, 2.0), terminal=Power(2.5e-2, 8.0))
+    p = HorizonProblem(
+        model=LTI_APPROX_UNDER,
+        dt=DT,
+        horizon=N_LTI,
+        tracking=Power(1.1, 1.0),
+        control=Power(5e-3, 2.0),
+        terminal=Power(2.5e-2, 8.0),
+    )
     return Setup(p, 0.0)
 
 
 @pytest.fixture(scope="module")
 def vdp_setup():
-    p = HorizonProblem(model=VDP_APPROX, dt=DT, horizon=N_VDP, tracking=Power(0.5, 6.1),
-                       control=Power(100.0, 8.0), control_weight=100.0)
+    p = HorizonProblem(
+        model=VDP_APPROX,
+        dt=DT,
+        horizon=N_VDP,
+        tracking=Power(0.5, 6.1),
+        control=Power(100.0, 8.0),
+        control_weight=100.0,
+    )
     return Setup(p, 50.0)
 
 
@@ -124,14 +154,16 @@ def test_objective_matches_slsqp(case, results):
     assert np.max(np.abs(np.asarray(setup.C(jnp.asarray(res.x), ctx)))) <= 1e-10
     ours, theirs = float(rep.objective), float(res.fun)
     rel = abs(ours - theirs) / abs(theirs)
-    print(f"{case}: ReferenceNLP {ours!r} ({STATUS_NAMES[int(rep.status)]}, {int(rep.iterations)} it)"
-          f" vs SLSQP {theirs!r} ({res.nit} it): rel diff {rel:.2e}")
+    print(
+        f"{case}: ReferenceNLP {ours!r} ({STATUS_NAMES[int(rep.status)]}, {int(rep.iterations)} it)"
+        f" vs SLSQP {theirs!r} ({res.nit} it): rel diff {rel:.2e}"
+    )
     assert rel <= REL_TOL
     # the reference really reaches the optimum: not worse than SLSQP
     assert ours <= theirs + REL_TOL * abs(theirs)
     # and the same minimiser (controls), on the scale of the controls
     a, b, _ = setup.p.sizes
-    v_ours, v_theirs = np.asarray(z[a:a + b]), res.x[a:a + b]
+    v_ours, v_theirs = np.asarray(z[a : a + b]), res.x[a : a + b]
     assert np.max(np.abs(v_ours - v_theirs)) <= 1e-4 * np.max(np.abs(v_theirs))
 
 
@@ -147,7 +179,7 @@ def test_report(case, results):
     it = int(rep.iterations)
     assert hist.shape == (ReferenceNLP().max_iter + 1,)
     np.testing.assert_allclose(hist[0], rep.grad_norm_first, rtol=1e-6)
-    assert np.all(np.isfinite(hist[: it + 1])) and np.all(np.isnan(hist[it + 1:]))
+    assert np.all(np.isfinite(hist[: it + 1])) and np.all(np.isnan(hist[it + 1 :]))
     # the reported numbers are those of the returned point (‖∇Φ‖ there is round-off: compare it
     # on the scale of the start's gradient)
     gn, obj, res = (float(a) for a in setup.report_point(z, ctx))
@@ -189,8 +221,15 @@ def _t1dm_problem(horizon, block=1):
     from banach.models.t1dm import T1DM, Meals
 
     model = T1DM(meals=Meals.periodic(10.0, 5.0, 3.0, 240.0, 400.0))
-    return HorizonProblem(model=model, dt=1.0, horizon=horizon, tracking=Power(1.0, 4.0),
-                          control=Power(15.0, 6.0), terminal=Power(5.0, 4.0), control_block=block)
+    return HorizonProblem(
+        model=model,
+        dt=1.0,
+        horizon=horizon,
+        tracking=Power(1.0, 4.0),
+        control=Power(15.0, 6.0),
+        terminal=Power(5.0, 4.0),
+        control_block=block,
+    )
 
 
 def _t1dm_ctx(problem, G0=120.0):
@@ -212,8 +251,12 @@ def test_shooting_derivatives_equal_adjoint_ones():
 
     f, g, H = jax.jit(lambda v: reduced_derivatives(P, ctx, v))(v)
     assert float(red(v.ravel())) == pytest.approx(float(f), rel=1e-13)
-    np.testing.assert_allclose(jax.jit(jax.grad(red))(v.ravel()), g, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(g))))
-    np.testing.assert_allclose(jax.jit(jax.hessian(red))(v.ravel()), H, rtol=1e-7, atol=1e-8 * float(jnp.max(jnp.abs(H))))
+    np.testing.assert_allclose(
+        jax.jit(jax.grad(red))(v.ravel()), g, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(g)))
+    )
+    np.testing.assert_allclose(
+        jax.jit(jax.hessian(red))(v.ravel()), H, rtol=1e-7, atol=1e-8 * float(jnp.max(jnp.abs(H)))
+    )
 
 
 @pytest.mark.parametrize("block", [1, 4])
@@ -230,11 +273,21 @@ def test_projected_newton_matches_lbfgsb(block):
     z0 = P.join(jnp.zeros((16, 7)), jnp.full((nb, 1), 20.0), jnp.zeros((16, 7)))
     z, rep = jax.jit(lambda z0: solver.solve(P, ctx, z0))(z0)
     _, v, _ = P.split(z)
-    red = jax.jit(jax.value_and_grad(lambda vf: P.objective(
-        P.join(P.shoot(vf.reshape(nb, 1), ctx), vf.reshape(nb, 1), jnp.zeros((16, 7))), ctx)))
-    res = scipy.optimize.minimize(lambda x: tuple(np.asarray(t) for t in red(jnp.asarray(x))),
-                                  np.full(nb, 20.0), jac=True, method="L-BFGS-B", bounds=[(0.0, 100.0)] * nb,
-                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 2000})
+    red = jax.jit(
+        jax.value_and_grad(
+            lambda vf: P.objective(
+                P.join(P.shoot(vf.reshape(nb, 1), ctx), vf.reshape(nb, 1), jnp.zeros((16, 7))), ctx
+            )
+        )
+    )
+    res = scipy.optimize.minimize(
+        lambda x: tuple(np.asarray(t) for t in red(jnp.asarray(x))),
+        np.full(nb, 20.0),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, 100.0)] * nb,
+        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 2000},
+    )
     assert int(rep.status) in (CONVERGED, STALLED)
     assert float(rep.objective) <= res.fun * (1 + 1e-9)
     assert float(rep.objective) == pytest.approx(res.fun, rel=1e-6)
@@ -260,8 +313,14 @@ def test_stall_rtol_stops_at_the_round_off_floor(G0):
     z0 = P.join(jnp.zeros((16, 7)), jnp.full((4, 1), 20.0), jnp.zeros((16, 7)))
     out = {}
     for rtol in (0.0, 1e-15):
-        solver = ReferenceNLP(max_iter=100, derivatives="sensitivity", lower=0.0, upper=100.0,
-                              multipliers=False, stall_rtol=rtol)
+        solver = ReferenceNLP(
+            max_iter=100,
+            derivatives="sensitivity",
+            lower=0.0,
+            upper=100.0,
+            multipliers=False,
+            stall_rtol=rtol,
+        )
         out[rtol] = jax.jit(lambda z0: solver.solve(P, ctx, z0))(z0)
     (za, ra), (zb, rb) = out[0.0], out[1e-15]
     assert int(ra.status) == int(rb.status) == STALLED
@@ -269,11 +328,21 @@ def test_stall_rtol_stops_at_the_round_off_floor(G0):
     assert float(rb.objective) == pytest.approx(float(ra.objective), rel=1e-14)
     va, vb = np.ravel(P.split(za)[1]), np.ravel(P.split(zb)[1])
     np.testing.assert_allclose(vb[:-1], va[:-1], rtol=1e-7, atol=1e-9)
-    red = jax.jit(jax.value_and_grad(lambda vf: P.objective(
-        P.join(P.shoot(vf.reshape(4, 1), ctx), vf.reshape(4, 1), jnp.zeros((16, 7))), ctx)))
-    res = scipy.optimize.minimize(lambda x: tuple(np.asarray(t) for t in red(jnp.asarray(x))),
-                                  np.full(4, 20.0), jac=True, method="L-BFGS-B", bounds=[(0.0, 100.0)] * 4,
-                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 2000})
+    red = jax.jit(
+        jax.value_and_grad(
+            lambda vf: P.objective(
+                P.join(P.shoot(vf.reshape(4, 1), ctx), vf.reshape(4, 1), jnp.zeros((16, 7))), ctx
+            )
+        )
+    )
+    res = scipy.optimize.minimize(
+        lambda x: tuple(np.asarray(t) for t in red(jnp.asarray(x))),
+        np.full(4, 20.0),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(0.0, 100.0)] * 4,
+        options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 2000},
+    )
     assert float(rb.objective) <= res.fun * (1 + 1e-9)
 
 
@@ -299,20 +368,33 @@ def test_tolerances_are_data_and_steering_them_does_not_recompile(lti_setup):
 
     ctx = lti_ctx(0.5, 0.9)
     z0 = lti_setup.p.join(jnp.zeros((N_LTI, 1)), lti_setup.v0, jnp.zeros((N_LTI, 1)))
-    reps = [run(ReferenceNLP(gtol=g, stall_rtol=s, halving_rtol=s), ctx, z0)
-            for g, s in ((1e-2, 0.0), (1e-6, 0.0), (1e-10, 0.0), (1e-10, 1e-15))]
+    reps = [
+        run(ReferenceNLP(gtol=g, stall_rtol=s, halving_rtol=s), ctx, z0)
+        for g, s in ((1e-2, 0.0), (1e-6, 0.0), (1e-10, 0.0), (1e-10, 1e-15))
+    ]
     assert len(traces) == 1
     its = [int(r.iterations) for r in reps]
     assert its[0] <= its[1] <= its[2] and its[0] < its[2]
-    assert its[3] <= its[2] and int(reps[3].status) in (CONVERGED, STALLED)  # the floor test ends no later
+    assert its[3] <= its[2] and int(reps[3].status) in (
+        CONVERGED,
+        STALLED,
+    )  # the floor test ends no later
     assert float(reps[0].grad_norm) <= 1e-2 and int(reps[0].status) == CONVERGED
 
 
-@pytest.mark.parametrize("kwargs, words", [
-    ({"gtol": -1.0}, "gtol=-1.0"), ({"gtol": float("nan")}, "gtol=nan"), ({"stall_rtol": -1e-15}, "stall_rtol=-1e-15"),
-    ({"halving_rtol": float("inf")}, "halving_rtol=inf"), ({"rel_floor": -1.0}, "rel_floor=-1.0"),
-    ({"max_iter": 0}, "max_iter=0"), ({"max_iter": 2.5}, "max_iter=2.5"), ({"max_halvings": -1}, "max_halvings=-1"),
-])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"gtol": -1.0}, "gtol=-1.0"),
+        ({"gtol": float("nan")}, "gtol=nan"),
+        ({"stall_rtol": -1e-15}, "stall_rtol=-1e-15"),
+        ({"halving_rtol": float("inf")}, "halving_rtol=inf"),
+        ({"rel_floor": -1.0}, "rel_floor=-1.0"),
+        ({"max_iter": 0}, "max_iter=0"),
+        ({"max_iter": 2.5}, "max_iter=2.5"),
+        ({"max_halvings": -1}, "max_halvings=-1"),
+    ],
+)
 def test_bad_tolerances_and_budgets(kwargs, words):
     with pytest.raises(ValueError, match=words):
         ReferenceNLP(**kwargs)
@@ -335,11 +417,17 @@ def test_without_multipliers_the_report_is_the_reduced_gradient():
     P = _t1dm_problem(8)
     ctx = _t1dm_ctx(P)
     z0 = P.join(jnp.zeros((8, 7)), jnp.full((8, 1), 5.0), jnp.zeros((8, 7)))
-    za, ra = jax.jit(lambda z0: ReferenceNLP(derivatives="shooting", max_iter=2).solve(P, ctx, z0))(z0)
-    zb, rb = jax.jit(lambda z0: ReferenceNLP(derivatives="shooting", max_iter=2, multipliers=False).solve(P, ctx, z0))(z0)
+    za, ra = jax.jit(lambda z0: ReferenceNLP(derivatives="shooting", max_iter=2).solve(P, ctx, z0))(
+        z0
+    )
+    zb, rb = jax.jit(
+        lambda z0: ReferenceNLP(derivatives="shooting", max_iter=2, multipliers=False).solve(
+            P, ctx, z0
+        )
+    )(z0)
     a, b, _ = P.sizes
-    np.testing.assert_allclose(zb[:a + b], za[:a + b], rtol=1e-14)
-    assert np.all(zb[a + b:] == 0.0) and np.any(za[a + b:] != 0.0)
+    np.testing.assert_allclose(zb[: a + b], za[: a + b], rtol=1e-14)
+    assert np.all(zb[a + b :] == 0.0) and np.any(za[a + b :] != 0.0)
     assert float(rb.grad_norm) == pytest.approx(float(ra.grad_norm), rel=1e-6)
     assert float(rb.grad_norm) > 1e-6
     assert float(rb.objective) == pytest.approx(float(ra.objective), rel=1e-14)
@@ -357,8 +445,11 @@ def test_sensitivity_derivatives_are_exact(block, form, bounded):
     from banach.control.horizon import BoundedMap
     from banach.control.solvers import sensitivity_derivatives
 
-    P = dataclasses.replace(_t1dm_problem(12, block), constraint_form=form,
-                            control_map=BoundedMap(10.0, 10.0) if bounded else _t1dm_problem(12).control_map)
+    P = dataclasses.replace(
+        _t1dm_problem(12, block),
+        constraint_form=form,
+        control_map=BoundedMap(10.0, 10.0) if bounded else _t1dm_problem(12).control_map,
+    )
     ctx = _t1dm_ctx(P)
     nb = P.n_controls
     v = jnp.linspace(0.5, 1.5 if bounded else 30.0, nb)[:, None]
@@ -377,12 +468,21 @@ def test_sensitivity_derivatives_are_exact(block, form, bounded):
     # independent: central differences of the gradient
     gf = jax.jit(jax.grad(red))
     h = 1e-5 * (1.0 + jnp.abs(v.ravel()))
-    Hfd = jnp.stack([(gf(v.ravel().at[i].add(h[i])) - gf(v.ravel().at[i].add(-h[i]))) / (2 * h[i]) for i in range(nb)])
+    Hfd = jnp.stack(
+        [
+            (gf(v.ravel().at[i].add(h[i])) - gf(v.ravel().at[i].add(-h[i]))) / (2 * h[i])
+            for i in range(nb)
+        ]
+    )
     np.testing.assert_allclose(H, Hfd, rtol=1e-5, atol=1e-6 * float(jnp.max(jnp.abs(H))))
     # the multipliers from the residual gradient = the adjoint solve
     q = P.shoot(v, ctx)
-    lam = -jax.grad(lambda r: P.objective(P.join(P.shoot(v, ctx, r), v, jnp.zeros((12, 7))), ctx))(jnp.zeros((12, 7)))
-    np.testing.assert_allclose(lam, P.multipliers(q, v, ctx), rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(lam))))
+    lam = -jax.grad(lambda r: P.objective(P.join(P.shoot(v, ctx, r), v, jnp.zeros((12, 7))), ctx))(
+        jnp.zeros((12, 7))
+    )
+    np.testing.assert_allclose(
+        lam, P.multipliers(q, v, ctx), rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(lam)))
+    )
     # shoot with a residual solves c = residual
     r = 1e-3 * jnp.arange(84.0).reshape(12, 7)
     c = P.constraints(P.join(P.shoot(v, ctx, r), v, jnp.zeros((12, 7))), ctx)
@@ -397,11 +497,15 @@ def test_sensitivity_solver_equals_shooting():
     z0 = P.join(jnp.zeros((16, 7)), jnp.full((4, 1), 20.0), jnp.zeros((16, 7)))
     sols = {}
     for d in ("shooting", "sensitivity"):
-        solver = ReferenceNLP(max_iter=100, derivatives=d, lower=0.0, upper=100.0, multipliers=False)
+        solver = ReferenceNLP(
+            max_iter=100, derivatives=d, lower=0.0, upper=100.0, multipliers=False
+        )
         sols[d] = jax.jit(lambda z0: solver.solve(P, ctx, z0))(z0)
         assert int(sols[d][1].status) in (CONVERGED, STALLED)
     np.testing.assert_allclose(sols["sensitivity"][0], sols["shooting"][0], rtol=1e-8, atol=1e-9)
-    assert float(sols["sensitivity"][1].objective) == pytest.approx(float(sols["shooting"][1].objective), rel=1e-10)
+    assert float(sols["sensitivity"][1].objective) == pytest.approx(
+        float(sols["shooting"][1].objective), rel=1e-10
+    )
 
 
 def test_shift_repair_descends_where_the_hessian_is_indefinite():
@@ -411,15 +515,31 @@ def test_shift_repair_descends_where_the_hessian_is_indefinite():
     from banach.control.horizon import BoundedMap
 
     P = _t1dm_problem(16, 4)
-    P = HorizonProblem(model=P.model, dt=1.0, horizon=16, tracking=P.tracking, control=P.control,
-                       terminal=P.terminal, control_block=4, control_map=BoundedMap(20.0, 20.0))
+    P = HorizonProblem(
+        model=P.model,
+        dt=1.0,
+        horizon=16,
+        tracking=P.tracking,
+        control=P.control,
+        terminal=P.terminal,
+        control_block=4,
+        control_map=BoundedMap(20.0, 20.0),
+    )
     ctx = _t1dm_ctx(P)
 
     def red(vf):
-        return P.objective(P.join(P.shoot(vf.reshape(4, 1), ctx), vf.reshape(4, 1), jnp.zeros((16, 7))), ctx)
+        return P.objective(
+            P.join(P.shoot(vf.reshape(4, 1), ctx), vf.reshape(4, 1), jnp.zeros((16, 7))), ctx
+        )
 
     def solve(repair, v0, max_iter):
-        s = ReferenceNLP(max_iter=max_iter, derivatives="shooting", multipliers=False, stall_rtol=1e-15, repair=repair)
+        s = ReferenceNLP(
+            max_iter=max_iter,
+            derivatives="shooting",
+            multipliers=False,
+            stall_rtol=1e-15,
+            repair=repair,
+        )
         z0 = P.join(jnp.zeros((16, 7)), jnp.full((4, 1), v0), jnp.zeros((16, 7)))
         return jax.jit(lambda z0: s.solve(P, ctx, z0))(z0)[1]
 
@@ -449,8 +569,14 @@ def test_a_derivatives_object_gives_the_same_iteration():
     P = _t1dm_problem(16, 4)
     ctx = _t1dm_ctx(P, G0=75.0)
     z0 = P.join(jnp.zeros((16, 7)), jnp.full((4, 1), 20.0), jnp.zeros((16, 7)))
-    out = [jax.jit(lambda z0: ReferenceNLP(derivatives=d, lower=0.0, upper=100.0, multipliers=False).solve(P, ctx, z0))(z0)
-           for d in ("shooting", _ShootingAsObject())]
+    out = [
+        jax.jit(
+            lambda z0: ReferenceNLP(derivatives=d, lower=0.0, upper=100.0, multipliers=False).solve(
+                P, ctx, z0
+            )
+        )(z0)
+        for d in ("shooting", _ShootingAsObject())
+    ]
     (za, ra), (zb, rb) = out
     assert int(ra.iterations) == int(rb.iterations) and int(ra.status) == int(rb.status)
     np.testing.assert_allclose(zb, za, rtol=1e-12, atol=1e-12)
@@ -464,9 +590,19 @@ def test_halving_rtol_gives_up_at_the_round_off_floor(G0):
     P = _t1dm_problem(16, 4)
     ctx = _t1dm_ctx(P, G0=G0)
     z0 = P.join(jnp.zeros((16, 7)), jnp.full((4, 1), 20.0), jnp.zeros((16, 7)))
-    out = [jax.jit(lambda z0: ReferenceNLP(max_iter=100, derivatives="sensitivity", lower=0.0, upper=100.0,
-                                           multipliers=False, halving_rtol=h).solve(P, ctx, z0))(z0)[1]
-           for h in (0.0, 1e-15)]
+    out = [
+        jax.jit(
+            lambda z0: ReferenceNLP(
+                max_iter=100,
+                derivatives="sensitivity",
+                lower=0.0,
+                upper=100.0,
+                multipliers=False,
+                halving_rtol=h,
+            ).solve(P, ctx, z0)
+        )(z0)[1]
+        for h in (0.0, 1e-15)
+    ]
     a, b = out
     assert int(a.status) == int(b.status) == STALLED
     assert int(b.iterations) <= int(a.iterations)

@@ -49,7 +49,10 @@ def test_meal_windows_half_open_and_additive():
     d = jax.vmap(meals)(jnp.arange(55.0, 70.0))
     expected = [0] * 5 + [5, 5, 6, 6, 6, 1, 1] + [0] * 3
     np.testing.assert_array_equal(np.asarray(d), expected)
-    assert int(np.sum(np.asarray(jax.vmap(Meals([60.0], [5.0], [5.0]))(jnp.arange(0.0, 100.0))) > 0)) == 5
+    assert (
+        int(np.sum(np.asarray(jax.vmap(Meals([60.0], [5.0], [5.0]))(jnp.arange(0.0, 100.0))) > 0))
+        == 5
+    )
 
 
 def test_meals_shapes_validated():

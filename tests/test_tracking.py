@@ -72,7 +72,9 @@ def test_second_order_PID(data):
     r, _ = _desired(law, nom[:3], state, I)
     e, ed = nom[0] - x[0], nom[1] - x[1]
     # Kósi's FPTControl.jl ``KB``: ẍ_N + 3Λ ė + 3Λ² e + Λ³ ∫e
-    np.testing.assert_allclose(r, nom[2] + 3 * LAM * ed + 3 * LAM**2 * e + LAM**3 * I, rtol=1e-14, atol=1e-12)
+    np.testing.assert_allclose(
+        r, nom[2] + 3 * LAM * ed + 3 * LAM**2 * e + LAM**3 * I, rtol=1e-14, atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("order", [1, 2, 3])
@@ -93,7 +95,9 @@ def test_binomial_forms(order, integral, data):
     np.testing.assert_allclose(r, expected, rtol=1e-13, atol=1e-12)
     if order == 3 and not integral:  # spelled out: x⃛_N + 3Λ ë + 3Λ² ė + Λ³ e
         e, ed, edd = errs
-        np.testing.assert_allclose(r, nom[3] + 3 * LAM * edd + 3 * LAM**2 * ed + LAM**3 * e, rtol=1e-13)
+        np.testing.assert_allclose(
+            r, nom[3] + 3 * LAM * edd + 3 * LAM**2 * ed + LAM**3 * e, rtol=1e-13
+        )
 
 
 def test_zero_error_gives_nominal(data):
@@ -162,9 +166,11 @@ def _sin_nominal(order, dt, T):
 @pytest.fixture(scope="module")
 def run_loop():
     """Jitted perfect-model loop (one compilation per plant/law structure and length)."""
+
     @jax.jit
     def run(controller, plant, x0, nominal, dt):
         return simulate_tracking(controller, plant, x0, nominal, dt)[0]
+
     return run
 
 

@@ -18,8 +18,13 @@ def test_import_enables_x64_in_a_fresh_process():
         "import banach\n"
         "print(before, bool(jax.config.jax_enable_x64), jnp.zeros(2).dtype, jnp.asarray(1.5).dtype)\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                              timeout=120, env={"JAX_PLATFORMS": "cpu", "PATH": ""})
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={"JAX_PLATFORMS": "cpu", "PATH": ""},
+    )
     assert proc.returncode == 0, proc.stderr
     before, after, zeros_dtype, scalar_dtype = proc.stdout.split()
     assert before == "False"
@@ -38,7 +43,9 @@ def test_default_dtypes_are_64_bit():
     assert float(jnp.asarray(1.0) + 1e-12) != 1.0
     # a jitted function returns float64 as well
     assert jax.jit(lambda x: x * 2.0)(jnp.ones(2)).dtype == jnp.float64
-    np.testing.assert_equal(np.asarray(jnp.asarray(1.0) + 1e-15) - 1.0, np.float64(1.0 + 1e-15) - 1.0)
+    np.testing.assert_equal(
+        np.asarray(jnp.asarray(1.0) + 1e-15) - 1.0, np.float64(1.0 + 1e-15) - 1.0
+    )
 
 
 def test_enable_x64_is_idempotent_and_restores():

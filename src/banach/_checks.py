@@ -20,7 +20,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["as_f64", "is_concrete", "check", "checker", "check_shape", "show", "positive", "nonzero"]
+__all__ = [
+    "as_f64",
+    "is_concrete",
+    "check",
+    "checker",
+    "check_shape",
+    "show",
+    "positive",
+    "nonzero",
+]
 
 
 def positive(v):
@@ -54,8 +63,16 @@ def show(value) -> str:
     return repr(value)
 
 
-def check(where: str, name: str, value, ok=None, allowed: str = "a finite number", *,
-          traced: bool = True, finite: bool = True):
+def check(
+    where: str,
+    name: str,
+    value,
+    ok=None,
+    allowed: str = "a finite number",
+    *,
+    traced: bool = True,
+    finite: bool = True,
+):
     """``value`` (unchanged when concrete) after checking that it is finite (unless
     ``finite=False``) and ``ok``.
 
@@ -73,13 +90,17 @@ def check(where: str, name: str, value, ok=None, allowed: str = "a finite number
         bad = ~jnp.isfinite(v) if finite else jnp.zeros(v.shape, bool)
         if ok is not None:
             bad = bad | ~ok(v)
-        return eqx.error_if(value, jnp.any(bad), f"{where}: {name}: must be {allowed} (checked at run time)")
+        return eqx.error_if(
+            value, jnp.any(bad), f"{where}: {name}: must be {allowed} (checked at run time)"
+        )
     try:
         v = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise TypeError(f"{where}: {name}={value!r}: must be {allowed}") from None
     with np.errstate(invalid="ignore"):
-        good = (np.isfinite(v) if finite else True) & (True if ok is None else np.asarray(ok(v), dtype=bool))
+        good = (np.isfinite(v) if finite else True) & (
+            True if ok is None else np.asarray(ok(v), dtype=bool)
+        )
     if not np.all(good):
         entry = ""
         if v.size > 1:
@@ -103,5 +124,10 @@ def check_shape(where: str, name: str, x, shape: tuple, why: str = "") -> None:
     """``ValueError`` unless ``x.shape == shape`` (``None`` in ``shape`` matches any length)."""
     got = tuple(np.shape(x))
     if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+        want = (
+            "("
+            + ", ".join("N" if s is None else str(s) for s in shape)
+            + ("," if len(shape) == 1 else "")
+            + ")"
+        )
         raise ValueError(f"{where}: {name} has shape {got}: must have shape {want}{why}")

@@ -75,9 +75,11 @@ def use_cpu_cores(n: int | None = None) -> int:
     except RuntimeError as err:
         if jax.local_device_count() >= n:
             return int(n)
-        raise RuntimeError(f"use_cpu_cores({n}): JAX already runs with {jax.local_device_count()} "
-                           "device(s); call it before the first JAX operation (right after "
-                           "`import banach`)") from err
+        raise RuntimeError(
+            f"use_cpu_cores({n}): JAX already runs with {jax.local_device_count()} "
+            "device(s); call it before the first JAX operation (right after "
+            "`import banach`)"
+        ) from err
     return int(n)
 
 
@@ -89,8 +91,23 @@ def _lapack_cost(eqn) -> tuple[int, int] | None:
     primitive at 30·m·n·max(m, n), above each of jaxlib's estimates (an overestimate only makes the
     chunk smaller)."""
     name = eqn.primitive.name
-    known = ("cholesky", "eigh", "triangular_solve", "lu", "qr", "geqrf", "geqp3", "householder_product",
-             "ormqr", "svd", "eig", "schur", "hessenberg", "tridiagonal", "tridiagonal_solve")
+    known = (
+        "cholesky",
+        "eigh",
+        "triangular_solve",
+        "lu",
+        "qr",
+        "geqrf",
+        "geqp3",
+        "householder_product",
+        "ormqr",
+        "svd",
+        "eig",
+        "schur",
+        "hessenberg",
+        "tridiagonal",
+        "tridiagonal_solve",
+    )
     if name not in known:
         return None
     shape = eqn.invars[-1 if name == "triangular_solve" else 0].aval.shape
@@ -145,8 +162,9 @@ def _positive(name: str, value, allowed: str):
     return int(value)
 
 
-def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int = 1,
-            devices=None) -> Callable:
+def batched(
+    fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int = 1, devices=None
+) -> Callable:
     """``fn`` mapped over the leading axis of its batched arguments, ``chunk`` items per compiled call.
 
     ``in_axes``: 0 (every positional argument batched) or a tuple with one entry per argument, 0
@@ -174,10 +192,13 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
     finished call, in the calling thread) and ``label`` (its description's first word).
     """
     if not (in_axes == 0 and not isinstance(in_axes, bool)) and not (
-            isinstance(in_axes, (tuple, list)) and all(a is None or (a == 0 and not isinstance(a, bool))
-                                                      for a in in_axes)):
-        raise ValueError(f"batched: in_axes={in_axes!r} must be 0 or a tuple of 0 (batched) and None "
-                         "(shared), one per positional argument")
+        isinstance(in_axes, (tuple, list))
+        and all(a is None or (a == 0 and not isinstance(a, bool)) for a in in_axes)
+    ):
+        raise ValueError(
+            f"batched: in_axes={in_axes!r} must be 0 or a tuple of 0 (batched) and None "
+            "(shared), one per positional argument"
+        )
     if chunk is not None:
         chunk = _positive("chunk", chunk, "None (the LAPACK-safe default) or a positive integer")
     workers = _positive("workers", workers, "a positive integer (threads running the calls)")
@@ -185,15 +206,19 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
     if not devs:
         raise ValueError("batched: devices=[] must name at least one device")
     if chunk == 1 and (workers > 1 or len(devs) > 1):
-        raise ValueError(f"batched: chunk=1 runs the items in sequence in one call; workers={workers} "
-                         f"and {len(devs)} devices need chunk > 1")
+        raise ValueError(
+            f"batched: chunk=1 runs the items in sequence in one call; workers={workers} "
+            f"and {len(devs)} devices need chunk > 1"
+        )
     on_cpu = all(d.platform == "cpu" for d in devs)
     limits: dict = {}
 
     def axes_for(args):
         axes = (0,) * len(args) if in_axes == 0 else tuple(in_axes)
         if len(axes) != len(args):
-            raise ValueError(f"batched: in_axes has {len(axes)} entries, the call {len(args)} arguments")
+            raise ValueError(
+                f"batched: in_axes has {len(axes)} entries, the call {len(args)} arguments"
+            )
         return axes
 
     def split(args, axes):
@@ -207,21 +232,29 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
                     sizes.setdefault(np.shape(leaf)[0] if np.ndim(leaf) else None, []).append(i)
         if len(sizes) != 1 or None in sizes:
             got = ", ".join(f"{s} (argument {sorted(set(ix))})" for s, ix in sizes.items())
-            raise ValueError(f"batched: every leaf of the batched arguments needs the same leading batch "
-                             f"size, got {got}")
+            raise ValueError(
+                f"batched: every leaf of the batched arguments needs the same leading batch "
+                f"size, got {got}"
+            )
         return next(iter(sizes))
 
     def limit_for(args, axes):
         if not on_cpu:
             return None
         leaves, tree = jax.tree_util.tree_flatten(args)
-        key = (tree, tuple((np.shape(x), str(x.dtype)) if hasattr(x, "dtype") else x for x in leaves))
+        key = (
+            tree,
+            tuple((np.shape(x), str(x.dtype)) if hasattr(x, "dtype") else x for x in leaves),
+        )
         try:
             hash(key)
         except TypeError:
             key = None
         if key is None or key not in limits:
-            item = tuple(jax.tree_util.tree_map(lambda x: x[0], a) if ax == 0 else a for a, ax in zip(args, axes))
+            item = tuple(
+                jax.tree_util.tree_map(lambda x: x[0], a) if ax == 0 else a
+                for a, ax in zip(args, axes)
+            )
             found = lapack_chunk_limit(fn, *item)
             if key is None:
                 return found
@@ -230,6 +263,7 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
 
     def mapped_for(axes):
         if chunk == 1:
+
             def one_by_one(*args):
                 shared = [a for a, ax in zip(args, axes) if ax is None]
                 rows = tuple(a for a, ax in zip(args, axes) if ax == 0)
@@ -239,7 +273,9 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
                     for ax in axes:
                         it.append(next(r) if ax == 0 else next(s))
                     return fn(*it)
+
                 return jax.lax.map(item, rows)
+
             return eqx.filter_jit(one_by_one)
         return eqx.filter_jit(eqx.filter_vmap(fn, in_axes=axes))
 
@@ -254,7 +290,8 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
             raise ValueError(
                 f"batched: chunk={chunk}{here} exceeds {limit}, the largest chunk for which jaxlib "
                 f"{jaxlib.__version__} runs every LAPACK call of {getattr(fn, '__name__', 'fn')} inline; "
-                f"a split call can deadlock XLA:CPU (banach.batch); use chunk <= {limit} or None")
+                f"a split call can deadlock XLA:CPU (banach.batch); use chunk <= {limit} or None"
+            )
         return c
 
     def run(*args, progress=None, label: str = "batch"):
@@ -277,19 +314,40 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
         calls = -(-size // per_call)
         threads = min(workers, calls)
         if progress is not None:
-            progress.start(calls, f"{label} of {size} (chunks of {c}, {threads} thread{'s' * (threads > 1)})")
+            progress.start(
+                calls, f"{label} of {size} (chunks of {c}, {threads} thread{'s' * (threads > 1)})"
+            )
         pad = calls * per_call - size
         if pad:
-            args = tuple(jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), a)
-                         if ax == 0 else a for a, ax in zip(args, axes))
-        sharding = (NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
-                    if len(devs) > 1 else None)
+            args = tuple(
+                jax.tree_util.tree_map(
+                    lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), a
+                )
+                if ax == 0
+                else a
+                for a, ax in zip(args, axes)
+            )
+        sharding = (
+            NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
+            if len(devs) > 1
+            else None
+        )
 
         def call(k):
-            part = tuple(jax.tree_util.tree_map(lambda a: a[k * per_call:(k + 1) * per_call], a) if ax == 0 else a
-                         for a, ax in zip(args, axes)) if calls > 1 else args
+            part = (
+                tuple(
+                    jax.tree_util.tree_map(lambda a: a[k * per_call : (k + 1) * per_call], a)
+                    if ax == 0
+                    else a
+                    for a, ax in zip(args, axes)
+                )
+                if calls > 1
+                else args
+            )
             if sharding is not None:
-                part = tuple(jax.device_put(a, sharding) if ax == 0 else a for a, ax in zip(part, axes))
+                part = tuple(
+                    jax.device_put(a, sharding) if ax == 0 else a for a, ax in zip(part, axes)
+                )
             return jax.block_until_ready(mapped(*part)) if threads > 1 else mapped(*part)
 
         if threads > 1:
@@ -308,7 +366,11 @@ def batched(fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int =
                 if progress is not None:
                     jax.block_until_ready(parts[-1])  # advanced when the call is done
                     progress.advance(1)
-        out = parts[0] if calls == 1 else jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *parts)
+        out = (
+            parts[0]
+            if calls == 1
+            else jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *parts)
+        )
         return jax.tree_util.tree_map(lambda a: a[:size], out) if pad else out
 
     return run

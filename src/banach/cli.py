@@ -209,24 +209,36 @@ def _experiment_help(ctx: click.Context, exp: "Experiment | ExperimentInfo") -> 
     console = Console(highlight=False, markup=False, record=True, file=io.StringIO(), width=width)
     console.print(f"Usage: {ctx.command_path} {exp.name} [--set KEY=VALUE]... [OPTIONS]\n")
     figs = ", ".join(exp.thesis_figures)
-    header = [f"{exp.name}: {exp.summary}",
-              f"thesis §{exp.thesis_section}" + (f", figures {figs}" if figs else "")]
+    header = [
+        f"{exp.name}: {exp.summary}",
+        f"thesis §{exp.thesis_section}" + (f", figures {figs}" if figs else ""),
+    ]
     if exp.quick_note:
         header.append(f"--quick: {exp.quick_note}")
     if exp.key_metrics:
         header.append(f"key metrics: {', '.join(exp.key_metrics)}")
     header.append(f"default output directory: results/{exp.name}")
     for line in header:
-        console.print(textwrap.fill(line, width - 2, initial_indent="  ",
-                                    subsequent_indent="    ", break_on_hyphens=False))
+        console.print(
+            textwrap.fill(
+                line,
+                width - 2,
+                initial_indent="  ",
+                subsequent_indent="    ",
+                break_on_hyphens=False,
+            )
+        )
     console.print()
     console.print("Parameters (--set KEY=VALUE, or KEY = VALUE in the --config TOML file):")
     for p in exp.params:  # one line per key (never wrapped), then its doc
         unit = f" {p.unit}" if p.unit else ""
-        console.print(f"  {p.name} = {_show(p.default)}{unit}    allowed: {p.allowed()}", soft_wrap=True)
+        console.print(
+            f"  {p.name} = {_show(p.default)}{unit}    allowed: {p.allowed()}", soft_wrap=True
+        )
         if p.doc:
-            console.print(textwrap.fill(p.doc, width - 2, initial_indent="      ",
-                                        subsequent_indent="      "))
+            console.print(
+                textwrap.fill(p.doc, width - 2, initial_indent="      ", subsequent_indent="      ")
+            )
     formatter = ctx.make_formatter()
     ctx.command.format_options(ctx, formatter)
     text = "\n".join(line.rstrip() for line in console.export_text(styles=False).splitlines())
@@ -250,7 +262,9 @@ def _read_config(path: str, experiment: str) -> dict:
     except FileNotFoundError:
         raise BadInput(f"--config {path}: no such file") from None
     except IsADirectoryError:
-        raise BadInput(f"--config {path}: is a directory, expected a TOML file or a summary.json") from None
+        raise BadInput(
+            f"--config {path}: is a directory, expected a TOML file or a summary.json"
+        ) from None
     except OSError as e:
         raise BadInput(f"--config {path}: cannot read it ({e.strerror})") from None
     if raw.lstrip()[:1] == b"{":  # TOML never starts with "{": JSON
@@ -274,12 +288,16 @@ def _read_json_config(path: str, raw: bytes, experiment: str) -> dict:
     except (ValueError, UnicodeDecodeError) as e:
         raise BadInput(f"--config {path}: not valid JSON ({e})") from None
     if not isinstance(data, dict):
-        raise BadInput(f"--config {path}: expected a JSON object (a summary.json or KEY: VALUE pairs)")
+        raise BadInput(
+            f"--config {path}: expected a JSON object (a summary.json or KEY: VALUE pairs)"
+        )
     if "parameters" not in data:
         return data
     if data.get("experiment") != experiment:
-        raise BadInput(f"--config {path}: the summary of experiment {data.get('experiment')!r}, "
-                       f"not of {experiment!r}")
+        raise BadInput(
+            f"--config {path}: the summary of experiment {data.get('experiment')!r}, "
+            f"not of {experiment!r}"
+        )
     if not isinstance(data["parameters"], dict):
         raise BadInput(f"--config {path}: its parameters are not a JSON object of KEY: VALUE pairs")
     return data["parameters"]
@@ -407,9 +425,12 @@ def _tally(outdir: str, summary: dict) -> str:
     check = summary.get("dt_check")
     if check:
         flagged = check["flagged"]
-        text += (f"; dt/2 check: {', '.join(flagged)} changed by more than "
-                 f"{100 * check['threshold']:g} %" if flagged else
-                 f"; dt/2 check: every key metric within {100 * check['threshold']:g} %")
+        text += (
+            f"; dt/2 check: {', '.join(flagged)} changed by more than "
+            f"{100 * check['threshold']:g} %"
+            if flagged
+            else f"; dt/2 check: every key metric within {100 * check['threshold']:g} %"
+        )
         if check.get("left_out"):
             text += f" ({len(check['left_out'])} diverged run(s) left out)"
     return text
@@ -417,27 +438,57 @@ def _tally(outdir: str, summary: dict) -> str:
 
 @cli.command("run", add_help_option=False, short_help="Run one experiment.")
 @click.argument("name", required=False)
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-              help="Set a parameter (repeatable); see `banach run NAME --help` for the keys.")
-@click.option("--config", metavar="FILE",
-              help="Read parameters from a flat TOML table (KEY = VALUE) or a summary.json (its "
-                   "parameters); --set wins.")
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Set a parameter (repeatable); see `banach run NAME --help` for the keys.",
+)
+@click.option(
+    "--config",
+    metavar="FILE",
+    help="Read parameters from a flat TOML table (KEY = VALUE) or a summary.json (its "
+    "parameters); --set wins.",
+)
 @click.option("--out", metavar="DIR", help="Output directory.  [default: results/NAME]")
-@click.option("--quick", is_flag=True, callback=_quick_option,
-              help="The same parameters, shorter simulated time (a CI smoke run).")
-@click.option("--force", is_flag=True,
-              help="Replace DIR even if it holds a run with different parameters.")
-@click.option("--dt-check", is_flag=True,
-              help="Also run at dt/2 (thesis §1.3: same horizon duration, Riemann-sum costs; the s "
-                   "step for IK) and record the key metrics' largest relative change.")
-@click.option("--cohort", metavar="N", help="Cohort size (sets the experiment's `cohort` parameter).")
+@click.option(
+    "--quick",
+    is_flag=True,
+    callback=_quick_option,
+    help="The same parameters, shorter simulated time (a CI smoke run).",
+)
+@click.option(
+    "--force", is_flag=True, help="Replace DIR even if it holds a run with different parameters."
+)
+@click.option(
+    "--dt-check",
+    is_flag=True,
+    help="Also run at dt/2 (thesis §1.3: same horizon duration, Riemann-sum costs; the s "
+    "step for IK) and record the key metrics' largest relative change.",
+)
+@click.option(
+    "--cohort", metavar="N", help="Cohort size (sets the experiment's `cohort` parameter)."
+)
 @click.option("--seed", metavar="S", help="Random seed (sets the experiment's `seed` parameter).")
-@click.option("--no-progress", is_flag=True,
-              help="No progress bar (it is also off when stderr is not a terminal).")
-@click.option("--progress-fd", type=int, hidden=True,
-              help="Send progress as JSON lines to this file descriptor (banach reproduce --jobs).")
-@click.option("-h", "--help", "show_help", is_flag=True,
-              help="Show this message and exit; with NAME, the experiment's parameters.")
+@click.option(
+    "--no-progress",
+    is_flag=True,
+    help="No progress bar (it is also off when stderr is not a terminal).",
+)
+@click.option(
+    "--progress-fd",
+    type=int,
+    hidden=True,
+    help="Send progress as JSON lines to this file descriptor (banach reproduce --jobs).",
+)
+@click.option(
+    "-h",
+    "--help",
+    "show_help",
+    is_flag=True,
+    help="Show this message and exit; with NAME, the experiment's parameters.",
+)
 @click.pass_context
 def run_command(
     ctx: click.Context,
@@ -470,13 +521,17 @@ def run_command(
         if value is not None:
             param = exp.param(key)
             if param is None:
-                raise BadInput(f"experiment {exp.name} has no {key} ({option} {value}: only for "
-                               f"experiments with a {key!r} parameter, e.g. t1dm-rhc)")
+                raise BadInput(
+                    f"experiment {exp.name} has no {key} ({option} {value}: only for "
+                    f"experiments with a {key!r} parameter, e.g. t1dm-rhc)"
+                )
             overrides.pop(key, None)
             overrides[key] = param.parse(value)
             if key == "cohort" and overrides[key] < 1:
-                raise BadInput(f"--cohort {value}: the cohort size must be a positive integer "
-                               "(leave --cohort out for no cohort)")
+                raise BadInput(
+                    f"--cohort {value}: the cohort size must be a positive integer "
+                    "(leave --cohort out for no cohort)"
+                )
     params = exp.resolve(overrides)
     half = exp.halve_dt(params) if dt_check else None
     if out is not None and not out.strip():
@@ -527,8 +582,15 @@ def _commit() -> None:
     _committing[0] = True
 
 
-def _run_one(exp: Experiment, params: dict, half: dict | None, quick: bool, outdir: str,
-             force: bool, progress: Progress) -> dict:
+def _run_one(
+    exp: Experiment,
+    params: dict,
+    half: dict | None,
+    quick: bool,
+    outdir: str,
+    force: bool,
+    progress: Progress,
+) -> dict:
     """Run ``exp`` (and its Δt/2 rerun when ``half`` is given), write ``outdir`` atomically."""
     _check_signals()
     progress = _Checked(progress)
@@ -539,8 +601,17 @@ def _run_one(exp: Experiment, params: dict, half: dict | None, quick: bool, outd
         half_result = exp.run(half, quick, _Prefixed(progress, "dt/2: "))
         block = dt_check_block(exp, params, half, result.runs, half_result.runs)
     try:
-        return write_experiment(outdir, exp, params, quick, result, force=force, dt_check=block,
-                                provenance=prov, before_replace=_commit)
+        return write_experiment(
+            outdir,
+            exp,
+            params,
+            quick,
+            result,
+            force=force,
+            dt_check=block,
+            provenance=prov,
+            before_replace=_commit,
+        )
     finally:
         _committing[0] = False
 
@@ -555,8 +626,9 @@ def _only(only: Sequence[str], experiments: dict[str, Experiment]) -> list[str]:
         raise BadInput("--only: expected experiment names (e.g. --only lti-rhc --only ik-8axis)")
     for n in wanted:
         if n not in experiments:
-            raise BadInput(f"--only {n}: unknown experiment; available: "
-                           f"{', '.join(experiments) or '(none)'}")
+            raise BadInput(
+                f"--only {n}: unknown experiment; available: {', '.join(experiments) or '(none)'}"
+            )
     return [n for n in experiments if n in wanted]
 
 
@@ -596,23 +668,61 @@ def _jobs(value: str, n_plans: int) -> int:
 
 
 @cli.command("reproduce", short_help="Run every experiment and write DIR/report.html.")
-@click.option("--out", "out", default="results", show_default=True, metavar="DIR",
-              help="Output directory: DIR/<experiment>/ for each experiment, and DIR/report.html.")
-@click.option("--quick", is_flag=True, callback=_quick_option,
-              help="The same parameters, shorter simulated time (each experiment says how much).")
-@click.option("--only", "only", multiple=True, metavar="NAME",
-              help="Run only these experiments (repeatable, or comma-separated).")
-@click.option("--force", is_flag=True,
-              help="Replace DIR/<experiment> even if it holds a run with different parameters.")
-@click.option("--dt-check", is_flag=True, help="Also rerun each experiment at dt/2 (see `banach run --help`).")
-@click.option("--jobs", "-j", "jobs", default="auto", show_default=True, metavar="N",
-              help="Experiments run at once, each in its own `banach run` process; 'auto': one "
-                   "per core, at most 4. 1 runs them one after another in this process.")
-@click.option("--no-progress", is_flag=True,
-              help="No progress bars (they are also off when stderr is not a terminal).")
+@click.option(
+    "--out",
+    "out",
+    default="results",
+    show_default=True,
+    metavar="DIR",
+    help="Output directory: DIR/<experiment>/ for each experiment, and DIR/report.html.",
+)
+@click.option(
+    "--quick",
+    is_flag=True,
+    callback=_quick_option,
+    help="The same parameters, shorter simulated time (each experiment says how much).",
+)
+@click.option(
+    "--only",
+    "only",
+    multiple=True,
+    metavar="NAME",
+    help="Run only these experiments (repeatable, or comma-separated).",
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Replace DIR/<experiment> even if it holds a run with different parameters.",
+)
+@click.option(
+    "--dt-check", is_flag=True, help="Also rerun each experiment at dt/2 (see `banach run --help`)."
+)
+@click.option(
+    "--jobs",
+    "-j",
+    "jobs",
+    default="auto",
+    show_default=True,
+    metavar="N",
+    help="Experiments run at once, each in its own `banach run` process; 'auto': one "
+    "per core, at most 4. 1 runs them one after another in this process.",
+)
+@click.option(
+    "--no-progress",
+    is_flag=True,
+    help="No progress bars (they are also off when stderr is not a terminal).",
+)
 @click.pass_context
-def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str, ...], force: bool,
-                      dt_check: bool, jobs: str, no_progress: bool) -> None:
+def reproduce_command(
+    ctx: click.Context,
+    out: str,
+    quick: bool,
+    only: tuple[str, ...],
+    force: bool,
+    dt_check: bool,
+    jobs: str,
+    no_progress: bool,
+) -> None:
     """Run every registered experiment with its thesis parameters into DIR/<experiment>/, then
     write DIR/report.html (one self-contained file: every claim, figure, parameter, timing).
 
@@ -661,7 +771,11 @@ def reproduce_command(ctx: click.Context, out: str, quick: bool, only: tuple[str
             for exp, params, half, outdir in plans:
                 if bar is not None:
                     bar.update(overall, description=f"reproduce: {exp.name}")
-                progress = _Prefixed(_RichProgress(bar), f"{exp.name}: ") if bar is not None else NullProgress()
+                progress = (
+                    _Prefixed(_RichProgress(bar), f"{exp.name}: ")
+                    if bar is not None
+                    else NullProgress()
+                )
                 summary = _run_one(exp, params, half, quick, outdir, force, progress)
                 if bar is not None:
                     progress.close()
@@ -681,18 +795,25 @@ def _longest_first(plans):
     """The plans by ``Experiment.typical_seconds``, longest first (unknown first; ties keep the
     registry order): the last experiment to start is then a short one, so the run ends with
     every core busy."""
+
     def key(plan):
         t = plan[0].typical_seconds
         return (t is not None, -(t or 0.0))
+
     return sorted(plans, key=key)
 
 
-def _reproduce_parallel(plans, parallel: int, quick: bool, force: bool, dt_check: bool, bar,
-                        finished) -> Finished | None:
+def _reproduce_parallel(
+    plans, parallel: int, quick: bool, force: bool, dt_check: bool, bar, finished
+) -> Finished | None:
     """``banach reproduce --jobs`` > 1: each plan as a ``banach run`` child (banach.jobs)."""
-    flags = [f for f, on in (("--quick", quick), ("--force", force), ("--dt-check", dt_check)) if on]
-    jobs = [Job(exp.name, ["run", exp.name, "--out", outdir, "--no-progress", *flags])
-            for exp, _, _, outdir in _longest_first(plans)]
+    flags = [
+        f for f, on in (("--quick", quick), ("--force", force), ("--dt-check", dt_check)) if on
+    ]
+    jobs = [
+        Job(exp.name, ["run", exp.name, "--out", outdir, "--no-progress", *flags])
+        for exp, _, _, outdir in _longest_first(plans)
+    ]
     bars: dict[str, _Prefixed] = {}
 
     def progress_for(job: Job) -> Progress:
@@ -721,8 +842,10 @@ def _report_tally(out: str, experiments: dict[str, Experiment]) -> str:
 
     entries = collect(out, experiments)
     counts = count_claims(entries)
-    return (f"{counts['total']} claims — {tally([c for e in entries if e.summary for c in e.summary['claims']])}"
-            + (f"; {counts['missing']} experiment(s) without results" if counts["missing"] else ""))
+    return (
+        f"{counts['total']} claims — {tally([c for e in entries if e.summary for c in e.summary['claims']])}"
+        + (f"; {counts['missing']} experiment(s) without results" if counts["missing"] else "")
+    )
 
 
 @cli.command("report", short_help="Rewrite DIR/report.html from the results in DIR.")
@@ -733,8 +856,9 @@ def report_command(out: str) -> None:
     from .report import write_report
 
     if not os.path.isdir(out):
-        raise BadInput(f"DIR {out}: not a directory (expected the --out of `banach reproduce` "
-                       "or `banach run`)")
+        raise BadInput(
+            f"DIR {out}: not a directory (expected the --out of `banach reproduce` or `banach run`)"
+        )
     _check_reproduce_out(out, "DIR")
     experiments = catalog()
     report = write_report(out, experiments, strict=True)
@@ -766,9 +890,11 @@ def _unraisable(hook):
     """``sys.unraisablehook`` that drops the signal exceptions raised inside a ``__del__`` or a
     callback (recorded in :data:`_signals_received` and raised again at the next check), so
     that stderr says only ``banach: interrupted``; anything else goes to ``hook``."""
+
     def unraisable(info):
         if not (isinstance(info.exc_value, KeyboardInterrupt) and _signals_received):
             hook(info)
+
     return unraisable
 
 
@@ -800,8 +926,9 @@ def _die_with_parent() -> None:
         _signals_received.append(signal.SIGTERM)
         return
     if not armed:
-        threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
-                         name="banach-parent-watch").start()
+        threading.Thread(
+            target=_watch_parent, args=(parent,), daemon=True, name="banach-parent-watch"
+        ).start()
 
 
 def _watch_parent(parent: int, poll_s: float = 0.5) -> None:
@@ -815,7 +942,9 @@ def _persistent_compilation_cache() -> None:
 
     ``BANACH_JAX_CACHE`` names the directory (default ``~/.cache/banach/jax``); ``off`` disables it.
     """
-    where = os.environ.get("BANACH_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "banach" / "jax"))
+    where = os.environ.get(
+        "BANACH_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "banach" / "jax")
+    )
     if where.lower() in ("", "0", "off", "no", "false"):
         return
     import jax

@@ -68,5 +68,8 @@ def insulin_metrics(u, dt, u_min, u_max, rtol=1e-6) -> dict:
     u = np.asarray(u, dtype=float)
     tol = rtol * (u_max - u_min)
     at_bound = (u <= u_min + tol) | (u >= u_max - tol)
-    out = {"total_insulin_U": np.sum(u, axis=-1) * dt / 1000.0, "at_insulin_bound_pct": _pct(at_bound)}
+    out = {
+        "total_insulin_U": np.sum(u, axis=-1) * dt / 1000.0,
+        "at_insulin_bound_pct": _pct(at_bound),
+    }
     return {k: (float(v) if np.ndim(v) == 0 else v) for k, v in out.items()}

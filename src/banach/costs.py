@@ -175,7 +175,12 @@ class Power(CostTerm):
         s = jnp.asarray(e) / self.A
         s2 = s * s
         alpha, eps = _static_scalar(self.alpha), _static_scalar(self.eps)
-        if alpha is not None and eps is not None and eps > 0 and 2 <= alpha < 2 * (_SPLIT_MAX_N + 1):
+        if (
+            alpha is not None
+            and eps is not None
+            and eps > 0
+            and 2 <= alpha < 2 * (_SPLIT_MAX_N + 1)
+        ):
             # known at trace time, alpha >= 2: the split form, integer part by multiplications
             # (below 2 there is no integer part to split off; the general form keeps its
             # correctly rounded pow, which the deviation bound's tests need to the ulp)

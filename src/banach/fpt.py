@@ -491,12 +491,19 @@ class RFPTMIMO(Deformation):
     Allowed: as :class:`RFPT` (K_c, B_c finite nonzero, A_c finite > 0), eps finite ≥ 0.
     """
 
-    K_c: float = eqx.field(default=1e4, converter=checker("RFPTMIMO", "K_c", nonzero, _FINITE_NONZERO))
-    B_c: float = eqx.field(default=-1.0, converter=checker("RFPTMIMO", "B_c", nonzero, _B_C_ALLOWED))
-    A_c: float = eqx.field(default=1.3e-4, converter=checker("RFPTMIMO", "A_c", positive, _A_C_ALLOWED))
+    K_c: float = eqx.field(
+        default=1e4, converter=checker("RFPTMIMO", "K_c", nonzero, _FINITE_NONZERO)
+    )
+    B_c: float = eqx.field(
+        default=-1.0, converter=checker("RFPTMIMO", "B_c", nonzero, _B_C_ALLOWED)
+    )
+    A_c: float = eqx.field(
+        default=1.3e-4, converter=checker("RFPTMIMO", "A_c", positive, _A_C_ALLOWED)
+    )
     sigmoid: str = eqx.field(default="tanh", static=True)
     eps: float = eqx.field(
-        default=1e-12, converter=checker("RFPTMIMO", "eps", lambda v: v >= 0, "a finite number >= 0")
+        default=1e-12,
+        converter=checker("RFPTMIMO", "eps", lambda v: v >= 0, "a finite number >= 0"),
     )
 
     def __check_init__(self):

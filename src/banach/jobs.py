@@ -134,8 +134,12 @@ def _spawn(job: Job, progress: Progress) -> _Child:
     try:
         proc = subprocess.Popen(
             [sys.executable, "-m", "banach", *job.args, "--progress-fd", str(w)],
-            stdin=subprocess.DEVNULL, stdout=out, stderr=err, pass_fds=(w,),
-            start_new_session=True, env={**os.environ, PARENT_ENV: str(os.getpid())},
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=err,
+            pass_fds=(w,),
+            start_new_session=True,
+            env={**os.environ, PARENT_ENV: str(os.getpid())},
         )
     except BaseException:
         os.close(r)

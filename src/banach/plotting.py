@@ -9,8 +9,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 #: the thesis's curve names and a fixed colour per role
-COLORS = {"nominal": "0.35", "optimised": "tab:blue", "realised": "tab:red",
-          "desired": "tab:green", "deformed": "tab:purple"}
+COLORS = {
+    "nominal": "0.35",
+    "optimised": "tab:blue",
+    "realised": "tab:red",
+    "desired": "tab:green",
+    "deformed": "tab:purple",
+}
 
 #: Fixed margins in inches: left (y tick labels and label), right, bottom (x tick labels and
 #: label), top (the suptitle and an axes title), and the gaps between axes. A constrained layout
@@ -31,9 +36,20 @@ def grid(rows: int, cols: int, title: str, size=(11.0, 7.5), twin: bool = False,
     wgap = m["wspace"] + (TWIN_ROOM if twin else 0.0)
     ax_w = (width - m["left"] - right - (cols - 1) * wgap) / cols
     ax_h = (height - m["bottom"] - m["top"] - (rows - 1) * m["hspace"]) / rows
-    fig, axes = plt.subplots(rows, cols, figsize=size, squeeze=False, gridspec_kw={
-        "left": m["left"] / width, "right": 1 - right / width, "bottom": m["bottom"] / height,
-        "top": 1 - m["top"] / height, "wspace": wgap / ax_w, "hspace": m["hspace"] / ax_h})
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=size,
+        squeeze=False,
+        gridspec_kw={
+            "left": m["left"] / width,
+            "right": 1 - right / width,
+            "bottom": m["bottom"] / height,
+            "top": 1 - m["top"] / height,
+            "wspace": wgap / ax_w,
+            "hspace": m["hspace"] / ax_h,
+        },
+    )
     fig.suptitle(title)
     return fig, axes
 

@@ -37,8 +37,17 @@ from .experiments.base import Experiment
 from .experiments.base import BadInput
 from .results import SCHEMA, SUMMARY, disk_full_named, summary_problem
 
-__all__ = ["REPORT", "Entry", "collect", "count_claims", "render", "write_report",
-           "github_anchor", "decision_headings", "decisions_path"]
+__all__ = [
+    "REPORT",
+    "Entry",
+    "collect",
+    "count_claims",
+    "render",
+    "write_report",
+    "github_anchor",
+    "decision_headings",
+    "decisions_path",
+]
 
 REPORT = "report.html"
 """The report's file name inside the output directory."""
@@ -49,8 +58,14 @@ class Entry:
     """One experiment of the report: its name, the experiment (None if not registered here),
     its summary (None if ``DIR/<name>`` holds no readable run) and its directory."""
 
-    def __init__(self, name: str, experiment: Experiment | None, summary: dict | None,
-                 directory: pathlib.Path, problem: str = "") -> None:
+    def __init__(
+        self,
+        name: str,
+        experiment: Experiment | None,
+        summary: dict | None,
+        directory: pathlib.Path,
+        problem: str = "",
+    ) -> None:
         self.name, self.experiment, self.summary = name, experiment, summary
         self.directory, self.problem = directory, problem
 
@@ -76,8 +91,12 @@ def _load(path: pathlib.Path, strict: bool = False) -> tuple[dict | None, str]:
     return None, problem
 
 
-def collect(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | None = None,
-            *, strict: bool = False) -> list[Entry]:
+def collect(
+    outdir: os.PathLike | str,
+    experiments: Mapping[str, Experiment] | None = None,
+    *,
+    strict: bool = False,
+) -> list[Entry]:
     """The report's entries.
 
     ``DIR`` itself holding a ``summary.json`` (a `banach run --out DIR`): that one experiment.
@@ -150,7 +169,13 @@ def count_claims(entries: list[Entry]) -> dict[str, int]:
             continue
         for cl in e.summary.get("claims", []):
             c["total"] += 1
-            c["holds" if cl.get("holds") is True else "fails" if cl.get("holds") is False else "unknown"] += 1
+            c[
+                "holds"
+                if cl.get("holds") is True
+                else "fails"
+                if cl.get("holds") is False
+                else "unknown"
+            ] += 1
     return c
 
 
@@ -180,8 +205,11 @@ def github_anchor(heading: str) -> str:
     'horizon-lengths-g--n--2'
     """
     text = heading.strip().lower()
-    kept = (c for c in text if c in " -" or unicodedata.category(c)[0] in "LMN"
-            or unicodedata.category(c) == "Pc")
+    kept = (
+        c
+        for c in text
+        if c in " -" or unicodedata.category(c)[0] in "LMN" or unicodedata.category(c) == "Pc"
+    )
     return "".join(kept).replace(" ", "-")
 
 
@@ -278,21 +306,35 @@ def _figure(entry: Entry, fig: dict) -> str:
     path = entry.directory / file
     thesis = fig.get("thesis_figure")
     label = f"thesis Fig {thesis}" if thesis else "beyond the thesis"
-    caption = f"<figcaption><b>{_e(file)}</b> ({_e(label)}): {_e(fig.get('caption', ''))}</figcaption>"
+    caption = (
+        f"<figcaption><b>{_e(file)}</b> ({_e(label)}): {_e(fig.get('caption', ''))}</figcaption>"
+    )
     try:
         data = path.read_bytes()
     except OSError:
-        return (f'<figure><p class="missing" data-missing-file="{_e(file)}">figure {_e(file)} '
-                f"is listed in {SUMMARY} but missing from {_e(entry.directory.name)}/</p>{caption}</figure>")
-    mime = "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/svg+xml" if file.endswith(".svg") else "application/octet-stream"
+        return (
+            f'<figure><p class="missing" data-missing-file="{_e(file)}">figure {_e(file)} '
+            f"is listed in {SUMMARY} but missing from {_e(entry.directory.name)}/</p>{caption}</figure>"
+        )
+    mime = (
+        "image/png"
+        if data[:8] == b"\x89PNG\r\n\x1a\n"
+        else "image/svg+xml"
+        if file.endswith(".svg")
+        else "application/octet-stream"
+    )
     uri = f"data:{mime};base64,{base64.b64encode(data).decode('ascii')}"
-    return (f'<figure><img src="{uri}" alt="{_e(fig.get("caption", file))}" data-file="{_e(file)}"'
-            f' loading="eager">{caption}</figure>')
+    return (
+        f'<figure><img src="{uri}" alt="{_e(fig.get("caption", file))}" data-file="{_e(file)}"'
+        f' loading="eager">{caption}</figure>'
+    )
 
 
 def _claims_table(entry: Entry, claims: list[dict]) -> str:
-    head = ("<tr><th>claim</th><th>statement</th><th>thesis says</th><th>measured</th>"
-            "<th>criterion</th><th>kind</th><th>verdict</th></tr>")
+    head = (
+        "<tr><th>claim</th><th>statement</th><th>thesis says</th><th>measured</th>"
+        "<th>criterion</th><th>kind</th><th>verdict</th></tr>"
+    )
     return f'<table class="claims">{head}{"".join(_claim_rows(entry, claims, False))}</table>'
 
 
@@ -306,11 +348,16 @@ def _claim_rows(entry: Entry, claims: list[dict], overview: bool) -> list[str]:
         measured = c.get("measured")
         note = str(c.get("note") or "")
         if measured is None:
-            cell = ('<td class="n not-evaluated">not evaluated'
-                    + (f'<br><span class="muted">{_e(note)}</span>' if note else "") + "</td>")
+            cell = (
+                '<td class="n not-evaluated">not evaluated'
+                + (f'<br><span class="muted">{_e(note)}</span>' if note else "")
+                + "</td>"
+            )
         else:
             cell = f'<td class="n measured">{_e(_num(measured))}</td>'
-        note_html = f'<br><span class="muted">{_e(note)}</span>' if note and measured is not None else ""
+        note_html = (
+            f'<br><span class="muted">{_e(note)}</span>' if note and measured is not None else ""
+        )
         holds = c.get("holds")
         rows.append(
             f'<tr data-claim="{_e(cid)}" data-experiment="{_e(entry.name)}" '
@@ -318,11 +365,15 @@ def _claim_rows(entry: Entry, claims: list[dict], overview: bool) -> list[str]:
             f'data-kind="{claim_kind(c)}">'
             + (f'<td><a href="#{_slug(entry.name)}">{_e(entry.name)}</a></td>' if overview else "")
             + f"<td><code>{_e(cid)}</code></td>"
-            + (f"<td>{_e(c.get('statement', ''))}</td>" if overview else
-               f"<td>{_e(c.get('statement', ''))}{note_html}</td>"
-               f"<td><i>{_e(thesis.get('ref', ''))}</i>: “{_e(thesis.get('says', ''))}”</td>")
-            + f"{cell}<td class=\"n\">{_e(crit.get('op', ''))} {_e(_num(crit.get('threshold')))}</td>"
-            f"<td>{_e(claim_kind(c))}</td><td>{_verdict(holds, claim_kind(c))}</td></tr>")
+            + (
+                f"<td>{_e(c.get('statement', ''))}</td>"
+                if overview
+                else f"<td>{_e(c.get('statement', ''))}{note_html}</td>"
+                f"<td><i>{_e(thesis.get('ref', ''))}</i>: “{_e(thesis.get('says', ''))}”</td>"
+            )
+            + f'{cell}<td class="n">{_e(crit.get("op", ""))} {_e(_num(crit.get("threshold")))}</td>'
+            f"<td>{_e(claim_kind(c))}</td><td>{_verdict(holds, claim_kind(c))}</td></tr>"
+        )
     return rows
 
 
@@ -334,35 +385,53 @@ def _dt_check(block: dict) -> str:
     rows = []
     for key, rel in (block.get("max_rel_change") or {}).items():
         v = values.get(key) or {}
-        flag = ('<span class="flag">flagged</span>' if key in flagged else "within")
+        flag = '<span class="flag">flagged</span>' if key in flagged else "within"
         rows.append(
             f'<tr data-dt-metric="{_e(key)}"><td><code>{_e(key)}</code></td><td>{_e(v.get("run", "—"))}</td>'
             f'<td class="n">{_e(_num(v.get("dt")))}</td><td class="n">{_e(_num(v.get("dt_half")))}</td>'
             f'<td class="n">{_e("—" if rel is None else f"{100 * rel:.3g} %")}</td><td>{flag}'
-            + (f'<br><span class="muted">{_e(notes[key])}</span>' if key in notes else "") + "</td></tr>")
+            + (f'<br><span class="muted">{_e(notes[key])}</span>' if key in notes else "")
+            + "</td></tr>"
+        )
     left_out = block.get("left_out") or {}
     gone = "; ".join(f"{run}: {why}" for run, why in left_out.items())
     changed = block.get("changed") or {}
-    what = "; ".join(f"{k}: {_num(a)} → {_num(b)}" for k, (a, b) in changed.items()) if changed else ""
-    return (f"<h3>Δt/2 reliability check (thesis §1.3)</h3><p>Step {_e(_num(block.get('dt_base')))} → "
-            f"{_e(_num(block.get('dt')))}; a key metric is flagged above {_e(_num(100 * thr))} % "
-            f"relative change (largest over the runs that have it).</p>"
-            + (f'<p class="muted">Parameters changed: {_e(what)}</p>' if what else "")
-            + (f'<p class="muted" data-dt-left-out>Left out of the comparison (diverged): {_e(gone)}</p>'
-               if gone else "")
-            + "<table><tr><th>key metric</th><th>run</th><th>at Δt</th><th>at Δt/2</th>"
-              "<th>largest relative change</th><th></th></tr>" + "".join(rows) + "</table>")
+    what = (
+        "; ".join(f"{k}: {_num(a)} → {_num(b)}" for k, (a, b) in changed.items()) if changed else ""
+    )
+    return (
+        f"<h3>Δt/2 reliability check (thesis §1.3)</h3><p>Step {_e(_num(block.get('dt_base')))} → "
+        f"{_e(_num(block.get('dt')))}; a key metric is flagged above {_e(_num(100 * thr))} % "
+        f"relative change (largest over the runs that have it).</p>"
+        + (f'<p class="muted">Parameters changed: {_e(what)}</p>' if what else "")
+        + (
+            f'<p class="muted" data-dt-left-out>Left out of the comparison (diverged): {_e(gone)}</p>'
+            if gone
+            else ""
+        )
+        + "<table><tr><th>key metric</th><th>run</th><th>at Δt</th><th>at Δt/2</th>"
+        "<th>largest relative change</th><th></th></tr>" + "".join(rows) + "</table>"
+    )
 
 
 def _cohort(block: dict) -> str:
     rows = []
     for name, stats in (block.get("metrics") or {}).items():
         stats = stats or {}
-        rows.append(f"<tr><td><code>{_e(name)}</code></td>" + "".join(
-            f'<td class="n">{_e(_num(stats.get(k)))}</td>' for k in ("median", "p5", "p95", "worst")) + "</tr>")
-    return (f"<h3>Cohort</h3><p>{_e(block.get('n'))} virtual patients, seed {_e(block.get('seed'))}.</p>"
-            "<table><tr><th>metric</th><th>median</th><th>p5</th><th>p95</th><th>worst</th></tr>"
-            + "".join(rows) + "</table>")
+        rows.append(
+            f"<tr><td><code>{_e(name)}</code></td>"
+            + "".join(
+                f'<td class="n">{_e(_num(stats.get(k)))}</td>'
+                for k in ("median", "p5", "p95", "worst")
+            )
+            + "</tr>"
+        )
+    return (
+        f"<h3>Cohort</h3><p>{_e(block.get('n'))} virtual patients, seed {_e(block.get('seed'))}.</p>"
+        "<table><tr><th>metric</th><th>median</th><th>p5</th><th>p95</th><th>worst</th></tr>"
+        + "".join(rows)
+        + "</table>"
+    )
 
 
 def _runs(summary: dict) -> str:
@@ -372,31 +441,47 @@ def _runs(summary: dict) -> str:
         status = _e(r.get("status"))
         if r.get("status") == "diverged":
             status = f'<span class="fails">diverged</span> at {_e(json.dumps(at))}'
-        rows.append(f"<tr><td>{_e(name)}</td><td>{status}</td><td>{_e(r.get('file') or '—')}</td></tr>")
-    return ("<details><summary>Runs</summary><table><tr><th>run</th><th>status</th><th>data file</th></tr>"
-            + "".join(rows) + "</table></details>")
+        rows.append(
+            f"<tr><td>{_e(name)}</td><td>{status}</td><td>{_e(r.get('file') or '—')}</td></tr>"
+        )
+    return (
+        "<details><summary>Runs</summary><table><tr><th>run</th><th>status</th><th>data file</th></tr>"
+        + "".join(rows)
+        + "</table></details>"
+    )
 
 
 def _parameters(summary: dict) -> str:
     units = summary.get("parameter_units") or {}
-    rows = "".join(f'<tr><td><code>{_e(k)}</code></td><td class="n">{_value(v)}</td><td>{_e(units.get(k, ""))}</td></tr>'
-                   for k, v in (summary.get("parameters") or {}).items())
-    return (f"<details><summary>Parameters used</summary><p class=\"muted\">parameters_hash "
-            f"{_e(summary.get('parameters_hash', ''))}</p><table><tr><th>key</th><th>value</th><th>unit</th></tr>"
-            f"{rows}</table></details>")
+    rows = "".join(
+        f'<tr><td><code>{_e(k)}</code></td><td class="n">{_value(v)}</td><td>{_e(units.get(k, ""))}</td></tr>'
+        for k, v in (summary.get("parameters") or {}).items()
+    )
+    return (
+        f'<details><summary>Parameters used</summary><p class="muted">parameters_hash '
+        f"{_e(summary.get('parameters_hash', ''))}</p><table><tr><th>key</th><th>value</th><th>unit</th></tr>"
+        f"{rows}</table></details>"
+    )
 
 
 def _provenance(summary: dict) -> str:
     timing = summary.get("timing") or {}
     prov = summary.get("provenance") or {}
-    items = [("compile", f"{_num(timing.get('compile_s'))} s"), ("run", f"{_num(timing.get('run_s'))} s")]
+    items = [
+        ("compile", f"{_num(timing.get('compile_s'))} s"),
+        ("run", f"{_num(timing.get('run_s'))} s"),
+    ]
     items += [(k, _num(v)) for k, v in prov.items()]
-    return ("<h3>Timings and provenance</h3><dl class=\"kv\">"
-            + "".join(f"<dt>{_e(k)}</dt><dd>{_e(v)}</dd>" for k, v in items) + "</dl>")
+    return (
+        '<h3>Timings and provenance</h3><dl class="kv">'
+        + "".join(f"<dt>{_e(k)}</dt><dd>{_e(v)}</dd>" for k, v in items)
+        + "</dl>"
+    )
 
 
-def _decisions(entry: Entry, outdir: pathlib.Path, headings: dict[str, str],
-               path: pathlib.Path | None) -> str:
+def _decisions(
+    entry: Entry, outdir: pathlib.Path, headings: dict[str, str], path: pathlib.Path | None
+) -> str:
     wanted = _decisions_for(entry, headings)
     if not wanted:
         return ""
@@ -407,36 +492,56 @@ def _decisions(entry: Entry, outdir: pathlib.Path, headings: dict[str, str],
     for h in wanted:
         anchor = headings.get(h)
         if href is not None and anchor is not None:
-            items.append(f'<li><a href="{_e(href)}#{_e(anchor)}" data-decision="{_e(anchor)}">{_e(h)}</a></li>')
+            items.append(
+                f'<li><a href="{_e(href)}#{_e(anchor)}" data-decision="{_e(anchor)}">{_e(h)}</a></li>'
+            )
         else:
-            items.append(f"<li>docs/decisions.md, “{_e(h)}”"
-                         + ("" if path is None else " <span class=\"flag\">(heading not found)</span>") + "</li>")
+            items.append(
+                f"<li>docs/decisions.md, “{_e(h)}”"
+                + ("" if path is None else ' <span class="flag">(heading not found)</span>')
+                + "</li>"
+            )
     return "<h3>Design decisions it depends on</h3><ul>" + "".join(items) + "</ul>"
 
 
-def _section(entry: Entry, outdir: pathlib.Path, headings: dict[str, str], path: pathlib.Path | None) -> str:
+def _section(
+    entry: Entry, outdir: pathlib.Path, headings: dict[str, str], path: pathlib.Path | None
+) -> str:
     exp, s = entry.experiment, entry.summary
     title = f"<h2>{_e(entry.name)}</h2>"
     what = f"<p>{_e(exp.summary)}</p>" if exp is not None else ""
     if s is None:
-        return (f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}" data-missing="true">'
-                f'{title}{what}<p class="missing">{_e(entry.problem)}</p></section>')
+        return (
+            f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}" data-missing="true">'
+            f'{title}{what}<p class="missing">{_e(entry.problem)}</p></section>'
+        )
     figs = ", ".join(s.get("thesis_figures") or []) or "—"
     quick = ""
     if s.get("quick"):
         note = exp.quick_note if exp is not None and exp.quick_note else "shorter simulated time"
         quick = f'<p class="unknown">Quick run (--quick): {_e(note)}. The claims are those of the quick run.</p>'
     parts = [
-        f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}">', title, what,
-        f"<p>Thesis §{_e(s.get('thesis_section', ''))}, figures {_e(figs)}.</p>", quick,
-        "<h3>Claims</h3>", _claims_table(entry, s.get("claims") or []) if s.get("claims") else "<p>no claims</p>",
-        "<h3>Figures</h3>", "".join(_figure(entry, f) for f in s.get("figures") or []) or "<p>no figures</p>",
+        f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}">',
+        title,
+        what,
+        f"<p>Thesis §{_e(s.get('thesis_section', ''))}, figures {_e(figs)}.</p>",
+        quick,
+        "<h3>Claims</h3>",
+        _claims_table(entry, s.get("claims") or []) if s.get("claims") else "<p>no claims</p>",
+        "<h3>Figures</h3>",
+        "".join(_figure(entry, f) for f in s.get("figures") or []) or "<p>no figures</p>",
     ]
     if s.get("dt_check"):
         parts.append(_dt_check(s["dt_check"]))
     if s.get("cohort"):
         parts.append(_cohort(s["cohort"]))
-    parts += [_runs(s), _parameters(s), _provenance(s), _decisions(entry, outdir, headings, path), "</section>"]
+    parts += [
+        _runs(s),
+        _parameters(s),
+        _provenance(s),
+        _decisions(entry, outdir, headings, path),
+        "</section>",
+    ]
     return "".join(parts)
 
 
@@ -445,29 +550,39 @@ def _overview(entries: list[Entry]) -> str:
     for e in entries:
         link = f'<a href="#{_slug(e.name)}">{_e(e.name)}</a>'
         if e.summary is None:
-            rows.append(f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td colspan="7" class="missing">{_e(e.problem)}</td></tr>')
+            rows.append(
+                f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td colspan="7" class="missing">{_e(e.problem)}</td></tr>'
+            )
             continue
         c = count_claims([e])
         runs = e.summary.get("runs") or {}
         div = sum(r.get("status") == "diverged" for r in runs.values())
         chk = e.summary.get("dt_check")
         if chk:
-            dt = ('<span class="flag">' + _e(", ".join(chk["flagged"])) + "</span>") if chk.get("flagged") else "within 5 %"
+            dt = (
+                ('<span class="flag">' + _e(", ".join(chk["flagged"])) + "</span>")
+                if chk.get("flagged")
+                else "within 5 %"
+            )
         else:
             dt = "not run"
         rows.append(
             f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td>§{_e(e.summary.get("thesis_section", ""))}</td>'
             f'<td class="n holds">{c["holds"]}</td><td class="n fails">{c["fails"]}</td>'
             f'<td class="n unknown">{c["unknown"]}</td><td class="n">{c["total"]}</td>'
-            f'<td>{_e(tally(e.summary.get("claims") or []))}</td><td class="n">{div}/{len(runs)}</td><td>{dt}{" (quick)" if e.summary.get("quick") else ""}</td></tr>')
+            f'<td>{_e(tally(e.summary.get("claims") or []))}</td><td class="n">{div}/{len(runs)}</td><td>{dt}{" (quick)" if e.summary.get("quick") else ""}</td></tr>'
+        )
     t = count_claims(entries)
-    rows.append(f'<tr data-overview-total="true"><th colspan="2">all experiments</th><th class="n holds">{t["holds"]}</th>'
-                f'<th class="n fails">{t["fails"]}</th><th class="n unknown">{t["unknown"]}</th>'
-                f'<th class="n">{t["total"]}</th><th>{_e(_all_tally(entries))}</th><th></th><th></th></tr>')
-    return ("<table class=\"overview\"><tr><th>experiment</th><th>thesis</th><th>reproduce / hold</th>"
-            "<th>do not</th><th>could not be evaluated</th><th>claims</th><th>by kind</th><th>runs diverged</th>"
-            "<th>Δt/2 check</th></tr>"
-            + "".join(rows) + "</table>")
+    rows.append(
+        f'<tr data-overview-total="true"><th colspan="2">all experiments</th><th class="n holds">{t["holds"]}</th>'
+        f'<th class="n fails">{t["fails"]}</th><th class="n unknown">{t["unknown"]}</th>'
+        f'<th class="n">{t["total"]}</th><th>{_e(_all_tally(entries))}</th><th></th><th></th></tr>'
+    )
+    return (
+        '<table class="overview"><tr><th>experiment</th><th>thesis</th><th>reproduce / hold</th>'
+        "<th>do not</th><th>could not be evaluated</th><th>claims</th><th>by kind</th><th>runs diverged</th>"
+        "<th>Δt/2 check</th></tr>" + "".join(rows) + "</table>"
+    )
 
 
 def _all_tally(entries: list[Entry]) -> str:
@@ -480,41 +595,72 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
     path = decisions_path()
     headings = decision_headings(path) if path is not None else {}
     t = count_claims(entries)
-    started = sorted(str((e.summary.get("provenance") or {}).get("started", "")) for e in entries if e.summary)
-    versions = sorted({str((e.summary.get("provenance") or {}).get("banach", "")) for e in entries if e.summary})
-    rows = [r for e in entries if e.summary for r in _claim_rows(e, e.summary.get("claims") or [], True)]
-    all_claims = ('<table class="claims overview-claims"><tr><th>experiment</th><th>claim</th>'
-                  "<th>statement</th><th>measured</th><th>criterion</th><th>kind</th><th>verdict</th></tr>"
-                  + "".join(rows) + "</table>") if rows else ""
-    return "".join([
-        "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">",
-        "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">",
-        "<title>banach — reproduction report</title><style>", _CSS, "</style></head><body>",
-        "<h1>banach — reproduction of the thesis experiments</h1>",
-        (f"<p class=\"muted\">banach {_e(', '.join(versions) or '?')}; runs started "
-         f"{_e(started[0] if started else '?')} … {_e(started[-1] if started else '?')} (UTC). "
-         "Each claim is computed by the experiment's own code; “holds” is never typed in.</p>"),
-        f"<p><b>{t['total']} claims</b> — {_e(_all_tally(entries))}"
-        + (f"; <span class=\"missing\">{t['missing']} experiment(s) without results</span>" if t["missing"] else "")
-        + ". <span class=\"muted\">thesis: statements of the thesis; measured: runs in the thesis's setting "
-          "whose outcome the thesis reports; checks: properties of this implementation.</span></p>",
-        _overview(entries),
-        "<details open><summary>Every claim</summary>", all_claims or "<p>no claims</p>", "</details>",
-        "".join(_section(e, out, headings, path) for e in entries),
-        "</body></html>\n",
-    ])
+    started = sorted(
+        str((e.summary.get("provenance") or {}).get("started", "")) for e in entries if e.summary
+    )
+    versions = sorted(
+        {str((e.summary.get("provenance") or {}).get("banach", "")) for e in entries if e.summary}
+    )
+    rows = [
+        r for e in entries if e.summary for r in _claim_rows(e, e.summary.get("claims") or [], True)
+    ]
+    all_claims = (
+        (
+            '<table class="claims overview-claims"><tr><th>experiment</th><th>claim</th>'
+            "<th>statement</th><th>measured</th><th>criterion</th><th>kind</th><th>verdict</th></tr>"
+            + "".join(rows)
+            + "</table>"
+        )
+        if rows
+        else ""
+    )
+    return "".join(
+        [
+            '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">',
+            '<meta name="viewport" content="width=device-width, initial-scale=1">',
+            "<title>banach — reproduction report</title><style>",
+            _CSS,
+            "</style></head><body>",
+            "<h1>banach — reproduction of the thesis experiments</h1>",
+            (
+                f'<p class="muted">banach {_e(", ".join(versions) or "?")}; runs started '
+                f"{_e(started[0] if started else '?')} … {_e(started[-1] if started else '?')} (UTC). "
+                "Each claim is computed by the experiment's own code; “holds” is never typed in.</p>"
+            ),
+            f"<p><b>{t['total']} claims</b> — {_e(_all_tally(entries))}"
+            + (
+                f'; <span class="missing">{t["missing"]} experiment(s) without results</span>'
+                if t["missing"]
+                else ""
+            )
+            + '. <span class="muted">thesis: statements of the thesis; measured: runs in the thesis\'s setting '
+            "whose outcome the thesis reports; checks: properties of this implementation.</span></p>",
+            _overview(entries),
+            "<details open><summary>Every claim</summary>",
+            all_claims or "<p>no claims</p>",
+            "</details>",
+            "".join(_section(e, out, headings, path) for e in entries),
+            "</body></html>\n",
+        ]
+    )
 
 
-def write_report(outdir: os.PathLike | str, experiments: Mapping[str, Experiment] | None = None,
-                 *, strict: bool = False) -> pathlib.Path:
+def write_report(
+    outdir: os.PathLike | str,
+    experiments: Mapping[str, Experiment] | None = None,
+    *,
+    strict: bool = False,
+) -> pathlib.Path:
     """Write ``DIR/report.html`` atomically (a temporary file beside it, then renamed); return it.
     ``strict``: a broken ``summary.json`` is :class:`BadInput` (:func:`collect`); no results at
     all too."""
     out = pathlib.Path(outdir)
     entries = collect(out, experiments, strict=strict)
     if strict and not any(e.summary is not None for e in entries):
-        raise BadInput(f"{outdir}: no results in it (no {SUMMARY} in {outdir} or in its "
-                       "subdirectories; expected the --out of `banach reproduce` or `banach run`)")
+        raise BadInput(
+            f"{outdir}: no results in it (no {SUMMARY} in {outdir} or in its "
+            "subdirectories; expected the --out of `banach reproduce` or `banach run`)"
+        )
     text = render(entries, out)
     with disk_full_named(str(out / REPORT)):
         out.mkdir(parents=True, exist_ok=True)

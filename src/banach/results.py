@@ -84,9 +84,12 @@ def disk_full_named(what: str):
     except OSError as e:
         if e.errno not in DISK_FULL or isinstance(e, DiskFull):
             raise
-        raise DiskFull(e.errno, f"{what}: cannot write it: {os.strerror(e.errno)} "
-                                f"({errno.errorcode[e.errno]}); nothing was written, a previous one is "
-                                "left as it was") from e
+        raise DiskFull(
+            e.errno,
+            f"{what}: cannot write it: {os.strerror(e.errno)} "
+            f"({errno.errorcode[e.errno]}); nothing was written, a previous one is "
+            "left as it was",
+        ) from e
 
 
 # ------------------------------------------------------------------------------------- JSON
@@ -160,7 +163,9 @@ def parameters_hash(params: dict) -> str:
     not: resolved parameters already have their declared types).
     """
     canon = {str(k): _canonical(v, str(k)) for k, v in params.items()}
-    text = json.dumps(canon, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    text = json.dumps(
+        canon, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
     return hashlib.sha256(text.encode("ascii")).hexdigest()
 
 
@@ -415,15 +420,19 @@ def _build(
         "thesis_figures": list(experiment.thesis_figures),
         "quick": bool(quick),
         "parameters": to_json(params, "parameters"),
-        "parameter_units": {p.name: p.unit for p in experiment.params if p.unit and p.name in params},
+        "parameter_units": {
+            p.name: p.unit for p in experiment.params if p.unit and p.name in params
+        },
         "parameters_hash": parameters_hash(params),
         "provenance": to_json(prov, "provenance"),
         "runs": runs,
         "key_metrics": list(experiment.key_metrics),
         "claims": claims,
         "figures": figures,
-        "timing": {"compile_s": _metric(result.compile_s, "timing.compile_s"),
-                   "run_s": _metric(result.run_s, "timing.run_s")},
+        "timing": {
+            "compile_s": _metric(result.compile_s, "timing.compile_s"),
+            "run_s": _metric(result.run_s, "timing.run_s"),
+        },
         "dt_check": to_json(dt_check, "dt_check"),
         "cohort": to_json(result.cohort, "cohort"),
     }
@@ -521,7 +530,9 @@ def summary_problem(data: Any) -> str | None:
     error = jsonschema.exceptions.best_match(validator.iter_errors(data))
     if error is None:
         return None
-    where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error.absolute_path).lstrip(".")
+    where = "".join(
+        f"[{p}]" if isinstance(p, int) else f".{p}" for p in error.absolute_path
+    ).lstrip(".")
     message = error.message if len(error.message) <= 160 else error.message[:150] + " …"
     return f"{where or 'the top level'}: {message}"
 
@@ -533,7 +544,9 @@ def load_summary(outdir: os.PathLike | str) -> dict:
         with open(path, encoding="utf-8") as f:
             return json.load(f)
     except FileNotFoundError:
-        raise BadInput(f"{os.fspath(outdir)}: no {SUMMARY} (not a banach output directory)") from None
+        raise BadInput(
+            f"{os.fspath(outdir)}: no {SUMMARY} (not a banach output directory)"
+        ) from None
     except ValueError as e:
         raise BadInput(f"{path}: not valid JSON ({e})") from None
 
@@ -605,14 +618,20 @@ def dt_check_block(
     """
     left_out = {}
     for run in runs:
-        at = [label for label, rs in (("dt", runs), ("dt/2", half_runs))
-              if run in rs and _status(rs[run]) == "diverged"]
+        at = [
+            label
+            for label, rs in (("dt", runs), ("dt/2", half_runs))
+            if run in rs and _status(rs[run]) == "diverged"
+        ]
         if at:
             left_out[run] = "diverged at " + " and at ".join(at)
     every = key_metric_values(runs, experiment.key_metrics)
-    base = key_metric_values({k: v for k, v in runs.items() if k not in left_out}, experiment.key_metrics)
-    half = key_metric_values({k: v for k, v in half_runs.items() if k not in left_out},
-                             experiment.key_metrics)
+    base = key_metric_values(
+        {k: v for k, v in runs.items() if k not in left_out}, experiment.key_metrics
+    )
+    half = key_metric_values(
+        {k: v for k, v in half_runs.items() if k not in left_out}, experiment.key_metrics
+    )
     max_rel: dict[str, float | None] = {}
     values: dict[str, dict] = {}
     notes: dict[str, str] = {}
@@ -631,8 +650,11 @@ def dt_check_block(
             if worst is None or rel > worst[0]:
                 worst = (rel, run)
         if not base[key]:
-            problem = ("only runs that diverged have this metric (left out)" if every[key]
-                       else "no run has this metric")
+            problem = (
+                "only runs that diverged have this metric (left out)"
+                if every[key]
+                else "no run has this metric"
+            )
         if worst is not None:
             max_rel[key] = worst[0]
             run = worst[1]

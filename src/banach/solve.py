@@ -48,8 +48,17 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["RUNNING", "AbstractFixedPointIteration", "AbstractIterativeSolver", "Anderson", "Result", "iterate",
-           "iterate_from", "report_fields", "result_name"]
+__all__ = [
+    "RUNNING",
+    "AbstractFixedPointIteration",
+    "AbstractIterativeSolver",
+    "Anderson",
+    "Result",
+    "iterate",
+    "iterate_from",
+    "report_fields",
+    "result_name",
+]
 
 
 class Result(enum.IntEnum):
@@ -103,7 +112,9 @@ class AbstractIterativeSolver(eqx.Module):
         """The scalar recorded for this state in the report's history (e.g. ‖∇Φ‖)."""
 
     @abc.abstractmethod
-    def postprocess(self, problem, ctx, state, iterations, result, history) -> tuple[jax.Array, Any]:
+    def postprocess(
+        self, problem, ctx, state, iterations, result, history
+    ) -> tuple[jax.Array, Any]:
         """``(z, report)`` from the final state, the iteration count, the :class:`Result` and
         the history (``monitor`` at iterations 0 … ``max_steps``, NaN after the last)."""
 
@@ -144,7 +155,9 @@ def _status(solver, problem, ctx, state, iterations, max_steps):
     return jnp.where(done, result, jnp.where(iterations >= max_steps, Result.MAX_ITER, RUNNING))
 
 
-def iterate(solver: AbstractIterativeSolver, problem, ctx, z0, *, max_steps: int, loop: str = "while"):
+def iterate(
+    solver: AbstractIterativeSolver, problem, ctx, z0, *, max_steps: int, loop: str = "while"
+):
     """Run ``solver`` from ``z0`` until it terminates or ``max_steps`` iterations are done.
 
     ``loop="while"`` stops at termination; ``loop="scan"`` runs ``max_steps`` iterations of which
@@ -153,8 +166,9 @@ def iterate(solver: AbstractIterativeSolver, problem, ctx, z0, *, max_steps: int
     """
     _check_budget(max_steps, loop, record=True)
     state = solver.init(problem, ctx, z0)
-    return solver.postprocess(problem, ctx, *iterate_from(solver, problem, ctx, state, max_steps=max_steps,
-                                                          loop=loop))
+    return solver.postprocess(
+        problem, ctx, *iterate_from(solver, problem, ctx, state, max_steps=max_steps, loop=loop)
+    )
 
 
 def _check_budget(max_steps, loop, record):
@@ -167,14 +181,30 @@ def _check_budget(max_steps, loop, record):
             raise ValueError(f"iterate: max_steps={max_steps!r}: must be an integer >= 0")
         return
     if record or loop != "while":
-        raise ValueError(f"iterate: max_steps={max_steps!r}: must be a Python integer >= 0 (an integer array "
-                         "budget only with loop='while' and record=False)")
-    if not (eqx.is_array(max_steps) and jnp.issubdtype(max_steps.dtype, jnp.integer) and max_steps.shape == ()):
-        raise ValueError(f"iterate: max_steps={max_steps!r}: must be an integer >= 0 or a scalar integer array")
+        raise ValueError(
+            f"iterate: max_steps={max_steps!r}: must be a Python integer >= 0 (an integer array "
+            "budget only with loop='while' and record=False)"
+        )
+    if not (
+        eqx.is_array(max_steps)
+        and jnp.issubdtype(max_steps.dtype, jnp.integer)
+        and max_steps.shape == ()
+    ):
+        raise ValueError(
+            f"iterate: max_steps={max_steps!r}: must be an integer >= 0 or a scalar integer array"
+        )
 
 
-def iterate_from(solver: AbstractIterativeSolver, problem, ctx, state, *, max_steps, loop: str = "while",
-                 record: bool = True):
+def iterate_from(
+    solver: AbstractIterativeSolver,
+    problem,
+    ctx,
+    state,
+    *,
+    max_steps,
+    loop: str = "while",
+    record: bool = True,
+):
     """The loop of :func:`iterate`, from a given ``state`` and without ``postprocess``: a warm start
     (the state a previous run left, e.g. moved to a new problem by the solver), run until the
     solver terminates or ``max_steps`` iterations are done.
@@ -195,11 +225,13 @@ def iterate_from(solver: AbstractIterativeSolver, problem, ctx, state, *, max_st
         return state, iterations, _status(solver, problem, ctx, state, iterations, max_steps)
 
     if not record:
-        state, iterations, status = jax.lax.while_loop(lambda c: c[2] == RUNNING, lambda c: advance(*c[:2]),
-                                                       (state, zero, status))
+        state, iterations, status = jax.lax.while_loop(
+            lambda c: c[2] == RUNNING, lambda c: advance(*c[:2]), (state, zero, status)
+        )
         return state, iterations, status, None
     first = jnp.asarray(solver.monitor(state), dtype=jnp.float64)
     if loop == "while":
+
         def body(c):
             state, iterations, _, history = c
             state, iterations, status = advance(state, iterations)
@@ -207,16 +239,22 @@ def iterate_from(solver: AbstractIterativeSolver, problem, ctx, state, *, max_st
 
         history = jnp.full(max_steps + 1, jnp.nan).at[0].set(first)
         state, iterations, status, history = jax.lax.while_loop(
-            lambda c: c[2] == RUNNING, body, (state, zero, status, history))
+            lambda c: c[2] == RUNNING, body, (state, zero, status, history)
+        )
     else:
+
         def taken(c):
             state, iterations, status = advance(*c[:2])
-            return (state, iterations, status), jnp.asarray(solver.monitor(state), dtype=jnp.float64)
+            return (state, iterations, status), jnp.asarray(
+                solver.monitor(state), dtype=jnp.float64
+            )
 
         def body(c, _):
             return jax.lax.cond(c[2] == RUNNING, taken, lambda c: (c, jnp.asarray(jnp.nan)), c)
 
-        (state, iterations, status), recorded = jax.lax.scan(body, (state, zero, status), None, length=max_steps)
+        (state, iterations, status), recorded = jax.lax.scan(
+            body, (state, zero, status), None, length=max_steps
+        )
         history = jnp.concatenate([first[None], recorded])
     return state, iterations, status, history
 
@@ -273,18 +311,26 @@ class Anderson(AbstractIterativeSolver):
 
     solver: AbstractFixedPointIteration
     memory: int = eqx.field(static=True, default=5)
-    regularisation: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=1e-12)
+    regularisation: jax.Array = eqx.field(
+        converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=1e-12
+    )
 
     def __check_init__(self):
         if not isinstance(self.solver, AbstractFixedPointIteration):
-            raise TypeError(f"Anderson: solver={type(self.solver).__name__}: must be a fixed-point iteration "
-                            "(banach.solve.AbstractFixedPointIteration)")
+            raise TypeError(
+                f"Anderson: solver={type(self.solver).__name__}: must be a fixed-point iteration "
+                "(banach.solve.AbstractFixedPointIteration)"
+            )
         if isinstance(self.memory, bool) or not isinstance(self.memory, int) or self.memory < 0:
             raise ValueError(f"Anderson: memory={self.memory!r}: must be an integer >= 0")
         r = self.regularisation
-        if not isinstance(r, jax.core.Tracer) and (r.shape != () or not 0 <= float(r) < float("inf")):
-            raise ValueError(f"Anderson: regularisation={float(r) if r.shape == () else r!r}: "
-                             "must be a finite number >= 0")
+        if not isinstance(r, jax.core.Tracer) and (
+            r.shape != () or not 0 <= float(r) < float("inf")
+        ):
+            raise ValueError(
+                f"Anderson: regularisation={float(r) if r.shape == () else r!r}: "
+                "must be a finite number >= 0"
+            )
 
     @property
     def budget(self) -> int:
@@ -299,8 +345,17 @@ class Anderson(AbstractIterativeSolver):
         z = self.solver.point(inner)
         m = max(self.memory, 1)
         zeros = jnp.zeros((m,) + z.shape, dtype=z.dtype)
-        return _AndersonState(inner, zeros, zeros, jnp.zeros_like(z), jnp.zeros_like(z), jnp.array(0),
-                              jnp.array(0), jnp.array(False), jnp.array(0))
+        return _AndersonState(
+            inner,
+            zeros,
+            zeros,
+            jnp.zeros_like(z),
+            jnp.zeros_like(z),
+            jnp.array(0),
+            jnp.array(0),
+            jnp.array(False),
+            jnp.array(0),
+        )
 
     def step(self, problem, ctx, state: _AndersonState):
         solver, m = self.solver, self.memory
@@ -319,7 +374,9 @@ class Anderson(AbstractIterativeSolver):
         A = dF.reshape(m, -1)
         gram = A @ A.T
         scale = self.regularisation * jnp.maximum(jnp.max(jnp.diag(gram)), 1e-300)
-        gram = jnp.where(valid[:, None] & valid[None, :], gram, 0.0) + jnp.diag(jnp.where(valid, scale, 1.0))
+        gram = jnp.where(valid[:, None] & valid[None, :], gram, 0.0) + jnp.diag(
+            jnp.where(valid, scale, 1.0)
+        )
         gamma = jnp.where(valid, jnp.linalg.solve(gram, jnp.where(valid, A @ F.ravel(), 0.0)), 0.0)
         z_mix = G - jnp.tensordot(gamma, dG, axes=1)
         s_mix = solver.restart(problem, ctx, s, z_mix)
@@ -328,8 +385,17 @@ class Anderson(AbstractIterativeSolver):
         ok = (count == 0) | (jnp.isfinite(r_mix) & (r_mix <= r_old))
         inner = jax.lax.cond(ok, lambda: s_mix, lambda: solver.restart(problem, ctx, s, G))
         clear = lambda a: jnp.where(ok, a, 0)  # noqa: E731  (the safeguard clears the memory)
-        return _AndersonState(inner, dG, dF, G, F, clear(count), clear(slot), jnp.array(True),
-                              state.mixed + jnp.where(ok & (count > 0), 1, 0))
+        return _AndersonState(
+            inner,
+            dG,
+            dF,
+            G,
+            F,
+            clear(count),
+            clear(slot),
+            jnp.array(True),
+            state.mixed + jnp.where(ok & (count > 0), 1, 0),
+        )
 
     def terminate(self, problem, ctx, state: _AndersonState):
         return self.solver.terminate(problem, ctx, state.inner)

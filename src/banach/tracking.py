@@ -31,7 +31,9 @@ class TrackingLaw(eqx.Module):
     """
 
     Lambda: float = eqx.field(
-        converter=checker("TrackingLaw", "Lambda", positive, "a finite rate > 0 (1/s)", convert=as_f64)
+        converter=checker(
+            "TrackingLaw", "Lambda", positive, "a finite rate > 0 (1/s)", convert=as_f64
+        )
     )
     order: int = eqx.field(static=True, default=1)
     integral: bool = eqx.field(static=True, default=False)

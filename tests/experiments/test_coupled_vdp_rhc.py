@@ -25,7 +25,11 @@ from banach.experiments.coupled_vdp_rhc import EXPERIMENT, RUNS, coupled_plant
 from banach.models.vanderpol import VDP_APPROX
 from banach.results import write_experiment
 
-CLAIMS = ("coupled-sigma-less-successful", "coupled-spectrum-richer", "coupled-sigma-x-opt-within-A_x")
+CLAIMS = (
+    "coupled-sigma-less-successful",
+    "coupled-spectrum-richer",
+    "coupled-sigma-x-opt-within-A_x",
+)
 
 
 def _run(tmp_path_factory, quick):
@@ -51,23 +55,40 @@ def _check(out, summary, result, params):
     m = {k: r.metrics for k, r in result.runs.items()}
     for name in RUNS:
         assert (out / f"{name}.nc").exists()
-        for key in ("grad_norm_first", "grad_norm_last", "stagnation_floor", "constraint_residual_max",
-                    "tracking_rms", "opt_tracking_rms", "nominal_opt_max", "cost_gap_vs_reference",
-                    "spectrum_spread_log10", "spectrum_jt_slow_fraction", "spectrum_sigma_expanding_fraction"):
-            assert runs[name]["metrics"][key] is not None and math.isfinite(runs[name]["metrics"][key]), (name, key)
+        for key in (
+            "grad_norm_first",
+            "grad_norm_last",
+            "stagnation_floor",
+            "constraint_residual_max",
+            "tracking_rms",
+            "opt_tracking_rms",
+            "nominal_opt_max",
+            "cost_gap_vs_reference",
+            "spectrum_spread_log10",
+            "spectrum_jt_slow_fraction",
+            "spectrum_sigma_expanding_fraction",
+        ):
+            assert runs[name]["metrics"][key] is not None and math.isfinite(
+                runs[name]["metrics"][key]
+            ), (name, key)
     # the horizon of the coupled plant has twice the variables: 3 x N x 2 against 3 x N
     N = params["horizon"]
-    assert m["coupled-sigma"]["spectrum_dim"] == 6 * N and m["single-sigma"]["spectrum_dim"] == 3 * N
+    assert (
+        m["coupled-sigma"]["spectrum_dim"] == 6 * N and m["single-sigma"]["spectrum_dim"] == 3 * N
+    )
     c = {c["id"]: c for c in summary["claims"]}
     assert c["coupled-sigma-less-successful"]["measured"] == pytest.approx(
-        m["coupled-sigma"]["grad_last_over_first"] / m["single-sigma"]["grad_last_over_first"], rel=1e-12)
+        m["coupled-sigma"]["grad_last_over_first"] / m["single-sigma"]["grad_last_over_first"],
+        rel=1e-12,
+    )
     # the spread recomputed from the stored eigenvalues
     spread = {}
     for name in RUNS:
         w = np.abs(xr.open_dataset(out / f"{name}.nc")["hess_eigenvalues"].values)
         spread[name] = np.median(np.log10(w.max(axis=1) / w.min(axis=1)))
-    assert c["coupled-spectrum-richer"]["measured"] == pytest.approx(spread["coupled-sigma"] - spread["single-sigma"],
-                                                                     rel=1e-9, abs=1e-12)
+    assert c["coupled-spectrum-richer"]["measured"] == pytest.approx(
+        spread["coupled-sigma"] - spread["single-sigma"], rel=1e-9, abs=1e-12
+    )
     for fig in summary["figures"]:
         assert (out / fig["file"]).stat().st_size > 10_000
 
@@ -81,27 +102,52 @@ def test_quick_run_computes_every_claim(quick):
 def test_stored_spectrum_is_the_hessians(quick):
     """The stored eigenvalues against numpy's eigvalsh of the horizon problem's dense Hessian."""
     out, _, result, params = quick
-    for name, model in (("coupled-sigma", coupled_plant(params, "approx")), ("single-sigma", VDP_APPROX)):
+    for name, model in (
+        ("coupled-sigma", coupled_plant(params, "approx")),
+        ("single-sigma", VDP_APPROX),
+    ):
         ds = xr.open_dataset(out / f"{name}.nc")
         rep = result.extra["raw"][name].reports
         problem = EXPERIMENT.problem(params, model)
         hessian = eqx.filter_jit(type(problem).hessian)
         for row in (0, ds.sizes["spectrum_horizon"] - 1):
             h = int(ds["spectrum_horizon"].values[row])
-            ctx = HorizonContext(jnp.asarray(rep["t0"][h]), jnp.asarray(rep["x0"][h]), jnp.asarray(rep["y_nom"][h]))
+            ctx = HorizonContext(
+                jnp.asarray(rep["t0"][h]), jnp.asarray(rep["x0"][h]), jnp.asarray(rep["y_nom"][h])
+            )
             H = np.asarray(hessian(problem, jnp.asarray(rep["z_start"][h]), ctx))
             np.testing.assert_allclose(H, H.T, rtol=0, atol=1e-9 * np.abs(H).max())
             ref = np.linalg.eigvalsh(H)
-            np.testing.assert_allclose(ds["hess_eigenvalues"].values[row], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+            np.testing.assert_allclose(
+                ds["hess_eigenvalues"].values[row], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max()
+            )
 
 
 def test_netcdf_contract(quick):
     out, _, _, params = quick
     for name in RUNS:
         ds = xr.open_dataset(out / f"{name}.nc")
-        for var in ("x_ref", "x_opt", "x", "u", "xd2_des", "xd2_def", "xd2_real", "grad_norm",
-                    "constraint_residual", "cost", "sigma_changes", "eig_min", "eig_max", "jtj_eig_min",
-                    "jtj_eig_max", "stagnation_floor", "reference_cost", "cost_gap", "hess_eigenvalues"):
+        for var in (
+            "x_ref",
+            "x_opt",
+            "x",
+            "u",
+            "xd2_des",
+            "xd2_def",
+            "xd2_real",
+            "grad_norm",
+            "constraint_residual",
+            "cost",
+            "sigma_changes",
+            "eig_min",
+            "eig_max",
+            "jtj_eig_min",
+            "jtj_eig_max",
+            "stagnation_floor",
+            "reference_cost",
+            "cost_gap",
+            "hess_eigenvalues",
+        ):
             assert var in ds and "units" in ds[var].attrs, (name, var)
         for coord in ds.coords:
             assert "units" in ds[coord].attrs, (name, coord)
@@ -119,17 +165,30 @@ def test_netcdf_contract(quick):
     assert single["x"].dims == ("t",)
 
 
-@pytest.mark.parametrize("setting, words", [
-    ("horizon=0", "horizon=0"), ("n_iter=0", "n_iter=0"), ("A_opt=inf", "A_opt=inf"),
-    ("kappa_exact=nan", "kappa_exact=nan"), ("spectrum_horizons=0", "spectrum_horizons=0"),
-])
+@pytest.mark.parametrize(
+    "setting, words",
+    [
+        ("horizon=0", "horizon=0"),
+        ("n_iter=0", "n_iter=0"),
+        ("A_opt=inf", "A_opt=inf"),
+        ("kappa_exact=nan", "kappa_exact=nan"),
+        ("spectrum_horizons=0", "spectrum_horizons=0"),
+    ],
+)
 def test_bad_input_exit_2(setting, words, tmp_path):
     from banach.cli import cli
 
-    r = CliRunner().invoke(cli, ["run", EXPERIMENT.name, "--set", setting, "--out", str(tmp_path / "o")],
-                           catch_exceptions=False)
+    r = CliRunner().invoke(
+        cli,
+        ["run", EXPERIMENT.name, "--set", setting, "--out", str(tmp_path / "o")],
+        catch_exceptions=False,
+    )
     assert r.exit_code == 2, (r.stdout, r.stderr)
-    assert r.stderr.startswith("banach: error: ") and words in r.stderr and len(r.stderr.splitlines()) == 1
+    assert (
+        r.stderr.startswith("banach: error: ")
+        and words in r.stderr
+        and len(r.stderr.splitlines()) == 1
+    )
     assert not (tmp_path / "o").exists()
 
 

@@ -43,7 +43,7 @@ def _ratio_from_file(ds, est):
     e = (ds["x_ref"] - ds[est]).values
     T = e.size
     first = np.sqrt(np.mean(e[: max(T // 10, 1)] ** 2))
-    last = np.sqrt(np.mean(e[T // 2:] ** 2))
+    last = np.sqrt(np.mean(e[T // 2 :] ** 2))
     return last / first
 
 
@@ -61,10 +61,21 @@ def _check(out, summary, result, params):
     m = {k: r.metrics for k, r in result.runs.items()}
     # every metric of issue 4, for every run, and the run's own settings
     for name in RUNS:
-        for key in ("grad_norm_first", "grad_norm_last", "stagnation_floor", "constraint_residual_max",
-                    "tracking_rms", "opt_tracking_rms", "nominal_opt_max", "cost_gap_vs_reference",
-                    "opt_approach_ratio", "real_approach_ratio"):
-            assert runs[name]["metrics"][key] is not None and math.isfinite(runs[name]["metrics"][key]), (name, key)
+        for key in (
+            "grad_norm_first",
+            "grad_norm_last",
+            "stagnation_floor",
+            "constraint_residual_max",
+            "tracking_rms",
+            "opt_tracking_rms",
+            "nominal_opt_max",
+            "cost_gap_vs_reference",
+            "opt_approach_ratio",
+            "real_approach_ratio",
+        ):
+            assert runs[name]["metrics"][key] is not None and math.isfinite(
+                runs[name]["metrics"][key]
+            ), (name, key)
         fast, loose, sharp = (w in name for w in ("fast", "loose", "sharp"))
         assert m[name]["A_track"] == params["A_track_fast" if fast else "A_track_slow"]
         assert m[name]["A_x"] == params["A_x_loose" if loose else "A_x_strict"]
@@ -72,7 +83,9 @@ def _check(out, summary, result, params):
     # the claims' measured values: the worst run, recomputed from the files
     for key, est in (("opt", "x_opt"), ("real", "x")):
         from_files = [_ratio_from_file(xr.open_dataset(out / f"{n}.nc"), est) for n in RUNS]
-        assert c[f"{key}-approaches-nominal"]["measured"] == pytest.approx(max(from_files), rel=1e-9)
+        assert c[f"{key}-approaches-nominal"]["measured"] == pytest.approx(
+            max(from_files), rel=1e-9
+        )
     per_run = []
     for n in RUNS:
         g = xr.open_dataset(out / f"{n}.nc")["grad_norm"].values
@@ -122,9 +135,27 @@ def test_netcdf_contract(quick):
     out, _, _, _ = quick
     for name in RUNS:
         ds = xr.open_dataset(out / f"{name}.nc")
-        for var in ("x_ref", "x_opt", "x", "u", "xd2_des", "xd2_def", "xd2_real", "grad_norm",
-                    "constraint_residual", "cost", "sigma_changes", "eig_min", "eig_max", "jtj_eig_min",
-                    "jtj_eig_max", "stagnation_floor", "reference_cost", "cost_gap", "position_distance"):
+        for var in (
+            "x_ref",
+            "x_opt",
+            "x",
+            "u",
+            "xd2_des",
+            "xd2_def",
+            "xd2_real",
+            "grad_norm",
+            "constraint_residual",
+            "cost",
+            "sigma_changes",
+            "eig_min",
+            "eig_max",
+            "jtj_eig_min",
+            "jtj_eig_max",
+            "stagnation_floor",
+            "reference_cost",
+            "cost_gap",
+            "position_distance",
+        ):
             assert var in ds and "units" in ds[var].attrs, (name, var)
         for coord in ("t", "horizon", "iteration", "node"):
             assert "units" in ds[coord].attrs
@@ -134,19 +165,35 @@ def test_netcdf_contract(quick):
         assert (ds["grad_norm"].values[:, 0] > 0).all()
 
 
-@pytest.mark.parametrize("setting, words", [
-    ("horizon=0", "horizon=0"), ("n_iter=0", "n_iter=0"), ("n_iter=-5", "n_iter=-5"), ("A_opt=nan", "A_opt=nan"),
-    ("A_x_loose=inf", "A_x_loose=inf"), ("alpha_x_soft=0.5", "alpha_x_soft=0.5"), ("W=-1", "W=-1"),
-    ("alpha_T=0.5", "alpha_T=0.5"), ("t_end=0.001", "t_end=0.001"), ("A_track_fast=abc", "A_track_fast='abc'"),
-])
+@pytest.mark.parametrize(
+    "setting, words",
+    [
+        ("horizon=0", "horizon=0"),
+        ("n_iter=0", "n_iter=0"),
+        ("n_iter=-5", "n_iter=-5"),
+        ("A_opt=nan", "A_opt=nan"),
+        ("A_x_loose=inf", "A_x_loose=inf"),
+        ("alpha_x_soft=0.5", "alpha_x_soft=0.5"),
+        ("W=-1", "W=-1"),
+        ("alpha_T=0.5", "alpha_T=0.5"),
+        ("t_end=0.001", "t_end=0.001"),
+        ("A_track_fast=abc", "A_track_fast='abc'"),
+    ],
+)
 def test_bad_input_exit_2(setting, words, tmp_path):
     """`banach run duffing-fpi-rhc --set ...`: a one-line message naming the key and value, exit 2, nothing written."""
     from banach.cli import cli
 
     args = [a for kv in setting.split(" ") for a in ("--set", kv)]
-    r = CliRunner().invoke(cli, ["run", EXPERIMENT.name, *args, "--out", str(tmp_path / "o")], catch_exceptions=False)
+    r = CliRunner().invoke(
+        cli, ["run", EXPERIMENT.name, *args, "--out", str(tmp_path / "o")], catch_exceptions=False
+    )
     assert r.exit_code == 2, (r.stdout, r.stderr)
-    assert r.stderr.startswith("banach: error: ") and words in r.stderr and len(r.stderr.splitlines()) == 1
+    assert (
+        r.stderr.startswith("banach: error: ")
+        and words in r.stderr
+        and len(r.stderr.splitlines()) == 1
+    )
     assert not (tmp_path / "o").exists()
 
 

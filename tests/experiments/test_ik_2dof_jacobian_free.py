@@ -21,8 +21,13 @@ from banach.experiments.ik_2dof_jacobian_free import EXPERIMENT, RUNS, nominal
 from banach.results import write_experiment
 
 EXPECTED_TO_HOLD = ("smoothing-bounds-joint-step", "more-inner-steps-lower-median-error")
-REPORTED = ("frac_err_gt_1cm", "crit_dist_of_failures_median", "sigma_changes_max",
-            "sigma_changes_mean", "pos_err_median")
+REPORTED = (
+    "frac_err_gt_1cm",
+    "crit_dist_of_failures_median",
+    "sigma_changes_max",
+    "sigma_changes_mean",
+    "pos_err_median",
+)
 
 
 def _run(tmp_path_factory, quick):
@@ -72,11 +77,18 @@ def _check(out, summary, result, params):
     assert m["L1.0-jacobian"]["sigma_changes_max"] == 0
     c = next(c for c in summary["claims"] if c["id"] == "more-inner-steps-lower-median-error")
     assert c["measured"] == pytest.approx(
-        m["L0.5-smooth-200"]["pos_err_median"] / m["L0.5-smooth"]["pos_err_median"], rel=1e-12)
+        m["L0.5-smooth-200"]["pos_err_median"] / m["L0.5-smooth"]["pos_err_median"], rel=1e-12
+    )
     for fig in summary["figures"]:
         assert (out / fig["file"]).stat().st_size > 0
     assert {f["thesis_figure"] for f in summary["figures"]} >= {
-        "4.11", "4.12", "4.13", "4.14", "4.15", "4.16"}
+        "4.11",
+        "4.12",
+        "4.13",
+        "4.14",
+        "4.15",
+        "4.16",
+    }
 
 
 def test_quick_run_computes_every_claim(quick):
@@ -90,8 +102,19 @@ def test_netcdf_contract(quick):
     out, _, _ = quick
     for name in ("L1.0-raw", "L0.5-smooth-200", "L1.0-jacobian"):
         ds = xr.open_dataset(out / f"{name}.nc")
-        for var in ("q", "q_nominal", "x_nom", "x", "pos_err", "ori_err", "joint_step",
-                    "inner_iterations", "sigma_changes", "rotation_angle", "critical_distance"):
+        for var in (
+            "q",
+            "q_nominal",
+            "x_nom",
+            "x",
+            "pos_err",
+            "ori_err",
+            "joint_step",
+            "inner_iterations",
+            "sigma_changes",
+            "rotation_angle",
+            "critical_distance",
+        ):
             assert var in ds, (name, var)
         for v in list(ds.data_vars) + list(ds.coords):
             assert "units" in ds[v].attrs, (name, v)

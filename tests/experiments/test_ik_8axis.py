@@ -21,8 +21,11 @@ from banach.experiments.base import BadInput, NullProgress
 from banach.experiments.ik_8axis import EXPERIMENT, RUNS
 from banach.results import write_experiment
 
-EXPECTED_TO_HOLD = ("initial-error-relaxes", "pose-half-degrades-orientation",
-                    "small-W-blocks-q7-q8")
+EXPECTED_TO_HOLD = (
+    "initial-error-relaxes",
+    "pose-half-degrades-orientation",
+    "small-W-blocks-q7-q8",
+)
 
 
 def _run(tmp_path_factory, quick):
@@ -59,17 +62,28 @@ def _check(out, summary, result):
     m = {k: r.metrics for k, r in result.runs.items()}
     c = next(c for c in summary["claims"] if c["id"] == "initial-error-relaxes")
     assert c["measured"] == pytest.approx(
-        m["identity"]["pos_err_at_s_relax"] / m["identity"]["pos_err_s0"], rel=1e-12)
+        m["identity"]["pos_err_at_s_relax"] / m["identity"]["pos_err_s0"], rel=1e-12
+    )
     q_i, q_b = result.extra["raw"]["identity"]["q"], result.extra["raw"]["block-q7q8"]["q"]
     c = next(c for c in summary["claims"] if c["id"] == "small-W-blocks-q7-q8")
     assert c["measured"] == pytest.approx(
-        np.max(np.ptp(q_b[:, 6:8], axis=0) / np.ptp(q_i[:, 6:8], axis=0)), rel=1e-12)
+        np.max(np.ptp(q_b[:, 6:8], axis=0) / np.ptp(q_i[:, 6:8], axis=0)), rel=1e-12
+    )
     # the nominal moves q1 only, so X3 of the nominal tool point is constant
     x_nom = result.extra["x_nom"]
     assert np.ptp(x_nom[:, 11]) < 1e-12
     for fig in summary["figures"]:
         assert (out / fig["file"]).stat().st_size > 0
-    assert {f["thesis_figure"] for f in summary["figures"]} >= {"4.3", "4.4", "4.5", "4.6", "4.7", "4.8", "4.9", "4.10"}
+    assert {f["thesis_figure"] for f in summary["figures"]} >= {
+        "4.3",
+        "4.4",
+        "4.5",
+        "4.6",
+        "4.7",
+        "4.8",
+        "4.9",
+        "4.10",
+    }
 
 
 def test_quick_run_computes_every_claim(quick):
@@ -82,8 +96,18 @@ def test_quick_run_computes_every_claim(quick):
 def test_netcdf_contract(quick):
     out, _, _ = quick
     ds = xr.open_dataset(out / "identity.nc")
-    for var in ("q", "q_nominal", "x_nom", "x", "pos_err", "ori_err", "joint_step",
-                "inner_iterations", "sigma_changes", "rotation_angle"):
+    for var in (
+        "q",
+        "q_nominal",
+        "x_nom",
+        "x",
+        "pos_err",
+        "ori_err",
+        "joint_step",
+        "inner_iterations",
+        "sigma_changes",
+        "rotation_angle",
+    ):
         assert var in ds, var
     for name in list(ds.data_vars) + list(ds.coords):
         assert "units" in ds[name].attrs, name
@@ -107,9 +131,24 @@ def test_cli_through_extra_experiments(tmp_path):
     """The registry route of the brief: BANACH_EXTRA_EXPERIMENTS + `banach run --quick`
     (here with a bad --set, which must exit 2 with a message, not run)."""
     env = dict(os.environ, BANACH_EXTRA_EXPERIMENTS="banach.experiments.ik_8axis")
-    r = subprocess.run([sys.executable, "-m", "banach", "run", "ik-8axis", "--quick", "--out",
-                        str(tmp_path / "o"), "--set", "R_a=0.5"], check=False, env=env, capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "banach",
+            "run",
+            "ik-8axis",
+            "--quick",
+            "--out",
+            str(tmp_path / "o"),
+            "--set",
+            "R_a=0.5",
+        ],
+        check=False,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2, r.stderr
     assert "R_a" in r.stderr + r.stdout
 

@@ -38,8 +38,11 @@ from banach.kinematics import panda
 from banach.results import write_experiment
 
 #: the claims that the issue states as facts (asserted to hold); the rest are reported
-ASSERTED = ("open-loop-misses-by-model-error", "pinv-step-grows-near-singularity",
-            "fpt-inner-steps-bounded")
+ASSERTED = (
+    "open-loop-misses-by-model-error",
+    "pinv-step-grows-near-singularity",
+    "fpt-inner-steps-bounded",
+)
 
 
 def _run(tmp_path_factory, quick):
@@ -77,13 +80,28 @@ def _check(out, summary, result, params, arms):
         for cid in (f"fpt-jt-failure-mismatch-{a}", f"adaptive-at-failure-mismatch-{a}"):
             c = claims[cid]
             assert (c["measured"] is not None) or c["note"], c
-    ds = {(a, sv, lp): xr.open_dataset(out / f"{a}-{sv}-{lp}.nc")
-          for a in arms for sv in SOLVERS for lp in LOOPS}
+    ds = {
+        (a, sv, lp): xr.open_dataset(out / f"{a}-{sv}-{lp}.nc")
+        for a in arms
+        for sv in SOLVERS
+        for lp in LOOPS
+    }
     for d in ds.values():
         for name in list(d.data_vars) + list(d.coords):
             assert "units" in d[name].attrs, name
-        for var in ("q", "x_nom", "x", "pos_err", "ori_err", "joint_step", "inner_iterations",
-                    "sigma_changes", "rotation_angle", "sigma_min", "model_err"):
+        for var in (
+            "q",
+            "x_nom",
+            "x",
+            "pos_err",
+            "ori_err",
+            "joint_step",
+            "inner_iterations",
+            "sigma_changes",
+            "rotation_angle",
+            "sigma_min",
+            "model_err",
+        ):
             assert var in d, var
             assert np.all(np.isfinite(d[var].values)), var
         assert d["x"].dims == ("s", "row") and d.sizes["row"] == 12
@@ -95,8 +113,12 @@ def _check(out, summary, result, params, arms):
             worst = max(worst, r, 1 / r)
     assert claims["open-loop-misses-by-model-error"]["measured"] == pytest.approx(worst, rel=1e-9)
     ratios = []
-    singular = [a for a in arms if result.extra["paths"][a]["sigma_min_q_b"]
-                < 1e-3 * result.extra["paths"][a]["sigma_min_q_a"]]
+    singular = [
+        a
+        for a in arms
+        if result.extra["paths"][a]["sigma_min_q_b"]
+        < 1e-3 * result.extra["paths"][a]["sigma_min_q_a"]
+    ]
     assert "panda" in singular
     for a in singular:
         d = ds[a, "pinv", "open"]
@@ -104,15 +126,21 @@ def _check(out, summary, result, params, arms):
         k = max(1, math.ceil(0.1 * sig.size))
         near = np.argsort(sig)[:k]
         ratios.append(step[near].max() / np.median(step))
-    assert claims["pinv-step-grows-near-singularity"]["measured"] == pytest.approx(min(ratios),
-                                                                                 rel=1e-9)
-    norm = max(float(ds[a, sv, lp]["inner_step_norm_max"].max())
-               for a in arms for sv in FPT_SOLVERS for lp in LOOPS)
+    assert claims["pinv-step-grows-near-singularity"]["measured"] == pytest.approx(
+        min(ratios), rel=1e-9
+    )
+    norm = max(
+        float(ds[a, sv, lp]["inner_step_norm_max"].max())
+        for a in arms
+        for sv in FPT_SOLVERS
+        for lp in LOOPS
+    )
     assert norm <= claims["fpt-inner-steps-bounded"]["measured"] <= step_bound() + 1e-12
     # the pseudo-inverse's open-loop step is far larger than every FPT step near the singularity
     for a in singular:
         assert float(ds[a, "pinv", "open"]["joint_step"][1:].max()) > 10 * max(
-            float(ds[a, sv, "open"]["joint_step"][1:].max()) for sv in FPT_SOLVERS)
+            float(ds[a, sv, "open"]["joint_step"][1:].max()) for sv in FPT_SOLVERS
+        )
     # closed loop with LM removes the model error (to 1e-4 of it) in the second half
     for a in arms:
         d = ds[a, "lm", "closed"]
@@ -197,9 +225,19 @@ def _cli(tmp_path, *sets):
     return CliRunner().invoke(cli, args, catch_exceptions=False)
 
 
-@pytest.mark.parametrize("case", [
-    "malformed", "unsupported", "not-serial", "missing-file", "q_end", "F_pose", "W_joint", "R_a",
-])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "malformed",
+        "unsupported",
+        "not-serial",
+        "missing-file",
+        "q_end",
+        "F_pose",
+        "W_joint",
+        "R_a",
+    ],
+)
 def test_bad_input_exit_2(tmp_path, case):
     f = tmp_path / "robot.urdf"
     if case == "malformed":
@@ -232,9 +270,24 @@ def test_bad_input_exit_2(tmp_path, case):
 
 def test_bad_input_through_the_real_command_line(tmp_path):
     """The console script itself (a subprocess): a wrong-shape target exits 2, one line."""
-    r = subprocess.run([sys.executable, "-m", "banach", "run", "ik-compare", "--quick", "--out",
-                        str(tmp_path / "o"), "--set", "q_start=1,2,3"], check=False,
-                       capture_output=True, text=True, env=dict(os.environ))
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "banach",
+            "run",
+            "ik-compare",
+            "--quick",
+            "--out",
+            str(tmp_path / "o"),
+            "--set",
+            "q_start=1,2,3",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ),
+    )
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "q_start" in r.stderr
 

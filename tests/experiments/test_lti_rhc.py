@@ -18,9 +18,13 @@ from banach.experiments.base import NullProgress
 from banach.results import write_experiment
 
 #: claims the issue's probes found reachable with the thesis's parameters
-EXPECTED_TO_HOLD = ("adaptive-beats-classic-under", "adaptive-beats-classic-over",
-                    "classic-error-grows-within-horizon-under",
-                    "classic-error-grows-within-horizon-over", "rfpt-robust-to-Kc-Ac")
+EXPECTED_TO_HOLD = (
+    "adaptive-beats-classic-under",
+    "adaptive-beats-classic-over",
+    "classic-error-grows-within-horizon-under",
+    "classic-error-grows-within-horizon-over",
+    "rfpt-robust-to-Kc-Ac",
+)
 
 
 def _run(tmp_path_factory, quick):
@@ -40,8 +44,14 @@ def quick(tmp_path_factory):
 def _check(out, summary, result):
     assert summary["experiment"] == "lti-rhc"
     runs = summary["runs"]
-    for name in ("classic-under", "adaptive-under", "classic-over", "adaptive-over",
-                 "adaptive-under-Kc1e2", "adaptive-under-Kc1e3"):
+    for name in (
+        "classic-under",
+        "adaptive-under",
+        "classic-over",
+        "adaptive-over",
+        "adaptive-under-Kc1e2",
+        "adaptive-under-Kc1e3",
+    ):
         assert runs[name]["status"] == "ok"
         assert (out / f"{name}.nc").exists()
     # every claim was computed
@@ -62,7 +72,13 @@ def _check(out, summary, result):
         assert r["solver_constraint_residual_max"] < 1e-12, name
     for fig in summary["figures"]:
         assert (out / fig["file"]).stat().st_size > 10_000
-    assert {f["thesis_figure"] for f in summary["figures"]} >= {"2.11", "2.12", "2.13", "2.14", "2.15"}
+    assert {f["thesis_figure"] for f in summary["figures"]} >= {
+        "2.11",
+        "2.12",
+        "2.13",
+        "2.14",
+        "2.15",
+    }
 
 
 def test_quick_run_computes_every_claim(quick):

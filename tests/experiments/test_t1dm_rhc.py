@@ -22,13 +22,27 @@ from banach.integrate import simulate_open_loop
 from banach.models.t1dm import STATE_NAMES, T1DM, Meals
 from banach.results import write_experiment
 
-RUNS = ("scenario1", "scenario2", "scenario1-unannounced", "scenario2-unannounced",
-        "scenario1-long", "scenario2-long", "scenario1-long-unannounced", "scenario2-long-unannounced",
-        "scenario1-literal", "scenario1-literal-dL")
+RUNS = (
+    "scenario1",
+    "scenario2",
+    "scenario1-unannounced",
+    "scenario2-unannounced",
+    "scenario1-long",
+    "scenario2-long",
+    "scenario1-long-unannounced",
+    "scenario2-long-unannounced",
+    "scenario1-literal",
+    "scenario1-literal-dL",
+)
 #: the issue's asserted claims (long prediction, announced meals); pre-meal 90 ± 10 of scenario 2
 #: does not hold (measured 11.6: the announced controller lowers G to ≈ 78 before each meal)
-ASSERTED = ("scenario1-long-no-hypoglycaemia", "scenario1-long-in-range", "scenario1-long-premeal-90",
-            "scenario2-long-no-hypoglycaemia", "scenario2-long-in-range")
+ASSERTED = (
+    "scenario1-long-no-hypoglycaemia",
+    "scenario1-long-in-range",
+    "scenario1-long-premeal-90",
+    "scenario2-long-no-hypoglycaemia",
+    "scenario2-long-in-range",
+)
 
 
 def _run(tmp_path_factory, quick, **overrides):
@@ -61,11 +75,23 @@ def _check(out, summary, result, params):
         # the summary's metrics are the clinical metrics of the file's G and u
         m = run["metrics"]
         ref = clinical.glucose_metrics(ds["G"].values)
-        for key in ("time_in_range_pct", "time_below_70_pct", "mean_G", "sd_G", "lbgi", "hbgi", "gmi_pct"):
+        for key in (
+            "time_in_range_pct",
+            "time_below_70_pct",
+            "mean_G",
+            "sd_G",
+            "lbgi",
+            "hbgi",
+            "gmi_pct",
+        ):
             assert m[key] == pytest.approx(ref[key], rel=1e-12, abs=1e-12), (name, key)
-        assert m["total_insulin_U"] == pytest.approx(ds["u"].values.sum() * params["dt"] / 1000, rel=1e-12)
+        assert m["total_insulin_U"] == pytest.approx(
+            ds["u"].values.sum() * params["dt"] / 1000, rel=1e-12
+        )
         # insulin within its bounds, every horizon solved
-        assert np.all(ds["u"].values >= m["u_min"] - 1e-9) and np.all(ds["u"].values <= m["u_max"] + 1e-9)
+        assert np.all(ds["u"].values >= m["u_min"] - 1e-9) and np.all(
+            ds["u"].values <= m["u_max"] + 1e-9
+        )
         assert m["solver_optimal_fraction"] == 1.0, name
         ds.close()
     claims = {c["id"]: c for c in summary["claims"]}
@@ -89,15 +115,22 @@ def test_quick_run_simulates_the_patient(quick):
     the recorded insulin (explicit Euler, Δt = 1 min): the loop drives the model it says."""
     out, summary, result, params = quick
     ds = xr.open_dataset(out / "scenario2-long.nc")
-    meals = Meals.periodic(params["s2_rate"], params["meal_duration"], params["meal_first"],
-                           params["meal_period"], 3000.0)
+    meals = Meals.periodic(
+        params["s2_rate"],
+        params["meal_duration"],
+        params["meal_first"],
+        params["meal_period"],
+        3000.0,
+    )
     patient = T1DM(meals=meals)
     x0, _ = patient.steady_state(np.asarray(params["G_0"]))
     xs = np.asarray(simulate_open_loop(patient, x0, ds["u"].values[:, None], params["dt"]))
     np.testing.assert_allclose(xs[1:, 4], ds["G"].values, rtol=1e-12)
     # the meal input in the file is d(t) over each step: 5 samples of 10 g/min per meal
     d = ds["d"].values
-    assert d.sum() * params["dt"] == pytest.approx(10.0 * 5 * len(np.arange(60, ds["t"].values[-1], 240)))
+    assert d.sum() * params["dt"] == pytest.approx(
+        10.0 * 5 * len(np.arange(60, ds["t"].values[-1], 240))
+    )
     ds.close()
 
 
@@ -113,7 +146,9 @@ def test_quick_literal_map_and_dl_hypothesis(quick):
     dl_patient = T1DM(V_I_per_kg=0.12 * params["V_I_factor"])
     assert float(dl_patient.resting_glucose(10.0)) == pytest.approx(100.9, abs=0.05)
     assert float(dl_patient.resting_glucose(50.0)) == pytest.approx(75.9, abs=0.05)
-    assert dl["resting_G_at_lower"] == pytest.approx(float(dl_patient.resting_glucose(9.0)), rel=1e-12)
+    assert dl["resting_G_at_lower"] == pytest.approx(
+        float(dl_patient.resting_glucose(9.0)), rel=1e-12
+    )
 
 
 def test_quick_cohort(quick):
@@ -125,7 +160,9 @@ def test_quick_cohort(quick):
         v = np.asarray(data["metrics"][name], dtype=float)
         assert s["median"] == pytest.approx(np.median(v), rel=1e-12)
         assert s["p5"] <= s["median"] <= s["p95"]
-        assert s["worst"] == pytest.approx(v.min() if name in ("time_in_range_pct", "min_G") else v.max())
+        assert s["worst"] == pytest.approx(
+            v.min() if name in ("time_in_range_pct", "min_G") else v.max()
+        )
     # the factors are the documented log-uniform draw
     exp = get("t1dm-rhc")
     f = exp.cohort_factors(8, 3)
@@ -145,7 +182,9 @@ def test_cohort_batch_equals_a_single_run(quick):
     factors = exp.cohort_factors(8, 3)
     factors[0] = 1.0
     block, data = exp._cohort_with_factors(params, 600.0, factors)
-    np.testing.assert_allclose(data["G"][0], result.runs["scenario1-long"].data["G"].values, rtol=1e-9)
+    np.testing.assert_allclose(
+        data["G"][0], result.runs["scenario1-long"].data["G"].values, rtol=1e-9
+    )
     np.testing.assert_allclose(data["G"][1:], result.extra["cohort"]["G"][1:], rtol=1e-12)
 
 
@@ -162,8 +201,12 @@ def test_cohort_runs_do_not_depend_on_chunks_or_threads():
     x0, u_ss = exp._start(p, loop.plant)
     y = jnp.full((3 * loop.M + loop.problem.horizon + 3, 1), 90.0)
     factors = exp.cohort_factors(5, 4)
-    runs = [cohort_runs(loop, factors, x0, y, 3, float(np.clip(u_ss, *bounds)), chunk=chunk, workers=workers)
-            for chunk, workers in ((2, 1), (2, 2), (5, 1))]
+    runs = [
+        cohort_runs(
+            loop, factors, x0, y, 3, float(np.clip(u_ss, *bounds)), chunk=chunk, workers=workers
+        )
+        for chunk, workers in ((2, 1), (2, 2), (5, 1))
+    ]
     for a, b, c in zip(*runs):
         assert a.shape[0] == 5
         np.testing.assert_array_equal(a, b)
@@ -172,7 +215,9 @@ def test_cohort_runs_do_not_depend_on_chunks_or_threads():
     # the cohort solver's 18 x 18 Cholesky stays unsplit up to 103 patients per call
     # (ceil(2e5 / (18³ / 3))); a larger chunk is refused before anything runs
     with pytest.raises(ValueError, match="chunk=104 exceeds 103"):
-        cohort_runs(loop, exp.cohort_factors(120, 4), x0, y, 3, float(np.clip(u_ss, *bounds)), chunk=104)
+        cohort_runs(
+            loop, exp.cohort_factors(120, 4), x0, y, 3, float(np.clip(u_ss, *bounds)), chunk=104
+        )
 
 
 def _cohort_horizon(announced=True):
@@ -188,7 +233,11 @@ def _cohort_horizon(announced=True):
     x0, _ = exp._start(p, loop.plant)
     x = np.asarray(x0).copy()
     x[:2], x[4] = (30.0, 20.0), 130.0
-    return loop, P, HorizonContext(jnp.asarray(50.0), jnp.asarray(x), jnp.full((P.horizon + 1, 1), 90.0))
+    return (
+        loop,
+        P,
+        HorizonContext(jnp.asarray(50.0), jnp.asarray(x), jnp.full((P.horizon + 1, 1), 90.0)),
+    )
 
 
 @pytest.mark.parametrize("announced", [True, False])
@@ -221,13 +270,17 @@ def test_structured_derivatives_are_exact(announced):
     np.testing.assert_allclose(H, H_ad, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(H_ad))))
     h = 1e-4
     grad = jax.jit(lambda w: D.value_grad_hessian(P, ctx, w)[1])
-    H_fd = np.stack([(grad(v.at[i].add(h)) - grad(v.at[i].add(-h))) / (2 * h) for i in range(P.n_controls)])
+    H_fd = np.stack(
+        [(grad(v.at[i].add(h)) - grad(v.at[i].add(-h))) / (2 * h) for i in range(P.n_controls)]
+    )
     np.testing.assert_allclose(H_fd, H, rtol=0, atol=1e-6 * float(jnp.max(jnp.abs(H))))
     n = 4
     xs = ctx.x0 * jnp.asarray(np.random.default_rng(2).uniform(0.9, 1.1, (n, 7)))
     t0 = jnp.asarray([0.0, 50.0, 57.0, 300.0])
     vs = v * jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.5, (n, P.n_controls)))
-    batched = jax.jit(jax.vmap(lambda w, x, t: D.value_grad_hessian(P, HorizonContext(t, x, ctx.y_nom), w)))(vs, xs, t0)
+    batched = jax.jit(
+        jax.vmap(lambda w, x, t: D.value_grad_hessian(P, HorizonContext(t, x, ctx.y_nom), w))
+    )(vs, xs, t0)
     for i in range(n):
         one = D.value_grad_hessian(P, HorizonContext(t0[i], xs[i], ctx.y_nom), vs[i])
         for a, b in zip(batched, one):
@@ -235,9 +288,17 @@ def test_structured_derivatives_are_exact(announced):
     # a batched problem (a controller model per element, here its p1) takes the plain vmap
     p1s = P.model.p1 * jnp.asarray([0.8, 1.0, 1.2, 1.5])
     per_model = lambda a: eqx.tree_at(lambda q: q.model.p1, P, a)  # noqa: E731
-    batched = jax.jit(jax.vmap(lambda a, w, x, t: D.value_grad_hessian(per_model(a), HorizonContext(t, x, ctx.y_nom), w)))(p1s, vs, xs, t0)
+    batched = jax.jit(
+        jax.vmap(
+            lambda a, w, x, t: D.value_grad_hessian(
+                per_model(a), HorizonContext(t, x, ctx.y_nom), w
+            )
+        )
+    )(p1s, vs, xs, t0)
     for i in range(n):
-        one = D.value_grad_hessian(per_model(p1s[i]), HorizonContext(t0[i], xs[i], ctx.y_nom), vs[i])
+        one = D.value_grad_hessian(
+            per_model(p1s[i]), HorizonContext(t0[i], xs[i], ctx.y_nom), vs[i]
+        )
         for a, b in zip(batched, one):
             np.testing.assert_allclose(a[i], b, rtol=1e-13, atol=1e-13 * float(jnp.max(jnp.abs(b))))
 
@@ -264,17 +325,24 @@ def test_cohort_loop_is_the_same_controller():
     np.testing.assert_allclose(np.asarray(xb)[..., 4], np.asarray(xa)[..., 4], rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("key, value, text", [
-    ("dt", "-1", "parameter dt=-1"),
-    ("s1_u_bias", "0", "parameter s1_u_bias=0"),
-    ("cohort", "-3", "parameter cohort=-3"),
-    ("cohort", "100000", "parameter cohort=100000"),
-    ("meals", '[{"start": 60, "duration": -5, "rate": 5}]', "meal 0"),
-    ("meals", '[{"start": 60, "duration": 5, "rate": -5}]', "meal 0"),
-    ("meals", '[{"start": 60, "length": 5, "rate": 5}]', "exactly the keys start, duration, rate"),
-    ("meals", "[1, 2]", "exactly the keys"),
-    ("meals", "not json", "not JSON"),
-])
+@pytest.mark.parametrize(
+    "key, value, text",
+    [
+        ("dt", "-1", "parameter dt=-1"),
+        ("s1_u_bias", "0", "parameter s1_u_bias=0"),
+        ("cohort", "-3", "parameter cohort=-3"),
+        ("cohort", "100000", "parameter cohort=100000"),
+        ("meals", '[{"start": 60, "duration": -5, "rate": 5}]', "meal 0"),
+        ("meals", '[{"start": 60, "duration": 5, "rate": -5}]', "meal 0"),
+        (
+            "meals",
+            '[{"start": 60, "length": 5, "rate": 5}]',
+            "exactly the keys start, duration, rate",
+        ),
+        ("meals", "[1, 2]", "exactly the keys"),
+        ("meals", "not json", "not JSON"),
+    ],
+)
 def test_bad_input(key, value, text, tmp_path, capsys):
     with pytest.raises(BadInput, match=text.replace("[", r"\[").replace("(", r"\(")):
         get("t1dm-rhc").resolve({key: value})
@@ -285,9 +353,14 @@ def test_bad_input(key, value, text, tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("args, text", [(["--cohort", "0"], "--cohort 0: the cohort size must be a positive integer"),
-                                        (["--cohort", "-2"], "parameter cohort=-2"),
-                                        (["--cohort", "two"], "parameter cohort='two'")])
+@pytest.mark.parametrize(
+    "args, text",
+    [
+        (["--cohort", "0"], "--cohort 0: the cohort size must be a positive integer"),
+        (["--cohort", "-2"], "parameter cohort=-2"),
+        (["--cohort", "two"], "parameter cohort='two'"),
+    ],
+)
 def test_bad_cohort_option(args, text, tmp_path, capsys):
     out = tmp_path / "never"
     assert main(["run", "t1dm-rhc", *args, "--out", str(out)]) == 2
@@ -298,8 +371,13 @@ def test_bad_cohort_option(args, text, tmp_path, capsys):
 
 def test_user_meals_replace_the_schedule():
     exp = get("t1dm-rhc")
-    p = exp.resolve({"meals": json.dumps([{"start": 30, "duration": 10, "rate": 2},
-                                          {"start": 35, "duration": 10, "rate": 1}])})
+    p = exp.resolve(
+        {
+            "meals": json.dumps(
+                [{"start": 30, "duration": 10, "rate": 2}, {"start": 35, "duration": 10, "rate": 1}]
+            )
+        }
+    )
     plant = exp._patient(p, 1)
     d = [float(plant.meals(t)) for t in (29.0, 30.0, 36.0, 40.0, 44.9, 45.0)]
     assert d == [0.0, 2.0, 3.0, 1.0, 1.0, 0.0]  # half-open windows, overlapping meals add up

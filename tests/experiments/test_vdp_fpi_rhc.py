@@ -22,8 +22,13 @@ from banach.results import write_experiment
 
 RUNS = ("aopt-1e-5", "aopt-1e-2", "aopt-1e-2-nonadaptive", "aopt-1e-2-model-derivative")
 #: reached with the thesis's parameters (quick and full mode)
-EXPECTED_TO_HOLD = ("aopt-1e-2-reaches-stagnation-floor", "aopt-1e-5-barely-moves", "jtj-ill-conditioned",
-                    "adaptive-beats-nonadaptive", "aopt-1e-2-x-opt-within-A_x")
+EXPECTED_TO_HOLD = (
+    "aopt-1e-2-reaches-stagnation-floor",
+    "aopt-1e-5-barely-moves",
+    "jtj-ill-conditioned",
+    "adaptive-beats-nonadaptive",
+    "aopt-1e-2-x-opt-within-A_x",
+)
 #: computed, but not reached (the thesis's 15 -> 0.13 needs errors the A_opt = -1e-2 iteration diverges on)
 MEASURED_ONLY = ("aopt-1e-2-reduces-5x-more-than-1e-5",)
 
@@ -65,16 +70,27 @@ def _check(out, summary, result):
     m = {k: r.metrics for k, r in result.runs.items()}
     c = {c["id"]: c for c in summary["claims"]}
     assert c["adaptive-beats-nonadaptive"]["measured"] == pytest.approx(
-        m["aopt-1e-2-nonadaptive"]["opt_tracking_rms"] / m["aopt-1e-2"]["opt_tracking_rms"], rel=1e-12)
+        m["aopt-1e-2-nonadaptive"]["opt_tracking_rms"] / m["aopt-1e-2"]["opt_tracking_rms"],
+        rel=1e-12,
+    )
     assert c["aopt-1e-2-reduces-5x-more-than-1e-5"]["measured"] == pytest.approx(
-        m["aopt-1e-2"]["grad_reduction"] / m["aopt-1e-5"]["grad_reduction"], rel=1e-12)
+        m["aopt-1e-2"]["grad_reduction"] / m["aopt-1e-5"]["grad_reduction"], rel=1e-12
+    )
     # x_opt's distance from the nominal is reported with the residual and the optimum's distance
     note = c["aopt-1e-2-x-opt-within-A_x"]["note"]
     assert "constraint residual" in note and "infeasible" in note and "reference optimum" in note
     # every metric of issue 4, for every run
     for name in RUNS:
-        for key in ("grad_norm_first", "grad_norm_last", "stagnation_floor", "constraint_residual_max",
-                    "tracking_rms", "opt_tracking_rms", "nominal_opt_max", "cost_gap_vs_reference"):
+        for key in (
+            "grad_norm_first",
+            "grad_norm_last",
+            "stagnation_floor",
+            "constraint_residual_max",
+            "tracking_rms",
+            "opt_tracking_rms",
+            "nominal_opt_max",
+            "cost_gap_vs_reference",
+        ):
             assert runs[name]["metrics"][key] is not None, (name, key)
     # the reference solver reached the feasible optimum of every horizon
     for name in RUNS[:3]:
@@ -96,24 +112,54 @@ def test_netcdf_contract(quick):
     out, _, _ = quick
     for name in RUNS:
         ds = xr.open_dataset(out / f"{name}.nc")
-        for var in ("x_ref", "x_opt", "x", "u", "xd2_des", "xd2_def", "xd2_real", "grad_norm",
-                    "constraint_residual", "cost", "sigma_changes", "eig_min", "eig_max", "jtj_eig_min",
-                    "jtj_eig_max", "stagnation_floor", "reference_cost", "cost_gap", "position_distance"):
+        for var in (
+            "x_ref",
+            "x_opt",
+            "x",
+            "u",
+            "xd2_des",
+            "xd2_def",
+            "xd2_real",
+            "grad_norm",
+            "constraint_residual",
+            "cost",
+            "sigma_changes",
+            "eig_min",
+            "eig_max",
+            "jtj_eig_min",
+            "jtj_eig_max",
+            "stagnation_floor",
+            "reference_cost",
+            "cost_gap",
+            "position_distance",
+        ):
             assert var in ds and "units" in ds[var].attrs, (name, var)
         for coord in ("t", "horizon", "iteration", "node"):
             assert "units" in ds[coord].attrs
         assert ds["t"].attrs["units"] == "s" and ds["x"].attrs["units"] == "m"
         assert ds.sizes["iteration"] == 101
         for var in ds.data_vars:
-            assert not np.isnan(ds[var].values).any(), (name, var)  # no NaN, also after a divergence
+            assert not np.isnan(ds[var].values).any(), (
+                name,
+                var,
+            )  # no NaN, also after a divergence
         assert (ds["grad_norm"].values[:, 0] > 0).all()
 
 
-@pytest.mark.parametrize("setting, words", [
-    ("horizon=0", "horizon=0"), ("n_iter=0", "n_iter=0"), ("A_opt=nan", "A_opt=nan"),
-    ("A_opt=0", "A_opt=0.0"), ("t_end=0.001", "t_end=0.001"), ("alpha_x=abc", "alpha_x='abc'"),
-    ("tol=-1", "tol=-1"), ("init=warm", "init='warm'"), ("cost_eps=0 alpha_x=1.5", "cost_eps=0.0"),
-])
+@pytest.mark.parametrize(
+    "setting, words",
+    [
+        ("horizon=0", "horizon=0"),
+        ("n_iter=0", "n_iter=0"),
+        ("A_opt=nan", "A_opt=nan"),
+        ("A_opt=0", "A_opt=0.0"),
+        ("t_end=0.001", "t_end=0.001"),
+        ("alpha_x=abc", "alpha_x='abc'"),
+        ("tol=-1", "tol=-1"),
+        ("init=warm", "init='warm'"),
+        ("cost_eps=0 alpha_x=1.5", "cost_eps=0.0"),
+    ],
+)
 def test_bad_input_exit_2(setting, words, tmp_path, monkeypatch):
     from banach import experiments
     from banach.cli import cli
@@ -122,12 +168,19 @@ def test_bad_input_exit_2(setting, words, tmp_path, monkeypatch):
     experiments.register(EXPERIMENT)
     try:
         args = [a for kv in setting.split(" ") for a in ("--set", kv)]
-        r = CliRunner().invoke(cli, ["run", EXPERIMENT.name, *args, "--out", str(tmp_path / "o")],
-                               catch_exceptions=False)
+        r = CliRunner().invoke(
+            cli,
+            ["run", EXPERIMENT.name, *args, "--out", str(tmp_path / "o")],
+            catch_exceptions=False,
+        )
     finally:
         experiments.unregister(EXPERIMENT.name)
     assert r.exit_code == 2, (r.stdout, r.stderr)
-    assert r.stderr.startswith("banach: error: ") and words in r.stderr and len(r.stderr.splitlines()) == 1
+    assert (
+        r.stderr.startswith("banach: error: ")
+        and words in r.stderr
+        and len(r.stderr.splitlines()) == 1
+    )
     assert not (tmp_path / "o").exists()
 
 

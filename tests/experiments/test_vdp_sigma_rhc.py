@@ -18,12 +18,28 @@ from banach.experiments.base import NullProgress
 from banach.experiments.vdp_sigma_rhc import EXPERIMENT
 from banach.results import write_experiment
 
-RUNS = ("sigma-ax1.01", "sigma-ax1.8", "sigma-ax2", "sigma-ax6", "sigma-ax6-G24", "jt-ax2",
-        "sigma-ax6-model-derivative")
-EXPECTED_TO_HOLD = ("ax6-within-A_x", "ax6-no-sigma-changes", "G24-reduces-grad-more",
-                    "jt-lower-final-grad-than-sigma-ax2", "jt-lower-rms-than-sigma-ax2")
+RUNS = (
+    "sigma-ax1.01",
+    "sigma-ax1.8",
+    "sigma-ax2",
+    "sigma-ax6",
+    "sigma-ax6-G24",
+    "jt-ax2",
+    "sigma-ax6-model-derivative",
+)
+EXPECTED_TO_HOLD = (
+    "ax6-within-A_x",
+    "ax6-no-sigma-changes",
+    "G24-reduces-grad-more",
+    "jt-lower-final-grad-than-sigma-ax2",
+    "jt-lower-rms-than-sigma-ax2",
+)
 #: computed, not reached: x_opt stays below A_x, where a smaller alpha_x pulls harder
-MEASURED_ONLY = ("max-deviation-nonincreasing-in-alpha", "ax-below-6-exceed-A_x", "G24-per-component-rms-not-larger")
+MEASURED_ONLY = (
+    "max-deviation-nonincreasing-in-alpha",
+    "ax-below-6-exceed-A_x",
+    "G24-per-component-rms-not-larger",
+)
 
 
 def _run(tmp_path_factory, quick):
@@ -56,7 +72,8 @@ def _check(out, summary, result):
     m = {k: r.metrics for k, r in result.runs.items()}
     c = {c["id"]: c for c in summary["claims"]}
     assert c["jt-lower-rms-than-sigma-ax2"]["measured"] == pytest.approx(
-        m["sigma-ax2"]["nominal_opt_rms"] / m["jt-ax2"]["nominal_opt_rms"], rel=1e-12)
+        m["sigma-ax2"]["nominal_opt_rms"] / m["jt-ax2"]["nominal_opt_rms"], rel=1e-12
+    )
     assert c["ax6-within-A_x"]["measured"] == m["sigma-ax6"]["nominal_opt_max"]
     # the sigma runs count their sign changes; the J^T run has none by construction
     assert m["jt-ax2"]["sigma_changes_total"] == 0
@@ -80,8 +97,21 @@ def test_netcdf_contract(quick):
     out, _, _ = quick
     for name in RUNS:
         ds = xr.open_dataset(out / f"{name}.nc")
-        for var in ("x_ref", "x_opt", "x", "u", "xd2_des", "xd2_def", "xd2_real", "grad_norm",
-                    "constraint_residual", "cost", "sigma_changes", "eig_min", "eig_max"):
+        for var in (
+            "x_ref",
+            "x_opt",
+            "x",
+            "u",
+            "xd2_des",
+            "xd2_def",
+            "xd2_real",
+            "grad_norm",
+            "constraint_residual",
+            "cost",
+            "sigma_changes",
+            "eig_min",
+            "eig_max",
+        ):
             assert var in ds and "units" in ds[var].attrs, (name, var)
         assert ds.sizes["iteration"] == 13
         assert ds.sizes["node"] == (22 if name.endswith("G24") else 10)

@@ -41,12 +41,24 @@ def extract(results: Path) -> dict:
         if s.get("quick"):
             raise ValueError(f"{summary}: a --quick run; the golden file holds full-mode runs")
         out[s["experiment"]] = {
-            "claims": {c["id"]: {"holds": c["holds"], "measured": c["measured"], "kind": c.get("kind", "thesis")}
-                       for c in s["claims"]},
-            "runs": {name: {"status": r["status"], "diverged_at": r["diverged_at"],
-                            "metrics": {k: v for k, v in sorted(r["metrics"].items())
-                                        if k not in TIMING_METRICS}}
-                     for name, r in s["runs"].items()},
+            "claims": {
+                c["id"]: {
+                    "holds": c["holds"],
+                    "measured": c["measured"],
+                    "kind": c.get("kind", "thesis"),
+                }
+                for c in s["claims"]
+            },
+            "runs": {
+                name: {
+                    "status": r["status"],
+                    "diverged_at": r["diverged_at"],
+                    "metrics": {
+                        k: v for k, v in sorted(r["metrics"].items()) if k not in TIMING_METRICS
+                    },
+                }
+                for name, r in s["runs"].items()
+            },
         }
     return out
 
@@ -66,7 +78,9 @@ def differences(measured: dict, golden: dict) -> list[str]:
     out = []
     for exp in sorted(set(golden) | set(measured)):
         if exp not in measured or exp not in golden:
-            out.append(f"{exp}: {'missing from the run' if exp not in measured else 'not in the golden file'}")
+            out.append(
+                f"{exp}: {'missing from the run' if exp not in measured else 'not in the golden file'}"
+            )
             continue
         m, g = measured[exp], golden[exp]
         for cid in sorted(set(g["claims"]) | set(m["claims"])):
@@ -78,7 +92,9 @@ def differences(measured: dict, golden: dict) -> list[str]:
                 if mc.get(key) != gc.get(key):
                     out.append(f"{exp} claim {cid}: {key} {mc.get(key)!r} (golden {gc.get(key)!r})")
             if not _close(mc["measured"], gc["measured"]):
-                out.append(f"{exp} claim {cid}: measured {mc['measured']!r} (golden {gc['measured']!r})")
+                out.append(
+                    f"{exp} claim {cid}: measured {mc['measured']!r} (golden {gc['measured']!r})"
+                )
         for run in sorted(set(g["runs"]) | set(m["runs"])):
             if run not in m["runs"] or run not in g["runs"]:
                 out.append(f"{exp} run {run}: {'missing' if run not in m['runs'] else 'new'}")
@@ -89,9 +105,13 @@ def differences(measured: dict, golden: dict) -> list[str]:
                     out.append(f"{exp} run {run}: {key} {mr[key]!r} (golden {gr[key]!r})")
             for k in sorted(set(gr["metrics"]) | set(mr["metrics"])):
                 if k not in mr["metrics"] or k not in gr["metrics"]:
-                    out.append(f"{exp} run {run} metric {k}: {'missing' if k not in mr['metrics'] else 'new'}")
+                    out.append(
+                        f"{exp} run {run} metric {k}: {'missing' if k not in mr['metrics'] else 'new'}"
+                    )
                 elif not _close(mr["metrics"][k], gr["metrics"][k]):
-                    out.append(f"{exp} run {run} metric {k}: {mr['metrics'][k]!r} (golden {gr['metrics'][k]!r})")
+                    out.append(
+                        f"{exp} run {run} metric {k}: {mr['metrics'][k]!r} (golden {gr['metrics'][k]!r})"
+                    )
     return out
 
 
@@ -104,8 +124,10 @@ def main(argv: list[str]) -> int:
         print(f"{argv[0]}: no */summary.json", file=sys.stderr)
         return 2
     GOLDEN.write_text(json.dumps(content, indent=1, sort_keys=True) + "\n")
-    print(f"{GOLDEN}: {len(content)} experiments, "
-          f"{sum(len(e['claims']) for e in content.values())} claims")
+    print(
+        f"{GOLDEN}: {len(content)} experiments, "
+        f"{sum(len(e['claims']) for e in content.values())} claims"
+    )
     return 0
 
 

@@ -162,9 +162,16 @@ def test_forward_matches_numpy_reference(name):
     np.testing.assert_array_equal(pose_output(R0, p0), x[1])
 
 
-@pytest.mark.parametrize("types", [("revolute",), ("prismatic",), ("revolute", "prismatic"),
-                                   ("prismatic",) + ("revolute",) * 4 + ("prismatic",),
-                                   ("revolute",) * 9])
+@pytest.mark.parametrize(
+    "types",
+    [
+        ("revolute",),
+        ("prismatic",),
+        ("revolute", "prismatic"),
+        ("prismatic",) + ("revolute",) * 4 + ("prismatic",),
+        ("revolute",) * 9,
+    ],
+)
 def test_forward_kinematics_on_other_structures(types):
     # one joint, a prismatic last joint (its q·ω enters p, not the last origin), a longer
     # chain: against the NumPy product (4.7) and, for the Jacobian, forward-mode autodiff
@@ -172,11 +179,22 @@ def test_forward_kinematics_on_other_structures(types):
     rng = np.random.default_rng(n)
     axes = rng.standard_normal((n, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    chain = SerialChain(axes, rng.standard_normal((n, 3)), rng.standard_normal(3), types,
-                        base_rotation=Rotation.from_rotvec([0.2, -0.4, 0.9]).as_matrix(),
-                        base_position=[0.3, -0.1, 0.2])
-    run = jax.jit(lambda q: (chain.forward(q), chain.joint_points(q), chain.jacobian(q),
-                             chain.jacobian_autodiff(q)))
+    chain = SerialChain(
+        axes,
+        rng.standard_normal((n, 3)),
+        rng.standard_normal(3),
+        types,
+        base_rotation=Rotation.from_rotvec([0.2, -0.4, 0.9]).as_matrix(),
+        base_position=[0.3, -0.1, 0.2],
+    )
+    run = jax.jit(
+        lambda q: (
+            chain.forward(q),
+            chain.joint_points(q),
+            chain.jacobian(q),
+            chain.jacobian_autodiff(q),
+        )
+    )
     for q in rng.uniform(-np.pi, np.pi, (4, n)):
         (R, p), pts, J, J_ad = run(jnp.asarray(q))
         R_ref, p_ref = reference_pose(chain, q)
@@ -257,7 +275,9 @@ def test_ik_chain_kinematics_and_two_functions_agree():
     xs = jax.vmap(chain.output)(q0[None] + jnp.linspace(0.0, 0.05, 20)[:, None])
     lm = ik.LevenbergMarquardt(tol=1e-12)
     qs, rep = lm.track(ik.ChainKinematics(chain), q0, xs, 30)
-    qs2, rep2 = lm.track(ik.Functions(lambda q: chain.output(q), lambda q: chain.jacobian(q)), q0, xs, 30)
+    qs2, rep2 = lm.track(
+        ik.Functions(lambda q: chain.output(q), lambda q: chain.jacobian(q)), q0, xs, 30
+    )
     assert float(jnp.max(rep.residual)) <= 1e-12 and float(jnp.max(rep2.residual)) <= 1e-12
     np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-10)
 
@@ -266,13 +286,18 @@ def test_ik_chain_kinematics_and_two_functions_agree():
 # (SerialChain._kinematics_prefix): the same pose, origins and Jacobian as the joint-by-joint
 # product of _kinematics, up to the association of the 3×3 products
 
-_PREFIX_STRUCTURES = [("revolute",), ("prismatic",), ("revolute", "prismatic"),
-                      ("prismatic", "revolute", "revolute"),
-                      ("prismatic",) + ("revolute",) * 4 + ("prismatic",),
-                      ("revolute",) * 7, ("revolute",) * 9,
-                      # a prismatic joint last in the first group of 7, and first in the second
-                      ("revolute",) * 6 + ("prismatic",) + ("revolute",) * 2,
-                      ("revolute",) * 7 + ("prismatic", "revolute")]
+_PREFIX_STRUCTURES = [
+    ("revolute",),
+    ("prismatic",),
+    ("revolute", "prismatic"),
+    ("prismatic", "revolute", "revolute"),
+    ("prismatic",) + ("revolute",) * 4 + ("prismatic",),
+    ("revolute",) * 7,
+    ("revolute",) * 9,
+    # a prismatic joint last in the first group of 7, and first in the second
+    ("revolute",) * 6 + ("prismatic",) + ("revolute",) * 2,
+    ("revolute",) * 7 + ("prismatic", "revolute"),
+]
 
 
 def _prefix_chains():
@@ -285,10 +310,14 @@ def _prefix_chains():
         axes = rng.standard_normal((n, 3))
         axes /= np.linalg.norm(axes, axis=1, keepdims=True)
         out["-".join(t[0] for t in types)] = SerialChain(
-            axes, rng.standard_normal((n, 3)), rng.standard_normal(3), types,
+            axes,
+            rng.standard_normal((n, 3)),
+            rng.standard_normal(3),
+            types,
             tool_rotation=Rotation.from_rotvec([-0.3, 0.1, 0.6]).as_matrix(),
             base_rotation=Rotation.from_rotvec([0.2, -0.4, 0.9]).as_matrix(),
-            base_position=[0.3, -0.1, 0.2])
+            base_position=[0.3, -0.1, 0.2],
+        )
     return out
 
 
@@ -304,8 +333,9 @@ def _prefix_one(chain, q):
 
 
 _prefix_eval = jax.jit(jax.vmap(_prefix_one, in_axes=(None, 0)))
-_prefix_output = jax.jit(jax.vmap(lambda c, q: c._output_and_jacobian_prefix(q)[0],
-                                  in_axes=(None, 0)))
+_prefix_output = jax.jit(
+    jax.vmap(lambda c, q: c._output_and_jacobian_prefix(q)[0], in_axes=(None, 0))
+)
 
 
 @pytest.mark.parametrize("name", list(PREFIX_CHAINS))
@@ -349,9 +379,12 @@ def test_track_cpu_strategy_equals_the_plain_one():
         q_path = q0[None] + 0.2 * jnp.sin(2 * jnp.pi * s * (1 + jnp.arange(n) / n))
         xs = jax.vmap(chain.output)(q_path)
         for warm in ("previous", "linear"):
-            qa, ra = ik.LevenbergMarquardt(tol=1e-9, execution=ik.Plain()).track(kin, q0, xs, 30, warm_start=warm)
-            qb, rb = ik.LevenbergMarquardt(tol=1e-9, execution=ik.SequentialCPU()).track(kin, q0, xs, 30,
-                                                                                          warm_start=warm)
+            qa, ra = ik.LevenbergMarquardt(tol=1e-9, execution=ik.Plain()).track(
+                kin, q0, xs, 30, warm_start=warm
+            )
+            qb, rb = ik.LevenbergMarquardt(tol=1e-9, execution=ik.SequentialCPU()).track(
+                kin, q0, xs, 30, warm_start=warm
+            )
             assert float(jnp.max(ra.residual)) <= 1e-9 and float(jnp.max(rb.residual)) <= 1e-9
             np.testing.assert_array_equal(np.asarray(ra.iterations), np.asarray(rb.iterations))
             np.testing.assert_allclose(np.asarray(rb.x), np.asarray(ra.x), rtol=0, atol=1e-12)
@@ -585,22 +618,40 @@ def _while_bodies(text):
             cur = comps.setdefault(m.group(1), [])
         elif cur is not None:
             cur.append(line)
-    nbytes = {"f64": 8, "s64": 8, "u64": 8, "f32": 4, "s32": 4, "u32": 4, "pred": 1, "s8": 1, "u8": 1}
+    nbytes = {
+        "f64": 8,
+        "s64": 8,
+        "u64": 8,
+        "f32": 4,
+        "s32": 4,
+        "u32": 4,
+        "pred": 1,
+        "s8": 1,
+        "u8": 1,
+    }
     out = []
     for body in re.findall(r"while\(.*?body=%?([\w.\-]+)", text):
         sizes, kernels = [0], 0
         for line in comps[body]:
             if " = " not in line:
                 continue
-            shape, op = line.split(" = ", 1)[1].split(" ", 1) if " " in line.split(" = ", 1)[1] else ("", "")
+            shape, op = (
+                line.split(" = ", 1)[1].split(" ", 1)
+                if " " in line.split(" = ", 1)[1]
+                else ("", "")
+            )
             kernels += bool(re.match(r"(fusion|custom-call|dot|copy|while|conditional)\(", op))
-            for dt, dims in re.findall(r"\b(f64|s64|u64|f32|s32|u32|pred|s8|u8)\[([\d,]*)\]", shape):
+            for dt, dims in re.findall(
+                r"\b(f64|s64|u64|f32|s32|u32|pred|s8|u8)\[([\d,]*)\]", shape
+            ):
                 sizes.append(int(np.prod([int(d) for d in dims.split(",") if d])) * nbytes[dt])
         out.append((kernels, max(sizes)))
     return out
 
 
-@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU strategy's property is one of XLA:CPU")
+@pytest.mark.skipif(
+    jax.default_backend() != "cpu", reason="the CPU strategy's property is one of XLA:CPU"
+)
 def test_cpu_strategy_keeps_every_busy_loop_body_sequential():
     # XLA:CPU runs a loop body's kernels in sequence when every buffer is <= 512 B or when it has
     # at most 8 kernels; otherwise as a dataflow graph. The CPU strategy's LM track (Panda, J of
@@ -615,7 +666,12 @@ def test_cpu_strategy_keeps_every_busy_loop_body_sequential():
 
     def bodies(execution):
         lm = ik.LevenbergMarquardt(tol=1e-9, execution=execution)
-        text = jax.jit(lambda xs: lm.track(ik.ChainKinematics(chain), q0, xs, 30)[0]).lower(xs).compile().as_text()
+        text = (
+            jax.jit(lambda xs: lm.track(ik.ChainKinematics(chain), q0, xs, 30)[0])
+            .lower(xs)
+            .compile()
+            .as_text()
+        )
         return _while_bodies(text)
 
     cpu = bodies(ik.SequentialCPU())

@@ -44,8 +44,12 @@ class Planar2(eqx.Module):
     def __call__(self, q):
         a = q[0] + self.d1
         b = a + q[1] + self.d2
-        return jnp.array([self.L1 * jnp.cos(a) + self.L2 * jnp.cos(b),
-                          self.L1 * jnp.sin(a) + self.L2 * jnp.sin(b)])
+        return jnp.array(
+            [
+                self.L1 * jnp.cos(a) + self.L2 * jnp.cos(b),
+                self.L1 * jnp.sin(a) + self.L2 * jnp.sin(b),
+            ]
+        )
 
 
 def planar2(L1=1.0, L2=1.0, d1=0.0, d2=0.0):
@@ -76,8 +80,10 @@ def spatial3(axis_angles=None, scale=1.0):
     if axis_angles is not None:
         ex, ey, ez = np.eye(3)
         for i, (a, b, c) in enumerate(axis_angles):
-            O = rodrigues(jnp.asarray(ex), a) @ rodrigues(jnp.asarray(ey), b) @ rodrigues(
-                jnp.asarray(ez), c
+            O = (
+                rodrigues(jnp.asarray(ex), a)
+                @ rodrigues(jnp.asarray(ey), b)
+                @ rodrigues(jnp.asarray(ez), c)
             )
             axes[i] = np.asarray(O @ axes[i])
     shifts = scale * np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.0], [0.8, 0.0, 0.0]])
@@ -126,8 +132,12 @@ def test_baselines_reach_target_and_agree_with_scipy(solver):
     xt = F2(Q_STAR2)
     q, rep = solver.solve(ik.Functions(F2, J2), Q0_2, xt, 200)
     ref = scipy.optimize.least_squares(
-        lambda q: np.asarray(F2(jnp.asarray(q)) - xt), np.asarray(Q0_2), method="lm",
-        xtol=1e-15, ftol=1e-15, gtol=1e-15,
+        lambda q: np.asarray(F2(jnp.asarray(q)) - xt),
+        np.asarray(Q0_2),
+        method="lm",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
     )
     assert float(rep.residual) < 1e-10
     np.testing.assert_allclose(np.asarray(q), ref.x, atol=1e-8)
@@ -142,8 +152,12 @@ def test_baselines_reach_target_and_agree_with_scipy(solver):
     q0 = jnp.array([0.3, -0.2, 0.6])
     q12, rep12 = solver.solve(ik.Functions(F12, J12), q0, xt12, 200)
     ref12 = scipy.optimize.least_squares(
-        lambda q: np.asarray(F12(jnp.asarray(q)) - xt12), np.asarray(q0), method="lm",
-        xtol=1e-15, ftol=1e-15, gtol=1e-15,
+        lambda q: np.asarray(F12(jnp.asarray(q)) - xt12),
+        np.asarray(q0),
+        method="lm",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
     )
     assert float(rep12.residual) < 1e-10
     assert float(rep12.pos_err) < 1e-10 and float(rep12.ori_err) < 1e-10
@@ -156,8 +170,12 @@ def test_baselines_reach_target_and_agree_with_scipy(solver):
     xt3 = F3(q3s)
     _, rep3 = solver.solve(ik.Functions(F3, J3), jnp.array([0.1, 0.5, 0.2]), xt3, 200)
     ref3 = scipy.optimize.least_squares(
-        lambda q: np.asarray(F3(jnp.asarray(q)) - xt3), np.array([0.1, 0.5, 0.2]), method="trf",
-        xtol=1e-15, ftol=1e-15, gtol=1e-15,
+        lambda q: np.asarray(F3(jnp.asarray(q)) - xt3),
+        np.array([0.1, 0.5, 0.2]),
+        method="trf",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
     )
     assert float(rep3.residual) < 1e-10
     assert np.linalg.norm(ref3.fun) < 1e-10
@@ -170,7 +188,9 @@ def test_lm_tolerance_stops_early_and_never_increases_residual():
     assert float(rep.residual) <= 1e-10
     assert int(rep.iterations) < 30  # measured: a handful
     # monotone residual: the first k iterations for k = 0…15 (n_iter is an array: one compile)
-    res = [float(lm.solve(ik.Functions(F12, J12), jnp.zeros(3), xt, k)[1].residual) for k in range(16)]
+    res = [
+        float(lm.solve(ik.Functions(F12, J12), jnp.zeros(3), xt, k)[1].residual) for k in range(16)
+    ]
     assert all(b <= a for a, b in itertools.pairwise(res))
 
 
@@ -184,7 +204,11 @@ def test_fpt_jt_spec_notes_31_and_suggest_A():
     xt = F2(Q_STAR2)
 
     def final(A):
-        return float(ik.FPTJacobianTranspose(A=A, tol=0.0).solve(ik.Functions(F2, J2), Q0_2, xt, 300)[1].residual)
+        return float(
+            ik.FPTJacobianTranspose(A=A, tol=0.0)
+            .solve(ik.Functions(F2, J2), Q0_2, xt, 300)[1]
+            .residual
+        )
 
     r_m3, r_m1, r_m03 = final(-3.0), final(-1.0), final(-0.3)
     assert r_m3 > 0.1  # A = −3: no convergence (measured 0.69, bounded oscillation)
@@ -252,7 +276,9 @@ def test_adaptive_reduces_to_plain_and_keeps_the_exact_fixed_point():
     np.testing.assert_allclose(np.asarray(qa), np.asarray(qp), atol=1e-14)
     assert float(ra.rotation) == 0.0 and float(ra.xi) == 0.0
     # learning on: T_N(0) = 0, so the exact solution is still reached to round-off
-    qa, ra = ik.AdaptiveAbstractRotation(A=-1.0, R_a=3.0, lam_a=1.0, tol=0.0).solve(ik.Functions(F2, J2), Q0_2, xt, 300)
+    qa, ra = ik.AdaptiveAbstractRotation(A=-1.0, R_a=3.0, lam_a=1.0, tol=0.0).solve(
+        ik.Functions(F2, J2), Q0_2, xt, 300
+    )
     assert float(ra.residual) < 1e-12
     assert float(ra.rotation) > 1e-3  # it did rotate
 
@@ -268,7 +294,9 @@ def test_adaptive_learning_step_matches_the_model_prediction():
     Jm = J2(Q0_2)
     b_raw = Jm.T @ (s1.x - s0.x)
     a_raw = Jm.T @ (Jm @ (s1.q - s0.q))
-    np.testing.assert_allclose(np.asarray(solver._T(s1.aux.N, b_raw)), np.asarray(a_raw), atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(solver._T(s1.aux.N, b_raw)), np.asarray(a_raw), atol=1e-12
+    )
     N = np.asarray(s1.aux.N)
     np.testing.assert_allclose(N.T @ N, np.eye(3), atol=1e-13)
     assert float(s1.aux.xi) > 0.0
@@ -330,7 +358,9 @@ def test_adaptive_bad_input():
     with pytest.raises(ValueError, match=r"W\[0\]"):
         ik.AdaptiveAbstractRotation(W=[1.5, 1.0])
     with pytest.raises(ValueError, match="F has shape .3,.: must hold the 2"):
-        ik.AdaptiveAbstractRotation(F=[1.0, 1.0, 1.0]).solve(ik.Functions(F2, J2), Q0_2, F2(Q_STAR2), 5)
+        ik.AdaptiveAbstractRotation(F=[1.0, 1.0, 1.0]).solve(
+            ik.Functions(F2, J2), Q0_2, F2(Q_STAR2), 5
+        )
 
 
 def test_adaptive_weights_block_joints():
@@ -435,7 +465,9 @@ def test_track_warm_start_and_iteration_schedule():
 def test_vmap_batch_equals_per_element_solves():
     q0, xt = _batch(F2)  # 24 targets (the shapes of the adaptive test: shared compiles)
     for solver in [ik.LevenbergMarquardt(tol=1e-12), ik.FPTJacobianTranspose(A=-1.0)]:
-        rb = jax.vmap(lambda a, t, solver=solver: solver.solve(ik.Functions(F2, J2), a, t, 40)[1])(q0, xt)
+        rb = jax.vmap(lambda a, t, solver=solver: solver.solve(ik.Functions(F2, J2), a, t, 40)[1])(
+            q0, xt
+        )
         for i in range(0, 24, 4):
             qi, ri = solver.solve(ik.Functions(F2, J2), q0[i], xt[i], 40)
             np.testing.assert_allclose(np.asarray(rb.q[i]), np.asarray(qi), atol=1e-13)
@@ -447,10 +479,13 @@ def test_divergence_is_flagged_never_nan():
         return jnp.where(q[0] < 1.0, F2(q), jnp.nan)
 
     x_path = jnp.stack([F2(jnp.array([0.2 + 0.1 * k, 0.8])) for k in range(12)])
+
     def errors(x, x_target):  # a user-defined error split
         return jnp.abs(x[0] - x_target[0]), jnp.abs(x[1] - x_target[1])
 
-    qs, rep = ik.PseudoInverse().track(ik.Functions(f_bad, J2), jnp.array([0.2, 0.8]), x_path, 5, errors=errors)
+    qs, rep = ik.PseudoInverse().track(
+        ik.Functions(f_bad, J2), jnp.array([0.2, 0.8]), x_path, 5, errors=errors
+    )
     np.testing.assert_allclose(
         np.asarray(rep.pos_err), np.abs(np.asarray(rep.x[:, 0] - x_path[:, 0]))
     )
@@ -460,7 +495,7 @@ def test_divergence_is_flagged_never_nan():
     assert d[first:].all()
     for field in report_fields(rep).values():
         assert np.all(np.isfinite(np.asarray(field, dtype=float)))
-    assert np.all(np.asarray(rep.iterations[first + 1:]) == 0)
+    assert np.all(np.asarray(rep.iterations[first + 1 :]) == 0)
     np.testing.assert_allclose(
         np.asarray(qs[first:]), np.repeat(np.asarray(qs[first])[None], 12 - first, 0)
     )
@@ -486,11 +521,15 @@ def test_orientation_error_against_acos_and_small_angles():
 
 
 def test_bad_input_messages():
-    with pytest.raises(ValueError, match=r"PseudoInverse: x_target has shape \(3,\): must have 2 entries"):
+    with pytest.raises(
+        ValueError, match=r"PseudoInverse: x_target has shape \(3,\): must have 2 entries"
+    ):
         ik.PseudoInverse().solve(ik.Functions(F2, J2), Q0_2, jnp.zeros(3), 5)
     with pytest.raises(ValueError, match="kinematics has no Jacobian"):
         ik.FPTJacobianTranspose().solve(ik.Functions(F2, None), Q0_2, jnp.zeros(2), 5)
-    with pytest.raises(ValueError, match=r"track: x_targets has shape \(2,\): must have shape \(S, m\)"):
+    with pytest.raises(
+        ValueError, match=r"track: x_targets has shape \(2,\): must have shape \(S, m\)"
+    ):
         ik.LevenbergMarquardt().track(ik.Functions(F2, J2), Q0_2, jnp.zeros(2), 5)
     with pytest.raises(ValueError, match="DampedLeastSquares: damping=0.0: must be a number > 0"):
         ik.DampedLeastSquares(0.0)
@@ -500,7 +539,9 @@ def test_bad_input_messages():
         ik.LevenbergMarquardt(tol=-1.0)
     with pytest.raises(TypeError, match="Functions: f=3: must be a callable"):
         ik.Functions(3)
-    with pytest.raises(TypeError, match="ChainKinematics: chain=Planar2: must be a banach.kinematics.SerialChain"):
+    with pytest.raises(
+        TypeError, match="ChainKinematics: chain=Planar2: must be a banach.kinematics.SerialChain"
+    ):
         ik.ChainKinematics(F2)
 
 
@@ -562,7 +603,9 @@ def test_spd_solve_singular_pivot_is_not_finite_and_normal_equations():
     np.testing.assert_allclose(np.asarray(g), J.T @ r, rtol=1e-14, atol=1e-14)
     # DLS in the smaller dimension, both shapes, against the closed forms
     for Jm in (J, J[:2]):
-        d = np.asarray(ik_linalg.dls_direction(jnp.asarray(Jm), jnp.asarray(r[: Jm.shape[0]]), 1e-2))
+        d = np.asarray(
+            ik_linalg.dls_direction(jnp.asarray(Jm), jnp.asarray(r[: Jm.shape[0]]), 1e-2)
+        )
         ref = -np.linalg.solve(Jm.T @ Jm + 1e-2 * np.eye(7), Jm.T @ r[: Jm.shape[0]])
         np.testing.assert_allclose(d, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
 
@@ -591,21 +634,29 @@ def test_the_kinematics_object_alone_decides_what_is_evaluated():
     # they are: bound methods and lambdas around them give the same numbers, bit for bit
     arm = _Arm(planar2(1.0, 0.8, 0.1, -0.2))
     s = jnp.linspace(0.0, 1.0, 40)
-    x_path = jnp.stack([1.2 + 0.3 * jnp.cos(2 * jnp.pi * s), 0.5 + 0.3 * jnp.sin(2 * jnp.pi * s)], 1)
+    x_path = jnp.stack(
+        [1.2 + 0.3 * jnp.cos(2 * jnp.pi * s), 0.5 + 0.3 * jnp.sin(2 * jnp.pi * s)], 1
+    )
     lm = ik.LevenbergMarquardt(tol=1e-11)
     _FUSED_TRACES.clear()
     qs, rep = lm.track(_ArmKinematics(arm), jnp.array([0.0, 1.0]), x_path, 30)
     assert _FUSED_TRACES  # the one-pass path of the object was traced
     _FUSED_TRACES.clear()
     qs1, _ = lm.track(ik.Functions(arm.output, arm.jacobian), jnp.array([0.0, 1.0]), x_path, 30)
-    qs2, rep2 = lm.track(ik.Functions(lambda q: arm.output(q), lambda q: arm.jacobian(q)),
-                         jnp.array([0.0, 1.0]), x_path, 30)
+    qs2, rep2 = lm.track(
+        ik.Functions(lambda q: arm.output(q), lambda q: arm.jacobian(q)),
+        jnp.array([0.0, 1.0]),
+        x_path,
+        30,
+    )
     assert not _FUSED_TRACES
     np.testing.assert_array_equal(np.asarray(qs1), np.asarray(qs2))
     np.testing.assert_allclose(np.asarray(qs), np.asarray(qs2), rtol=0, atol=1e-14)
     np.testing.assert_array_equal(np.asarray(rep.iterations), np.asarray(rep2.iterations))
     assert float(jnp.max(rep.residual)) <= 1e-11
-    with pytest.raises(TypeError, match="track: kinematics=<BoundMethod>: must be a kinematics object: .*Functions"):
+    with pytest.raises(
+        TypeError, match="track: kinematics=<BoundMethod>: must be a kinematics object: .*Functions"
+    ):
         lm.track(arm.output, jnp.array([0.0, 1.0]), x_path, 30)
     with pytest.raises(TypeError, match="Functions: jac="):
         ik.Functions(arm.output, 3.0)
@@ -648,8 +699,11 @@ def test_linear_warm_start_is_the_first_order_prediction():
         q, _ = fpt.solve(ik.Functions(F2, J2), 2 * qs[k - 1] - qs[k - 2], x_path[k], 10)
         np.testing.assert_allclose(np.asarray(qs[k]), np.asarray(q), atol=1e-13)
     # joint_step is still the increment from the previous point
-    np.testing.assert_allclose(np.asarray(rep.joint_step[1:]),
-                               np.max(np.abs(np.diff(np.asarray(qs), axis=0)), 1), atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(rep.joint_step[1:]),
+        np.max(np.abs(np.diff(np.asarray(qs), axis=0)), 1),
+        atol=1e-15,
+    )
     with pytest.raises(ValueError, match="warm_start"):
         fpt.track(ik.Functions(F2, J2), q_ini, x_path, 10, warm_start="quadratic")
 
@@ -691,16 +745,19 @@ def test_lm_checks_its_whole_state_at_the_start():
     def jac_bad(q):
         return jnp.where(q[0] < 0.5, J2(q), jnp.nan)
 
-    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(ik.Functions(F2, jac_bad), jnp.array([0.6, 0.8]),
-                                                    F2(Q_STAR2), 20)
+    q, rep = ik.LevenbergMarquardt(tol=1e-10).solve(
+        ik.Functions(F2, jac_bad), jnp.array([0.6, 0.8]), F2(Q_STAR2), 20
+    )
     assert bool(rep.diverged) and int(rep.iterations) == 0
     np.testing.assert_array_equal(np.asarray(q), [0.6, 0.8])
     # the same along a trajectory (track checks the start once): every point flagged, no
     # iterations, q0 kept
-    qs, rep = ik.LevenbergMarquardt(tol=1e-10).track(ik.Functions(F2, jac_bad), jnp.array([0.6, 0.8]),
-                                                     jnp.stack([F2(Q_STAR2)] * 13), 20)
+    qs, rep = ik.LevenbergMarquardt(tol=1e-10).track(
+        ik.Functions(F2, jac_bad), jnp.array([0.6, 0.8]), jnp.stack([F2(Q_STAR2)] * 13), 20
+    )
     assert np.all(rep.diverged) and not np.any(rep.iterations)
     np.testing.assert_array_equal(np.asarray(qs), np.tile([0.6, 0.8], (13, 1)))
+
     # the LM step never accepts a non-finite trial: a model undefined beyond q1 = 1 only slows it
     def f_bad(q):
         return jnp.where(q[0] < 1.0, F2(q), jnp.nan)
@@ -738,7 +795,9 @@ def _lm_point(lm, state, x_target, q_last):
     """One trajectory point of ``track`` by hand: retarget, then the inner loop."""
     problem = ik.IKProblem(ik.Functions(F2, J2), x_target)
     state = lm.retarget(problem, state)
-    state, k, result, _ = iterate_from(lm, problem, q_last, state, max_steps=jnp.array(30), record=False)
+    state, k, result, _ = iterate_from(
+        lm, problem, q_last, state, max_steps=jnp.array(30), record=False
+    )
     return lm.end_point(problem, q_last, state, k, result)
 
 
@@ -769,12 +828,14 @@ def test_track_in_chunks_equals_chained_solves(S):
     # the fields computed after the loop, against their definitions
     x = np.asarray(rep.x)
     np.testing.assert_allclose(x, np.asarray(jax.vmap(F2)(qs)), atol=1e-15)
-    np.testing.assert_allclose(np.asarray(rep.residual),
-                               np.linalg.norm(x - np.asarray(x_path), axis=1), atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(rep.residual), np.linalg.norm(x - np.asarray(x_path), axis=1), atol=1e-15
+    )
     np.testing.assert_allclose(np.asarray(rep.pos_err), np.asarray(rep.residual), atol=0)
     q_prev = np.concatenate([np.asarray(q_ini)[None], np.asarray(qs)[:-1]])
-    np.testing.assert_allclose(np.asarray(rep.joint_step),
-                               np.max(np.abs(np.asarray(qs) - q_prev), axis=1), atol=0)
+    np.testing.assert_allclose(
+        np.asarray(rep.joint_step), np.max(np.abs(np.asarray(qs) - q_prev), axis=1), atol=0
+    )
 
 
 def test_iteration_counts_are_data_not_recompiled():
@@ -795,10 +856,15 @@ def test_iteration_counts_are_data_not_recompiled():
     m = len(traces)
     lm.solve(ik.Functions(f, J2), q_ini, x_path[0], 6)
     assert len(traces) == m > n
-    assert isinstance(as_count("t", "n", 5), np.ndarray) and as_count("t", "n", 5).dtype == jnp.array(0).dtype
+    assert (
+        isinstance(as_count("t", "n", 5), np.ndarray)
+        and as_count("t", "n", 5).dtype == jnp.array(0).dtype
+    )
     # inside a user's jit the count may itself be traced
     qs = jax.jit(lambda k: lm.track(ik.Functions(F2, J2), q_ini, x_path, k)[0])(5)
-    np.testing.assert_array_equal(np.asarray(qs), np.asarray(lm.track(ik.Functions(F2, J2), q_ini, x_path, 5)[0]))
+    np.testing.assert_array_equal(
+        np.asarray(qs), np.asarray(lm.track(ik.Functions(F2, J2), q_ini, x_path, 5)[0])
+    )
 
 
 def test_fpt_jt_is_a_fixed_point_iteration_that_anderson_accelerates():
@@ -815,7 +881,9 @@ def test_fpt_jt_is_a_fixed_point_iteration_that_anderson_accelerates():
     q_s, rep_s = fpt.solve(kin, q0, xt, 3000)
     np.testing.assert_array_equal(np.asarray(q_it), np.asarray(q_s))
     assert int(rep_it.iterations) == int(rep_s.iterations) and int(rep_s.status) == Result.CONVERGED
-    q_a, rep_a = jax.jit(lambda q0: iterate(Anderson(fpt, memory=5), problem, q0, q0, max_steps=3000))(q0)
+    q_a, rep_a = jax.jit(
+        lambda q0: iterate(Anderson(fpt, memory=5), problem, q0, q0, max_steps=3000)
+    )(q0)
     assert int(rep_a.status) == Result.CONVERGED and float(rep_a.residual) <= 1e-10
     assert int(rep_a.iterations) * 5 < int(rep_s.iterations)  # measured: 21 against 446
     np.testing.assert_allclose(np.asarray(q_a), np.asarray(qs), atol=1e-8)
@@ -825,7 +893,11 @@ def test_status_codes_and_tolerance_default():
     xt = F2(Q_STAR2)
     assert float(ik.LevenbergMarquardt().tol) == ik.DEFAULT_TOL == 1e-10
     _, rep = ik.LevenbergMarquardt().solve(ik.Functions(F2, J2), Q0_2, xt, 200)
-    assert int(rep.status) == Result.CONVERGED and float(rep.residual) <= 1e-10 and int(rep.iterations) < 20
+    assert (
+        int(rep.status) == Result.CONVERGED
+        and float(rep.residual) <= 1e-10
+        and int(rep.iterations) < 20
+    )
     _, rep = ik.LevenbergMarquardt(tol=0.0).solve(ik.Functions(F2, J2), Q0_2, xt, 50)
     assert int(rep.status) == Result.MAX_ITER and int(rep.iterations) == 50
     # a pose undefined at the start: diverged at once

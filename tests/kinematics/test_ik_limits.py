@@ -71,7 +71,9 @@ def test_every_iterate_within_the_limits_and_a_target_near_a_limit_is_solved(nam
 
 def test_lm_clip_solves_a_panda_pose_with_a_joint_near_its_limit(chain):
     lo, up = np.asarray(chain.lower), np.asarray(chain.upper)
-    q_star = np.array([0.3, 0.4, -0.2, up[3] - 2e-3, 0.3, 1.6, 0.5])  # joint 4 (elbow) 2 mrad from its limit
+    q_star = np.array(
+        [0.3, 0.4, -0.2, up[3] - 2e-3, 0.3, 1.6, 0.5]
+    )  # joint 4 (elbow) 2 mrad from its limit
     x = chain.output(jnp.asarray(q_star))
     kin = ik.ChainKinematics(chain)
     solver = ik.LevenbergMarquardt(limits="clip")
@@ -82,11 +84,18 @@ def test_lm_clip_solves_a_panda_pose_with_a_joint_near_its_limit(chain):
     assert int(rep.status) == Result.CONVERGED and _inside(q, lo, up)
     assert float(rep.pos_err) < 1e-9 and float(rep.ori_err) < 1e-9
     # the trajectory driver keeps the limits too (a path pushing joint 4 through its limit)
-    path = np.array([q_star + np.array([0, 0, 0, d, 0, 0, 0]) for d in np.linspace(-0.05, 0.05, 11)])
+    path = np.array(
+        [q_star + np.array([0, 0, 0, d, 0, 0, 0]) for d in np.linspace(-0.05, 0.05, 11)]
+    )
     qs, _ = solver.track(kin, q_star, jax.vmap(chain.output)(jnp.asarray(path)), 50)
     assert _inside(qs, lo, up)
-    assert not _inside(ik.LevenbergMarquardt().track(kin, q_star, jax.vmap(chain.output)(jnp.asarray(path)),
-                                                     50)[0], lo, up)
+    assert not _inside(
+        ik.LevenbergMarquardt().track(kin, q_star, jax.vmap(chain.output)(jnp.asarray(path)), 50)[
+            0
+        ],
+        lo,
+        up,
+    )
 
 
 @pytest.mark.parametrize("name", ["pinv", "dls", "lm", "fpt-jt"])
@@ -110,16 +119,29 @@ def test_bad_bounds_and_options_are_clear_errors():
     with pytest.raises(ValueError, match="two 1-D arrays"):
         ik.Functions(planar, planar_jac, lower=[0.0, 0.0], upper=[1.0, 1.0, 1.0])
     with pytest.raises(ValueError, match=r"SerialChain: joint 'elbow' \(index 1\) has limits"):
-        SerialChain(np.eye(3)[:2], np.zeros((2, 3)), lower=[0.0, 1.0], upper=[1.0, 0.5],
-                    joint_names=("shoulder", "elbow"))
-    with pytest.raises(ValueError, match=r"LevenbergMarquardt: limits='box': must be one of 'none', 'clip'"):
+        SerialChain(
+            np.eye(3)[:2],
+            np.zeros((2, 3)),
+            lower=[0.0, 1.0],
+            upper=[1.0, 0.5],
+            joint_names=("shoulder", "elbow"),
+        )
+    with pytest.raises(
+        ValueError, match=r"LevenbergMarquardt: limits='box': must be one of 'none', 'clip'"
+    ):
         ik.LevenbergMarquardt(limits="box")
     x = planar(jnp.array([0.4, 0.99]))
     with pytest.raises(ValueError, match="DampedLeastSquares: limits='clip' needs joint limits"):
-        ik.DampedLeastSquares(limits="clip").solve(ik.Functions(planar, planar_jac), jnp.zeros(2), x, 5)
+        ik.DampedLeastSquares(limits="clip").solve(
+            ik.Functions(planar, planar_jac), jnp.zeros(2), x, 5
+        )
     with pytest.raises(ValueError, match=r"lower bounds have shape \(3,\): must be \(2,\)"):
         ik.LevenbergMarquardt(limits="clip").solve(
-            ik.Functions(planar, planar_jac, lower=np.zeros(3), upper=np.ones(3)), jnp.zeros(2), x, 5)
+            ik.Functions(planar, planar_jac, lower=np.zeros(3), upper=np.ones(3)),
+            jnp.zeros(2),
+            x,
+            5,
+        )
 
     @jax.jit
     def traced(lo):
@@ -146,7 +168,11 @@ def test_restarts_find_what_the_plain_solve_misses_and_are_deterministic(chain):
     key = jax.random.key(7)
     for i in missed[:3]:
         q, rep, info = ik.solve_with_restarts(solver, kin, xs[i], key, 32, 30, q0=PANDA_READY)
-        assert bool(info.success) and int(info.restarts) >= 2 and int(info.restarts) == int(info.index) + 1
+        assert (
+            bool(info.success)
+            and int(info.restarts) >= 2
+            and int(info.restarts) == int(info.index) + 1
+        )
         assert _inside(q, lo, up) and float(rep.pos_err) < 1e-9 and float(rep.ori_err) < 1e-9
         np.testing.assert_array_equal(q, rep.q)
         q2, _, info2 = ik.solve_with_restarts(solver, kin, xs[i], key, 32, 30, q0=PANDA_READY)
@@ -184,8 +210,10 @@ def test_batch_with_restarts_is_the_single_solve_per_target(chain):
     assert not np.any(np.asarray(infof.success)) and np.all(np.asarray(infof.restarts) == 3)
     assert _inside(qf, lo, up)
     for i in range(2):
-        res = [float(solver.solve(kin, s, far[i], 10)[1].residual)
-               for s in ik.random_starts(kin, jax.random.fold_in(key, i), 3)]
+        res = [
+            float(solver.solve(kin, s, far[i], 10)[1].residual)
+            for s in ik.random_starts(kin, jax.random.fold_in(key, i), 3)
+        ]
         assert int(infof.index[i]) == int(np.argmin(res))
 
 
@@ -201,9 +229,13 @@ def test_restart_arguments_are_checked(chain):
     with pytest.raises(TypeError, match="solver=<str>: must be an IK solver"):
         ik.solve_with_restarts("lm", kin, x, key, 4, 10)
     with pytest.raises(ValueError, match="has no joint limits to draw starts from"):
-        ik.solve_with_restarts(ik.LevenbergMarquardt(), ik.Functions(planar, planar_jac), x[:2], key, 4, 10)
+        ik.solve_with_restarts(
+            ik.LevenbergMarquardt(), ik.Functions(planar, planar_jac), x[:2], key, 4, 10
+        )
     free = ik.Functions(planar, planar_jac, lower=[-1.0, -np.inf], upper=[1.0, 1.0])
-    with pytest.raises(ValueError, match="joint 1 has limits lower=-inf, upper=1.0: random starts need finite"):
+    with pytest.raises(
+        ValueError, match="joint 1 has limits lower=-inf, upper=1.0: random starts need finite"
+    ):
         ik.solve_batch_with_restarts(solver, free, x[None, :2], key, 4, 10)
     with pytest.raises(ValueError, match=r"x_targets has shape \(12,\): must have shape \(B, m\)"):
         ik.solve_batch_with_restarts(solver, kin, x, key, 4, 10)

@@ -177,9 +177,7 @@ def test_so3_log_gradients_finite_and_exact_at_identity(rng):
 
 
 def test_geodesic_angle_accuracy_near_zero_and_pi(rng):
-    thetas = np.array(
-        [1e-12, 1e-9, 1e-6, 1e-3, 0.5, 2.0, np.pi - 1e-3, np.pi - 1e-6, np.pi - 1e-9]
-    )
+    thetas = np.array([1e-12, 1e-9, 1e-6, 1e-3, 0.5, 2.0, np.pi - 1e-3, np.pi - 1e-6, np.pi - 1e-9])
     axes = random_axes(rng, thetas.size)
     Rt = Rotation.from_rotvec(axes * thetas[:, None]).as_matrix()
     # against the identity: relative precision near 0, round-off near π

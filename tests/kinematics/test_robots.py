@@ -37,7 +37,9 @@ def test_panda_loader_chain():
     assert c.joint_names == tuple(f"panda_joint{i}" for i in range(1, 8))
     assert c.joint_types == ("revolute",) * 7
     # the Panda's published limits of joint 4 (rad), kept as data
-    assert float(c.lower[3]) == pytest.approx(-3.0718) and float(c.upper[3]) == pytest.approx(-0.0698)
+    assert float(c.lower[3]) == pytest.approx(-3.0718) and float(c.upper[3]) == pytest.approx(
+        -0.0698
+    )
     ref = chain_from_urdf(DATA / "panda.urdf", "panda_link0", "panda_hand_tcp")
     q = np.random.default_rng(3).uniform(-1, 1, (5, 7))
     for qi in q:
@@ -48,8 +50,9 @@ def test_panda_loader_chain():
     R8, p8 = panda(tip="panda_link8").forward(np.zeros(7))
     np.testing.assert_allclose(np.asarray(p8), [0.088, 0.0, 1.033 - 0.107], atol=1e-12)
     _, p = c.forward(np.zeros(7))
-    np.testing.assert_allclose(np.asarray(p), np.asarray(p8) + 0.1034 * np.asarray(R8)[:, 2],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(p), np.asarray(p8) + 0.1034 * np.asarray(R8)[:, 2], atol=1e-12
+    )
 
 
 def test_unknown_robot_and_links():
@@ -63,9 +66,23 @@ def test_unknown_robot_and_links():
 def test_loads_from_an_installed_wheel(tmp_path):
     """Build the wheel (hatchling, as pip would), unpack it and import banach from there alone."""
     pytest.importorskip("hatchling")
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                        "-q", "-w", str(tmp_path / "dist"), str(ROOT)], capture_output=True,
-                       text=True, check=False)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path / "dist"),
+            str(ROOT),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot build a wheel here: {r.stderr.strip()[-200:]}")
     (whl,) = (tmp_path / "dist").glob("banach-*.whl")
@@ -77,11 +94,18 @@ def test_loads_from_an_installed_wheel(tmp_path):
         assert "banach/kinematics/robots/panda/NOTICE" in names
         assert "banach/summary.schema.json" in names  # banach report validates with it
         z.extractall(site)
-    code = ("import banach, banach.kinematics.robots as r; "
-            "print(banach.__file__); c = r.panda(); print(c.n_joints)")
+    code = (
+        "import banach, banach.kinematics.robots as r; "
+        "print(banach.__file__); c = r.panda(); print(c.n_joints)"
+    )
     env = dict(os.environ, PYTHONPATH=str(site), PYTHONNOUSERSITE="1")
-    out = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
-                         capture_output=True, text=True, check=False, env=env)
+    out = subprocess.run(
+        [sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
+        capture_output=True,
+        text=True,
+        check=False,
+        env=env,
+    )
     assert out.returncode == 0, out.stderr
     file, n = out.stdout.split()
     assert file.startswith(str(site)) and n == "7"

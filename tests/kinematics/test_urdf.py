@@ -58,9 +58,7 @@ def reference_fk(path, base, tip, q):
             continue
         axis_el = joint.find("axis")
         axis = (
-            np.array([1.0, 0, 0])
-            if axis_el is None
-            else np.fromstring(axis_el.get("xyz"), sep=" ")
+            np.array([1.0, 0, 0]) if axis_el is None else np.fromstring(axis_el.get("xyz"), sep=" ")
         )
         axis = axis / np.linalg.norm(axis)
         M = np.eye(4)
@@ -296,15 +294,32 @@ def _edited(old, new, match):
             r"joint 'j3' has a zero axis",
         ),
         # a joint pointing at a link that is not declared (issue 19 §2)
-        _edited('<child link="side"/>', '<child link="ghost"/>',
-                r"joint 'j_side' has <child link=\"ghost\"/>: no <link name=\"ghost\"> is declared"),
-        _edited('<parent link="c"/>', '<parent link="cc"/>',
-                r"joint 'j3' has <parent link=\"cc\"/>: no <link name=\"cc\"> is declared"),
+        _edited(
+            '<child link="side"/>',
+            '<child link="ghost"/>',
+            r"joint 'j_side' has <child link=\"ghost\"/>: no <link name=\"ghost\"> is declared",
+        ),
+        _edited(
+            '<parent link="c"/>',
+            '<parent link="cc"/>',
+            r"joint 'j3' has <parent link=\"cc\"/>: no <link name=\"cc\"> is declared",
+        ),
         # a NaN or non-numeric limit; crossed limits reach SerialChain: the messages name the joint
-        _edited('lower="-1" upper="1"', 'lower="nan" upper="1"',
-                r"joint 'j3' has <limit lower=\"nan\">: need a number \(not NaN\)"),
-        _edited('lower="-1" upper="1"', 'lower="-1" upper="one"', r"joint 'j3' has <limit upper=\"one\">: need a number"),
-        _edited('lower="-1" upper="1"', 'lower="1" upper="-1"', r"joint 'j3' \(index 2\) has limits lower=1.0, upper=-1.0"),
+        _edited(
+            'lower="-1" upper="1"',
+            'lower="nan" upper="1"',
+            r"joint 'j3' has <limit lower=\"nan\">: need a number \(not NaN\)",
+        ),
+        _edited(
+            'lower="-1" upper="1"',
+            'lower="-1" upper="one"',
+            r"joint 'j3' has <limit upper=\"one\">: need a number",
+        ),
+        _edited(
+            'lower="-1" upper="1"',
+            'lower="1" upper="-1"',
+            r"joint 'j3' \(index 2\) has limits lower=1.0, upper=-1.0",
+        ),
     ],
 )
 def test_bad_urdf_input(tmp_path, text, base, tip, match):

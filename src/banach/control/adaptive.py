@@ -94,9 +94,13 @@ class AdaptiveController(eqx.Module):
             try:
                 lo, hi = (float(v) for v in lim)
             except (TypeError, ValueError):
-                raise TypeError(f"{where}: u_limits={lim!r}: must be None or a pair (u_min, u_max)") from None
+                raise TypeError(
+                    f"{where}: u_limits={lim!r}: must be None or a pair (u_min, u_max)"
+                ) from None
             if not lo <= hi:  # also NaN
-                raise ValueError(f"{where}: u_limits={lim!r}: must be (u_min, u_max) with u_min <= u_max")
+                raise ValueError(
+                    f"{where}: u_limits={lim!r}: must be (u_min, u_max) with u_min <= u_max"
+                )
 
     def init(self) -> AdaptiveState:
         n = self.model.n_dof
@@ -156,8 +160,18 @@ def nominal_derivatives(x_nom, dt, order):
     return jnp.stack(rows, axis=1)
 
 
-def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal, dt,
-                      *, adaptive_from: int = 0, t0=0.0, step=euler_step, max_error=jnp.inf):
+def simulate_tracking(
+    controller: AdaptiveController,
+    plant: Plant,
+    x0,
+    nominal,
+    dt,
+    *,
+    adaptive_from: int = 0,
+    t0=0.0,
+    step=euler_step,
+    max_error=jnp.inf,
+):
     """Run the adaptive (or non-adaptive) closed loop over the whole nominal, in one ``lax.scan``.
 
     ``nominal`` has shape (T, k + 1, n_dof) (see :func:`nominal_derivatives`); the deformation is
@@ -202,11 +216,19 @@ def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal,
         )
     nominal = check(where, "nominal", nominal, None, "finite (no NaN or inf entries)", traced=False)
     dt = check_dt(where, dt)
-    if is_concrete(adaptive_from) and (np.ndim(adaptive_from) or np.asarray(adaptive_from).dtype.kind not in "iu"):
+    if is_concrete(adaptive_from) and (
+        np.ndim(adaptive_from) or np.asarray(adaptive_from).dtype.kind not in "iu"
+    ):
         raise TypeError(f"{where}: adaptive_from={show(adaptive_from)}: must be an int step index")
 
-    max_error = check(where, "max_error", jnp.asarray(max_error, dtype=jnp.float64), lambda v: v > 0,
-                      "a number > 0 (inf: off)", finite=False)
+    max_error = check(
+        where,
+        "max_error",
+        jnp.asarray(max_error, dtype=jnp.float64),
+        lambda v: v > 0,
+        "a number > 0 (inf: off)",
+        finite=False,
+    )
 
     def body(carry, inputs):
         x, state, alive = carry
@@ -215,7 +237,12 @@ def simulate_tracking(controller: AdaptiveController, plant: Plant, x0, nominal,
         u, r_des, r_def, new = controller.control(t, x, nom, state, dt, n >= adaptive_from)
         r_real = plant.response(t, x, u)
         x_next = step(plant, t, x, u, dt)
-        ok = alive & jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(r_real))
+        ok = (
+            alive
+            & jnp.all(jnp.isfinite(x_next))
+            & jnp.all(jnp.isfinite(u))
+            & jnp.all(jnp.isfinite(r_real))
+        )
         ok = ok & (jnp.max(jnp.abs(x_next[:n_dof] - nom[0])) <= max_error)
         keep = lambda a, b: jax.tree_util.tree_map(lambda p, q: jnp.where(ok, p, q), a, b)  # noqa: E731
         x_next, new = keep(x_next, x), keep(controller.observe(new, r_real), state)

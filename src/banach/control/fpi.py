@@ -114,8 +114,15 @@ def hessian_spectrum(problem: HorizonProblem, ctx: HorizonContext, z):
     return w[0], w[-1], jnp.min(mu), jnp.max(mu)
 
 
-def stagnation_floor(problem: HorizonProblem, ctx: HorizonContext, z0, A, n_iter: int,
-                     phi: Phi = phi_linear, form: str = "jt"):
+def stagnation_floor(
+    problem: HorizonProblem,
+    ctx: HorizonContext,
+    z0,
+    A,
+    n_iter: int,
+    phi: Phi = phi_linear,
+    form: str = "jt",
+):
     """The part of ∇Φ(z₀) an FPI budget cannot remove: ‖P·g₀‖ (issue 4's definition).
 
     g₀ = ∇Φ(z₀) at the horizon's initial iterate z₀ and P the orthogonal projector onto the
@@ -147,11 +154,13 @@ def nominal_controls(problem: HorizonProblem, ctx: HorizonContext):
     be the position (plants of order ≥ 2).
     """
     if problem.control_block != 1:
-        raise ValueError(f"nominal_controls: control_block={problem.control_block}: needs one control per step (1)")
+        raise ValueError(
+            f"nominal_controls: control_block={problem.control_block}: needs one control per step (1)"
+        )
     k, N = problem.order, problem.horizon
     y = jnp.asarray(ctx.y_nom, dtype=jnp.float64).reshape(N + k, problem.n)
     states = problem.grid_states(y)[:N]
-    acc = sum((-1) ** (k - i) * comb(k, i) * y[i: i + N] for i in range(k + 1)) / problem.dt**k
+    acc = sum((-1) ** (k - i) * comb(k, i) * y[i : i + N] for i in range(k + 1)) / problem.dt**k
     ts = ctx.t0 + problem.dt * jnp.arange(N)
     u = jax.vmap(problem.model.inverse)(ts, states, acc)
     return problem.control_map.inverse(u.reshape(N, problem.n_u))
@@ -178,7 +187,9 @@ class _FPIState(eqx.Module):
 def _tolerance(value):
     t = as_f64(value)
     if not isinstance(t, jax.core.Tracer) and (t.shape != () or not 0 <= float(t) < float("inf")):
-        raise ValueError(f"tol={value!r}: must be a finite number >= 0 (0: always the whole budget n_iter)")
+        raise ValueError(
+            f"tol={value!r}: must be a finite number >= 0 (0: always the whole budget n_iter)"
+        )
     return t
 
 
@@ -278,7 +289,9 @@ class FPISolver(AbstractFixedPointIteration):
     def point(self, state: _FPIState):
         return state.z
 
-    def restart(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState, z) -> _FPIState:
+    def restart(
+        self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState, z
+    ) -> _FPIState:
         """The state at the new iterate z reached from ``state``: ∇Φ and h there; a non-finite
         z or gradient is rejected (the state stays, ``finite`` False)."""
         # a flip counts when the next step is taken with the other sign: this one
@@ -287,26 +300,53 @@ class FPISolver(AbstractFixedPointIteration):
         gn = jnp.linalg.norm(g)
         finite = jnp.all(jnp.isfinite(z)) & jnp.isfinite(gn)
         keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        return _FPIState(keep(z, state.z), keep(g, state.g), keep(h, state.h), keep(sigma, state.sigma),
-                         keep(gn, state.gn), finite, flips, finite & (sigma != state.sigma))
+        return _FPIState(
+            keep(z, state.z),
+            keep(g, state.g),
+            keep(h, state.h),
+            keep(sigma, state.sigma),
+            keep(gn, state.gn),
+            finite,
+            flips,
+            finite & (sigma != state.sigma),
+        )
 
     def terminate(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState):
-        status = jnp.where(~state.finite, DIVERGED, jnp.where(state.gn <= self.tol, CONVERGED, RUNNING))
+        status = jnp.where(
+            ~state.finite, DIVERGED, jnp.where(state.gn <= self.tol, CONVERGED, RUNNING)
+        )
         return status != RUNNING, status
 
     def monitor(self, state: _FPIState):
         return jnp.where(state.finite, state.gn, jnp.nan)
 
-    def postprocess(self, problem: HorizonProblem, ctx: HorizonContext, state: _FPIState, iterations, result,
-                    history):
+    def postprocess(
+        self,
+        problem: HorizonProblem,
+        ctx: HorizonContext,
+        state: _FPIState,
+        iterations,
+        result,
+        history,
+    ):
         z = state.z
         gn, obj, res = report_point(problem, ctx, z)
         nan = jnp.asarray(jnp.nan)
         w = hessian_spectrum(problem, ctx, z) if self.spectrum else (nan,) * 4
-        return z, FPIReport(iterations=iterations, grad_norm_first=history[0], grad_norm=gn,
-                            grad_norm_history=history, objective=obj, constraint_residual=res, status=result,
-                            sigma_changes=state.flips, hess_eig_min=w[0], hess_eig_max=w[1],
-                            jtj_eig_min=w[2], jtj_eig_max=w[3])
+        return z, FPIReport(
+            iterations=iterations,
+            grad_norm_first=history[0],
+            grad_norm=gn,
+            grad_norm_history=history,
+            objective=obj,
+            constraint_residual=res,
+            status=result,
+            sigma_changes=state.flips,
+            hess_eig_min=w[0],
+            hess_eig_max=w[1],
+            jtj_eig_min=w[2],
+            jtj_eig_max=w[3],
+        )
 
 
 class FPIJacobianTranspose(FPISolver):
@@ -381,9 +421,17 @@ class Comparison(eqx.Module):
     control_distance: jax.Array
 
 
-def compare_with_reference(problem: HorizonProblem, ctx: HorizonContext, z_start, z, A, n_iter: int,
-                           phi: Phi = phi_linear, sigma_form=False,
-                           reference: ReferenceNLP | None = None) -> Comparison:
+def compare_with_reference(
+    problem: HorizonProblem,
+    ctx: HorizonContext,
+    z_start,
+    z,
+    A,
+    n_iter: int,
+    phi: Phi = phi_linear,
+    sigma_form=False,
+    reference: ReferenceNLP | None = None,
+) -> Comparison:
     """Solve the horizon with ``reference`` from ``z_start`` and compare with the FPI point ``z``.
 
     ``z_start`` is the FPI's initial iterate (``solver.start(problem, ctx, z0)``): with
@@ -411,13 +459,22 @@ def compare_with_reference(problem: HorizonProblem, ctx: HorizonContext, z_start
     y, y_ref = problem.outputs(problem.grid(q, ctx)), problem.outputs(problem.grid(q_ref, ctx))
     k = problem.order
     return Comparison(
-        stagnation_floor=floor, hess_eig_min=spec[0], hess_eig_max=spec[1], jtj_eig_min=spec[2],
-        jtj_eig_max=spec[3], nominal_distance=jnp.max(jnp.abs(ctx.y_nom[k:] - y[k:])),
-        ref_objective=ref.objective, ref_grad_norm=ref.grad_norm, ref_constraint_residual=ref.constraint_residual,
-        ref_status=ref.status, ref_iterations=ref.iterations,
-        ref_nominal_distance=jnp.max(jnp.abs(ctx.y_nom[k:] - y_ref[k:])), objective_gap=gap,
+        stagnation_floor=floor,
+        hess_eig_min=spec[0],
+        hess_eig_max=spec[1],
+        jtj_eig_min=spec[2],
+        jtj_eig_max=spec[3],
+        nominal_distance=jnp.max(jnp.abs(ctx.y_nom[k:] - y[k:])),
+        ref_objective=ref.objective,
+        ref_grad_norm=ref.grad_norm,
+        ref_constraint_residual=ref.constraint_residual,
+        ref_status=ref.status,
+        ref_iterations=ref.iterations,
+        ref_nominal_distance=jnp.max(jnp.abs(ctx.y_nom[k:] - y_ref[k:])),
+        objective_gap=gap,
         position_distance=jnp.max(jnp.abs(y - y_ref)),
-        control_distance=jnp.max(jnp.abs(problem.control_map(v) - problem.control_map(v_ref))))
+        control_distance=jnp.max(jnp.abs(problem.control_map(v) - problem.control_map(v_ref))),
+    )
 
 
 class ComparedReport(FPIReport):
@@ -444,7 +501,9 @@ class WithReference(eqx.Module):
         s = self.solver
         start = s.start(problem, ctx, z0)
         z, rep = s.solve(problem, ctx, z0)
-        cmp = compare_with_reference(problem, ctx, start, z, s.A_opt, s.n_iter, s.phi, s.uses_sigma, self.reference)
+        cmp = compare_with_reference(
+            problem, ctx, start, z, s.A_opt, s.n_iter, s.phi, s.uses_sigma, self.reference
+        )
         return z, _extend(rep, ComparedReport, comparison=cmp)
 
 
@@ -472,5 +531,12 @@ class Recorded(eqx.Module):
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
         start = self.solver.start(problem, ctx, z0)
         z, rep = self.solver.solve(problem, ctx, z0)
-        return z, _extend(rep, RecordedReport, t0=jnp.asarray(ctx.t0, dtype=jnp.float64), x0=ctx.x0,
-                          y_nom=ctx.y_nom, z_start=start, z=z)
+        return z, _extend(
+            rep,
+            RecordedReport,
+            t0=jnp.asarray(ctx.t0, dtype=jnp.float64),
+            x0=ctx.x0,
+            y_nom=ctx.y_nom,
+            z_start=start,
+            z=z,
+        )

@@ -101,21 +101,29 @@ class HorizonProblem(eqx.Module):
     control_map: eqx.Module = IdentityMap()
     constraint_form: str = eqx.field(static=True, default="position")
     control_block: int = eqx.field(static=True, default=1)
-    difference_tracking: jax.Array = eqx.field(converter=lambda d: jnp.asarray(d, dtype=bool), default=False)
+    difference_tracking: jax.Array = eqx.field(
+        converter=lambda d: jnp.asarray(d, dtype=bool), default=False
+    )
     running_cost_scale: jax.Array = eqx.field(converter=as_f64, default=1.0)
 
     def __check_init__(self):
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"HorizonProblem: horizon={self.horizon!r}: must be an integer >= 1")
         if is_concrete(self.dt, self.control_weight, self.running_cost_scale):
-            for name, ok, allowed in (("dt", lambda v: v > 0, "a finite time step > 0"),
-                                      ("control_weight", lambda v: v >= 0, "a finite number >= 0"),
-                                      ("running_cost_scale", lambda v: v > 0, "a finite number > 0")):
+            for name, ok, allowed in (
+                ("dt", lambda v: v > 0, "a finite time step > 0"),
+                ("control_weight", lambda v: v >= 0, "a finite number >= 0"),
+                ("running_cost_scale", lambda v: v > 0, "a finite number > 0"),
+            ):
                 check("HorizonProblem", name, getattr(self, name), ok, allowed)
         if self.control_block < 1 or self.horizon % self.control_block:
-            raise ValueError(f"control_block={self.control_block}: must be >= 1 and divide horizon={self.horizon}")
+            raise ValueError(
+                f"control_block={self.control_block}: must be >= 1 and divide horizon={self.horizon}"
+            )
         if self.constraint_form not in ("position", "derivative"):
-            raise ValueError(f"constraint_form={self.constraint_form!r}: must be 'position' or 'derivative'")
+            raise ValueError(
+                f"constraint_form={self.constraint_form!r}: must be 'position' or 'derivative'"
+            )
 
     # ---- layout -------------------------------------------------------------------------
     @property
@@ -149,8 +157,11 @@ class HorizonProblem(eqx.Module):
         """z -> (q_free (N, n), v (N/block, n_u), λ (N, n))."""
         a, b, _ = self.sizes
         N = self.horizon
-        return (z[:a].reshape(N, self.n), z[a:a + b].reshape(self.n_controls, self.n_u),
-                z[a + b:].reshape(N, self.n))
+        return (
+            z[:a].reshape(N, self.n),
+            z[a : a + b].reshape(self.n_controls, self.n_u),
+            z[a + b :].reshape(N, self.n),
+        )
 
     def join(self, q_free, v, lam):
         return jnp.concatenate([jnp.ravel(q_free), jnp.ravel(v), jnp.ravel(lam)])
@@ -164,7 +175,9 @@ class HorizonProblem(eqx.Module):
         """q_0 … q_{k-1} from the measured state by explicit Euler (docs/decisions.md)."""
         k, n = self.order, self.n
         derivs = x0.reshape(k, n)
-        return jnp.stack([sum(comb(j, i) * self.dt**i * derivs[i] for i in range(j + 1)) for j in range(k)])
+        return jnp.stack(
+            [sum(comb(j, i) * self.dt**i * derivs[i] for i in range(j + 1)) for j in range(k)]
+        )
 
     def grid(self, q_free, ctx: HorizonContext):
         """All N + k grid positions."""
@@ -182,7 +195,7 @@ class HorizonProblem(eqx.Module):
     def _kth_difference(self, q):
         """Δ^k q_j for j = 0 … N − 1."""
         k = self.order
-        return sum((-1) ** (k - i) * comb(k, i) * q[i: i + self.horizon] for i in range(k + 1))
+        return sum((-1) ** (k - i) * comb(k, i) * q[i : i + self.horizon] for i in range(k + 1))
 
     def responses(self, q, u, ctx: HorizonContext):
         """f̌(t_j, x_j, u_j) for j = 0 … N − 1 (shape (N, n))."""
@@ -216,7 +229,7 @@ class HorizonProblem(eqx.Module):
         """The cost without the λ terms."""
         q_free, v, _ = self.split(z)
         q = self.grid(q_free, ctx)
-        err = (ctx.y_nom - self.outputs(q))[self.order:]
+        err = (ctx.y_nom - self.outputs(q))[self.order :]
         u = self.controls(v)
         w = self.running_cost_scale
         if self.terminal is None:
@@ -257,7 +270,10 @@ class HorizonProblem(eqx.Module):
         if residual is None:
             xs, eps_scale = (ts, u), None
         else:  # position form: Δ^k q = Δt^k f + r; derivative form: Δ^k q = Δt^k (f − r)
-            xs, eps_scale = (ts, u, residual), (1.0 if self.constraint_form == "position" else -dt**k)
+            xs, eps_scale = (
+                (ts, u, residual),
+                (1.0 if self.constraint_form == "position" else -(dt**k)),
+            )
 
         def body(window, tu):
             t, uj = tu[0], tu[1]
@@ -287,9 +303,13 @@ class HorizonProblem(eqx.Module):
         z0 = self.join(q_free, v, lam0)
         a = self.sizes[0]
         g_q = jax.grad(self.objective)(z0, ctx)[:a]
-        C_q = jax.jacfwd(lambda qq: jnp.ravel(self.constraints(self.join(qq, v, lam0), ctx)))(q_free)
+        C_q = jax.jacfwd(lambda qq: jnp.ravel(self.constraints(self.join(qq, v, lam0), ctx)))(
+            q_free
+        )
         C_q = C_q.reshape(a, a)
-        return jax.scipy.linalg.solve_triangular(C_q.T, -g_q, lower=False).reshape(self.horizon, self.n)
+        return jax.scipy.linalg.solve_triangular(C_q.T, -g_q, lower=False).reshape(
+            self.horizon, self.n
+        )
 
     def feasible_point(self, v, ctx: HorizonContext):
         """z with the positions shot from v and the adjoint multipliers."""
@@ -313,6 +333,8 @@ class HorizonProblem(eqx.Module):
         states = self.grid_states(q)
         f = self.responses(q, u, ctx)
         f = jnp.where(self.difference_tracking, self._kth_difference(q) / self.dt**self.order, f)
-        nominal = jnp.concatenate([states[: self.horizon].reshape(self.horizon, self.order, self.n),
-                                   f[:, None, :]], axis=1)
+        nominal = jnp.concatenate(
+            [states[: self.horizon].reshape(self.horizon, self.order, self.n), f[:, None, :]],
+            axis=1,
+        )
         return states, u, nominal

@@ -126,7 +126,9 @@ class RecedingHorizon(eqx.Module):
     controller: AdaptiveController | None = None
     adaptive: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=bool), default=True)
     apply_steps: int | None = eqx.field(static=True, default=None)
-    adaptive_from: jax.Array = eqx.field(converter=lambda a: jnp.asarray(a, dtype=jnp.int64), default=1)
+    adaptive_from: jax.Array = eqx.field(
+        converter=lambda a: jnp.asarray(a, dtype=jnp.int64), default=1
+    )
     adaptive_from_time: float | None = eqx.field(static=True, default=None)
     restart_adaptation: bool = eqx.field(static=True, default=False)
     step: Callable = eqx.field(static=True, default=euler_step)
@@ -143,13 +145,21 @@ class RecedingHorizon(eqx.Module):
         if not 1 <= self.M <= N:
             raise ValueError(f"apply_steps={self.apply_steps}: must be in [1, horizon={N}]")
         if self.M % self.problem.control_block:
-            raise ValueError(f"apply_steps={self.M}: must be a multiple of the problem's "
-                             f"control_block={self.problem.control_block}")
+            raise ValueError(
+                f"apply_steps={self.M}: must be a multiple of the problem's "
+                f"control_block={self.problem.control_block}"
+            )
         t_on = self.adaptive_from_time
-        if t_on is not None and (isinstance(t_on, bool) or not isinstance(t_on, (int, float)) or t_on != t_on):
-            raise ValueError(f"RecedingHorizon: adaptive_from_time={t_on!r}: must be None or a number (s)")
+        if t_on is not None and (
+            isinstance(t_on, bool) or not isinstance(t_on, (int, float)) or t_on != t_on
+        ):
+            raise ValueError(
+                f"RecedingHorizon: adaptive_from_time={t_on!r}: must be None or a number (s)"
+            )
         if not isinstance(self.restart_adaptation, bool):
-            raise TypeError(f"RecedingHorizon: restart_adaptation={self.restart_adaptation!r}: must be a bool")
+            raise TypeError(
+                f"RecedingHorizon: restart_adaptation={self.restart_adaptation!r}: must be a bool"
+            )
 
     def init(self, x0, u_init):
         """Initial carry: state x0 (also the controller's first estimate), controls guess u_init
@@ -174,10 +184,16 @@ class RecedingHorizon(eqx.Module):
         dt = P.dt
         i0 = h * M
         x_meas = self.measured_state(carry)
-        ctx = HorizonContext(i0 * dt, x_meas, jax.lax.dynamic_slice_in_dim(y_nom_full, i0, P.horizon + k))
+        ctx = HorizonContext(
+            i0 * dt, x_meas, jax.lax.dynamic_slice_in_dim(y_nom_full, i0, P.horizon + k)
+        )
         Mb = M // P.control_block  # whole control blocks applied
-        fill = jnp.where(self.warm_roll, carry.v_prev[:Mb], jnp.repeat(carry.v_prev[-1:], Mb, axis=0))
-        v_guess = jnp.where(self.warm_start, jnp.concatenate([carry.v_prev[Mb:], fill]), carry.v_init)
+        fill = jnp.where(
+            self.warm_roll, carry.v_prev[:Mb], jnp.repeat(carry.v_prev[-1:], Mb, axis=0)
+        )
+        v_guess = jnp.where(
+            self.warm_start, jnp.concatenate([carry.v_prev[Mb:], fill]), carry.v_init
+        )
         z0 = P.join(jnp.zeros((P.horizon, P.n)), v_guess, jnp.zeros((P.horizon, P.n)))
         z, rep = self.solver.solve(P, ctx, z0)
         states, u_opt, nominal = P.trajectory(z, ctx)
@@ -192,51 +208,94 @@ class RecedingHorizon(eqx.Module):
             u = u_opt[j]
             r_des = r_def = nominal[j, -1]
             if self.controller is not None:
-                on = adaptive_on if self.adaptive_from_time is None else adaptive_on & (t >= self.adaptive_from_time)
+                on = (
+                    adaptive_on
+                    if self.adaptive_from_time is None
+                    else adaptive_on & (t >= self.adaptive_from_time)
+                )
                 u_ad, r_des_ad, r_def_ad, ad = self.controller.control(t, x, nominal[j], ad, dt, on)
-                u, r_des, r_def = (jnp.where(self.adaptive, a, b) for a, b in
-                                   ((u_ad, u), (r_des_ad, r_des), (r_def_ad, r_def)))
+                u, r_des, r_def = (
+                    jnp.where(self.adaptive, a, b)
+                    for a, b in ((u_ad, u), (r_des_ad, r_des), (r_def_ad, r_def))
+                )
             r_real = self.plant.response(t, x, u)
             x_next = self.step(self.plant, t, x, u, dt)
             x_hat_next = x_next if self.observer is None else self.step(P.model, t, x_hat, u, dt)
             if self.controller is not None:
                 ad = self.controller.observe(ad, r_real)
             y_ref = jax.lax.dynamic_index_in_dim(y_nom_full, i0 + j + 1, keepdims=False)
-            return (x_next, x_hat_next, ad), (x_next, states[j + 1], u, r_des, r_def, r_real, y_ref, u_opt[j])
+            return (x_next, x_hat_next, ad), (
+                x_next,
+                states[j + 1],
+                u,
+                r_des,
+                r_def,
+                r_real,
+                y_ref,
+                u_opt[j],
+            )
 
-        (x_end, x_hat_end, ad_end), out = jax.lax.scan(inner, (carry.x, x_meas, ad_start), jnp.arange(M))
+        (x_end, x_hat_end, ad_end), out = jax.lax.scan(
+            inner, (carry.x, x_meas, ad_start), jnp.arange(M)
+        )
         xs = out[0]
         finite_steps = jnp.all(jnp.isfinite(xs), axis=1) & jnp.all(jnp.isfinite(out[2]), axis=1)
         solver_ok = (rep.status != DIVERGED) & jnp.all(jnp.isfinite(z))
         dead = carry.dead | ~(solver_ok & jnp.all(finite_steps))
-        location = jnp.array([h, jnp.where(solver_ok, jnp.argmin(finite_steps), 0),
-                              jnp.where(solver_ok, -1, rep.iterations)])
+        location = jnp.array(
+            [
+                h,
+                jnp.where(solver_ok, jnp.argmin(finite_steps), 0),
+                jnp.where(solver_ok, -1, rep.iterations),
+            ]
+        )
         _, v_opt, _ = P.split(z)
 
         def keep(new, old):
             return jax.tree_util.tree_map(lambda a, b: jnp.where(dead, b, a), new, old)
 
-        new_carry = _Carry(keep(x_end, carry.x), keep(x_hat_end, carry.x_hat), keep(v_opt, carry.v_prev), carry.v_init,
-                           keep(ad_end, carry.ad_state),
-                           dead, jnp.where(dead & ~carry.dead, location, carry.diverged_at))
+        new_carry = _Carry(
+            keep(x_end, carry.x),
+            keep(x_hat_end, carry.x_hat),
+            keep(v_opt, carry.v_prev),
+            carry.v_init,
+            keep(ad_end, carry.ad_state),
+            dead,
+            jnp.where(dead & ~carry.dead, location, carry.diverged_at),
+        )
         return new_carry, (out, ~dead, rep)
 
-
-    def run(self, x0, y_nom_full, n_horizons: int, *, u_init=0.0, chunk: int | None = None,
-            progress=None) -> RHCResult:
+    def run(
+        self,
+        x0,
+        y_nom_full,
+        n_horizons: int,
+        *,
+        u_init=0.0,
+        chunk: int | None = None,
+        progress=None,
+    ) -> RHCResult:
         """Run ``n_horizons`` horizons from x0 against the nominal output ``y_nom_full``.
 
         ``y_nom_full[i]`` is the nominal output at t_i = i·Δt (shape (T, n_y)); it is padded with
         its last value when shorter than the run needs. ``progress`` (optional) gets
         ``start(total, description)`` and ``advance(n)`` per chunk of horizons.
         """
-        if isinstance(n_horizons, bool) or not isinstance(n_horizons, (int, np.integer)) or n_horizons < 1:
-            raise ValueError(f"RecedingHorizon.run: n_horizons={n_horizons!r}: must be an integer >= 1")
+        if (
+            isinstance(n_horizons, bool)
+            or not isinstance(n_horizons, (int, np.integer))
+            or n_horizons < 1
+        ):
+            raise ValueError(
+                f"RecedingHorizon.run: n_horizons={n_horizons!r}: must be an integer >= 1"
+            )
         P, M = self.problem, self.M
         x0 = jnp.asarray(x0, dtype=jnp.float64)
         if x0.shape != (P.order * P.n,):
-            raise ValueError(f"RecedingHorizon.run: x0 has shape {x0.shape}: must have shape ({P.order * P.n},), "
-                             f"the state [q, q', ...] of the order-{P.order} plant with {P.n} degree(s) of freedom")
+            raise ValueError(
+                f"RecedingHorizon.run: x0 has shape {x0.shape}: must have shape ({P.order * P.n},), "
+                f"the state [q, q', ...] of the order-{P.order} plant with {P.n} degree(s) of freedom"
+            )
         x0 = check("RecedingHorizon.run", "x0", x0, allowed="finite (no NaN or inf entries)")
         size = min(n_horizons, chunk or max(1, n_horizons // 20))
         n_chunks = -(-n_horizons // size)
@@ -262,34 +321,54 @@ class RecedingHorizon(eqx.Module):
         per_chunk = float(np.median(seconds[1:])) if n_chunks > 1 else 0.0
         compile_s = max(seconds[0] - per_chunk, 0.0)
         run_s = sum(seconds) - compile_s
-        out = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(b) for b in a])[:n_horizons], *outs)
+        out = jax.tree_util.tree_map(
+            lambda *a: np.concatenate([np.asarray(b) for b in a])[:n_horizons], *outs
+        )
         (xs, x_opt, u, r_des, r_def, r_real, y_ref, u_opt), valid_h, rep = out
         T = n_horizons * M
         flat = lambda a: a.reshape((T,) + a.shape[2:])
         dv = np.asarray(carry.diverged_at)
         diverged_at = None
         if bool(carry.dead) and dv[0] < n_horizons:  # not in a padding horizon of the last chunk
-            diverged_at = {"horizon": int(dv[0]), "step": int(dv[1]),
-                           "iteration": None if dv[2] < 0 else int(dv[2])}
+            diverged_at = {
+                "horizon": int(dv[0]),
+                "step": int(dv[1]),
+                "iteration": None if dv[2] < 0 else int(dv[2]),
+            }
         return RHCResult(
-            t=P.dt.item() * np.arange(1, T + 1), y_ref=flat(y_ref), x=flat(xs), x_opt=flat(x_opt), u=flat(u), u_opt=flat(u_opt),
-            r_des=flat(r_des), r_def=flat(r_def), r_real=flat(r_real),
-            valid=np.repeat(valid_h, M), horizon_index=np.repeat(np.arange(n_horizons), M),
+            t=P.dt.item() * np.arange(1, T + 1),
+            y_ref=flat(y_ref),
+            x=flat(xs),
+            x_opt=flat(x_opt),
+            u=flat(u),
+            u_opt=flat(u_opt),
+            r_des=flat(r_des),
+            r_def=flat(r_def),
+            r_real=flat(r_real),
+            valid=np.repeat(valid_h, M),
+            horizon_index=np.repeat(np.arange(n_horizons), M),
             step_in_horizon=np.tile(np.arange(1, M + 1), n_horizons),
             reports={k: np.asarray(v) for k, v in report_fields(rep).items()},
-            diverged_at=diverged_at, compile_s=compile_s, run_s=run_s)
+            diverged_at=diverged_at,
+            compile_s=compile_s,
+            run_s=run_s,
+        )
 
 
 def scan_horizons(loop: RecedingHorizon, x0, y_nom_full, n_horizons: int, u_init=0.0):
     """The whole run as one pure function (jit- and vmap-able; e.g. ``eqx.filter_vmap`` over a
     batch of plants): (final carry, per-horizon outputs as :meth:`RecedingHorizon.run` stacks
     them). ``y_nom_full`` must cover n_horizons·M + N + k + 1 samples (no padding here)."""
-    return jax.lax.scan(lambda c, h: loop.horizon_step(c, h, y_nom_full), loop.init(x0, u_init),
-                        jnp.arange(n_horizons))
+    return jax.lax.scan(
+        lambda c, h: loop.horizon_step(c, h, y_nom_full),
+        loop.init(x0, u_init),
+        jnp.arange(n_horizons),
+    )
 
 
 @eqx.filter_jit
 def _run_chunk(loop: RecedingHorizon, carry, h_start, y_nom_full, size: int):
     """``size`` horizons from ``h_start``; loops of equal structure share one executable."""
-    return jax.lax.scan(lambda c, h: loop.horizon_step(c, h, y_nom_full), carry,
-                        h_start + jnp.arange(size))
+    return jax.lax.scan(
+        lambda c, h: loop.horizon_step(c, h, y_nom_full), carry, h_start + jnp.arange(size)
+    )

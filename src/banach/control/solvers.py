@@ -29,7 +29,12 @@ from ..solve import RUNNING, AbstractIterativeSolver, Result, iterate, result_na
 from .horizon import HorizonContext, HorizonProblem
 
 #: the :class:`banach.solve.Result` codes by their short names (``SolverReport.status``)
-CONVERGED, MAX_ITER, STALLED, DIVERGED = Result.CONVERGED, Result.MAX_ITER, Result.STALLED, Result.DIVERGED
+CONVERGED, MAX_ITER, STALLED, DIVERGED = (
+    Result.CONVERGED,
+    Result.MAX_ITER,
+    Result.STALLED,
+    Result.DIVERGED,
+)
 STATUS_NAMES = {r.value: result_name(r) for r in Result}
 
 
@@ -55,8 +60,11 @@ class SolverReport(eqx.Module):
 
 def report_point(problem: HorizonProblem, ctx: HorizonContext, z):
     """(‖∇Φ‖, objective, largest constraint residual) at z."""
-    return (jnp.linalg.norm(problem.grad(z, ctx)), problem.objective(z, ctx),
-            jnp.max(jnp.abs(problem.position_residual(z, ctx))))
+    return (
+        jnp.linalg.norm(problem.grad(z, ctx)),
+        problem.objective(z, ctx),
+        jnp.max(jnp.abs(problem.position_residual(z, ctx))),
+    )
 
 
 def reduced_derivatives(problem: HorizonProblem, ctx: HorizonContext, v):
@@ -72,14 +80,14 @@ def reduced_derivatives(problem: HorizonProblem, ctx: HorizonContext, v):
     lam0 = jnp.zeros((problem.horizon, problem.n))
     z = problem.join(q, v, lam0)
     C = jax.jacfwd(lambda zz: jnp.ravel(problem.constraints(zz, ctx)))(z)
-    C_q, C_v = C[:, :a], C[:, a:a + b]
+    C_q, C_v = C[:, :a], C[:, a : a + b]
     f, g = jax.value_and_grad(problem.objective)(z, ctx)
     # C_q is block lower triangular with a nonsingular diagonal (HorizonProblem.multipliers)
     lam = jax.scipy.linalg.solve_triangular(C_q.T, -g[:a], lower=False)
     z = problem.join(q, v, lam.reshape(lam0.shape))
     H = jax.hessian(problem.lagrangian)(z, ctx)[: a + b, : a + b]
     Z = jnp.concatenate([-jax.scipy.linalg.solve_triangular(C_q, C_v, lower=True), jnp.eye(b)])
-    return f, g[a:a + b] + C_v.T @ lam, Z.T @ H @ Z
+    return f, g[a : a + b] + C_v.T @ lam, Z.T @ H @ Z
 
 
 def sensitivity_derivatives(problem: HorizonProblem, ctx: HorizonContext, v):
@@ -204,10 +212,16 @@ class ReferenceNLP(AbstractIterativeSolver):
 
     max_iter: int = eqx.field(static=True, default=50)
     gtol: jax.Array = eqx.field(converter=lambda a: _nonnegative("gtol", a), default=1e-10)
-    rel_floor: jax.Array = eqx.field(converter=lambda a: _nonnegative("rel_floor", a), default=1e-12)
+    rel_floor: jax.Array = eqx.field(
+        converter=lambda a: _nonnegative("rel_floor", a), default=1e-12
+    )
     max_halvings: int = eqx.field(static=True, default=40)
-    stall_rtol: jax.Array = eqx.field(converter=lambda a: _nonnegative("stall_rtol", a), default=0.0)
-    halving_rtol: jax.Array = eqx.field(converter=lambda a: _nonnegative("halving_rtol", a), default=0.0)
+    stall_rtol: jax.Array = eqx.field(
+        converter=lambda a: _nonnegative("stall_rtol", a), default=0.0
+    )
+    halving_rtol: jax.Array = eqx.field(
+        converter=lambda a: _nonnegative("halving_rtol", a), default=0.0
+    )
     derivatives: object = eqx.field(static=True, default="adjoint")
     multipliers: bool = eqx.field(static=True, default=True)
     repair: str = eqx.field(static=True, default="eigh")
@@ -217,16 +231,28 @@ class ReferenceNLP(AbstractIterativeSolver):
     def __check_init__(self):
         for name in ("max_iter", "max_halvings"):
             n = getattr(self, name)
-            if isinstance(n, bool) or not isinstance(n, int) or n < (1 if name == "max_iter" else 0):
-                raise ValueError(f"ReferenceNLP: {name}={n!r}: must be an integer >= "
-                                 f"{1 if name == 'max_iter' else 0}")
-        custom = all(callable(getattr(self.derivatives, a, None)) for a in ("value", "value_grad_hessian"))
+            if (
+                isinstance(n, bool)
+                or not isinstance(n, int)
+                or n < (1 if name == "max_iter" else 0)
+            ):
+                raise ValueError(
+                    f"ReferenceNLP: {name}={n!r}: must be an integer >= "
+                    f"{1 if name == 'max_iter' else 0}"
+                )
+        custom = all(
+            callable(getattr(self.derivatives, a, None)) for a in ("value", "value_grad_hessian")
+        )
         if not custom and self.derivatives not in _DERIVATIVES:
             allowed = ", ".join(map(repr, _DERIVATIVES))
-            raise ValueError(f"derivatives={self.derivatives!r}: must be one of {allowed}, or an object "
-                             "with value(problem, ctx, v) and value_grad_hessian(problem, ctx, v)")
+            raise ValueError(
+                f"derivatives={self.derivatives!r}: must be one of {allowed}, or an object "
+                "with value(problem, ctx, v) and value_grad_hessian(problem, ctx, v)"
+            )
         if self.repair not in _REPAIRS:
-            raise ValueError(f"repair={self.repair!r}: must be one of {', '.join(map(repr, _REPAIRS))}")
+            raise ValueError(
+                f"repair={self.repair!r}: must be one of {', '.join(map(repr, _REPAIRS))}"
+            )
 
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
         """``(z, SolverReport)``: :func:`banach.solve.iterate` with a ``while_loop`` of at most
@@ -262,7 +288,9 @@ class ReferenceNLP(AbstractIterativeSolver):
     # ---- the projected Newton step ----------------------------------------------------------
     def _bounds(self, problem):
         shape = self._shape(problem)
-        return jnp.broadcast_to(self.lower, shape).ravel(), jnp.broadcast_to(self.upper, shape).ravel()
+        return jnp.broadcast_to(self.lower, shape).ravel(), jnp.broadcast_to(
+            self.upper, shape
+        ).ravel()
 
     def _project(self, problem, v):
         lo, hi = self._bounds(problem)
@@ -280,7 +308,11 @@ class ReferenceNLP(AbstractIterativeSolver):
         if self.repair == "shift":
             diag = jnp.diag(H)
             radius = jnp.sum(jnp.abs(H), axis=1) - jnp.abs(diag)
-            tau = jnp.maximum(jnp.max(radius - diag), 0.0) + self.rel_floor * jnp.max(jnp.abs(diag)) + 1e-300
+            tau = (
+                jnp.maximum(jnp.max(radius - diag), 0.0)
+                + self.rel_floor * jnp.max(jnp.abs(diag))
+                + 1e-300
+            )
             L = jnp.linalg.cholesky(H + tau * jnp.eye(g.size))
             return -jax.scipy.linalg.cho_solve((L, True), g)
         w, Q = jnp.linalg.eigh(H)
@@ -296,9 +328,14 @@ class ReferenceNLP(AbstractIterativeSolver):
         H = jnp.where(both, jnp.where(jnp.eye(g.size, dtype=bool), 1.0, 0.0), H)
         # Cholesky when H is positive definite (the usual case, far cheaper than eigh)
         L = jnp.linalg.cholesky(H)
-        pd = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diag(L)) > jnp.sqrt(self.rel_floor) * jnp.max(jnp.diag(L)))
-        return jax.lax.cond(pd, lambda: -jax.scipy.linalg.cho_solve((L, True), g),
-                            lambda: self._modified_newton(g, H))
+        pd = jnp.all(jnp.isfinite(L)) & (
+            jnp.min(jnp.diag(L)) > jnp.sqrt(self.rel_floor) * jnp.max(jnp.diag(L))
+        )
+        return jax.lax.cond(
+            pd,
+            lambda: -jax.scipy.linalg.cho_solve((L, True), g),
+            lambda: self._modified_newton(g, H),
+        )
 
     def _decrement(self, problem, v, g, d):
         """The Newton decrement on the free variables, g_Fᵀ H_FF⁻¹ g_F (≥ 0: H is positive
@@ -307,7 +344,9 @@ class ReferenceNLP(AbstractIterativeSolver):
 
     def _at_floor(self, problem, v, f, g, d):
         """``stall_rtol`` > 0 and the Newton decrement at Ĵ's round-off floor."""
-        return (self.stall_rtol > 0) & (self._decrement(problem, v, g, d) <= self.stall_rtol * jnp.abs(f))
+        return (self.stall_rtol > 0) & (
+            self._decrement(problem, v, g, d) <= self.stall_rtol * jnp.abs(f)
+        )
 
     def _line_search(self, problem, ctx, state):
         """Armijo backtracking along P(v + s·d): ``(s, Ĵ there, whether Armijo holds)``."""
@@ -330,7 +369,9 @@ class ReferenceNLP(AbstractIterativeSolver):
             s = s / 2
             return s, self._reduced(problem, ctx, project(v + s * d)), k + 1
 
-        s, f_new, _ = jax.lax.while_loop(cond, body, (1.0, self._reduced(problem, ctx, project(v + d)), 0))
+        s, f_new, _ = jax.lax.while_loop(
+            cond, body, (1.0, self._reduced(problem, ctx, project(v + d)), 0)
+        )
         return s, f_new, armijo(s, f_new)
 
     # ---- the protocol ------------------------------------------------------------------------
@@ -339,10 +380,18 @@ class ReferenceNLP(AbstractIterativeSolver):
         v = self._project(problem, v0.ravel())
         f, g, H = self._derivatives(problem, ctx, v)
         d = self._direction(problem, v, g, H)
-        return _NewtonState(v, f, g, d, self._projected_gradient_norm(problem, v, g),
-                            self._at_floor(problem, v, f, g, d))
+        return _NewtonState(
+            v,
+            f,
+            g,
+            d,
+            self._projected_gradient_norm(problem, v, g),
+            self._at_floor(problem, v, f, g, d),
+        )
 
-    def step(self, problem: HorizonProblem, ctx: HorizonContext, state: _NewtonState) -> _NewtonState:
+    def step(
+        self, problem: HorizonProblem, ctx: HorizonContext, state: _NewtonState
+    ) -> _NewtonState:
         s, _, ok = self._line_search(problem, ctx, state)
         v = jnp.where(ok, self._project(problem, state.v + s * state.d), state.v)
         f, g, H = self._derivatives(problem, ctx, v)
@@ -351,16 +400,25 @@ class ReferenceNLP(AbstractIterativeSolver):
         return _NewtonState(v, f, g, d, self._projected_gradient_norm(problem, v, g), stalled)
 
     def terminate(self, problem: HorizonProblem, ctx: HorizonContext, state: _NewtonState):
-        status = jnp.where(~jnp.isfinite(state.f) | ~jnp.isfinite(state.gn), DIVERGED,
-                 jnp.where(state.gn <= self.gtol, CONVERGED,
-                 jnp.where(state.stalled, STALLED, RUNNING)))
+        status = jnp.where(
+            ~jnp.isfinite(state.f) | ~jnp.isfinite(state.gn),
+            DIVERGED,
+            jnp.where(state.gn <= self.gtol, CONVERGED, jnp.where(state.stalled, STALLED, RUNNING)),
+        )
         return status != RUNNING, status
 
     def monitor(self, state: _NewtonState):
         return state.gn
 
-    def postprocess(self, problem: HorizonProblem, ctx: HorizonContext, state: _NewtonState, iterations, result,
-                    history):
+    def postprocess(
+        self,
+        problem: HorizonProblem,
+        ctx: HorizonContext,
+        state: _NewtonState,
+        iterations,
+        result,
+        history,
+    ):
         v = state.v.reshape(self._shape(problem))
         if self.multipliers:
             z = problem.feasible_point(v, ctx)
@@ -370,5 +428,12 @@ class ReferenceNLP(AbstractIterativeSolver):
             gn, obj = state.gn, state.f
             res = jnp.max(jnp.abs(problem.position_residual(z, ctx)))
         # at the (feasible) start point ‖∇Φ‖ with adjoint multipliers equals ‖∇Ĵ(v0)‖
-        return z, SolverReport(iterations=iterations, grad_norm_first=history[0], grad_norm=gn,
-                               grad_norm_history=history, objective=obj, constraint_residual=res, status=result)
+        return z, SolverReport(
+            iterations=iterations,
+            grad_norm_first=history[0],
+            grad_norm=gn,
+            grad_norm_history=history,
+            objective=obj,
+            constraint_residual=res,
+            status=result,
+        )

@@ -154,7 +154,9 @@ class Param:
 
     def _bad(self, value: Any, also: str = "") -> BadInput:
         unit = f" (in {self.unit})" if self.unit else ""
-        return BadInput(f"parameter {self.name}={_abbrev(value)}: must be {self.allowed()}{also}{unit}")
+        return BadInput(
+            f"parameter {self.name}={_abbrev(value)}: must be {self.allowed()}{also}{unit}"
+        )
 
     # ---------------------------------------------------------------- parsing
     def parse(self, text: str) -> float | int | str | bool:
@@ -208,7 +210,11 @@ class Param:
         if kind is bool:
             if isinstance(value, bool):
                 out: Any = value
-            elif hasattr(value, "dtype") and getattr(value, "shape", None) == () and value.dtype == bool:
+            elif (
+                hasattr(value, "dtype")
+                and getattr(value, "shape", None) == ()
+                and value.dtype == bool
+            ):
                 out = bool(value)
             else:
                 raise self._bad(value)
@@ -245,9 +251,7 @@ class Param:
                     raise self._bad(value, " (a 64-bit integer)")
             else:
                 out = x
-            if self.low is not None and (
-                out < self.low if self.low_inclusive else out <= self.low
-            ):
+            if self.low is not None and (out < self.low if self.low_inclusive else out <= self.low):
                 raise self._bad(value)
             if self.high is not None and (
                 out > self.high if self.high_inclusive else out >= self.high
@@ -488,9 +492,7 @@ class Experiment(abc.ABC):
         """Run every run of the experiment with resolved ``params``."""
 
     @abc.abstractmethod
-    def figures(
-        self, result: ExperimentResult, params: dict, outdir: pathlib.Path
-    ) -> list[dict]:
+    def figures(self, result: ExperimentResult, params: dict, outdir: pathlib.Path) -> list[dict]:
         """Write PNGs into ``outdir``; return ``[{"file", "thesis_figure", "caption"}]``."""
 
     @abc.abstractmethod
@@ -516,4 +518,6 @@ class Experiment(abc.ABC):
             raise TypeError(f"experiment {self.name!r}: duplicate parameters {', '.join(dup)}")
 
     def __repr__(self) -> str:
-        return f"<experiment {getattr(self, 'name', '?')} (§{getattr(self, 'thesis_section', '?')})>"
+        return (
+            f"<experiment {getattr(self, 'name', '?')} (§{getattr(self, 'thesis_section', '?')})>"
+        )

@@ -42,7 +42,9 @@ def generator_nominal(p: dict, n_steps: int) -> np.ndarray:
 
     Returns the states (n_steps + 1, 2) from (x0_gen, v0_gen).
     """
-    gen = VanDerPol(m=p["gen_m"], k=p["gen_k"], b=p["gen_b"], d=p["gen_d"], c=p["gen_c"], e=p["gen_e"])
+    gen = VanDerPol(
+        m=p["gen_m"], k=p["gen_k"], b=p["gen_b"], d=p["gen_d"], c=p["gen_c"], e=p["gen_e"]
+    )
     u = jnp.full((n_steps, 1), p["F_gen"], dtype=jnp.float64)
     return np.asarray(simulate_open_loop(gen, jnp.array([p["x0_gen"], p["v0_gen"]]), u, p["dt"]))
 
@@ -50,7 +52,12 @@ def generator_nominal(p: dict, n_steps: int) -> np.ndarray:
 def generator_params() -> tuple[Param, ...]:
     return (
         Param("F_gen", 300.0, "N", "constant force driving the trajectory generator (§3.4)"),
-        Param("x0_gen", 0.0, "m", "generator's initial position (not in the thesis; the plant starts here too)"),
+        Param(
+            "x0_gen",
+            0.0,
+            "m",
+            "generator's initial position (not in the thesis; the plant starts here too)",
+        ),
         Param("v0_gen", 0.0, "m/s", "generator's initial velocity (not in the thesis)"),
         Param("gen_m", 3.0, "kg", "generator m (Table 3.1)", low=0, low_inclusive=False),
         Param("gen_k", 140.0, "N/m", "generator k (Table 3.1)"),
@@ -76,14 +83,17 @@ def comparison_batch(problem, solver, rep: dict, reference: ReferenceNLP):
     args = tuple(jnp.asarray(rep[k]) for k in ("t0", "x0", "y_nom", "z_start", "z"))
     t0 = time.perf_counter()
     fpi = (solver.A_opt, solver.n_iter, solver.phi, jnp.asarray(solver.uses_sigma))
-    out = jax.tree_util.tree_map(np.asarray, report_fields(_compare(problem, fpi, reference, *args)))
+    out = jax.tree_util.tree_map(
+        np.asarray, report_fields(_compare(problem, fpi, reference, *args))
+    )
     return out, time.perf_counter() - t0
 
 
 def _compare_one(problem, fpi, reference, t0, x0, y_nom, z_start, z):
     A, n_iter, phi, sigma_form = fpi
-    return compare_with_reference(problem, HorizonContext(t0, x0, y_nom), z_start, z, A, n_iter, phi,
-                                  sigma_form, reference)
+    return compare_with_reference(
+        problem, HorizonContext(t0, x0, y_nom), z_start, z, A, n_iter, phi, sigma_form, reference
+    )
 
 
 _compare = batched(_compare_one, in_axes=(None, None, None, 0, 0, 0, 0, 0), chunk=1)
@@ -91,7 +101,9 @@ _compare = batched(_compare_one, in_axes=(None, None, None, 0, 0, 0, 0, 0), chun
 
 def _rms(x) -> float:
     x = np.asarray(x)
-    with np.errstate(over="ignore"):  # a run that blew up: x**2 overflows, its RMS is inf (a result)
+    with np.errstate(
+        over="ignore"
+    ):  # a run that blew up: x**2 overflows, its RMS is inf (a result)
         return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
 
 
@@ -157,7 +169,8 @@ def run_metrics(r: RHCResult, cmp: dict | None, valid_h: np.ndarray) -> dict:
             "control_distance_median": _med(cmp["control_distance"]),
             "reference_grad_norm_max": _max(cmp["ref_grad_norm"]),
             "reference_optimal_fraction": float(np.mean(np.isin(cmp["ref_status"], (0, 2))))
-            if np.size(cmp["ref_status"]) else float("nan"),  # no horizon compared: no mean (and no warning)
+            if np.size(cmp["ref_status"])
+            else float("nan"),  # no horizon compared: no mean (and no warning)
             "jtj_condition": _med(cmp["jtj_eig_min"] / cmp["jtj_eig_max"]),
             "jtj_eig_max_median": _med(cmp["jtj_eig_max"]),
             "hess_eig_min_median": _med(cmp["hess_eig_min"]),
@@ -187,58 +200,210 @@ def run_dataset(r: RHCResult, cmp: dict | None, valid_h: np.ndarray, problem) ->
     a, b, _ = problem.sizes
     data = {
         "x_ref": (*cols(("t",), r.y_ref[v]), {"units": "m", "long_name": "nominal trajectory x_N"}),
-        "x_opt": (*cols(("t",), r.x_opt[v, :n]), {"units": "m", "long_name": "optimised trajectory (FPI point's positions)"}),
+        "x_opt": (
+            *cols(("t",), r.x_opt[v, :n]),
+            {"units": "m", "long_name": "optimised trajectory (FPI point's positions)"},
+        ),
         "x": (*cols(("t",), r.x[v, :n]), {"units": "m", "long_name": "realised trajectory"}),
-        "xdot": (*cols(("t",), r.x[v, n:2 * n]), {"units": "m/s", "long_name": "realised velocity"}),
-        "u": (*cols(("t",), r.u[v], in_dim), {"units": "N", "long_name": "exerted control force over (t - dt, t]"}),
-        "u_opt": (*cols(("t",), r.u_opt[v], in_dim), {"units": "N", "long_name": "optimised control force (FPI point)"}),
-        "xd2_des": (*cols(("t",), r.r_des[v]), {"units": "m/s^2", "long_name": "desired second derivative"}),
-        "xd2_def": (*cols(("t",), r.r_def[v]), {"units": "m/s^2", "long_name": "deformed second derivative"}),
-        "xd2_real": (*cols(("t",), r.r_real[v]), {"units": "m/s^2", "long_name": "realised second derivative"}),
+        "xdot": (
+            *cols(("t",), r.x[v, n : 2 * n]),
+            {"units": "m/s", "long_name": "realised velocity"},
+        ),
+        "u": (
+            *cols(("t",), r.u[v], in_dim),
+            {"units": "N", "long_name": "exerted control force over (t - dt, t]"},
+        ),
+        "u_opt": (
+            *cols(("t",), r.u_opt[v], in_dim),
+            {"units": "N", "long_name": "optimised control force (FPI point)"},
+        ),
+        "xd2_des": (
+            *cols(("t",), r.r_des[v]),
+            {"units": "m/s^2", "long_name": "desired second derivative"},
+        ),
+        "xd2_def": (
+            *cols(("t",), r.r_def[v]),
+            {"units": "m/s^2", "long_name": "deformed second derivative"},
+        ),
+        "xd2_real": (
+            *cols(("t",), r.r_real[v]),
+            {"units": "m/s^2", "long_name": "realised second derivative"},
+        ),
         "horizon_index": ("t", r.horizon_index[v].astype(np.int32), {"units": "1"}),
-        "grad_norm": (("horizon", "iteration"), np.nan_to_num(rep["grad_norm_history"], nan=-1.0),
-                      {"units": "1", "long_name": "norm of grad Phi at each inner iteration (-1 after the last)"}),
-        "grad_norm_first": ("horizon", rep["grad_norm_first"], {"units": "1", "long_name": "norm of grad Phi at the initial iterate"}),
-        "grad_norm_final": ("horizon", rep["grad_norm"], {"units": "1", "long_name": "norm of grad Phi at the FPI point"}),
-        "constraint_residual": ("horizon", rep["constraint_residual"], {"units": "m", "long_name": "largest |x_{j+2} - 2x_{j+1} + x_j - dt^2 f| at the FPI point"}),
-        "cost": ("horizon", rep["objective"], {"units": "1", "long_name": "objective (no lambda terms) at the FPI point"}),
-        "sigma_changes": ("horizon", rep["sigma_changes"].astype(np.int32), {"units": "1", "long_name": "sign changes of sigma in the inner iteration"}),
+        "grad_norm": (
+            ("horizon", "iteration"),
+            np.nan_to_num(rep["grad_norm_history"], nan=-1.0),
+            {
+                "units": "1",
+                "long_name": "norm of grad Phi at each inner iteration (-1 after the last)",
+            },
+        ),
+        "grad_norm_first": (
+            "horizon",
+            rep["grad_norm_first"],
+            {"units": "1", "long_name": "norm of grad Phi at the initial iterate"},
+        ),
+        "grad_norm_final": (
+            "horizon",
+            rep["grad_norm"],
+            {"units": "1", "long_name": "norm of grad Phi at the FPI point"},
+        ),
+        "constraint_residual": (
+            "horizon",
+            rep["constraint_residual"],
+            {
+                "units": "m",
+                "long_name": "largest |x_{j+2} - 2x_{j+1} + x_j - dt^2 f| at the FPI point",
+            },
+        ),
+        "cost": (
+            "horizon",
+            rep["objective"],
+            {"units": "1", "long_name": "objective (no lambda terms) at the FPI point"},
+        ),
+        "sigma_changes": (
+            "horizon",
+            rep["sigma_changes"].astype(np.int32),
+            {"units": "1", "long_name": "sign changes of sigma in the inner iteration"},
+        ),
         "iterations": ("horizon", rep["iterations"].astype(np.int32), {"units": "1"}),
-        "solver_status": ("horizon", rep["status"].astype(np.int32), {"units": "1", "long_name": "0 converged (tol), 1 iteration budget used, 3 diverged"}),
-        "lambda_opt": (*cols(("horizon", "node"), rep["z"][:, a + b:].reshape(H, N, n)),
-                       {"units": "1/m", "long_name": "Lagrange multipliers at the FPI point (position form)"}),
-        "u_opt_horizon": (*cols(("horizon", "node"), rep["z"][:, a:a + b].reshape(H, b // n_u, n_u), in_dim),
-                          {"units": "N", "long_name": "controls at the FPI point"}),
-        "horizon_t0": ("horizon", rep["t0"], {"units": "s", "long_name": "start time of the horizon"}),
+        "solver_status": (
+            "horizon",
+            rep["status"].astype(np.int32),
+            {"units": "1", "long_name": "0 converged (tol), 1 iteration budget used, 3 diverged"},
+        ),
+        "lambda_opt": (
+            *cols(("horizon", "node"), rep["z"][:, a + b :].reshape(H, N, n)),
+            {"units": "1/m", "long_name": "Lagrange multipliers at the FPI point (position form)"},
+        ),
+        "u_opt_horizon": (
+            *cols(("horizon", "node"), rep["z"][:, a : a + b].reshape(H, b // n_u, n_u), in_dim),
+            {"units": "N", "long_name": "controls at the FPI point"},
+        ),
+        "horizon_t0": (
+            "horizon",
+            rep["t0"],
+            {"units": "s", "long_name": "start time of the horizon"},
+        ),
     }
     if cmp is not None:
         data |= {
-            "eig_min": ("horizon", cmp["hess_eig_min"], {"units": "1", "long_name": "smallest eigenvalue of the Hessian of Phi at the FPI point"}),
-            "eig_max": ("horizon", cmp["hess_eig_max"], {"units": "1", "long_name": "largest eigenvalue of the Hessian of Phi at the FPI point"}),
-            "jtj_eig_min": ("horizon", cmp["jtj_eig_min"], {"units": "1", "long_name": "smallest eigenvalue of J^T J (J = Hessian of Phi) at the FPI point"}),
-            "jtj_eig_max": ("horizon", cmp["jtj_eig_max"], {"units": "1", "long_name": "largest eigenvalue of J^T J at the FPI point"}),
-            "stagnation_floor": ("horizon", cmp["stagnation_floor"], {"units": "1", "long_name": "norm of the slow part of grad Phi at the initial iterate (issue 4)"}),
-            "nominal_distance": ("horizon", cmp["nominal_distance"], {"units": "m", "long_name": "max |x_N - x| over the free grid points, FPI point"}),
-            "reference_cost": ("horizon", cmp["ref_objective"], {"units": "1", "long_name": "objective at the reference optimum (feasible)"}),
+            "eig_min": (
+                "horizon",
+                cmp["hess_eig_min"],
+                {
+                    "units": "1",
+                    "long_name": "smallest eigenvalue of the Hessian of Phi at the FPI point",
+                },
+            ),
+            "eig_max": (
+                "horizon",
+                cmp["hess_eig_max"],
+                {
+                    "units": "1",
+                    "long_name": "largest eigenvalue of the Hessian of Phi at the FPI point",
+                },
+            ),
+            "jtj_eig_min": (
+                "horizon",
+                cmp["jtj_eig_min"],
+                {
+                    "units": "1",
+                    "long_name": "smallest eigenvalue of J^T J (J = Hessian of Phi) at the FPI point",
+                },
+            ),
+            "jtj_eig_max": (
+                "horizon",
+                cmp["jtj_eig_max"],
+                {"units": "1", "long_name": "largest eigenvalue of J^T J at the FPI point"},
+            ),
+            "stagnation_floor": (
+                "horizon",
+                cmp["stagnation_floor"],
+                {
+                    "units": "1",
+                    "long_name": "norm of the slow part of grad Phi at the initial iterate (issue 4)",
+                },
+            ),
+            "nominal_distance": (
+                "horizon",
+                cmp["nominal_distance"],
+                {"units": "m", "long_name": "max |x_N - x| over the free grid points, FPI point"},
+            ),
+            "reference_cost": (
+                "horizon",
+                cmp["ref_objective"],
+                {"units": "1", "long_name": "objective at the reference optimum (feasible)"},
+            ),
             "reference_grad_norm": ("horizon", cmp["ref_grad_norm"], {"units": "1"}),
-            "reference_constraint_residual": ("horizon", cmp["ref_constraint_residual"], {"units": "m"}),
-            "reference_status": ("horizon", cmp["ref_status"].astype(np.int32), {"units": "1", "long_name": "0 converged, 1 max_iter, 2 stalled at round-off, 3 diverged"}),
-            "reference_nominal_distance": ("horizon", cmp["ref_nominal_distance"], {"units": "m", "long_name": "max |x_N - x| over the free grid points, reference optimum"}),
-            "cost_gap": ("horizon", cmp["objective_gap"], {"units": "1", "long_name": "(cost_FPI - cost_ref)/|cost_ref|"}),
-            "position_distance": ("horizon", cmp["position_distance"], {"units": "m", "long_name": "max |x_FPI - x_ref| on the grid"}),
-            "control_distance": ("horizon", cmp["control_distance"], {"units": "N", "long_name": "max |u_FPI - u_ref|"}),
+            "reference_constraint_residual": (
+                "horizon",
+                cmp["ref_constraint_residual"],
+                {"units": "m"},
+            ),
+            "reference_status": (
+                "horizon",
+                cmp["ref_status"].astype(np.int32),
+                {
+                    "units": "1",
+                    "long_name": "0 converged, 1 max_iter, 2 stalled at round-off, 3 diverged",
+                },
+            ),
+            "reference_nominal_distance": (
+                "horizon",
+                cmp["ref_nominal_distance"],
+                {
+                    "units": "m",
+                    "long_name": "max |x_N - x| over the free grid points, reference optimum",
+                },
+            ),
+            "cost_gap": (
+                "horizon",
+                cmp["objective_gap"],
+                {"units": "1", "long_name": "(cost_FPI - cost_ref)/|cost_ref|"},
+            ),
+            "position_distance": (
+                "horizon",
+                cmp["position_distance"],
+                {"units": "m", "long_name": "max |x_FPI - x_ref| on the grid"},
+            ),
+            "control_distance": (
+                "horizon",
+                cmp["control_distance"],
+                {"units": "N", "long_name": "max |u_FPI - u_ref|"},
+            ),
         }
     coords = {}
     if n > 1:
-        coords["dof"] = ("dof", np.arange(n, dtype=np.int32), {"units": "1", "long_name": "degree of freedom"})
+        coords["dof"] = (
+            "dof",
+            np.arange(n, dtype=np.int32),
+            {"units": "1", "long_name": "degree of freedom"},
+        )
     if n_u > 1 and n_u != n:
-        coords["input"] = ("input", np.arange(n_u, dtype=np.int32), {"units": "1", "long_name": "control input"})
-    return xr.Dataset(data, coords=coords | {
-        "t": ("t", r.t[v], {"units": "s"}),
-        "horizon": ("horizon", np.arange(H, dtype=np.int32), {"units": "1"}),
-        "iteration": ("iteration", np.arange(rep["grad_norm_history"].shape[1], dtype=np.int32), {"units": "1"}),
-        "node": ("node", np.arange(N, dtype=np.int32), {"units": "1", "long_name": "control step j of the horizon"}),
-    })
+        coords["input"] = (
+            "input",
+            np.arange(n_u, dtype=np.int32),
+            {"units": "1", "long_name": "control input"},
+        )
+    return xr.Dataset(
+        data,
+        coords=coords
+        | {
+            "t": ("t", r.t[v], {"units": "s"}),
+            "horizon": ("horizon", np.arange(H, dtype=np.int32), {"units": "1"}),
+            "iteration": (
+                "iteration",
+                np.arange(rep["grad_norm_history"].shape[1], dtype=np.int32),
+                {"units": "1"},
+            ),
+            "node": (
+                "node",
+                np.arange(N, dtype=np.int32),
+                {"units": "1", "long_name": "control step j of the horizon"},
+            ),
+        },
+    )
 
 
 def evaluate_run(r: RHCResult, problem, solver, reference: ReferenceNLP):
@@ -269,11 +434,20 @@ def diverged_summary(r: RHCResult, rep_status: np.ndarray) -> tuple[str, dict | 
 # ------------------------------------------------------------------------------------------------
 # figures shared with vdp-sigma-rhc
 # ------------------------------------------------------------------------------------------------
-def fig_tracking(name: str, r: RHCResult, ds: xr.Dataset, path, title: str, thesis_fig: str | None,
-                 eig: str = "jtj") -> dict:
+def fig_tracking(
+    name: str,
+    r: RHCResult,
+    ds: xr.Dataset,
+    path,
+    title: str,
+    thesis_fig: str | None,
+    eig: str = "jtj",
+) -> dict:
     """Trajectories, differences, ‖∇Φ‖ over the inner iterations, and eigenvalues / σ changes."""
     jtj = eig == "jtj" and "jtj_eig_min" in ds
-    fig, ax = plotting.grid(2, 2, title, twin=not jtj and "eig_min" in ds)  # σ changes on a twin axis
+    fig, ax = plotting.grid(
+        2, 2, title, twin=not jtj and "eig_min" in ds
+    )  # σ changes on a twin axis
     t = ds["t"].values
     a = ax[0, 0]
     a.plot(t, ds["x_ref"], color=plotting.COLORS["nominal"], label="nominal")
@@ -282,8 +456,15 @@ def fig_tracking(name: str, r: RHCResult, ds: xr.Dataset, path, title: str, thes
     a.set(xlabel="t [s]", ylabel="x [m]", title="trajectories")
     a.legend(fontsize=8)
     a = ax[0, 1]
-    a.plot(t, ds["x_ref"] - ds["x_opt"], color=plotting.COLORS["optimised"], label="nominal - optimised")
-    a.plot(t, ds["x_opt"] - ds["x"], color=plotting.COLORS["realised"], label="optimised - realised")
+    a.plot(
+        t,
+        ds["x_ref"] - ds["x_opt"],
+        color=plotting.COLORS["optimised"],
+        label="nominal - optimised",
+    )
+    a.plot(
+        t, ds["x_opt"] - ds["x"], color=plotting.COLORS["realised"], label="optimised - realised"
+    )
     a.set(xlabel="t [s]", ylabel="difference [m]", title="differences")
     a.legend(fontsize=8)
     a = ax[1, 0]
@@ -294,10 +475,25 @@ def fig_tracking(name: str, r: RHCResult, ds: xr.Dataset, path, title: str, thes
     for h in range(0, H, step):
         a.semilogy(np.arange(g.shape[1]), g[h], color="tab:blue", alpha=0.3, lw=0.8)
     if H:
-        a.semilogy(np.arange(g.shape[1]), np.nanmedian(g, axis=0), color="k", lw=2, label="median over horizons")
+        a.semilogy(
+            np.arange(g.shape[1]),
+            np.nanmedian(g, axis=0),
+            color="k",
+            lw=2,
+            label="median over horizons",
+        )
     if "stagnation_floor" in ds and H:
-        a.axhline(float(np.median(ds["stagnation_floor"])), color="tab:red", ls=":", label="median stagnation floor")
-    a.set(xlabel="inner iteration", ylabel="||grad Phi||", title="reduction of ||grad Phi|| (every horizon)")
+        a.axhline(
+            float(np.median(ds["stagnation_floor"])),
+            color="tab:red",
+            ls=":",
+            label="median stagnation floor",
+        )
+    a.set(
+        xlabel="inner iteration",
+        ylabel="||grad Phi||",
+        title="reduction of ||grad Phi|| (every horizon)",
+    )
     a.legend(fontsize=8)
     a = ax[1, 1]
     th = ds["horizon_t0"].values
@@ -308,16 +504,23 @@ def fig_tracking(name: str, r: RHCResult, ds: xr.Dataset, path, title: str, thes
     elif "eig_min" in ds:
         a.plot(th, ds["eig_max"], color="tab:red", label="max eig Hessian")
         a.plot(th, ds["eig_min"], color="tab:blue", label="min eig Hessian")
-        a.set(xlabel="t [s]", ylabel="eigenvalue", title="eigenvalues of the Hessian of Phi at the FPI point")
+        a.set(
+            xlabel="t [s]",
+            ylabel="eigenvalue",
+            title="eigenvalues of the Hessian of Phi at the FPI point",
+        )
         b = a.twinx()
         b.step(th, ds["sigma_changes"], color="k", where="post", lw=0.8, label="sigma changes")
         b.set_ylabel("sigma changes")
         b.legend(fontsize=8, loc="lower right")
     a.legend(fontsize=8)
     plotting.save(fig, path)
-    return {"file": path.name, "thesis_figure": thesis_fig,
-            "caption": f"Run {name}: nominal, optimised and realised trajectories; their differences; "
-                       "||grad Phi|| over the inner iterations of every horizon; eigenvalues at the FPI point."}
+    return {
+        "file": path.name,
+        "thesis_figure": thesis_fig,
+        "caption": f"Run {name}: nominal, optimised and realised trajectories; their differences; "
+        "||grad Phi|| over the inner iterations of every horizon; eigenvalues at the FPI point.",
+    }
 
 
 def fig_derivatives(name: str, ds: xr.Dataset, path, title: str, thesis_fig: str | None) -> dict:
@@ -325,13 +528,26 @@ def fig_derivatives(name: str, ds: xr.Dataset, path, title: str, thesis_fig: str
     t = ds["t"].values
     for row, sl in enumerate((slice(None), _zoom(t))):
         a = ax[row, 0]
-        for key, label, style in (("xd2_des", "desired", "-"), ("xd2_def", "deformed", ":"), ("xd2_real", "realised", "--")):
-            a.plot(t[sl], ds[key].values[sl], style, color=plotting.COLORS[label], label=label, lw=1)
-        a.set(xlabel="t [s]", ylabel="d2x/dt2 [m/s^2]", title="second time-derivatives" + (" (zoom)" if row else ""))
+        for key, label, style in (
+            ("xd2_des", "desired", "-"),
+            ("xd2_def", "deformed", ":"),
+            ("xd2_real", "realised", "--"),
+        ):
+            a.plot(
+                t[sl], ds[key].values[sl], style, color=plotting.COLORS[label], label=label, lw=1
+            )
+        a.set(
+            xlabel="t [s]",
+            ylabel="d2x/dt2 [m/s^2]",
+            title="second time-derivatives" + (" (zoom)" if row else ""),
+        )
         a.legend(fontsize=8)
     plotting.save(fig, path)
-    return {"file": path.name, "thesis_figure": thesis_fig,
-            "caption": f"Run {name}: desired, deformed and realised second derivatives of the adaptive tracking (bottom: zoom)."}
+    return {
+        "file": path.name,
+        "thesis_figure": thesis_fig,
+        "caption": f"Run {name}: desired, deformed and realised second derivatives of the adaptive tracking (bottom: zoom).",
+    }
 
 
 def _zoom(t):
@@ -357,16 +573,32 @@ def fig_reference(result: ExperimentResult, names, path, title: str) -> dict:
         ax[1, 0].plot(th, ds["nominal_distance"], label=f"{name}: FPI")
         ax[1, 0].plot(th, ds["reference_nominal_distance"], "--", label=f"{name}: reference")
         ax[1, 1].plot(th, ds["position_distance"], label=name)
-    ax[0, 0].set(xlabel="t [s]", ylabel="objective", title="objective: FPI point vs reference optimum", yscale="log")
-    ax[0, 1].set(xlabel="t [s]", ylabel="residual [m]", title="constraint residual of the FPI point")
-    ax[1, 0].set(xlabel="t [s]", ylabel="max |x_N - x| [m]", title="distance from the nominal on the grid")
-    ax[1, 1].set(xlabel="t [s]", ylabel="max |x_FPI - x_ref| [m]", title="distance FPI point - reference optimum")
+    ax[0, 0].set(
+        xlabel="t [s]",
+        ylabel="objective",
+        title="objective: FPI point vs reference optimum",
+        yscale="log",
+    )
+    ax[0, 1].set(
+        xlabel="t [s]", ylabel="residual [m]", title="constraint residual of the FPI point"
+    )
+    ax[1, 0].set(
+        xlabel="t [s]", ylabel="max |x_N - x| [m]", title="distance from the nominal on the grid"
+    )
+    ax[1, 1].set(
+        xlabel="t [s]",
+        ylabel="max |x_FPI - x_ref| [m]",
+        title="distance FPI point - reference optimum",
+    )
     for a in ax.ravel():
         a.legend(fontsize=7)
     plotting.save(fig, path)
-    return {"file": path.name, "thesis_figure": None,
-            "caption": "Beyond the thesis: each horizon's FPI point against the reference NLP optimum from the same "
-                       "start — objectives, the FPI point's constraint residual, distances from the nominal and between the points."}
+    return {
+        "file": path.name,
+        "thesis_figure": None,
+        "caption": "Beyond the thesis: each horizon's FPI point against the reference NLP optimum from the same "
+        "start — objectives, the FPI point's constraint residual, distances from the nominal and between the points.",
+    }
 
 
 # ------------------------------------------------------------------------------------------------

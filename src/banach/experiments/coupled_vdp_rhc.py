@@ -57,8 +57,16 @@ OSCILLATORS = {"exact": VDP_EXACT, "approx": VDP_APPROX, "gen": VDP_GENERATOR}
 def coupled_plant(p: dict, which: str) -> CoupledVanDerPol:
     """Two Table 3.1 oscillators of parameter set ``which`` with the coupling of the parameters."""
     o = OSCILLATORS[which]
-    return CoupledVanDerPol(m=o.m, k=o.k, b=o.b, d=o.d, c=o.c, e=o.e,
-                            kappa=p[f"kappa_{which}"], gamma=p[f"gamma_{which}"])
+    return CoupledVanDerPol(
+        m=o.m,
+        k=o.k,
+        b=o.b,
+        d=o.d,
+        c=o.c,
+        e=o.e,
+        kappa=p[f"kappa_{which}"],
+        gamma=p[f"gamma_{which}"],
+    )
 
 
 def spectrum_metrics(w: np.ndarray, A: float, slope: float, n_iter: int) -> dict:
@@ -96,7 +104,9 @@ def _hessian_eigenvalues(problem, t0, x0, y_nom, z):
 _eigenvalues = batched(_hessian_eigenvalues, in_axes=(None, 0, 0, 0, 0))
 
 
-def sample_spectrum(problem, rep: dict, valid_h: np.ndarray, n_sample: int) -> tuple[np.ndarray, np.ndarray]:
+def sample_spectrum(
+    problem, rep: dict, valid_h: np.ndarray, n_sample: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues of ∇∇Φ at the initial iterates of up to ``n_sample`` evenly spaced valid horizons."""
     idx = np.flatnonzero(valid_h)
     idx = idx[np.unique(np.linspace(0, idx.size - 1, min(n_sample, idx.size)).round().astype(int))]
@@ -114,55 +124,117 @@ class CoupledVdpRhc(Experiment):
     key_metrics = ("grad_norm_last", "nominal_opt_max", "opt_tracking_rms")
     dt_steps = ("horizon",)
     #: headings of docs/decisions.md
-    decisions = ("σ rule: the step just taken, reset per horizon, flips counted between steps taken",
-                 "§3.7: tamed tracking term only, exact derivative, the Jᵀ comparison with the same budget",
-                 "The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init=\"shoot\"`)",
-                 "Stagnation floor and spectrum: a diagnostic after the run",
-                 "Horizon lengths: G = N + 2",
-                 'Two van der Pol oscillators coupled by a linear-plus-cubic spring (our model)',
-                 "coupled-vdp-rhc: §3.7's σ settings, the single oscillator beside it",
-                 'coupled-vdp-rhc: the full spectrum at the initial iterates of sampled horizons',
-                 'coupled-vdp-rhc: the claims — what we measured')
+    decisions = (
+        "σ rule: the step just taken, reset per horizon, flips counted between steps taken",
+        "§3.7: tamed tracking term only, exact derivative, the Jᵀ comparison with the same budget",
+        'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+        "Stagnation floor and spectrum: a diagnostic after the run",
+        "Horizon lengths: G = N + 2",
+        "Two van der Pol oscillators coupled by a linear-plus-cubic spring (our model)",
+        "coupled-vdp-rhc: §3.7's σ settings, the single oscillator beside it",
+        "coupled-vdp-rhc: the full spectrum at the initial iterates of sampled horizons",
+        "coupled-vdp-rhc: the claims — what we measured",
+    )
     params = (
-        *(SIGMA_PARAMS[k] for k in ("dt", "horizon", "t_end", "n_iter", "tol", "A_opt", "phi", "A_track", "Lambda",
-                                    "A_x")),
+        *(
+            SIGMA_PARAMS[k]
+            for k in (
+                "dt",
+                "horizon",
+                "t_end",
+                "n_iter",
+                "tol",
+                "A_opt",
+                "phi",
+                "A_track",
+                "Lambda",
+                "A_x",
+            )
+        ),
         Param("alpha_x", 6.0, "", "tracking-cost exponent (§3.7's good runs)", low=1),
-        *(SIGMA_PARAMS[k] for k in ("M", "W", "A_u", "alpha_u", "B_u", "cost_eps", "cost_scale", "u_ini", "init",
-                                    "opt_derivative")),
+        *(
+            SIGMA_PARAMS[k]
+            for k in (
+                "M",
+                "W",
+                "A_u",
+                "alpha_u",
+                "B_u",
+                "cost_eps",
+                "cost_scale",
+                "u_ini",
+                "init",
+                "opt_derivative",
+            )
+        ),
         Param("kappa_exact", 50.0, "N/m", "linear coupling stiffness, exact plant (our model)"),
         Param("gamma_exact", 20.0, "N/m³", "cubic coupling stiffness, exact plant (our model)"),
-        Param("kappa_approx", 40.0, "N/m", "linear coupling stiffness, approximate model (our model)"),
-        Param("gamma_approx", 25.0, "N/m³", "cubic coupling stiffness, approximate model (our model)"),
-        Param("kappa_gen", 60.0, "N/m", "linear coupling stiffness, trajectory generator (our model)"),
-        Param("gamma_gen", 15.0, "N/m³", "cubic coupling stiffness, trajectory generator (our model)"),
-        Param("F1_gen", 300.0, "N", "constant force on oscillator 1 of the generator (and on the single one, §3.4)"),
+        Param(
+            "kappa_approx", 40.0, "N/m", "linear coupling stiffness, approximate model (our model)"
+        ),
+        Param(
+            "gamma_approx", 25.0, "N/m³", "cubic coupling stiffness, approximate model (our model)"
+        ),
+        Param(
+            "kappa_gen", 60.0, "N/m", "linear coupling stiffness, trajectory generator (our model)"
+        ),
+        Param(
+            "gamma_gen", 15.0, "N/m³", "cubic coupling stiffness, trajectory generator (our model)"
+        ),
+        Param(
+            "F1_gen",
+            300.0,
+            "N",
+            "constant force on oscillator 1 of the generator (and on the single one, §3.4)",
+        ),
         Param("F2_gen", 150.0, "N", "constant force on oscillator 2 of the generator (our choice)"),
         *(SIGMA_PARAMS[k] for k in ("adaptive_from", "integrator", "reference_max_iter")),
-        Param("spectrum_horizons", 40, "", "horizons sampled for the full spectrum of the Hessian", low=1, high=100000),
+        Param(
+            "spectrum_horizons",
+            40,
+            "",
+            "horizons sampled for the full spectrum of the Hessian",
+            low=1,
+            high=100000,
+        ),
     )
 
     def check(self, params):
         if params["cost_eps"] == 0 and params["alpha_u"] < 2:
-            raise BadInput(f"parameter cost_eps=0.0: allowed only when alpha_u >= 2 (got alpha_u={params['alpha_u']!r})")
+            raise BadInput(
+                f"parameter cost_eps=0.0: allowed only when alpha_u >= 2 (got alpha_u={params['alpha_u']!r})"
+            )
         steps = round(params["t_end"] / params["dt"])
         if steps < params["horizon"]:
-            raise BadInput(f"parameter t_end={params['t_end']!r}: must cover at least one horizon "
-                           f"(horizon·dt = {params['horizon'] * params['dt']:g} s)")
+            raise BadInput(
+                f"parameter t_end={params['t_end']!r}: must cover at least one horizon "
+                f"(horizon·dt = {params['horizon'] * params['dt']:g} s)"
+            )
 
     # ------------------------------------------------------------------------------------
     def plants(self, p, coupled: bool):
         """(exact, approximate, generator, generator forces)."""
         if coupled:
-            return (coupled_plant(p, "exact"), coupled_plant(p, "approx"), coupled_plant(p, "gen"),
-                    (p["F1_gen"], p["F2_gen"]))
+            return (
+                coupled_plant(p, "exact"),
+                coupled_plant(p, "approx"),
+                coupled_plant(p, "gen"),
+                (p["F1_gen"], p["F2_gen"]),
+            )
         return VDP_EXACT, VDP_APPROX, VDP_GENERATOR, (p["F1_gen"],)
 
     def problem(self, p, model):
         tracking = Tamed(f64(p["A_x"]), f64(p["alpha_x"]), f64(p["M"]), f64(p["W"]))
         return HorizonProblem(
-            model=model, dt=p["dt"], horizon=p["horizon"], tracking=tracking,
-            control=Power(p["A_u"], p["alpha_u"], eps=p["cost_eps"]), control_weight=p["B_u"],
-            difference_tracking=p["opt_derivative"] == "differences", running_cost_scale=p["cost_scale"])
+            model=model,
+            dt=p["dt"],
+            horizon=p["horizon"],
+            tracking=tracking,
+            control=Power(p["A_u"], p["alpha_u"], eps=p["cost_eps"]),
+            control_weight=p["B_u"],
+            difference_tracking=p["opt_derivative"] == "differences",
+            running_cost_scale=p["cost_scale"],
+        )
 
     def run(self, params, quick, progress):
         p = params
@@ -181,29 +253,63 @@ class CoupledVdpRhc(Experiment):
             u_gen = jnp.tile(jnp.asarray(forces, dtype=jnp.float64), (n_h * N + N + 4, 1))
             nominal = np.asarray(simulate_open_loop(gen, jnp.zeros(2 * n), u_gen, p["dt"]))
             problem = self.problem(p, approx)
-            solver = FPISigma(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, loop=fpi_loop, start_from=p["init"])
-            ctrl = AdaptiveController(approx, TrackingLaw(p["Lambda"], order=2), Dineva(f64(p["A_track"]), phi))
-            loop = RecedingHorizon(exact, problem, Recorded(solver), ctrl, adaptive=True,
-                                   adaptive_from=p["adaptive_from"], step=get_integrator(p["integrator"]))
+            solver = FPISigma(
+                f64(p["A_opt"]),
+                phi=phi,
+                n_iter=p["n_iter"],
+                tol=tol,
+                loop=fpi_loop,
+                start_from=p["init"],
+            )
+            ctrl = AdaptiveController(
+                approx, TrackingLaw(p["Lambda"], order=2), Dineva(f64(p["A_track"]), phi)
+            )
+            loop = RecedingHorizon(
+                exact,
+                problem,
+                Recorded(solver),
+                ctrl,
+                adaptive=True,
+                adaptive_from=p["adaptive_from"],
+                step=get_integrator(p["integrator"]),
+            )
             r = loop.run(nominal[0], nominal[:, :n], n_h, u_init=p["u_ini"])
             res, _, cmp_s = evaluate_run(r, problem, solver, reference)
             vh = r.valid.reshape(n_h, -1).all(axis=1)
             idx, w = sample_spectrum(problem, r.reports, vh, p["spectrum_horizons"])
-            res.metrics |= spectrum_metrics(w, p["A_opt"], phi.slope, p["n_iter"]) | {"dof": float(n)}
+            res.metrics |= spectrum_metrics(w, p["A_opt"], phi.slope, p["n_iter"]) | {
+                "dof": float(n)
+            }
             res.data = res.data.assign(
-                spectrum_horizon=("spectrum_horizon", np.searchsorted(np.flatnonzero(vh), idx).astype(np.int32),
-                                  {"units": "1", "long_name": "index (in horizon) of the sampled horizons"}),
-                hess_eigenvalues=(("spectrum_horizon", "eig"), w,
-                                  {"units": "1", "long_name": "all eigenvalues of the Hessian of Phi at the FPI's "
-                                                             "initial iterate (sampled horizons), ascending"}))
-            res.data = res.data.assign_coords(eig=("eig", np.arange(w.shape[1], dtype=np.int32), {"units": "1"}))
+                spectrum_horizon=(
+                    "spectrum_horizon",
+                    np.searchsorted(np.flatnonzero(vh), idx).astype(np.int32),
+                    {"units": "1", "long_name": "index (in horizon) of the sampled horizons"},
+                ),
+                hess_eigenvalues=(
+                    ("spectrum_horizon", "eig"),
+                    w,
+                    {
+                        "units": "1",
+                        "long_name": "all eigenvalues of the Hessian of Phi at the FPI's "
+                        "initial iterate (sampled horizons), ascending",
+                    },
+                ),
+            )
+            res.data = res.data.assign_coords(
+                eig=("eig", np.arange(w.shape[1], dtype=np.int32), {"units": "1"})
+            )
             runs[name] = res
             compile_s += r.compile_s
             run_s += r.run_s + cmp_s
             raw[name], datasets[name], spectra[name] = r, res.data, w
             progress.advance(1)
-        return ExperimentResult(runs=runs, extra={"raw": raw, "datasets": datasets, "spectra": spectra},
-                                compile_s=compile_s, run_s=run_s)
+        return ExperimentResult(
+            runs=runs,
+            extra={"raw": raw, "datasets": datasets, "spectra": spectra},
+            compile_s=compile_s,
+            run_s=run_s,
+        )
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
@@ -213,43 +319,65 @@ class CoupledVdpRhc(Experiment):
         out = []
 
         def red(x):
-            return (f"{x['grad_norm_first']:.3g} -> {x['grad_norm_last']:.3g} (median last/first "
-                    f"{x['grad_last_over_first']:.3g}, per component {x.get('grad_rms_per_component_first', float('nan')):.3g} "
-                    f"-> {x.get('grad_rms_per_component_last', float('nan')):.3g})")
+            return (
+                f"{x['grad_norm_first']:.3g} -> {x['grad_norm_last']:.3g} (median last/first "
+                f"{x['grad_last_over_first']:.3g}, per component {x.get('grad_rms_per_component_first', float('nan')):.3g} "
+                f"-> {x.get('grad_rms_per_component_last', float('nan')):.3g})"
+            )
 
-        out.append(claim(
-            "coupled-sigma-less-successful",
-            "the sigma form reduces ||grad Phi|| less on the coupled oscillators than on the single one: measured: median "
-            "||grad Phi||_last/||grad Phi||_first of coupled-sigma over that of single-sigma",
-            "§3.6", "extended ... for two coupled van der Pol oscillators and found to be less successful",
-            ratio(cs["grad_last_over_first"], ss["grad_last_over_first"]), ">", 1.0,
-            note=f"median ||grad Phi|| first -> last: coupled {red(cs)}, single {red(ss)}; sigma changes: coupled "
-                 f"{cs['sigma_changes_total']:g}, single {ss['sigma_changes_total']:g}. Run status: "
-                 + ", ".join(f"{n} {st[n]}" for n in RUNS)))
+        out.append(
+            claim(
+                "coupled-sigma-less-successful",
+                "the sigma form reduces ||grad Phi|| less on the coupled oscillators than on the single one: measured: median "
+                "||grad Phi||_last/||grad Phi||_first of coupled-sigma over that of single-sigma",
+                "§3.6",
+                "extended ... for two coupled van der Pol oscillators and found to be less successful",
+                ratio(cs["grad_last_over_first"], ss["grad_last_over_first"]),
+                ">",
+                1.0,
+                note=f"median ||grad Phi|| first -> last: coupled {red(cs)}, single {red(ss)}; sigma changes: coupled "
+                f"{cs['sigma_changes_total']:g}, single {ss['sigma_changes_total']:g}. Run status: "
+                + ", ".join(f"{n} {st[n]}" for n in RUNS),
+            )
+        )
         sp = "spectrum_spread_log10"
-        out.append(claim(
-            "coupled-spectrum-richer",
-            "the Hessian of Phi of the coupled horizon has a wider spectrum than the single oscillator's: measured: median "
-            "log10(max|eig|/min|eig|) at the initial iterates, coupled minus single",
-            "§3.6", "the very rich spectrum of the matrix that determines the possible convergence and divergence ... "
-            "'cannot be kept under control'",
-            cs[sp] - ss[sp] if np.isfinite(cs[sp]) and np.isfinite(ss[sp]) else None, ">", 0.0,
-            note="; ".join(
-                f"{n}: dim {m[n]['spectrum_dim']:.0f}, spread 10^{m[n][sp]:.3g}, |eig| {m[n]['spectrum_eig_abs_min']:.3g}"
-                f"..{m[n]['spectrum_eig_abs_max']:.3g}, negative {m[n]['spectrum_negative_fraction']:.3g}, expanding under "
-                f"sigma = +1 {m[n]['spectrum_sigma_expanding_fraction']:.3g}, too slow for the sigma budget "
-                f"{m[n]['spectrum_sigma_slow_fraction']:.3g}, too slow for a J^T budget {m[n]['spectrum_jt_slow_fraction']:.3g}, "
-                f"J^T-unstable {m[n]['spectrum_jt_unstable_fraction']:.3g}" for n in RUNS)))
-        out.append(claim(
-            "coupled-sigma-x-opt-within-A_x",
-            "does it work: on the coupled oscillators the sigma form keeps max |x_N - x_opt| (both oscillators) within A_x",
-            "§3.6 (and §3.7, Fig 3.17 for the single oscillator)", "found to be less successful",
-            cs["nominal_opt_max"], "<=", params["A_x"],
-            note=f"max |x_N - x_opt|: coupled {cs['nominal_opt_max']:.3g} m, single {ss['nominal_opt_max']:.3g} m; largest "
-                 f"constraint residual {cs['constraint_residual_max']:.3g} / {ss['constraint_residual_max']:.3g} m; "
-                 f"RMS(x_opt - x) {cs['opt_tracking_rms']:.3g} / {ss['opt_tracking_rms']:.3g} m; the reference optimum's "
-                 f"max distance from the nominal {cs.get('reference_nominal_max', float('nan')):.3g} / "
-                 f"{ss.get('reference_nominal_max', float('nan')):.3g} m (coupled / single)"))
+        out.append(
+            claim(
+                "coupled-spectrum-richer",
+                "the Hessian of Phi of the coupled horizon has a wider spectrum than the single oscillator's: measured: median "
+                "log10(max|eig|/min|eig|) at the initial iterates, coupled minus single",
+                "§3.6",
+                "the very rich spectrum of the matrix that determines the possible convergence and divergence ... "
+                "'cannot be kept under control'",
+                cs[sp] - ss[sp] if np.isfinite(cs[sp]) and np.isfinite(ss[sp]) else None,
+                ">",
+                0.0,
+                note="; ".join(
+                    f"{n}: dim {m[n]['spectrum_dim']:.0f}, spread 10^{m[n][sp]:.3g}, |eig| {m[n]['spectrum_eig_abs_min']:.3g}"
+                    f"..{m[n]['spectrum_eig_abs_max']:.3g}, negative {m[n]['spectrum_negative_fraction']:.3g}, expanding under "
+                    f"sigma = +1 {m[n]['spectrum_sigma_expanding_fraction']:.3g}, too slow for the sigma budget "
+                    f"{m[n]['spectrum_sigma_slow_fraction']:.3g}, too slow for a J^T budget {m[n]['spectrum_jt_slow_fraction']:.3g}, "
+                    f"J^T-unstable {m[n]['spectrum_jt_unstable_fraction']:.3g}"
+                    for n in RUNS
+                ),
+            )
+        )
+        out.append(
+            claim(
+                "coupled-sigma-x-opt-within-A_x",
+                "does it work: on the coupled oscillators the sigma form keeps max |x_N - x_opt| (both oscillators) within A_x",
+                "§3.6 (and §3.7, Fig 3.17 for the single oscillator)",
+                "found to be less successful",
+                cs["nominal_opt_max"],
+                "<=",
+                params["A_x"],
+                note=f"max |x_N - x_opt|: coupled {cs['nominal_opt_max']:.3g} m, single {ss['nominal_opt_max']:.3g} m; largest "
+                f"constraint residual {cs['constraint_residual_max']:.3g} / {ss['constraint_residual_max']:.3g} m; "
+                f"RMS(x_opt - x) {cs['opt_tracking_rms']:.3g} / {ss['opt_tracking_rms']:.3g} m; the reference optimum's "
+                f"max distance from the nominal {cs.get('reference_nominal_max', float('nan')):.3g} / "
+                f"{ss.get('reference_nominal_max', float('nan')):.3g} m (coupled / single)",
+            )
+        )
         return out
 
     # ------------------------------------------------------------------------------------
@@ -257,39 +385,99 @@ class CoupledVdpRhc(Experiment):
         raw, ds = result.extra["raw"], result.extra["datasets"]
         figs = []
         for i in range(2):
-            figs.append(fig_tracking(f"coupled-sigma (oscillator {i + 1})", raw["coupled-sigma"],
-                                     ds["coupled-sigma"].isel(dof=i), outdir / f"tracking_coupled-sigma_osc{i + 1}.png",
-                                     f"Coupled van der Pol, run coupled-sigma, oscillator {i + 1}", None, eig="hess"))
-        figs.append(fig_tracking("single-sigma", raw["single-sigma"], ds["single-sigma"], outdir / "tracking_single-sigma.png",
-                                 "Single van der Pol, run single-sigma (the comparison; thesis Fig 3.17's setting)", None,
-                                 eig="hess"))
+            figs.append(
+                fig_tracking(
+                    f"coupled-sigma (oscillator {i + 1})",
+                    raw["coupled-sigma"],
+                    ds["coupled-sigma"].isel(dof=i),
+                    outdir / f"tracking_coupled-sigma_osc{i + 1}.png",
+                    f"Coupled van der Pol, run coupled-sigma, oscillator {i + 1}",
+                    None,
+                    eig="hess",
+                )
+            )
+        figs.append(
+            fig_tracking(
+                "single-sigma",
+                raw["single-sigma"],
+                ds["single-sigma"],
+                outdir / "tracking_single-sigma.png",
+                "Single van der Pol, run single-sigma (the comparison; thesis Fig 3.17's setting)",
+                None,
+                eig="hess",
+            )
+        )
         figs.append(self._fig_spectrum(result, params, outdir / "spectrum.png"))
-        figs.append(fig_reference(result, ("coupled-sigma", "single-sigma"), outdir / "reference_comparison.png",
-                                  "FPI points against the reference optimum (beyond the thesis)"))
+        figs.append(
+            fig_reference(
+                result,
+                ("coupled-sigma", "single-sigma"),
+                outdir / "reference_comparison.png",
+                "FPI points against the reference optimum (beyond the thesis)",
+            )
+        )
         return figs
 
     def _fig_spectrum(self, result, params, path):
         sp, ds = result.extra["spectra"], result.extra["datasets"]
-        fig, ax = plotting.grid(2, 2, "Spectrum of the Hessian of Phi: coupled vs single van der Pol (thesis §3.6)")
+        fig, ax = plotting.grid(
+            2, 2, "Spectrum of the Hessian of Phi: coupled vs single van der Pol (thesis §3.6)"
+        )
         colors = {"coupled-sigma": "tab:red", "single-sigma": "tab:blue"}
         A, slope, n_it = params["A_opt"], PHIS[params["phi"]].slope, params["n_iter"]
         a = ax[0, 0]
-        for name in (n for n in RUNS if sp[n].shape[0]):  # a run diverged at once has no sampled horizon
+        for name in (
+            n for n in RUNS if sp[n].shape[0]
+        ):  # a run diverged at once has no sampled horizon
             w = sp[name][sp[name].shape[0] // 2]
-            a.plot(np.linspace(0, 1, w.size), np.sort(w), "o-", ms=3, color=colors[name], label=f"{name} (dim {w.size})")
-        a.axhline(2 / (abs(A) * slope), color="k", ls=":", lw=0.8, label="sigma stability edge 2/(|A| phi')")
+            a.plot(
+                np.linspace(0, 1, w.size),
+                np.sort(w),
+                "o-",
+                ms=3,
+                color=colors[name],
+                label=f"{name} (dim {w.size})",
+            )
+        a.axhline(
+            2 / (abs(A) * slope),
+            color="k",
+            ls=":",
+            lw=0.8,
+            label="sigma stability edge 2/(|A| phi')",
+        )
         a.set_yscale("symlog", linthresh=1e-4)
-        a.set(xlabel="rank / dim", ylabel="eigenvalue", title="sorted eigenvalues (a middle horizon)")
+        a.set(
+            xlabel="rank / dim", ylabel="eigenvalue", title="sorted eigenvalues (a middle horizon)"
+        )
         a.legend(fontsize=7)
         a = ax[0, 1]
         bins = np.linspace(-5, 2, 36)
         for name in RUNS:
             w = sp[name].ravel()
-            a.hist(np.log10(np.abs(w[w > 0]) + 1e-300), bins, histtype="step", color=colors[name], label=f"{name}: eig > 0",
-                   density=True)
-            a.hist(np.log10(np.abs(w[w < 0]) + 1e-300), bins, histtype="step", ls="--", color=colors[name],
-                   label=f"{name}: eig < 0", density=True)
-        a.axvline(np.log10(1 / (n_it * abs(A) * slope)), color="k", ls=":", lw=0.8, label="sigma budget edge")
+            a.hist(
+                np.log10(np.abs(w[w > 0]) + 1e-300),
+                bins,
+                histtype="step",
+                color=colors[name],
+                label=f"{name}: eig > 0",
+                density=True,
+            )
+            a.hist(
+                np.log10(np.abs(w[w < 0]) + 1e-300),
+                bins,
+                histtype="step",
+                ls="--",
+                color=colors[name],
+                label=f"{name}: eig < 0",
+                density=True,
+            )
+        a.axvline(
+            np.log10(1 / (n_it * abs(A) * slope)),
+            color="k",
+            ls=":",
+            lw=0.8,
+            label="sigma budget edge",
+        )
         a.set(xlabel="log10 |eigenvalue|", ylabel="density", title="all sampled horizons")
         a.legend(fontsize=7)
         a = ax[1, 0]
@@ -297,7 +485,11 @@ class CoupledVdpRhc(Experiment):
             w = np.abs(sp[name])
             th = ds[name]["horizon_t0"].values[ds[name]["spectrum_horizon"].values]
             a.plot(th, np.log10(w.max(axis=1) / w.min(axis=1)), color=colors[name], label=name)
-        a.set(xlabel="t [s]", ylabel="log10 max|eig|/min|eig|", title="spread of the spectrum per horizon")
+        a.set(
+            xlabel="t [s]",
+            ylabel="log10 max|eig|/min|eig|",
+            title="spread of the spectrum per horizon",
+        )
         a.legend(fontsize=7)
         a = ax[1, 1]
         for name in RUNS:
@@ -305,13 +497,20 @@ class CoupledVdpRhc(Experiment):
             g = np.where(g < 0, np.nan, g)
             if g.shape[0]:
                 a.semilogy(np.nanmedian(g / g[:, :1], axis=0), color=colors[name], label=name)
-        a.set(xlabel="inner iteration", ylabel="median ||grad Phi|| / ||grad Phi||_0", title="reduction of ||grad Phi||")
+        a.set(
+            xlabel="inner iteration",
+            ylabel="median ||grad Phi|| / ||grad Phi||_0",
+            title="reduction of ||grad Phi||",
+        )
         a.legend(fontsize=7)
         plotting.save(fig, path)
-        return {"file": path.name, "thesis_figure": None,
-                "caption": "Eigenvalues of the Hessian of Phi at the FPI's initial iterates, coupled (60 variables) vs "
-                           "single (30) van der Pol: sorted at a middle horizon, histograms by sign over the sampled "
-                           "horizons, the spread per horizon, and the median fall of ||grad Phi|| in the inner iterations."}
+        return {
+            "file": path.name,
+            "thesis_figure": None,
+            "caption": "Eigenvalues of the Hessian of Phi at the FPI's initial iterates, coupled (60 variables) vs "
+            "single (30) van der Pol: sorted at a middle horizon, histograms by sign over the sampled "
+            "horizons, the spread per horizon, and the median fall of ||grad Phi|| in the inner iterations.",
+        }
 
 
 EXPERIMENT = CoupledVdpRhc()

@@ -95,49 +95,142 @@ class DuffingFpiRhc(Experiment):
     key_metrics = ("grad_norm_last", "opt_tracking_rms", "tracking_rms", "nominal_opt_max")
     dt_steps = ("horizon",)
     #: headings of docs/decisions.md
-    decisions = ("One loop, two small solver classes", "Jᵀ step by a Hessian-vector product",
-                 "The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init=\"shoot\"`)",
-                 "Stagnation floor and spectrum: a diagnostic after the run",
-                 "What the adaptive layer tracks from an FPI point: the grid's second difference",
-                 "Horizon lengths: G = N + 2",
-                 'duffing-fpi-rhc: Δt, grid, φ, M and the simulated time',
-                 "duffing-fpi-rhc: every cost term tamed, the terminal term with the run's A_x and α_x",
-                 'duffing-fpi-rhc: A_opt = −1e-13, from the stability bound of the acceleration form',
-                 'duffing-fpi-rhc: the nominal — the generator under a constant 10 N from rest',
-                 'duffing-fpi-rhc: the eight runs are data of one executable',
-                 'duffing-fpi-rhc: the claims — what reproduces and why not')
+    decisions = (
+        "One loop, two small solver classes",
+        "Jᵀ step by a Hessian-vector product",
+        'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+        "Stagnation floor and spectrum: a diagnostic after the run",
+        "What the adaptive layer tracks from an FPI point: the grid's second difference",
+        "Horizon lengths: G = N + 2",
+        "duffing-fpi-rhc: Δt, grid, φ, M and the simulated time",
+        "duffing-fpi-rhc: every cost term tamed, the terminal term with the run's A_x and α_x",
+        "duffing-fpi-rhc: A_opt = −1e-13, from the stability bound of the acceleration form",
+        "duffing-fpi-rhc: the nominal — the generator under a constant 10 N from rest",
+        "duffing-fpi-rhc: the eight runs are data of one executable",
+        "duffing-fpi-rhc: the claims — what reproduces and why not",
+    )
     params = (
-        Param("dt", 1e-3, "s", "time step (Euler; not in §3.5, that of §3.4/3.7)", low=0, low_inclusive=False, high=0.1),
-        Param("horizon", 4, "steps", "control steps N per horizon; the thesis's G = N + 2 = 6 grid points "
-              "(G < 3, i.e. N < 1, leaves no free point)", low=1, high=1000),
+        Param(
+            "dt",
+            1e-3,
+            "s",
+            "time step (Euler; not in §3.5, that of §3.4/3.7)",
+            low=0,
+            low_inclusive=False,
+            high=0.1,
+        ),
+        Param(
+            "horizon",
+            4,
+            "steps",
+            "control steps N per horizon; the thesis's G = N + 2 = 6 grid points "
+            "(G < 3, i.e. N < 1, leaves no free point)",
+            low=1,
+            high=1000,
+        ),
         FPI_PARAMS["t_end"],
         FPI_PARAMS["n_iter"],
         FPI_PARAMS["tol"],
-        Param("A_opt", -1e-13, "", "adaptive parameter of the optimisation (not in §3.5: inside the stability bound "
-              "2/(phi' lambda_max(J^T J)) = 3.3e-13 of the acceleration form)", exclude=(0.0,)),
+        Param(
+            "A_opt",
+            -1e-13,
+            "",
+            "adaptive parameter of the optimisation (not in §3.5: inside the stability bound "
+            "2/(phi' lambda_max(J^T J)) = 3.3e-13 of the acceleration form)",
+            exclude=(0.0,),
+        ),
         FPI_PARAMS["phi"],
-        Param("A_track_fast", -3.0, "", "Dineva parameter of the 'fast' dynamic tracking (§3.5.1)", exclude=(0.0,)),
-        Param("A_track_slow", -0.3, "", "Dineva parameter of the 'slow' dynamic tracking (§3.5.1)", exclude=(0.0,)),
+        Param(
+            "A_track_fast",
+            -3.0,
+            "",
+            "Dineva parameter of the 'fast' dynamic tracking (§3.5.1)",
+            exclude=(0.0,),
+        ),
+        Param(
+            "A_track_slow",
+            -0.3,
+            "",
+            "Dineva parameter of the 'slow' dynamic tracking (§3.5.1)",
+            exclude=(0.0,),
+        ),
         Param("Lambda", 1.0, "1/s", "PD tracking-law rate (§3.5.1)", low=0, low_inclusive=False),
-        Param("A_x_loose", 0.1, "m", "tracking-cost scale of 'loose' tracking (§3.5.1)", low=0, low_inclusive=False),
-        Param("A_x_strict", 0.05, "m", "tracking-cost scale of 'strict' tracking (§3.5.1)", low=0, low_inclusive=False),
-        Param("alpha_x_sharp", 6.0, "", "tracking-cost exponent of 'sharp' tracking (§3.5.1)", low=1),
+        Param(
+            "A_x_loose",
+            0.1,
+            "m",
+            "tracking-cost scale of 'loose' tracking (§3.5.1)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "A_x_strict",
+            0.05,
+            "m",
+            "tracking-cost scale of 'strict' tracking (§3.5.1)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "alpha_x_sharp", 6.0, "", "tracking-cost exponent of 'sharp' tracking (§3.5.1)", low=1
+        ),
         Param("alpha_x_soft", 2.0, "", "tracking-cost exponent of 'soft' tracking (§3.5.1)", low=1),
-        Param("A_T_ratio", 1.0, "", "terminal term's A_T as a multiple of the run's A_x (not in §3.5)",
-              low=0, low_inclusive=False),
-        Param("alpha_T", 0.0, "", "terminal term's exponent; 0 = the run's alpha_x (not in §3.5)", low=0),
-        Param("M", 0.6, "", "tamed-term weight M of (3.14) (not in §3.5; §3.7's value)", low=0, low_inclusive=False),
-        Param("W", 1e-6, "m", "soft-sign width W of (3.14) (§3.5.1: w = 1e-6)", low=0, low_inclusive=False),
-        Param("soft_sign_derivative", False, "", "use the thesis's approximate derivative (3.15) instead of the exact one"),
+        Param(
+            "A_T_ratio",
+            1.0,
+            "",
+            "terminal term's A_T as a multiple of the run's A_x (not in §3.5)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "alpha_T",
+            0.0,
+            "",
+            "terminal term's exponent; 0 = the run's alpha_x (not in §3.5)",
+            low=0,
+        ),
+        Param(
+            "M",
+            0.6,
+            "",
+            "tamed-term weight M of (3.14) (not in §3.5; §3.7's value)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "W",
+            1e-6,
+            "m",
+            "soft-sign width W of (3.14) (§3.5.1: w = 1e-6)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "soft_sign_derivative",
+            False,
+            "",
+            "use the thesis's approximate derivative (3.15) instead of the exact one",
+        ),
         Param("A_u", 1.0, "N", "control-cost scale (§3.5.1)", low=0, low_inclusive=False),
         Param("alpha_u", 3.0, "", "control-cost exponent (§3.5.1)", low=1),
         Param("B_u", 1.0, "", "control-cost weight (§3.5.1)", low=0),
         FPI_PARAMS["cost_scale"],
-        Param("u_ini", 10.0, "N", "initial guess of the controls (§3.5.1; later horizons: the previous horizon's)"),
+        Param(
+            "u_ini",
+            10.0,
+            "N",
+            "initial guess of the controls (§3.5.1; later horizons: the previous horizon's)",
+        ),
         FPI_PARAMS["init"],
         FPI_PARAMS["opt_derivative"],
         Param("F_gen", 10.0, "N", "constant force driving the trajectory generator (not in §3.5)"),
-        Param("x0_gen", 0.0, "m", "generator's initial position (not in §3.5; the plant starts here too)"),
+        Param(
+            "x0_gen",
+            0.0,
+            "m",
+            "generator's initial position (not in §3.5; the plant starts here too)",
+        ),
         Param("v0_gen", 0.0, "m/s", "generator's initial velocity (not in §3.5)"),
         Param("gen_m", 0.9, "kg", "generator m (Table 3.2)", low=0, low_inclusive=False),
         Param("gen_k", 90.0, "N/m", "generator k (Table 3.2)"),
@@ -150,36 +243,57 @@ class DuffingFpiRhc(Experiment):
 
     def check(self, params):
         if 0 < params["alpha_T"] < 1:
-            raise BadInput(f"parameter alpha_T={params['alpha_T']!r}: must be 0 (the run's alpha_x) or >= 1 "
-                           "(the tamed term (3.14) needs alpha >= 1)")
+            raise BadInput(
+                f"parameter alpha_T={params['alpha_T']!r}: must be 0 (the run's alpha_x) or >= 1 "
+                "(the tamed term (3.14) needs alpha >= 1)"
+            )
         steps = round(params["t_end"] / params["dt"])
         if steps < params["horizon"]:
-            raise BadInput(f"parameter t_end={params['t_end']!r}: must cover at least one horizon "
-                           f"(horizon·dt = {params['horizon'] * params['dt']:g} s)")
+            raise BadInput(
+                f"parameter t_end={params['t_end']!r}: must cover at least one horizon "
+                f"(horizon·dt = {params['horizon'] * params['dt']:g} s)"
+            )
 
     # ------------------------------------------------------------------------------------
     def nominal(self, p, n_steps: int) -> np.ndarray:
         """Table 3.2's generator under the constant force F_gen (Euler, Δt): states (n_steps + 1, 2)."""
         gen = Duffing(m=p["gen_m"], k=p["gen_k"], l=p["gen_l"], b=p["gen_b"])
         u = jnp.full((n_steps, 1), p["F_gen"], dtype=jnp.float64)
-        return np.asarray(simulate_open_loop(gen, jnp.array([p["x0_gen"], p["v0_gen"]]), u, p["dt"]))
+        return np.asarray(
+            simulate_open_loop(gen, jnp.array([p["x0_gen"], p["v0_gen"]]), u, p["dt"])
+        )
 
     def plans(self, p):
         """run -> (A_track, A_x, α_x), every value from the parameters."""
-        return {f"duffing-{s}-{t}-{a}": (p[SPEEDS[s]], p[TOLERANCES[t]], p[SHARPNESS[a]])
-                for s, t, a in itertools.product(SPEEDS, TOLERANCES, SHARPNESS)}
+        return {
+            f"duffing-{s}-{t}-{a}": (p[SPEEDS[s]], p[TOLERANCES[t]], p[SHARPNESS[a]])
+            for s, t, a in itertools.product(SPEEDS, TOLERANCES, SHARPNESS)
+        }
 
     def problem(self, p, A_x, alpha_x):
         """The horizon problem (3.7) with tamed tracking, control and terminal terms (3.14)."""
+
         def tamed(A, alpha):
-            return Tamed(f64(A), f64(alpha), f64(p["M"]), f64(p["W"]), soft_sign_derivative=p["soft_sign_derivative"])
+            return Tamed(
+                f64(A),
+                f64(alpha),
+                f64(p["M"]),
+                f64(p["W"]),
+                soft_sign_derivative=p["soft_sign_derivative"],
+            )
 
         return HorizonProblem(
-            model=DUFFING_APPROX, dt=p["dt"], horizon=p["horizon"],
-            tracking=tamed(A_x, alpha_x), control=tamed(p["A_u"], p["alpha_u"]), control_weight=p["B_u"],
+            model=DUFFING_APPROX,
+            dt=p["dt"],
+            horizon=p["horizon"],
+            tracking=tamed(A_x, alpha_x),
+            control=tamed(p["A_u"], p["alpha_u"]),
+            control_weight=p["B_u"],
             terminal=tamed(p["A_T_ratio"] * A_x, p["alpha_T"] or alpha_x),
-            constraint_form="derivative", difference_tracking=p["opt_derivative"] == "differences",
-            running_cost_scale=p["cost_scale"])
+            constraint_form="derivative",
+            difference_tracking=p["opt_derivative"] == "differences",
+            running_cost_scale=p["cost_scale"],
+        )
 
     def run(self, params, quick, progress):
         p = params
@@ -190,66 +304,124 @@ class DuffingFpiRhc(Experiment):
         tol, fpi_loop = p["tol"], "while" if p["tol"] > 0 else "scan"
         reference = ReferenceNLP(max_iter=p["reference_max_iter"])
         phi = PHIS[p["phi"]]
-        solver = FPIJacobianTranspose(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=tol, loop=fpi_loop, start_from=p["init"])
+        solver = FPIJacobianTranspose(
+            f64(p["A_opt"]),
+            phi=phi,
+            n_iter=p["n_iter"],
+            tol=tol,
+            loop=fpi_loop,
+            start_from=p["init"],
+        )
         plans = self.plans(p)
         runs, raw, datasets = {}, {}, {}
         compile_s = run_s = 0.0
         progress.start(len(plans), "duffing-fpi-rhc runs")
         for name, (A_track, A_x, alpha_x) in plans.items():
             problem = self.problem(p, A_x, alpha_x)
-            ctrl = AdaptiveController(DUFFING_APPROX, TrackingLaw(p["Lambda"], order=2), Dineva(f64(A_track), phi))
-            loop = RecedingHorizon(DUFFING_EXACT, problem, Recorded(solver), ctrl, adaptive=True,
-                                   adaptive_from=p["adaptive_from"], step=get_integrator(p["integrator"]))
+            ctrl = AdaptiveController(
+                DUFFING_APPROX, TrackingLaw(p["Lambda"], order=2), Dineva(f64(A_track), phi)
+            )
+            loop = RecedingHorizon(
+                DUFFING_EXACT,
+                problem,
+                Recorded(solver),
+                ctrl,
+                adaptive=True,
+                adaptive_from=p["adaptive_from"],
+                step=get_integrator(p["integrator"]),
+            )
             r = loop.run(nominal[0], nominal[:, :1], n_h, u_init=p["u_ini"])
             runs[name], _, cmp_s = evaluate_run(r, problem, solver, reference)
-            runs[name].metrics |= approach_ratios(r) | {"A_track": A_track, "A_x": A_x, "alpha_x": alpha_x,
-                                                        "nominal_max_abs": _max(np.abs(r.y_ref[r.valid]))}
+            runs[name].metrics |= approach_ratios(r) | {
+                "A_track": A_track,
+                "A_x": A_x,
+                "alpha_x": alpha_x,
+                "nominal_max_abs": _max(np.abs(r.y_ref[r.valid])),
+            }
             compile_s += r.compile_s
             run_s += r.run_s + cmp_s
             raw[name], datasets[name] = r, runs[name].data
             progress.advance(1)
-        return ExperimentResult(runs=runs, extra={"raw": raw, "datasets": datasets, "plans": plans},
-                                compile_s=compile_s, run_s=run_s)
+        return ExperimentResult(
+            runs=runs,
+            extra={"raw": raw, "datasets": datasets, "plans": plans},
+            compile_s=compile_s,
+            run_s=run_s,
+        )
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
         m = {k: r.metrics for k, r in result.runs.items()}
         diverged = [n for n, r in result.runs.items() if r.status != "ok"]
         # a diverged run is a result: its metrics cover the horizons before the divergence
-        why = (f"runs diverged (status and diverged_at in runs): {', '.join(diverged)}; a claim is not evaluated "
-               f"when a run has no valid horizon. " if diverged else "")
+        why = (
+            f"runs diverged (status and diverged_at in runs): {', '.join(diverged)}; a claim is not evaluated "
+            f"when a run has no valid horizon. "
+            if diverged
+            else ""
+        )
         out = []
 
         def worst(key):
             vals = [m[n][key] for n in m]
             return None if not all(np.isfinite(vals)) else max(vals)
 
-        listing = "; ".join(f"{n.removeprefix('duffing-')}: {m[n]['grad_norm_first']:.4g} -> {m[n]['grad_norm_last']:.4g} "
-                            f"(median last/first {m[n]['grad_last_over_first']:.6g}, floor "
-                            f"{m[n].get('stagnation_floor', float('nan')):.4g})" for n in m)
-        out.append(claim(
-            "grad-decreases-within-horizons",
-            "in every run ||grad Phi|| decreases visibly within the horizons: the largest (over the 8 runs) median "
-            "||grad Phi||_last/||grad Phi||_first is at most 0.99 (a 1 % decrease)",
-            "§3.5.1, Figs 3.6-3.13", "The gradient trajectories are decreasing with a consistent form, whereas in some "
-            "cases such gradients decrease with an irregular and not consistent form",
-            worst("grad_last_over_first"), "<=", 0.99, note=why + "median ||grad Phi|| first -> last per run: " + listing))
+        listing = "; ".join(
+            f"{n.removeprefix('duffing-')}: {m[n]['grad_norm_first']:.4g} -> {m[n]['grad_norm_last']:.4g} "
+            f"(median last/first {m[n]['grad_last_over_first']:.6g}, floor "
+            f"{m[n].get('stagnation_floor', float('nan')):.4g})"
+            for n in m
+        )
+        out.append(
+            claim(
+                "grad-decreases-within-horizons",
+                "in every run ||grad Phi|| decreases visibly within the horizons: the largest (over the 8 runs) median "
+                "||grad Phi||_last/||grad Phi||_first is at most 0.99 (a 1 % decrease)",
+                "§3.5.1, Figs 3.6-3.13",
+                "The gradient trajectories are decreasing with a consistent form, whereas in some "
+                "cases such gradients decrease with an irregular and not consistent form",
+                worst("grad_last_over_first"),
+                "<=",
+                0.99,
+                note=why + "median ||grad Phi|| first -> last per run: " + listing,
+            )
+        )
         for key, what, says in (
-                ("opt", "optimised", "the \"optimized\" and \"realized\" trajectories gradually track and meet the "
-                 "\"nominal\" one after exhibiting an initial jump"),
-                ("real", "realised", "the \"optimized\" and \"realized\" trajectories gradually track and meet the "
-                 "\"nominal\" one after exhibiting an initial jump")):
-            per = "; ".join(f"{n.removeprefix('duffing-')}: {m[n][f'{key}_error_rms_first_tenth']:.3g} m -> "
-                            f"{m[n][f'{key}_error_rms_last_half']:.3g} m" for n in m)
-            out.append(claim(
-                f"{key}-approaches-nominal",
-                f"in every run the {what} trajectory approaches the nominal after the initial jump: RMS(x_N - x_{key}) "
-                f"over the last half of the run is at most a fifth of that over the first tenth; measured: the largest "
-                f"ratio over the 8 runs",
-                "§3.5.1, Figs 3.6-3.13", says, worst(f"{key}_approach_ratio"), "<=", 0.2,
-                note=why + f"RMS error first tenth -> last half per run: {per}. The FPI point's largest constraint residual: "
-                     + ", ".join(f"{m[n]['constraint_residual_max']:.3g} m" for n in m)
-                     + f"; nominal max |x_N| {m[next(iter(m))]['nominal_max_abs']:.3g} m."))
+            (
+                "opt",
+                "optimised",
+                'the "optimized" and "realized" trajectories gradually track and meet the '
+                '"nominal" one after exhibiting an initial jump',
+            ),
+            (
+                "real",
+                "realised",
+                'the "optimized" and "realized" trajectories gradually track and meet the '
+                '"nominal" one after exhibiting an initial jump',
+            ),
+        ):
+            per = "; ".join(
+                f"{n.removeprefix('duffing-')}: {m[n][f'{key}_error_rms_first_tenth']:.3g} m -> "
+                f"{m[n][f'{key}_error_rms_last_half']:.3g} m"
+                for n in m
+            )
+            out.append(
+                claim(
+                    f"{key}-approaches-nominal",
+                    f"in every run the {what} trajectory approaches the nominal after the initial jump: RMS(x_N - x_{key}) "
+                    f"over the last half of the run is at most a fifth of that over the first tenth; measured: the largest "
+                    f"ratio over the 8 runs",
+                    "§3.5.1, Figs 3.6-3.13",
+                    says,
+                    worst(f"{key}_approach_ratio"),
+                    "<=",
+                    0.2,
+                    note=why
+                    + f"RMS error first tenth -> last half per run: {per}. The FPI point's largest constraint residual: "
+                    + ", ".join(f"{m[n]['constraint_residual_max']:.3g} m" for n in m)
+                    + f"; nominal max |x_N| {m[next(iter(m))]['nominal_max_abs']:.3g} m.",
+                )
+            )
         return out
 
     # ------------------------------------------------------------------------------------
@@ -258,34 +430,64 @@ class DuffingFpiRhc(Experiment):
         figs = []
         for name, fig in FIGS.items():
             words = name.removeprefix("duffing-").replace("-", ", ")
-            figs.append(fig_tracking(name, raw[name], ds[name], outdir / f"tracking_{name}.png",
-                                     f"Duffing, {words} tracking (thesis Fig {fig})", fig))
+            figs.append(
+                fig_tracking(
+                    name,
+                    raw[name],
+                    ds[name],
+                    outdir / f"tracking_{name}.png",
+                    f"Duffing, {words} tracking (thesis Fig {fig})",
+                    fig,
+                )
+            )
         figs.append(self._fig_approach(result, outdir / "approach.png"))
-        figs.append(fig_reference(result, (RUNS[0], RUNS[-1]), outdir / "reference_comparison.png",
-                                  "FPI points against the reference optimum (beyond the thesis)"))
+        figs.append(
+            fig_reference(
+                result,
+                (RUNS[0], RUNS[-1]),
+                outdir / "reference_comparison.png",
+                "FPI points against the reference optimum (beyond the thesis)",
+            )
+        )
         return figs
 
     def _fig_approach(self, result, path):
         m = {k: r.metrics for k, r in result.runs.items()}
-        fig, ax = plotting.grid(1, 2, "Approach to the nominal: first tenth vs last half of each run", size=(12.0, 5.0),
-                                margins={"bottom": 1.3})  # the runs' names, rotated
+        fig, ax = plotting.grid(
+            1,
+            2,
+            "Approach to the nominal: first tenth vs last half of each run",
+            size=(12.0, 5.0),
+            margins={"bottom": 1.3},
+        )  # the runs' names, rotated
         names = list(m)
         xs = np.arange(len(names))
-        for a, key, what in ((ax[0, 0], "opt", "nominal - optimised"), (ax[0, 1], "real", "nominal - realised")):
+        for a, key, what in (
+            (ax[0, 0], "opt", "nominal - optimised"),
+            (ax[0, 1], "real", "nominal - realised"),
+        ):
             # a run without valid steps (diverged at once) has no bar, never a NaN one
-            vals = {part: np.array([m[n][f"{key}_error_rms_{part}"] for n in names]) for part in ("first_tenth", "last_half")}
+            vals = {
+                part: np.array([m[n][f"{key}_error_rms_{part}"] for n in names])
+                for part in ("first_tenth", "last_half")
+            }
             for (part, v), dx in zip(vals.items(), (-0.2, 0.2)):
                 ok = np.isfinite(v) & (v > 0)
                 a.bar(xs[ok] + dx, v[ok], 0.4, label=part.replace("_", " "))
-            a.set_xticks(xs, [n.removeprefix("duffing-") for n in names], rotation=45, ha="right", fontsize=7)
+            a.set_xticks(
+                xs, [n.removeprefix("duffing-") for n in names], rotation=45, ha="right", fontsize=7
+            )
             a.set(ylabel="RMS error [m]", title=what)
             if any(np.any(np.isfinite(v) & (v > 0)) for v in vals.values()):
                 a.set_yscale("log")
             a.legend(fontsize=8)
         plotting.save(fig, path)
-        return {"file": path.name, "thesis_figure": None,
-                "caption": "RMS of the nominal-minus-optimised and nominal-minus-realised errors over the first tenth "
-                           "and the last half of every run (the claim: last half <= first tenth / 5)."}
+        return {
+            "file": path.name,
+            "thesis_figure": None,
+            "caption": "RMS of the nominal-minus-optimised and nominal-minus-realised errors over the first tenth "
+            "and the last half of every run (the claim: last half <= first tenth / 5).",
+        }
 
 
 EXPERIMENT = DuffingFpiRhc()

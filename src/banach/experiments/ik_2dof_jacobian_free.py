@@ -43,8 +43,7 @@ from ..solve import report_fields
 from .base import Experiment, ExperimentResult, Param, RunResult, claim
 from .common import ratio
 
-RUNS = ("L1.0-raw", "L1.0-smooth", "L1.5-smooth", "L0.5-smooth", "L0.5-smooth-200",
-        "L1.0-jacobian")
+RUNS = ("L1.0-raw", "L1.0-smooth", "L1.5-smooth", "L0.5-smooth", "L0.5-smooth-200", "L1.0-jacobian")
 
 
 class _Planar(eqx.Module):
@@ -74,34 +73,84 @@ class Ik2DofJacobianFree(Experiment):
     thesis_section = "4.5"
     thesis_figures = ("4.11", "4.12", "4.13", "4.14", "4.15", "4.16")
     summary = "Jacobian-free FPT-σ IK of planar 2-DoF arms, with and without joint-step smoothing"
-    quick_note = ("s in [0, 0.1] on the full grid step 1e-4 (1001 instead of 10001 points); every "
-                  "other parameter unchanged")
+    quick_note = (
+        "s in [0, 0.1] on the full grid step 1e-4 (1001 instead of 10001 points); every "
+        "other parameter unchanged"
+    )
     typical_seconds = 13  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("pos_err_median", "frac_err_gt_1cm")
     params = (
-        Param("points", 10001, "", "grid points on s in [0, s_end] (thesis 10^4)", low=2, high=10_000_000),
-        Param("s_end", 1.0, "1", "last s (quick: x 1/10, same step)", low=0, low_inclusive=False, high=100),
+        Param(
+            "points",
+            10001,
+            "",
+            "grid points on s in [0, s_end] (thesis 10^4)",
+            low=2,
+            high=10_000_000,
+        ),
+        Param(
+            "s_end",
+            1.0,
+            "1",
+            "last s (quick: x 1/10, same step)",
+            low=0,
+            low_inclusive=False,
+            high=100,
+        ),
         Param("L1", 1.0, "m", "first link length (every run)", low=0, low_inclusive=False),
         Param("A", -3.0, "1", "Dineva gain of the σ solver (thesis)", high=0, high_inclusive=False),
-        Param("dq_max", 8e-3, "rad", "joint-step smoothing Δq_max (per point)", low=0, low_inclusive=False),
+        Param(
+            "dq_max",
+            8e-3,
+            "rad",
+            "joint-step smoothing Δq_max (per point)",
+            low=0,
+            low_inclusive=False,
+        ),
         Param("n_iter", 15, "", "inner steps per point (thesis)", low=1, high=100000),
-        Param("n_iter_long", 200, "", "inner steps of run L0.5-smooth-200 (thesis)", low=1, high=100000),
-        Param("err_threshold", 0.01, "m", "position error counted as a failure (1 cm)", low=0, low_inclusive=False),
-        Param("A_jacobian_fraction", 1.0, "1", "run L1.0-jacobian: A = suggest_A(J(q_N(0)), φ_atanh, fraction)", low=0, low_inclusive=False, high=2, high_inclusive=False),
+        Param(
+            "n_iter_long",
+            200,
+            "",
+            "inner steps of run L0.5-smooth-200 (thesis)",
+            low=1,
+            high=100000,
+        ),
+        Param(
+            "err_threshold",
+            0.01,
+            "m",
+            "position error counted as a failure (1 cm)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "A_jacobian_fraction",
+            1.0,
+            "1",
+            "run L1.0-jacobian: A = suggest_A(J(q_N(0)), φ_atanh, fraction)",
+            low=0,
+            low_inclusive=False,
+            high=2,
+            high_inclusive=False,
+        ),
     )
     dt_param = None  # the s step is s_end / (points - 1)
-    decisions = ("ik-2dof-jacobian-free: runs and what \"L\" names",
-                 "ik-2dof-jacobian-free: smoothing per point, L1.0-jacobian's A",
-                 "ik-2dof-jacobian-free: what is asserted and what is reported",
-                 "Jacobian-free σ solver: smoothing per point by default; solve is one point",
-                 "Planar 2-DoF arms")
+    decisions = (
+        'ik-2dof-jacobian-free: runs and what "L" names',
+        "ik-2dof-jacobian-free: smoothing per point, L1.0-jacobian's A",
+        "ik-2dof-jacobian-free: what is asserted and what is reported",
+        "Jacobian-free σ solver: smoothing per point by default; solve is one point",
+        "Planar 2-DoF arms",
+    )
 
     def halve_dt(self, params):
         """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the same s range; the per-point
         joint-step limit Δq_max halves with it (the same limit per unit of s). A and the inner
         step counts are unchanged."""
-        return self.resolve(dict(params, points=2 * (params["points"] - 1) + 1,
-                                 dq_max=params["dq_max"] / 2))
+        return self.resolve(
+            dict(params, points=2 * (params["points"] - 1) + 1, dq_max=params["dq_max"] / 2)
+        )
 
     def step_size(self, params):
         return params["s_end"] / (params["points"] - 1)
@@ -129,13 +178,20 @@ class Ik2DofJacobianFree(Experiment):
             f, jac = _Planar(chain), _PlanarJac(chain)
             x_nom = np.asarray(jax.vmap(f)(jnp.asarray(q_nom)))
             if kind == "jacobian":
-                A = float(suggest_A(jac(jnp.asarray(q_nom[0])), phi_atanh, p["A_jacobian_fraction"]))
+                A = float(
+                    suggest_A(jac(jnp.asarray(q_nom[0])), phi_atanh, p["A_jacobian_fraction"])
+                )
                 solver = FPTJacobianTranspose(A=A, phi=phi_atanh, tol=0.0)
                 jac_arg = jac
             else:
                 A = p["A"]
-                solver = SigmaJacobianFree(A=A, phi=phi_atanh, dq_max=p["dq_max"],
-                                           smoothing="per_point" if kind == "smooth" else None, tol=0.0)
+                solver = SigmaJacobianFree(
+                    A=A,
+                    phi=phi_atanh,
+                    dq_max=p["dq_max"],
+                    smoothing="per_point" if kind == "smooth" else None,
+                    tol=0.0,
+                )
                 jac_arg = None
             t0 = time.perf_counter()
             qs, rep = solver.track(Functions(f, jac_arg), q_nom[0], x_nom, n_iter)
@@ -154,11 +210,14 @@ class Ik2DofJacobianFree(Experiment):
                 status="diverged" if diverged else "ok",
                 diverged_at={"s": float(s[np.argmax(rep["diverged"])])} if diverged else None,
                 metrics=_metrics(rep, crit, p) | {"L2": L2, "A": A, "n_iter": float(n_iter)},
-                data=_dataset(s, q_nom, x_nom, rep, crit, p["L1"], L2, kind, A, n_iter,
-                              p["dq_max"]))
+                data=_dataset(
+                    s, q_nom, x_nom, rep, crit, p["L1"], L2, kind, A, n_iter, p["dq_max"]
+                ),
+            )
             progress.advance(1)
-        return ExperimentResult(runs=runs, extra={"raw": raw, "s": s, "q_nom": q_nom},
-                                compile_s=compile_s, run_s=run_s)
+        return ExperimentResult(
+            runs=runs, extra={"raw": raw, "s": s, "q_nom": q_nom}, compile_s=compile_s, run_s=run_s
+        )
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
@@ -166,23 +225,36 @@ class Ik2DofJacobianFree(Experiment):
         dq = params["dq_max"]
         smooth = [k for k in RUNS if "smooth" in k]
         worst = max(m[k]["joint_step_max"] for k in smooth)
-        out = [claim(
-            "smoothing-bounds-joint-step",
-            "with per-point smoothing every per-point joint step is at most Δq_max (all smoothed "
-            "runs); measured: the largest per-point joint step / Δq_max",
-            "§4.4, Figs 4.12-4.13", "the smoothing limits the joint speed between grid points",
-            worst / dq, "<=", 1.0 + 1e-9, kind="check",
-            note="largest per-point joint step by run: " + ", ".join(
-                f"{k}: {m[k]['joint_step_max']:.4g} rad" for k in smooth)
-                 + f"; unsmoothed L1.0-raw: {m['L1.0-raw']['joint_step_max']:.4g} rad")]
+        out = [
+            claim(
+                "smoothing-bounds-joint-step",
+                "with per-point smoothing every per-point joint step is at most Δq_max (all smoothed "
+                "runs); measured: the largest per-point joint step / Δq_max",
+                "§4.4, Figs 4.12-4.13",
+                "the smoothing limits the joint speed between grid points",
+                worst / dq,
+                "<=",
+                1.0 + 1e-9,
+                kind="check",
+                note="largest per-point joint step by run: "
+                + ", ".join(f"{k}: {m[k]['joint_step_max']:.4g} rad" for k in smooth)
+                + f"; unsmoothed L1.0-raw: {m['L1.0-raw']['joint_step_max']:.4g} rad",
+            )
+        ]
         a, b = m["L0.5-smooth-200"]["pos_err_median"], m["L0.5-smooth"]["pos_err_median"]
-        out.append(claim(
-            "more-inner-steps-lower-median-error",
-            "L2 = 0.5, smoothed: the median position error with 200 inner steps is below that with "
-            "15; measured: median(200)/median(15)",
-            "§4.5, Figs 4.15-4.16", "increasing the number of inner iterations improves the precision",
-            ratio(a, b), "<", 1.0,
-            note=f"median position error: 200 steps {a:.4g} m, 15 steps {b:.4g} m"))
+        out.append(
+            claim(
+                "more-inner-steps-lower-median-error",
+                "L2 = 0.5, smoothed: the median position error with 200 inner steps is below that with "
+                "15; measured: median(200)/median(15)",
+                "§4.5, Figs 4.15-4.16",
+                "increasing the number of inner iterations improves the precision",
+                ratio(a, b),
+                "<",
+                1.0,
+                note=f"median position error: 200 steps {a:.4g} m, 15 steps {b:.4g} m",
+            )
+        )
         return out
 
     # ------------------------------------------------------------------------------------
@@ -190,93 +262,215 @@ class Ik2DofJacobianFree(Experiment):
         raw, s, q_nom = result.extra["raw"], result.extra["s"], result.extra["q_nom"]
         figs = []
         figs += _comparison_figures(raw, s, q_nom, params, outdir)
-        fig_no = {"L1.0-raw": None, "L1.0-smooth": None, "L1.5-smooth": "4.15",
-                  "L0.5-smooth": "4.15", "L0.5-smooth-200": "4.16", "L1.0-jacobian": None}
+        fig_no = {
+            "L1.0-raw": None,
+            "L1.0-smooth": None,
+            "L1.5-smooth": "4.15",
+            "L0.5-smooth": "4.15",
+            "L0.5-smooth-200": "4.16",
+            "L1.0-jacobian": None,
+        }
         for name in RUNS:
             r = raw[name]
             path = outdir / f"run_{name}.png"
-            fig, ax = plotting.grid(2, 2, f"Run {name}: L1 = {params['L1']:g} m, L2 = {r['L2']:g} m, "
-                                    f"{r['n_iter']} inner steps" + (f" (cf. thesis Fig {fig_no[name]})" if fig_no[name] else ""),
-                                    twin=True)
+            fig, ax = plotting.grid(
+                2,
+                2,
+                f"Run {name}: L1 = {params['L1']:g} m, L2 = {r['L2']:g} m, "
+                f"{r['n_iter']} inner steps"
+                + (f" (cf. thesis Fig {fig_no[name]})" if fig_no[name] else ""),
+                twin=True,
+            )
             for j in range(2):
-                ax[0, 0].plot(s, q_nom[:, j], color=plotting.COLORS["nominal"], lw=1,
-                              label="nominal" if j == 0 else None)
+                ax[0, 0].plot(
+                    s,
+                    q_nom[:, j],
+                    color=plotting.COLORS["nominal"],
+                    lw=1,
+                    label="nominal" if j == 0 else None,
+                )
                 ax[0, 0].plot(s, r["q"][:, j], "--", lw=1, label=f"q{j + 1} realised")
             ax[0, 0].set(xlabel="s [1]", ylabel="q [rad]", title="joint coordinates")
             ax[0, 0].legend(fontsize=7)
             for c in range(2):
-                ax[0, 1].plot(s, r["x_nom"][:, c], color=plotting.COLORS["nominal"], lw=1,
-                              label="nominal" if c == 0 else None)
-                ax[0, 1].plot(s, r["x"][:, c], "--", color=plotting.COLORS["realised"], lw=1,
-                              label="realised" if c == 0 else None)
+                ax[0, 1].plot(
+                    s,
+                    r["x_nom"][:, c],
+                    color=plotting.COLORS["nominal"],
+                    lw=1,
+                    label="nominal" if c == 0 else None,
+                )
+                ax[0, 1].plot(
+                    s,
+                    r["x"][:, c],
+                    "--",
+                    color=plotting.COLORS["realised"],
+                    lw=1,
+                    label="realised" if c == 0 else None,
+                )
             ax[0, 1].set(xlabel="s [1]", ylabel="x1, x2 [m]", title="end point")
             ax[0, 1].legend(fontsize=7)
-            ax[1, 0].semilogy(s, np.maximum(r["pos_err"], 1e-16), color=plotting.COLORS["realised"], lw=1, label="position error")
-            ax[1, 0].semilogy(s, np.maximum(r["crit"], 1e-16), color=plotting.COLORS["nominal"], lw=1, label="distance to critical set")
+            ax[1, 0].semilogy(
+                s,
+                np.maximum(r["pos_err"], 1e-16),
+                color=plotting.COLORS["realised"],
+                lw=1,
+                label="position error",
+            )
+            ax[1, 0].semilogy(
+                s,
+                np.maximum(r["crit"], 1e-16),
+                color=plotting.COLORS["nominal"],
+                lw=1,
+                label="distance to critical set",
+            )
             ax[1, 0].axhline(params["err_threshold"], ls=":", color="k")
-            ax[1, 0].set(xlabel="s [1]", ylabel="[m]", title="error and distance to the nearest critical point")
+            ax[1, 0].set(
+                xlabel="s [1]",
+                ylabel="[m]",
+                title="error and distance to the nearest critical point",
+            )
             ax[1, 0].legend(fontsize=7)
             ax[1, 1].plot(s, r["sigma_changes"], lw=0.8, label="σ changes per point")
             ax2 = ax[1, 1].twinx()
             ax2.plot(s, r["joint_step"], color="tab:orange", lw=0.8, label="joint step")
             ax2.set_ylabel("joint step [rad]")
-            ax[1, 1].set(xlabel="s [1]", ylabel="σ changes [1]", title="σ changes and per-point joint step")
+            ax[1, 1].set(
+                xlabel="s [1]", ylabel="σ changes [1]", title="σ changes and per-point joint step"
+            )
             plotting.save(fig, path)
-            figs.append({"file": path.name, "thesis_figure": fig_no[name],
-                         "caption": f"Run {name}: joints, end point, error against the distance to "
-                                    "the nearest critical point, σ changes and joint step per point."})
+            figs.append(
+                {
+                    "file": path.name,
+                    "thesis_figure": fig_no[name],
+                    "caption": f"Run {name}: joints, end point, error against the distance to "
+                    "the nearest critical point, σ changes and joint step per point.",
+                }
+            )
         return figs
 
 
 def _comparison_figures(raw, s, q_nom, params, outdir):
     """Figs 4.11-4.14: the L1 = L2 = 1 m runs side by side (J solution, raw σ, smoothed σ)."""
-    trio = (("L1.0-jacobian", "with J (FPT-Jᵀ)"), ("L1.0-raw", "σ, no smoothing"),
-            ("L1.0-smooth", "σ, smoothed"))
+    trio = (
+        ("L1.0-jacobian", "with J (FPT-Jᵀ)"),
+        ("L1.0-raw", "σ, no smoothing"),
+        ("L1.0-smooth", "σ, smoothed"),
+    )
     figs = []
     path = outdir / "joints_L1.0.png"
-    fig, ax = plotting.grid(1, 3, "Joint coordinates, L1 = L2 = 1 m: generating (nominal) and computed (thesis Fig 4.11)", size=(14, 4.5))
+    fig, ax = plotting.grid(
+        1,
+        3,
+        "Joint coordinates, L1 = L2 = 1 m: generating (nominal) and computed (thesis Fig 4.11)",
+        size=(14, 4.5),
+    )
     for c, (name, label) in enumerate(trio):
         for j in range(2):
-            ax[0, c].plot(s, q_nom[:, j], color=plotting.COLORS["nominal"], lw=1, label="nominal" if j == 0 else None)
+            ax[0, c].plot(
+                s,
+                q_nom[:, j],
+                color=plotting.COLORS["nominal"],
+                lw=1,
+                label="nominal" if j == 0 else None,
+            )
             ax[0, c].plot(s, raw[name]["q"][:, j], "--", lw=1, label=f"q{j + 1} computed")
         ax[0, c].set(xlabel="s [1]", ylabel="q [rad]", title=label)
     ax[0, 0].legend(fontsize=7)
     plotting.save(fig, path)
-    figs.append({"file": path.name, "thesis_figure": "4.11",
-                 "caption": "Generating and computed joint coordinates: with J, σ without and with smoothing."})
+    figs.append(
+        {
+            "file": path.name,
+            "thesis_figure": "4.11",
+            "caption": "Generating and computed joint coordinates: with J, σ without and with smoothing.",
+        }
+    )
     path = outdir / "cartesian_L1.0.png"
-    fig, ax = plotting.grid(1, 3, "End point x1, x2, L1 = L2 = 1 m: nominal and realised (thesis Fig 4.12)", size=(14, 4.5))
+    fig, ax = plotting.grid(
+        1,
+        3,
+        "End point x1, x2, L1 = L2 = 1 m: nominal and realised (thesis Fig 4.12)",
+        size=(14, 4.5),
+    )
     for c, (name, label) in enumerate(trio):
         for k in range(2):
-            ax[0, c].plot(s, raw[name]["x_nom"][:, k], color=plotting.COLORS["nominal"], lw=1, label="nominal" if k == 0 else None)
-            ax[0, c].plot(s, raw[name]["x"][:, k], "--", color=plotting.COLORS["realised"], lw=1, label="realised" if k == 0 else None)
+            ax[0, c].plot(
+                s,
+                raw[name]["x_nom"][:, k],
+                color=plotting.COLORS["nominal"],
+                lw=1,
+                label="nominal" if k == 0 else None,
+            )
+            ax[0, c].plot(
+                s,
+                raw[name]["x"][:, k],
+                "--",
+                color=plotting.COLORS["realised"],
+                lw=1,
+                label="realised" if k == 0 else None,
+            )
         ax[0, c].set(xlabel="s [1]", ylabel="x [m]", title=label)
     ax[0, 0].legend(fontsize=7)
     plotting.save(fig, path)
-    figs.append({"file": path.name, "thesis_figure": "4.12",
-                 "caption": "Nominal and realised end-point coordinates of the three L1 = L2 = 1 m runs."})
+    figs.append(
+        {
+            "file": path.name,
+            "thesis_figure": "4.12",
+            "caption": "Nominal and realised end-point coordinates of the three L1 = L2 = 1 m runs.",
+        }
+    )
     path = outdir / "errors_L1.0.png"
-    fig, ax = plotting.grid(1, 3, "Position error and distance to the critical set, L1 = L2 = 1 m (thesis Fig 4.13)", size=(14, 4.5))
+    fig, ax = plotting.grid(
+        1,
+        3,
+        "Position error and distance to the critical set, L1 = L2 = 1 m (thesis Fig 4.13)",
+        size=(14, 4.5),
+    )
     for c, (name, label) in enumerate(trio):
-        ax[0, c].semilogy(s, np.maximum(raw[name]["pos_err"], 1e-16), color=plotting.COLORS["realised"], lw=1, label="position error")
-        ax[0, c].semilogy(s, np.maximum(raw[name]["crit"], 1e-16), color=plotting.COLORS["nominal"], lw=1, label="distance to critical set")
+        ax[0, c].semilogy(
+            s,
+            np.maximum(raw[name]["pos_err"], 1e-16),
+            color=plotting.COLORS["realised"],
+            lw=1,
+            label="position error",
+        )
+        ax[0, c].semilogy(
+            s,
+            np.maximum(raw[name]["crit"], 1e-16),
+            color=plotting.COLORS["nominal"],
+            lw=1,
+            label="distance to critical set",
+        )
         ax[0, c].axhline(params["err_threshold"], ls=":", color="k")
         ax[0, c].set(xlabel="s [1]", ylabel="[m]", title=label)
     ax[0, 0].legend(fontsize=7)
     plotting.save(fig, path)
-    figs.append({"file": path.name, "thesis_figure": "4.13",
-                 "caption": "Position error against s with the nominal's distance from the nearest critical point; dotted: 1 cm."})
+    figs.append(
+        {
+            "file": path.name,
+            "thesis_figure": "4.13",
+            "caption": "Position error against s with the nominal's distance from the nearest critical point; dotted: 1 cm.",
+        }
+    )
     path = outdir / "sigma_changes.png"
-    fig, ax = plotting.grid(2, 1, "σ changes per point, L1 = L2 = 1 m: top no smoothing, bottom smoothed (thesis Fig 4.14)", size=(10, 6))
+    fig, ax = plotting.grid(
+        2,
+        1,
+        "σ changes per point, L1 = L2 = 1 m: top no smoothing, bottom smoothed (thesis Fig 4.14)",
+        size=(10, 6),
+    )
     for r, name in enumerate(("L1.0-raw", "L1.0-smooth")):
         ax[r, 0].plot(s, raw[name]["sigma_changes"], lw=0.8)
         ax[r, 0].set(xlabel="s [1]", ylabel="σ changes [1]", title=name)
     plotting.save(fig, path)
-    figs.append({"file": path.name, "thesis_figure": "4.14",
-                 "caption": "Number of σ sign changes in each point's 15 inner steps, without (top) and with (bottom) smoothing."})
+    figs.append(
+        {
+            "file": path.name,
+            "thesis_figure": "4.14",
+            "caption": "Number of σ sign changes in each point's 15 inner steps, without (top) and with (bottom) smoothing.",
+        }
+    )
     return figs
-
-
 
 
 def _metrics(rep, crit, p) -> dict:
@@ -298,24 +492,68 @@ def _metrics(rep, crit, p) -> dict:
 
 def _dataset(s, q_nom, x_nom, rep, crit, L1, L2, kind, A, n_iter, dq_max) -> xr.Dataset:
     data = {
-        "q": (("s", "joint"), rep["q"], {"units": "rad", "long_name": "joint coordinates after each point"}),
-        "q_nominal": (("s", "joint"), q_nom, {"units": "rad", "long_name": "nominal joints (fixed, not the thesis's)"}),
+        "q": (
+            ("s", "joint"),
+            rep["q"],
+            {"units": "rad", "long_name": "joint coordinates after each point"},
+        ),
+        "q_nominal": (
+            ("s", "joint"),
+            q_nom,
+            {"units": "rad", "long_name": "nominal joints (fixed, not the thesis's)"},
+        ),
         "x_nom": (("s", "row"), x_nom, {"units": "m", "long_name": "nominal end point (x1, x2)"}),
         "x": (("s", "row"), rep["x"], {"units": "m", "long_name": "achieved end point"}),
         "pos_err": ("s", rep["pos_err"], {"units": "m", "long_name": "position error"}),
-        "ori_err": ("s", rep["ori_err"], {"units": "rad", "long_name": "orientation error (0: planar position task)"}),
-        "joint_step": ("s", rep["joint_step"], {"units": "rad", "long_name": "max_i |q_i(s) - q_i(previous s)|"}),
-        "inner_step_max": ("s", rep["inner_step_max"], {"units": "rad", "long_name": "largest inner joint step of the point"}),
+        "ori_err": (
+            "s",
+            rep["ori_err"],
+            {"units": "rad", "long_name": "orientation error (0: planar position task)"},
+        ),
+        "joint_step": (
+            "s",
+            rep["joint_step"],
+            {"units": "rad", "long_name": "max_i |q_i(s) - q_i(previous s)|"},
+        ),
+        "inner_step_max": (
+            "s",
+            rep["inner_step_max"],
+            {"units": "rad", "long_name": "largest inner joint step of the point"},
+        ),
         "inner_iterations": ("s", rep["iterations"], {"units": "1"}),
-        "sigma_changes": ("s", rep["sigma_changes"], {"units": "1", "long_name": "σ changes in the point's inner steps"}),
-        "rotation_angle": ("s", rep["rotation"], {"units": "rad", "long_name": "abstract rotation (0: not used)"}),
-        "critical_distance": ("s", crit, {"units": "m", "long_name": "distance of x_nom from the nearest critical point"}),
+        "sigma_changes": (
+            "s",
+            rep["sigma_changes"],
+            {"units": "1", "long_name": "σ changes in the point's inner steps"},
+        ),
+        "rotation_angle": (
+            "s",
+            rep["rotation"],
+            {"units": "rad", "long_name": "abstract rotation (0: not used)"},
+        ),
+        "critical_distance": (
+            "s",
+            crit,
+            {"units": "m", "long_name": "distance of x_nom from the nearest critical point"},
+        ),
     }
-    ds = xr.Dataset(data, coords={"s": ("s", s, {"units": "1", "long_name": "path parameter"}),
-                                  "joint": ("joint", np.arange(1, 3), {"units": "1"}),
-                                  "row": ("row", np.arange(2), {"units": "1"})})
-    ds.attrs.update(L1_m=L1, L2_m=L2, solver=kind, A=A, n_iter=n_iter, dq_max_rad=dq_max,
-                    smoothing="per_point" if kind == "smooth" else "none")
+    ds = xr.Dataset(
+        data,
+        coords={
+            "s": ("s", s, {"units": "1", "long_name": "path parameter"}),
+            "joint": ("joint", np.arange(1, 3), {"units": "1"}),
+            "row": ("row", np.arange(2), {"units": "1"}),
+        },
+    )
+    ds.attrs.update(
+        L1_m=L1,
+        L2_m=L2,
+        solver=kind,
+        A=A,
+        n_iter=n_iter,
+        dq_max_rad=dq_max,
+        smoothing="per_point" if kind == "smooth" else "none",
+    )
     return ds
 
 

@@ -92,8 +92,10 @@ LENGTH_PATTERN = np.array([0.2, 0.2, 0.1])
 TOOL_PATTERN = np.array([2.6, 2.4, 2.3]) / 2.5 - 1.0
 #: a path "ends at a singular configuration" when σ_min(J̌(q_b)) < this × σ_min(J̌(q_a))
 SINGULAR_DEPTH = 1e-3
-NOT_APPLICABLE = ("sigma (Jacobian-free, (3.12)): not applicable — it needs a square task "
-                  "(dim q = dim x); the 12-row pose tasks here are 12 x 8 and 12 x n")
+NOT_APPLICABLE = (
+    "sigma (Jacobian-free, (3.12)): not applicable — it needs a square task "
+    "(dim q = dim x); the 12-row pose tasks here are 12 x 8 and 12 x n"
+)
 
 
 # ------------------------------------------------------------------------------------------
@@ -147,8 +149,9 @@ def singular_end(chain: SerialChain, q_a) -> tuple[np.ndarray, int]:
             q[j] = t
             return float(sigma_min(chain, q)[0])
 
-        res = scipy.optimize.minimize_scalar(f, bounds=(a, b), method="bounded",
-                                             options={"xatol": 1e-10})
+        res = scipy.optimize.minimize_scalar(
+            f, bounds=(a, b), method="bounded", options={"xatol": 1e-10}
+        )
         t, v = (res.x, res.fun) if res.fun < vals[i] else (grid[i], vals[i])
         if v < best[0]:
             best = (v, j, t)
@@ -203,8 +206,10 @@ def _vector(text: str, n: int, key: str, what: str) -> np.ndarray:
     except ValueError:
         q = np.zeros(0)
     if q.shape != (n,) or not np.all(np.isfinite(q)):
-        raise BadInput(f"parameter {key}={text!r}: the {what} must be {n} finite joint values in "
-                       f"rad separated by commas (one per joint of the chain)")
+        raise BadInput(
+            f"parameter {key}={text!r}: the {what} must be {n} finite joint values in "
+            f"rad separated by commas (one per joint of the chain)"
+        )
     return q
 
 
@@ -217,7 +222,9 @@ def robot_chain(params) -> tuple[str, SerialChain]:
         try:
             return "panda", panda(params["base"], params["tip"])
         except ValueError as e:
-            raise BadInput(f"parameters base={params['base']!r}, tip={params['tip']!r}: {e}") from None
+            raise BadInput(
+                f"parameters base={params['base']!r}, tip={params['tip']!r}: {e}"
+            ) from None
     try:
         chain = chain_from_urdf(params["urdf"], params["base"], params["tip"])
     except ValueError as e:
@@ -243,16 +250,26 @@ def build_arms(params, quick: bool = False) -> dict:
     if not quick:
         canon = eight_axis_canonical()
         q_b, j = singular_end(canon, Q_INI_8AXIS)
-        arms["8axis"] = {"model": canon, "exact": eight_axis_mismatch,
-                         "q_a": Q_INI_8AXIS.copy(), "q_b": q_b, "singular_joint": j}
+        arms["8axis"] = {
+            "model": canon,
+            "exact": eight_axis_mismatch,
+            "q_a": Q_INI_8AXIS.copy(),
+            "q_b": q_b,
+            "singular_joint": j,
+        }
     name, chain = robot_chain(params)
     q_a = _start(name, chain, params)
     if params["q_end"]:
         q_b, j = _vector(params["q_end"], chain.n_joints, "q_end", "end (target) of the path"), -1
     else:
         q_b, j = singular_end(chain, q_a)
-    arms[name] = {"model": chain, "exact": lambda k, c=chain: chain_mismatch(c, k),
-                  "q_a": q_a, "q_b": q_b, "singular_joint": j}
+    arms[name] = {
+        "model": chain,
+        "exact": lambda k, c=chain: chain_mismatch(c, k),
+        "q_a": q_a,
+        "q_b": q_b,
+        "singular_joint": j,
+    }
     return arms
 
 
@@ -275,8 +292,9 @@ def make_solver(name: str, A: float, p, n: int):
     if name == "fpt-jt":
         return FPTJacobianTranspose(A=A, phi=phi_atanh, tol=tol)
     if name == "adaptive":
-        return AdaptiveAbstractRotation(A=A, phi=phi_atanh, R_a=p["R_a"], lam_a=p["lam_a"],
-                                        F=F, W=W, tol=tol)
+        return AdaptiveAbstractRotation(
+            A=A, phi=phi_atanh, R_a=p["R_a"], lam_a=p["lam_a"], F=F, W=W, tol=tol
+        )
     if name == "adaptive-R3":
         return AdaptiveAbstractRotation(A=A, phi=phi_atanh, R_a=3.0, lam_a=1.0, F=F, W=W, tol=tol)
     raise ValueError(f"unknown solver {name!r}")
@@ -285,9 +303,10 @@ def make_solver(name: str, A: float, p, n: int):
 def track(solver, model, exact, loop, q_a, x_nom, p):
     """One run; returns the report as NumPy arrays with the errors *measured on the exact arm*."""
     # open loop: the model measures its own pose; closed loop: the exact arm does
-    kinematics = ChainKinematics(model) if loop == "open" else Functions(exact.output, model.jacobian)
-    qs, rep = solver.track(kinematics, q_a, x_nom, p["n_iter"], p["n_iter_first"],
-                           p["n_first"])
+    kinematics = (
+        ChainKinematics(model) if loop == "open" else Functions(exact.output, model.jacobian)
+    )
+    qs, rep = solver.track(kinematics, q_a, x_nom, p["n_iter"], p["n_iter_first"], p["n_first"])
     qs.block_until_ready()
     rep = {k: np.asarray(v) for k, v in report_fields(rep).items()}
     x, pos, ori = _measure(exact, jnp.asarray(rep["q"]), jnp.asarray(x_nom))
@@ -306,7 +325,7 @@ def _measure(exact, qs, x_nom):
 
 
 def _median_second_half(v):
-    return float(np.median(v[len(v) // 2:]))
+    return float(np.median(v[len(v) // 2 :]))
 
 
 def near_singular_mask(sig: np.ndarray, fraction: float = 0.1) -> np.ndarray:
@@ -358,45 +377,148 @@ class IkCompare(Experiment):
     name = "ik-compare"
     thesis_section = "4"
     thesis_figures = ()
-    summary = ("IK solvers open vs closed loop on a miscalibrated 8-axis arm and Panda, along a "
-               "path to a singular configuration; mismatch sweep for FPT-Jᵀ vs adaptive")
-    quick_note = ("the URDF arm (Panda) only, (points - 1)/4 + 1 points (101 instead of 401) on "
-                  "the same path, mismatch sweep 1, 5, 20 instead of 1, 2, 3, 5, 10, 20; every "
-                  "other parameter unchanged (the 8-axis arm adds five compilations)")
+    summary = (
+        "IK solvers open vs closed loop on a miscalibrated 8-axis arm and Panda, along a "
+        "path to a singular configuration; mismatch sweep for FPT-Jᵀ vs adaptive"
+    )
+    quick_note = (
+        "the URDF arm (Panda) only, (points - 1)/4 + 1 points (101 instead of 401) on "
+        "the same path, mismatch sweep 1, 5, 20 instead of 1, 2, 3, 5, 10, 20; every "
+        "other parameter unchanged (the 8-axis arm adds five compilations)"
+    )
     typical_seconds = 88  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("pos_err_median", "ori_err_median")
-    decisions = ("ik-compare: the two arms and the size of the calibration error",
-                 "ik-compare: the path ends at a singular configuration found by a fixed rule",
-                 "ik-compare: open and closed loop, errors always measured on the exact arm",
-                 "ik-compare: joint steps against σ_min, point 0 left out",
-                 'ik-compare: when does plain FPT-Jᵀ with J̌ "fail"?',
-                 "Robots as package data: the Panda URDF under banach/kinematics/robots/panda/",
-                 "FPT-Jᵀ and the rule for A",
-                 "Adaptive FPT with abstract rotations: what we built (our reconstruction)")
+    decisions = (
+        "ik-compare: the two arms and the size of the calibration error",
+        "ik-compare: the path ends at a singular configuration found by a fixed rule",
+        "ik-compare: open and closed loop, errors always measured on the exact arm",
+        "ik-compare: joint steps against σ_min, point 0 left out",
+        'ik-compare: when does plain FPT-Jᵀ with J̌ "fail"?',
+        "Robots as package data: the Panda URDF under banach/kinematics/robots/panda/",
+        "FPT-Jᵀ and the rule for A",
+        "Adaptive FPT with abstract rotations: what we built (our reconstruction)",
+    )
     dt_param = None  # the Δt/2 check halves the s step: see halve_dt
     params = (
-        Param("points", 401, "", "points on s in [0, 1] (quick: (points - 1)/4 + 1)", low=11, high=100_000),
-        Param("mismatch", 1.0, "1", "scale of Table 4.1's calibration error (1 = thesis)", low=0, high=100),
-        Param("sweep", "1,2,3,5,10,20", "1", "mismatch scales of the FPT-Jᵀ vs adaptive probe (comma-separated)"),
-        Param("overshoot", 0.05, "1", "the tool line goes this fraction of its length beyond p(q_b)", low=0, high=1),
-        Param("fail_fraction", 0.5, "1", "a closed-loop run fails if its median error (2nd half) > this x the model error", low=0, low_inclusive=False, high=1),
-        Param("n_iter", 10, "", "inner steps per point after the first n_first (thesis)", low=1, high=10000),
-        Param("n_iter_first", 60, "", "inner steps for the first n_first points (thesis)", low=1, high=10000),
+        Param(
+            "points",
+            401,
+            "",
+            "points on s in [0, 1] (quick: (points - 1)/4 + 1)",
+            low=11,
+            high=100_000,
+        ),
+        Param(
+            "mismatch",
+            1.0,
+            "1",
+            "scale of Table 4.1's calibration error (1 = thesis)",
+            low=0,
+            high=100,
+        ),
+        Param(
+            "sweep",
+            "1,2,3,5,10,20",
+            "1",
+            "mismatch scales of the FPT-Jᵀ vs adaptive probe (comma-separated)",
+        ),
+        Param(
+            "overshoot",
+            0.05,
+            "1",
+            "the tool line goes this fraction of its length beyond p(q_b)",
+            low=0,
+            high=1,
+        ),
+        Param(
+            "fail_fraction",
+            0.5,
+            "1",
+            "a closed-loop run fails if its median error (2nd half) > this x the model error",
+            low=0,
+            low_inclusive=False,
+            high=1,
+        ),
+        Param(
+            "n_iter",
+            10,
+            "",
+            "inner steps per point after the first n_first (thesis)",
+            low=1,
+            high=10000,
+        ),
+        Param(
+            "n_iter_first",
+            60,
+            "",
+            "inner steps for the first n_first points (thesis)",
+            low=1,
+            high=10000,
+        ),
         Param("n_first", 10, "", "points with n_iter_first inner steps", low=0, high=100000),
-        Param("tol", 1e-10, "1", "stop a point's inner loop at ‖f(q) − x_N‖ <= tol (12 rows)", low=0),
-        Param("rcond", 1e-10, "1", "pinv: singular values below rcond·σ_max dropped", low=0, low_inclusive=False, high=1),
+        Param(
+            "tol", 1e-10, "1", "stop a point's inner loop at ‖f(q) − x_N‖ <= tol (12 rows)", low=0
+        ),
+        Param(
+            "rcond",
+            1e-10,
+            "1",
+            "pinv: singular values below rcond·σ_max dropped",
+            low=0,
+            low_inclusive=False,
+            high=1,
+        ),
         Param("damping", 1e-4, "m^2", "dls: damping μ", low=0, low_inclusive=False),
         Param("tau", 1e-3, "1", "lm: μ0 = tau·max diag(JᵀJ)", low=0, low_inclusive=False),
-        Param("A_fraction", 1.0, "1", "FPT: A = suggest_A(J̌(q_a), φ_atanh, fraction)", low=0, low_inclusive=False, high=2, high_inclusive=False),
-        Param("R_a", 100.0, "1", "adaptive: abstract radius (thesis), > 1 (the unit vectors it holds)", low=1, low_inclusive=False),
-        Param("lam_a", 5e-4, "1", "adaptive: fraction λ_a of each rotation (thesis)", low=0, high=1),
-        Param("F_pose", 1.0, "1", "adaptive: 𝓕_ii of the 9 rotation rows, in (0, 1]", low=0, low_inclusive=False, high=1),
-        Param("W_joint", 1.0, "1", "adaptive: 𝓦_ii of every joint, in (0, 1]", low=0, low_inclusive=False, high=1),
+        Param(
+            "A_fraction",
+            1.0,
+            "1",
+            "FPT: A = suggest_A(J̌(q_a), φ_atanh, fraction)",
+            low=0,
+            low_inclusive=False,
+            high=2,
+            high_inclusive=False,
+        ),
+        Param(
+            "R_a",
+            100.0,
+            "1",
+            "adaptive: abstract radius (thesis), > 1 (the unit vectors it holds)",
+            low=1,
+            low_inclusive=False,
+        ),
+        Param(
+            "lam_a", 5e-4, "1", "adaptive: fraction λ_a of each rotation (thesis)", low=0, high=1
+        ),
+        Param(
+            "F_pose",
+            1.0,
+            "1",
+            "adaptive: 𝓕_ii of the 9 rotation rows, in (0, 1]",
+            low=0,
+            low_inclusive=False,
+            high=1,
+        ),
+        Param(
+            "W_joint",
+            1.0,
+            "1",
+            "adaptive: 𝓦_ii of every joint, in (0, 1]",
+            low=0,
+            low_inclusive=False,
+            high=1,
+        ),
         Param("urdf", "", "", "a user URDF file replacing the shipped Panda ('' = Panda)"),
         Param("base", "panda_link0", "", "base link of the URDF chain"),
         Param("tip", "panda_hand_tcp", "", "tip link of the URDF chain"),
         Param("q_start", "", "rad", "start joints of the URDF arm's path ('' = default)"),
-        Param("q_end", "", "rad", "end joints of the URDF arm's path ('' = nearest singular, see docs)"),
+        Param(
+            "q_end",
+            "",
+            "rad",
+            "end joints of the URDF arm's path ('' = nearest singular, see docs)",
+        ),
     )
 
     def check(self, params):
@@ -412,8 +534,9 @@ class IkCompare(Experiment):
         """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the same path; the thesis
         schedule's first points (n_first) double so that they cover the same stretch of s. A,
         the inner step counts, tolerances and the mismatch are unchanged."""
-        return self.resolve(dict(params, points=2 * (params["points"] - 1) + 1,
-                                 n_first=2 * params["n_first"]))
+        return self.resolve(
+            dict(params, points=2 * (params["points"] - 1) + 1, n_first=2 * params["n_first"])
+        )
 
     def step_size(self, params):
         return 1.0 / (params["points"] - 1)
@@ -451,20 +574,30 @@ class IkCompare(Experiment):
             # (open-loop LM), |p_exact(q) − p_model(q)|
             q_ref = reps["lm", "open"]["q"]
             model_err = _model_err(model, exact, q_ref)
-            paths[arm] = {"x_nom": x_nom, "q_ref": q_ref, "model_err": model_err, "A": A,
-                          "q_a": a["q_a"], "q_b": a["q_b"], "singular_joint": a["singular_joint"],
-                          "n": model.n_joints,
-                          "sigma_min_q_b": float(sigma_min(model, a["q_b"])[0]),
-                          "sigma_min_q_a": float(sigma_min(model, a["q_a"])[0])}
+            paths[arm] = {
+                "x_nom": x_nom,
+                "q_ref": q_ref,
+                "model_err": model_err,
+                "A": A,
+                "q_a": a["q_a"],
+                "q_b": a["q_b"],
+                "singular_joint": a["singular_joint"],
+                "n": model.n_joints,
+                "sigma_min_q_b": float(sigma_min(model, a["q_b"])[0]),
+                "sigma_min_q_a": float(sigma_min(model, a["q_a"])[0]),
+            }
             for (solver_name, loop), rep in reps.items():
                 rep["sigma_min"] = sigma_min(model, rep["q"])
                 rep["own_model_err"] = _model_err(model, exact, rep["q"])
                 name = f"{arm}-{solver_name}-{loop}"
                 raw[name] = rep
-                runs[name] = _run_result(rep, s, model_err,
-                                         {"A": A if solver_name in FPT_SOLVERS else None},
-                                         _dataset(s, x_nom, rep, model_err, arm, solver_name,
-                                                  loop, a))
+                runs[name] = _run_result(
+                    rep,
+                    s,
+                    model_err,
+                    {"A": A if solver_name in FPT_SOLVERS else None},
+                    _dataset(s, x_nom, rep, model_err, arm, solver_name, loop, a),
+                )
             # the mismatch sweep: closed loop, FPT-Jᵀ and the adaptive solver
             for k in sweep:
                 ex = a["exact"](k)
@@ -480,17 +613,21 @@ class IkCompare(Experiment):
                     m = run_metrics(rep, me)
                     failed = bool(rep["diverged"][-1]) or (
                         m["pos_err_median_second_half"]
-                        > p["fail_fraction"] * _median_second_half(me))
+                        > p["fail_fraction"] * _median_second_half(me)
+                    )
                     name = f"sweep-{arm}-{solver_name}-k{k:g}"
                     runs[name] = RunResult(
                         status="diverged" if rep["diverged"][-1] else "ok",
                         diverged_at=_diverged_at(rep, s),
-                        metrics=m | {"mismatch": k, "failed": float(failed),
-                                     "min_re_eig_JtJ": mre})
+                        metrics=m | {"mismatch": k, "failed": float(failed), "min_re_eig_JtJ": mre},
+                    )
                     progress.advance(1)
-        return ExperimentResult(runs=runs, extra={"raw": raw, "s": s, "paths": paths,
-                                                  "sweep": sweep},
-                                compile_s=compile_s, run_s=run_s)
+        return ExperimentResult(
+            runs=runs,
+            extra={"raw": raw, "s": s, "paths": paths, "sweep": sweep},
+            compile_s=compile_s,
+            run_s=run_s,
+        )
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
@@ -499,32 +636,57 @@ class IkCompare(Experiment):
         arms = list(paths)
         out = []
         # 1. open loop misses by the model error
-        ratios = {f"{arm}-{sv}": m[f"{arm}-{sv}-open"]["pos_err_over_model_err_median"]
-                  for arm in arms for sv in SOLVERS}
+        ratios = {
+            f"{arm}-{sv}": m[f"{arm}-{sv}-open"]["pos_err_over_model_err_median"]
+            for arm in arms
+            for sv in SOLVERS
+        }
         worst = max(max(r, 1 / r) if r > 0 else math.inf for r in ratios.values())
-        out.append(claim(
-            "open-loop-misses-by-model-error",
-            "every open-loop solver (solve on the model, apply q to the exact arm) misses the "
-            "target by about the model error: median position error / median model error within "
-            "a factor 2 for every solver and arm; measured: the largest max(r, 1/r)",
-            "beyond §4", "model-trusting solvers miss by the model error",
-            worst if math.isfinite(worst) else None, "<=", 2.0, kind="check",
-            note="r by run: " + ", ".join(f"{k}: {v:.3g}" for k, v in ratios.items())
-                 + "; median model error: " + ", ".join(
-                     f"{arm} {float(np.median(paths[arm]['model_err'])):.3g} m" for arm in arms)))
+        out.append(
+            claim(
+                "open-loop-misses-by-model-error",
+                "every open-loop solver (solve on the model, apply q to the exact arm) misses the "
+                "target by about the model error: median position error / median model error within "
+                "a factor 2 for every solver and arm; measured: the largest max(r, 1/r)",
+                "beyond §4",
+                "model-trusting solvers miss by the model error",
+                worst if math.isfinite(worst) else None,
+                "<=",
+                2.0,
+                kind="check",
+                note="r by run: "
+                + ", ".join(f"{k}: {v:.3g}" for k, v in ratios.items())
+                + "; median model error: "
+                + ", ".join(
+                    f"{arm} {float(np.median(paths[arm]['model_err'])):.3g} m" for arm in arms
+                ),
+            )
+        )
         # 2. closed loop: every solver's final error, against its open-loop final error
-        fin = {f"{arm}-{sv}": (m[f"{arm}-{sv}-closed"]["pos_err_final"],
-                               m[f"{arm}-{sv}-open"]["pos_err_final"])
-               for arm in arms for sv in SOLVERS}
-        out.append(claim(
-            "closed-loop-final-errors",
-            "closing the loop (measured pose in the residual, J̌ in the step) lowers every solver's "
-            "final position error below its open-loop one; measured: the largest closed/open "
-            "ratio of final position errors over solvers and arms",
-            "beyond §4", "closed-loop solvers with J̌: compare and report",
-            max(c / o for c, o in fin.values()), "<", 1.0,
-            note="final position error closed / open [m]: " + ", ".join(
-                f"{k}: {c:.3g} / {o:.3g}" for k, (c, o) in fin.items())))
+        fin = {
+            f"{arm}-{sv}": (
+                m[f"{arm}-{sv}-closed"]["pos_err_final"],
+                m[f"{arm}-{sv}-open"]["pos_err_final"],
+            )
+            for arm in arms
+            for sv in SOLVERS
+        }
+        out.append(
+            claim(
+                "closed-loop-final-errors",
+                "closing the loop (measured pose in the residual, J̌ in the step) lowers every solver's "
+                "final position error below its open-loop one; measured: the largest closed/open "
+                "ratio of final position errors over solvers and arms",
+                "beyond §4",
+                "closed-loop solvers with J̌: compare and report",
+                max(c / o for c, o in fin.values()),
+                "<",
+                1.0,
+                note="final position error closed / open [m]: "
+                + ", ".join(f"{k}: {c:.3g} / {o:.3g}" for k, (c, o) in fin.items()),
+            )
+        )
+
         # 3. pinv's joint step grows as σ_min -> 0
         def growth(run):
             return run["joint_step_max_near_singular"] / max(run["joint_step_median"], 1e-300)
@@ -532,78 +694,127 @@ class IkCompare(Experiment):
         g = {(arm, loop): growth(m[f"{arm}-pinv-{loop}"]) for arm in arms for loop in LOOPS}
         depth = {arm: paths[arm]["sigma_min_q_b"] / paths[arm]["sigma_min_q_a"] for arm in arms}
         singular = [arm for arm in arms if depth[arm] < SINGULAR_DEPTH]
-        out.append(claim(
-            "pinv-step-grows-near-singularity",
-            "open loop, on every arm whose path ends at a singular configuration of the model "
-            f"(σ_min(J̌(q_b)) < {SINGULAR_DEPTH:g} × σ_min(J̌(q_a))): the pseudo-inverse's "
-            "largest joint step per waypoint among the 10 % of points with the smallest "
-            "σ_min(J̌(q)) is at least 10x its median joint step per waypoint (point 0 left "
-            "out); measured: the smallest ratio",
-            "§4.1, (4.1)", "the pseudo-inverse's steps grow as σ_min → 0",
-            min(g[arm, "open"] for arm in singular) if singular else None, ">=", 10.0,
-            note=("arms tested: " + (", ".join(singular) or "none") + "; σ_min(J̌(q_b))/σ_min(J̌(q_a)): "
-                  + ", ".join(f"{arm} {depth[arm]:.2g}" for arm in arms) + "; " + "; ".join(
-                f"{arm} {loop}: ratio {g[arm, loop]:.3g}, largest step per waypoint "
-                f"{m[f'{arm}-pinv-{loop}']['joint_step_max']:.3g} rad at σ_min "
-                f"{m[f'{arm}-pinv-{loop}']['sigma_min_at_joint_step_max']:.3g} (smallest σ_min "
-                f"{m[f'{arm}-pinv-{loop}']['sigma_min_min']:.3g}); others' largest step: "
-                + ", ".join(f"{sv} {m[f'{arm}-{sv}-{loop}']['joint_step_max']:.3g}"
-                            for sv in SOLVERS[1:])
-                for arm in arms for loop in LOOPS))))
+        out.append(
+            claim(
+                "pinv-step-grows-near-singularity",
+                "open loop, on every arm whose path ends at a singular configuration of the model "
+                f"(σ_min(J̌(q_b)) < {SINGULAR_DEPTH:g} × σ_min(J̌(q_a))): the pseudo-inverse's "
+                "largest joint step per waypoint among the 10 % of points with the smallest "
+                "σ_min(J̌(q)) is at least 10x its median joint step per waypoint (point 0 left "
+                "out); measured: the smallest ratio",
+                "§4.1, (4.1)",
+                "the pseudo-inverse's steps grow as σ_min → 0",
+                min(g[arm, "open"] for arm in singular) if singular else None,
+                ">=",
+                10.0,
+                note=(
+                    "arms tested: "
+                    + (", ".join(singular) or "none")
+                    + "; σ_min(J̌(q_b))/σ_min(J̌(q_a)): "
+                    + ", ".join(f"{arm} {depth[arm]:.2g}" for arm in arms)
+                    + "; "
+                    + "; ".join(
+                        f"{arm} {loop}: ratio {g[arm, loop]:.3g}, largest step per waypoint "
+                        f"{m[f'{arm}-pinv-{loop}']['joint_step_max']:.3g} rad at σ_min "
+                        f"{m[f'{arm}-pinv-{loop}']['sigma_min_at_joint_step_max']:.3g} (smallest σ_min "
+                        f"{m[f'{arm}-pinv-{loop}']['sigma_min_min']:.3g}); others' largest step: "
+                        + ", ".join(
+                            f"{sv} {m[f'{arm}-{sv}-{loop}']['joint_step_max']:.3g}"
+                            for sv in SOLVERS[1:]
+                        )
+                        for arm in arms
+                        for loop in LOOPS
+                    )
+                ),
+            )
+        )
         # 4. FPT steps bounded by construction
         bound = step_bound()
-        fpt_norm = {k: r["inner_step_norm_max"] for k, r in m.items()
-                    if any(f"-{sv}-" in k + "-" for sv in SWEEP_SOLVERS)}
-        out.append(claim(
-            "fpt-inner-steps-bounded",
-            "every inner step of the FPT solvers (FPT-Jᵀ, adaptive; both loops, every arm, the "
-            "sweep) has ‖Δq‖ < 0.81 rad (φ_atanh: sup |φ(ξ) − ξ*| = atanh(1/2) + ξ* ≈ 0.8088); "
-            "measured: the largest ‖Δq‖",
-            "§2.3, (2.12)", "FPT steps are bounded by construction",
-            max(fpt_norm.values()), "<", 0.81, kind="check",
-            note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates at "
-                 "a large initial error); largest inner-step norm of pinv: " + ", ".join(
-                f"{arm} {m[f'{arm}-pinv-closed']['inner_step_norm_max']:.3g}" for arm in arms)))
+        fpt_norm = {
+            k: r["inner_step_norm_max"]
+            for k, r in m.items()
+            if any(f"-{sv}-" in k + "-" for sv in SWEEP_SOLVERS)
+        }
+        out.append(
+            claim(
+                "fpt-inner-steps-bounded",
+                "every inner step of the FPT solvers (FPT-Jᵀ, adaptive; both loops, every arm, the "
+                "sweep) has ‖Δq‖ < 0.81 rad (φ_atanh: sup |φ(ξ) − ξ*| = atanh(1/2) + ξ* ≈ 0.8088); "
+                "measured: the largest ‖Δq‖",
+                "§2.3, (2.12)",
+                "FPT steps are bounded by construction",
+                max(fpt_norm.values()),
+                "<",
+                0.81,
+                kind="check",
+                note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates at "
+                "a large initial error); largest inner-step norm of pinv: "
+                + ", ".join(
+                    f"{arm} {m[f'{arm}-pinv-closed']['inner_step_norm_max']:.3g}" for arm in arms
+                ),
+            )
+        )
         # 5./6. the mismatch at which plain FPT-Jᵀ with J̌ fails; does the adaptive one help there?
         for arm in arms:
             fail_k = [k for k in sweep if m[f"sweep-{arm}-fpt-jt-k{k:g}"]["failed"]]
             k0 = fail_k[0] if fail_k else None
             rows = "; ".join(
-                f"k={k:g}: " + ", ".join(
+                f"k={k:g}: "
+                + ", ".join(
                     f"{sv} {m[f'sweep-{arm}-{sv}-k{k:g}']['pos_err_median_second_half']:.3g} m"
                     + (" (fails)" if m[f"sweep-{arm}-{sv}-k{k:g}"]["failed"] else "")
-                    for sv in SWEEP_SOLVERS)
+                    for sv in SWEEP_SOLVERS
+                )
                 + f", min Re λ(J̌ᵀJ)/λ_max {m[f'sweep-{arm}-fpt-jt-k{k:g}']['min_re_eig_JtJ']:.2g}"
-                for k in sweep)
-            out.append(claim(
-                f"fpt-jt-failure-mismatch-{arm}",
-                f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's mismatch; "
-                "measured: the smallest sweep scale at which it fails (median error over the "
-                "second half > fail_fraction x model error, or diverged)",
-                "§4.2 (issue 5 probe)", "at the thesis's mismatch plain FPT-Jᵀ already converges",
-                k0, ">", 1.0,
-                note=("no scale in the sweep fails" if k0 is None else "") + "; " + rows))
+                for k in sweep
+            )
+            out.append(
+                claim(
+                    f"fpt-jt-failure-mismatch-{arm}",
+                    f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's mismatch; "
+                    "measured: the smallest sweep scale at which it fails (median error over the "
+                    "second half > fail_fraction x model error, or diverged)",
+                    "§4.2 (issue 5 probe)",
+                    "at the thesis's mismatch plain FPT-Jᵀ already converges",
+                    k0,
+                    ">",
+                    1.0,
+                    note=("no scale in the sweep fails" if k0 is None else "") + "; " + rows,
+                )
+            )
             if k0 is None:
                 measured, note = None, f"plain FPT-Jᵀ fails at no sweep scale on {arm}"
             else:
                 run = f"sweep-{arm}-fpt-jt-k{k0:g}"
                 pl = m[run]["pos_err_median_second_half"]
                 limit = params["fail_fraction"] * m[run]["model_err_median_second_half"]
-                ad = {sv: m[f"sweep-{arm}-{sv}-k{k0:g}"]["pos_err_median_second_half"]
-                      for sv in ("adaptive", "adaptive-R3")}
+                ad = {
+                    sv: m[f"sweep-{arm}-{sv}-k{k0:g}"]["pos_err_median_second_half"]
+                    for sv in ("adaptive", "adaptive-R3")
+                }
                 best = min(ad, key=ad.get)
                 measured = ad[best] / limit
-                note = (f"at k={k0:g} (failure limit {limit:.3g} m): plain {pl:.3g} m, adaptive "
-                        f"(R_a={params['R_a']:g}, λ_a={params['lam_a']:g}) {ad['adaptive']:.3g} m, "
-                        f"adaptive (R_a=3, λ_a=1) {ad['adaptive-R3']:.3g} m; better adaptive / "
-                        f"plain = {ad[best] / pl:.3g} ({best})")
-            out.append(claim(
-                f"adaptive-at-failure-mismatch-{arm}",
-                f"{arm}: at the smallest mismatch where plain FPT-Jᵀ fails, the better of the two "
-                "adaptive settings does not fail; measured: its median error (second half) / the "
-                "failure limit fail_fraction x model error",
-                "§4.2, (4.3), (4.11)", "the adaptive solver with abstract rotations helps where the "
-                "approximate Jacobian fails", measured, "<=", 1.0, note=note))
+                note = (
+                    f"at k={k0:g} (failure limit {limit:.3g} m): plain {pl:.3g} m, adaptive "
+                    f"(R_a={params['R_a']:g}, λ_a={params['lam_a']:g}) {ad['adaptive']:.3g} m, "
+                    f"adaptive (R_a=3, λ_a=1) {ad['adaptive-R3']:.3g} m; better adaptive / "
+                    f"plain = {ad[best] / pl:.3g} ({best})"
+                )
+            out.append(
+                claim(
+                    f"adaptive-at-failure-mismatch-{arm}",
+                    f"{arm}: at the smallest mismatch where plain FPT-Jᵀ fails, the better of the two "
+                    "adaptive settings does not fail; measured: its median error (second half) / the "
+                    "failure limit fail_fraction x model error",
+                    "§4.2, (4.3), (4.11)",
+                    "the adaptive solver with abstract rotations helps where the "
+                    "approximate Jacobian fails",
+                    measured,
+                    "<=",
+                    1.0,
+                    note=note,
+                )
+            )
         return out
 
     # ------------------------------------------------------------------------------------
@@ -611,44 +822,78 @@ class IkCompare(Experiment):
         raw, s, paths = result.extra["raw"], result.extra["s"], result.extra["paths"]
         m = {k: r.metrics for k, r in result.runs.items()}
         figs = []
-        colors = dict(zip(SOLVERS, ("tab:red", "tab:orange", "tab:green", "tab:blue",
-                                    "tab:purple")))
+        colors = dict(
+            zip(SOLVERS, ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple"))
+        )
         for arm, path in paths.items():
-            fig, ax = plotting.grid(2, 2, f"ik-compare, {arm}: open loop (dashed) vs closed loop "
-                                    "(solid), path to a singular configuration", size=(13, 9))
-            ax[0, 0].semilogy(s, np.maximum(path["model_err"], 1e-16), color="0.35", lw=2,
-                              label="model error |p_exact(q) − p_model(q)|, open-loop LM q")
+            fig, ax = plotting.grid(
+                2,
+                2,
+                f"ik-compare, {arm}: open loop (dashed) vs closed loop "
+                "(solid), path to a singular configuration",
+                size=(13, 9),
+            )
+            ax[0, 0].semilogy(
+                s,
+                np.maximum(path["model_err"], 1e-16),
+                color="0.35",
+                lw=2,
+                label="model error |p_exact(q) − p_model(q)|, open-loop LM q",
+            )
             for sv in SOLVERS:
                 for loop, ls in (("open", "--"), ("closed", "-")):
                     r = raw[f"{arm}-{sv}-{loop}"]
-                    ax[0, 0].semilogy(s, np.maximum(r["pos_err"], 1e-16), ls, color=colors[sv],
-                                      label=f"{sv} {loop}")
-                    ax[0, 1].loglog(np.maximum(r["sigma_min"][1:], 1e-16),
-                                    np.maximum(r["joint_step"][1:], 1e-16),
-                                    "." if loop == "open" else "x", ms=3, color=colors[sv],
-                                    label=f"{sv} {loop}")
+                    ax[0, 0].semilogy(
+                        s,
+                        np.maximum(r["pos_err"], 1e-16),
+                        ls,
+                        color=colors[sv],
+                        label=f"{sv} {loop}",
+                    )
+                    ax[0, 1].loglog(
+                        np.maximum(r["sigma_min"][1:], 1e-16),
+                        np.maximum(r["joint_step"][1:], 1e-16),
+                        "." if loop == "open" else "x",
+                        ms=3,
+                        color=colors[sv],
+                        label=f"{sv} {loop}",
+                    )
                     ax[1, 0].plot(s, r["iterations"], ls, color=colors[sv], label=f"{sv} {loop}")
                     ax[1, 1].semilogy(s, np.maximum(r["sigma_min"], 1e-16), ls, color=colors[sv])
             ax[0, 0].set(xlabel="s [1]", ylabel="position error on the exact arm [m]")
             ax[0, 0].legend(fontsize=6, ncol=2)
-            ax[0, 1].set(xlabel="σ_min(J̌(q)) at the run's joints [1]",
-                         ylabel="joint step per waypoint [rad]",
-                         title="open (dots) and closed (crosses) loop, point 0 left out")
+            ax[0, 1].set(
+                xlabel="σ_min(J̌(q)) at the run's joints [1]",
+                ylabel="joint step per waypoint [rad]",
+                title="open (dots) and closed (crosses) loop, point 0 left out",
+            )
             ax[0, 1].legend(fontsize=6, ncol=2)
             ax[1, 0].set(xlabel="s [1]", ylabel="inner iterations per point [1]")
-            ax[1, 1].set(xlabel="s [1]", ylabel="σ_min(J̌(q(s))) [1]",
-                         title="task-rank singular value of the model Jacobian at each run's q")
+            ax[1, 1].set(
+                xlabel="s [1]",
+                ylabel="σ_min(J̌(q(s))) [1]",
+                title="task-rank singular value of the model Jacobian at each run's q",
+            )
             fpath = outdir / f"compare_{arm}.png"
             plotting.save(fig, fpath)
-            figs.append({"file": fpath.name, "thesis_figure": None,
-                         "caption": f"{arm}: position error of every solver open (dashed) and "
-                                    "closed loop (solid) with the model error; joint step per "
-                                    "waypoint against σ_min(J̌(q)); inner iterations per point; "
-                                    "σ_min(J̌(q)) along the path."})
+            figs.append(
+                {
+                    "file": fpath.name,
+                    "thesis_figure": None,
+                    "caption": f"{arm}: position error of every solver open (dashed) and "
+                    "closed loop (solid) with the model error; joint step per "
+                    "waypoint against σ_min(J̌(q)); inner iterations per point; "
+                    "σ_min(J̌(q)) along the path.",
+                }
+            )
         # mismatch sweep
         sweep = result.extra["sweep"]
-        fig, ax = plotting.grid(1, len(paths), "Mismatch sweep, closed loop: median position "
-                                "error over the second half of the path", size=(12, 4.5))
+        fig, ax = plotting.grid(
+            1,
+            len(paths),
+            "Mismatch sweep, closed loop: median position error over the second half of the path",
+            size=(12, 4.5),
+        )
         for c, arm in enumerate(paths):
             for sv, col in zip(SWEEP_SOLVERS, ("tab:blue", "tab:purple", "tab:pink")):
                 y = [m[f"sweep-{arm}-{sv}-k{k:g}"]["pos_err_median_second_half"] for k in sweep]
@@ -659,9 +904,14 @@ class IkCompare(Experiment):
             ax[0, c].legend(fontsize=7)
         fpath = outdir / "mismatch_sweep.png"
         plotting.save(fig, fpath)
-        figs.append({"file": fpath.name, "thesis_figure": None,
-                     "caption": "Closed-loop FPT-Jᵀ and the adaptive solver (thesis values and "
-                                "R_a = 3, λ_a = 1) against the scale of Table 4.1's mismatch."})
+        figs.append(
+            {
+                "file": fpath.name,
+                "thesis_figure": None,
+                "caption": "Closed-loop FPT-Jᵀ and the adaptive solver (thesis values and "
+                "R_a = 3, λ_a = 1) against the scale of Table 4.1's mismatch.",
+            }
+        )
         _write_table(outdir / "comparison.csv", result)
         return figs
 
@@ -672,8 +922,10 @@ def _sweep(text: str) -> tuple[float, ...]:
     except ValueError:
         ks = ()
     if not ks or not all(math.isfinite(k) and 0 <= k <= 100 for k in ks):
-        raise BadInput(f"parameter sweep={text!r}: must be comma-separated mismatch scales in "
-                       "[0, 100], e.g. '1,2,5'")
+        raise BadInput(
+            f"parameter sweep={text!r}: must be comma-separated mismatch scales in "
+            "[0, 100], e.g. '1,2,5'"
+        )
     return tuple(sorted(set(ks)))
 
 
@@ -692,6 +944,7 @@ def _re_eig(model, exact, qs):
     def one(q):
         lam = jnp.linalg.eigvals(model.jacobian(q).T @ exact.jacobian(q))
         return jnp.min(lam.real) / jnp.max(jnp.abs(lam))
+
     return jax.vmap(one)(qs)
 
 
@@ -708,15 +961,27 @@ def _diverged_at(rep, s):
 
 def _run_result(rep, s, model_err, extra, data):
     metrics = run_metrics(rep, model_err) | {k: v for k, v in extra.items() if v is not None}
-    return RunResult(status="diverged" if rep["diverged"][-1] else "ok",
-                     diverged_at=_diverged_at(rep, s), metrics=metrics, data=data)
+    return RunResult(
+        status="diverged" if rep["diverged"][-1] else "ok",
+        diverged_at=_diverged_at(rep, s),
+        metrics=metrics,
+        data=data,
+    )
 
 
 def _write_table(path, result):
     """One row per (arm, solver, loop): the comparison table (also in summary.json's runs)."""
-    cols = ("pos_err_final", "pos_err_median", "model_err_median", "ori_err_median",
-            "joint_step_max", "sigma_min_at_joint_step_max", "joint_step_max_near_singular",
-            "inner_step_norm_max", "iterations_mean")
+    cols = (
+        "pos_err_final",
+        "pos_err_median",
+        "model_err_median",
+        "ori_err_median",
+        "joint_step_max",
+        "sigma_min_at_joint_step_max",
+        "joint_step_max_near_singular",
+        "inner_step_norm_max",
+        "iterations_mean",
+    )
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(("arm", "solver", "loop", "status") + cols)
@@ -724,34 +989,117 @@ def _write_table(path, result):
             for sv in SOLVERS:
                 for loop in LOOPS:
                     r = result.runs[f"{arm}-{sv}-{loop}"]
-                    w.writerow((arm, sv, loop, r.status) + tuple(f"{r.metrics[c]:.6g}" for c in cols))
+                    w.writerow(
+                        (arm, sv, loop, r.status) + tuple(f"{r.metrics[c]:.6g}" for c in cols)
+                    )
         w.writerow(("sigma", "-", "-", "not applicable: " + NOT_APPLICABLE) + ("",) * len(cols))
 
 
 def _dataset(s, x_nom, rep, model_err, arm, solver, loop, a) -> xr.Dataset:
     n = rep["q"].shape[1]
     data = {
-        "q": (("s", "joint"), rep["q"], {"units": "rad", "long_name": "joint coordinates after each point"}),
-        "x_nom": (("s", "row"), x_nom, {"units": ROW_UNITS, "long_name": "nominal 12-row output (tool line of the model)"}),
-        "x": (("s", "row"), rep["x"], {"units": ROW_UNITS, "long_name": "achieved output measured on the exact arm"}),
-        "pos_err": ("s", rep["pos_err"], {"units": "m", "long_name": "position error on the exact arm |p - p_nom|"}),
-        "ori_err": ("s", rep["ori_err"], {"units": "rad", "long_name": "orientation error on the exact arm, geodesic angle"}),
-        "model_err": ("s", model_err, {"units": "m", "long_name": "model error |p_exact(q) - p_model(q)| at the open-loop LM joints"}),
-        "own_model_err": ("s", rep["own_model_err"], {"units": "m", "long_name": "model error |p_exact(q) - p_model(q)| at this run's joints"}),
-        "model_residual": ("s", rep["model_residual"], {"units": "1", "long_name": "‖f(q) − x_nom‖ (12 rows) the solver saw (open: model; closed: exact arm)"}),
-        "sigma_min": ("s", rep["sigma_min"], {"units": "1", "long_name": "task-rank singular value of the model's 12-row Jacobian at q"}),
-        "joint_step": ("s", rep["joint_step"], {"units": "rad", "long_name": "max_i |q_i(s) - q_i(previous s)|"}),
-        "inner_step_max": ("s", rep["inner_step_max"], {"units": "rad", "long_name": "largest max-abs inner joint step"}),
-        "inner_step_norm_max": ("s", rep["inner_step_norm_max"], {"units": "rad", "long_name": "largest 2-norm of an inner joint step"}),
+        "q": (
+            ("s", "joint"),
+            rep["q"],
+            {"units": "rad", "long_name": "joint coordinates after each point"},
+        ),
+        "x_nom": (
+            ("s", "row"),
+            x_nom,
+            {"units": ROW_UNITS, "long_name": "nominal 12-row output (tool line of the model)"},
+        ),
+        "x": (
+            ("s", "row"),
+            rep["x"],
+            {"units": ROW_UNITS, "long_name": "achieved output measured on the exact arm"},
+        ),
+        "pos_err": (
+            "s",
+            rep["pos_err"],
+            {"units": "m", "long_name": "position error on the exact arm |p - p_nom|"},
+        ),
+        "ori_err": (
+            "s",
+            rep["ori_err"],
+            {"units": "rad", "long_name": "orientation error on the exact arm, geodesic angle"},
+        ),
+        "model_err": (
+            "s",
+            model_err,
+            {
+                "units": "m",
+                "long_name": "model error |p_exact(q) - p_model(q)| at the open-loop LM joints",
+            },
+        ),
+        "own_model_err": (
+            "s",
+            rep["own_model_err"],
+            {
+                "units": "m",
+                "long_name": "model error |p_exact(q) - p_model(q)| at this run's joints",
+            },
+        ),
+        "model_residual": (
+            "s",
+            rep["model_residual"],
+            {
+                "units": "1",
+                "long_name": "‖f(q) − x_nom‖ (12 rows) the solver saw (open: model; closed: exact arm)",
+            },
+        ),
+        "sigma_min": (
+            "s",
+            rep["sigma_min"],
+            {
+                "units": "1",
+                "long_name": "task-rank singular value of the model's 12-row Jacobian at q",
+            },
+        ),
+        "joint_step": (
+            "s",
+            rep["joint_step"],
+            {"units": "rad", "long_name": "max_i |q_i(s) - q_i(previous s)|"},
+        ),
+        "inner_step_max": (
+            "s",
+            rep["inner_step_max"],
+            {"units": "rad", "long_name": "largest max-abs inner joint step"},
+        ),
+        "inner_step_norm_max": (
+            "s",
+            rep["inner_step_norm_max"],
+            {"units": "rad", "long_name": "largest 2-norm of an inner joint step"},
+        ),
         "inner_iterations": ("s", rep["iterations"], {"units": "1"}),
-        "sigma_changes": ("s", rep["sigma_changes"], {"units": "1", "long_name": "σ changes (0: no σ in these solvers)"}),
-        "rotation_angle": ("s", rep["rotation"], {"units": "rad", "long_name": "angle of the accumulated stabilizing rotation N (adaptive; else 0)"}),
+        "sigma_changes": (
+            "s",
+            rep["sigma_changes"],
+            {"units": "1", "long_name": "σ changes (0: no σ in these solvers)"},
+        ),
+        "rotation_angle": (
+            "s",
+            rep["rotation"],
+            {
+                "units": "rad",
+                "long_name": "angle of the accumulated stabilizing rotation N (adaptive; else 0)",
+            },
+        ),
     }
-    ds = xr.Dataset(data, coords={"s": ("s", s, {"units": "1", "long_name": "path parameter"}),
-                                  "joint": ("joint", np.arange(1, n + 1), {"units": "1"}),
-                                  "row": ("row", np.arange(12), {"units": "1"})})
-    ds.attrs.update(arm=arm, solver=solver, loop=loop, q_a_rad=list(map(float, a["q_a"])),
-                    q_b_rad=list(map(float, a["q_b"])))
+    ds = xr.Dataset(
+        data,
+        coords={
+            "s": ("s", s, {"units": "1", "long_name": "path parameter"}),
+            "joint": ("joint", np.arange(1, n + 1), {"units": "1"}),
+            "row": ("row", np.arange(12), {"units": "1"}),
+        },
+    )
+    ds.attrs.update(
+        arm=arm,
+        solver=solver,
+        loop=loop,
+        q_a_rad=list(map(float, a["q_a"])),
+        q_b_rad=list(map(float, a["q_b"])),
+    )
     return ds
 
 

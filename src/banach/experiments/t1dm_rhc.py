@@ -50,12 +50,26 @@ THESIS = "§2.2.1"
 COHORT_PARAMS = ("p1", "p2", "p3", "n", "tau_D", "tau_S")
 COHORT_RANGE = (0.7, 1.3)
 #: cohort metrics summarised in summary.json's cohort block
-COHORT_METRICS = ("time_in_range_pct", "time_below_70_pct", "time_above_180_pct", "min_G", "max_G",
-                  "mean_G", "cv_G_pct", "lbgi", "hbgi", "total_insulin_U", "premeal_max_dev")
+COHORT_METRICS = (
+    "time_in_range_pct",
+    "time_below_70_pct",
+    "time_above_180_pct",
+    "min_G",
+    "max_G",
+    "mean_G",
+    "cv_G_pct",
+    "lbgi",
+    "hbgi",
+    "total_insulin_U",
+    "premeal_max_dev",
+)
 #: the metrics for which larger is better (the worst patient is the minimum)
 _HIGHER_IS_BETTER = ("time_in_range_pct", "min_G")
+
+
 def _max_cohort_gib() -> float:  # the batched cohort run may use a third of this machine's memory
     from ..jobs import memory_gib  # (8 GiB where /proc/meminfo cannot be read)
+
     total = memory_gib()
     return 8.0 if total is None else total / 3
 
@@ -75,14 +89,23 @@ def _scenario_params(k: int, rate, A1, a1, A2, a2, A3, a3, u_bias) -> tuple[Para
     s = f"s{k}_"
     pos = {"low": 0, "low_inclusive": False}
     return (
-        Param(s + "rate", rate, "g/min", f"scenario {k}: carbohydrate rate of each meal", low=0, high=1000),
+        Param(
+            s + "rate",
+            rate,
+            "g/min",
+            f"scenario {k}: carbohydrate rate of each meal",
+            low=0,
+            high=1000,
+        ),
         Param(s + "A1", A1, "mg/dL", f"scenario {k}: tracking-cost scale A_1 (Table 2.2)", **pos),
         Param(s + "alpha1", a1, "", f"scenario {k}: tracking-cost exponent α_1", low=1, high=20),
         Param(s + "A2", A2, "mU/min", f"scenario {k}: control-cost scale A_2", **pos),
         Param(s + "alpha2", a2, "", f"scenario {k}: control-cost exponent α_2", low=1, high=20),
         Param(s + "A3", A3, "mg/dL", f"scenario {k}: terminal-cost scale A_3", **pos),
         Param(s + "alpha3", a3, "", f"scenario {k}: terminal-cost exponent α_3", low=1, high=20),
-        Param(s + "u_bias", u_bias, "mU/min", f"scenario {k}: u_bias of the insulin map (2.9)", **pos),
+        Param(
+            s + "u_bias", u_bias, "mU/min", f"scenario {k}: u_bias of the insulin map (2.9)", **pos
+        ),
     )
 
 
@@ -90,63 +113,166 @@ class T1dmRhc(Experiment):
     name = "t1dm-rhc"
     thesis_section = "2.2"
     thesis_figures = tuple(f"2.{i}" for i in range(1, 11))
-    summary = "Receding-horizon insulin control of a type 1 diabetic patient (modified minimal model)"
+    summary = (
+        "Receding-horizon insulin control of a type 1 diabetic patient (modified minimal model)"
+    )
     quick_note = "simulated time 600 min instead of 2000 (60 horizons instead of 200: meals 1-3); every other parameter unchanged"
     typical_seconds = 62  # full mode, compile + run (measured 2026-12-17, 2 cores)
-    key_metrics = ("mean_G_scenario1_long", "mean_G_scenario2_long", "min_G_scenario1_long",
-                   "min_G_scenario2_long", "mean_G_scenario1", "mean_G_scenario2")
+    key_metrics = (
+        "mean_G_scenario1_long",
+        "mean_G_scenario2_long",
+        "min_G_scenario1_long",
+        "min_G_scenario2_long",
+        "mean_G_scenario1",
+        "mean_G_scenario2",
+    )
     dt_steps = ("horizon", "long_horizon", "long_apply", "block")
-    decisions = ("t1dm-rhc: the thesis's 10-step horizon and the long-prediction variants",
-                 "t1dm-rhc: insulin bounds as box constraints (projected Newton)",
-                 "t1dm-rhc: what the controller knows (announced meals, output-injection observer)",
-                 "t1dm-rhc: the literal map and the V_I-in-dL hypothesis",
-                 "t1dm-rhc: exact Hessian from first-order sensitivities on short horizons",
-                 "t1dm-rhc: solver speed — rotated warm start and a relative stall test",
-                 "t1dm-rhc: the virtual cohort",
-                 "t1dm-rhc: the cohort's solver — derivatives from the model's structure, batch-major",
-                 "t1dm-rhc: the cohort's chunks run in one thread per core",
-                 "Which grid points carry the running tracking term")
+    decisions = (
+        "t1dm-rhc: the thesis's 10-step horizon and the long-prediction variants",
+        "t1dm-rhc: insulin bounds as box constraints (projected Newton)",
+        "t1dm-rhc: what the controller knows (announced meals, output-injection observer)",
+        "t1dm-rhc: the literal map and the V_I-in-dL hypothesis",
+        "t1dm-rhc: exact Hessian from first-order sensitivities on short horizons",
+        "t1dm-rhc: solver speed — rotated warm start and a relative stall test",
+        "t1dm-rhc: the virtual cohort",
+        "t1dm-rhc: the cohort's solver — derivatives from the model's structure, batch-major",
+        "t1dm-rhc: the cohort's chunks run in one thread per core",
+        "Which grid points carry the running tracking term",
+    )
     params = (
         Param("dt", 1.0, "min", "time step (Euler)", low=0, low_inclusive=False, high=10),
-        Param("t_end", 2000.0, "min", "simulated time (quick: 600)", low=0, low_inclusive=False, high=100000),
-        Param("horizon", 10, "steps", "the thesis's horizon (steps; applied whole)", low=1, high=1000),
-        Param("long_horizon", 180, "steps", "long-prediction variants: predicted steps", low=1, high=2000),
-        Param("long_apply", 10, "steps", "long-prediction variants: steps applied per horizon", low=1, high=2000),
-        Param("block", 10, "steps", "long-prediction variants: input blocking (steps per free insulin value)", low=1, high=2000),
+        Param(
+            "t_end",
+            2000.0,
+            "min",
+            "simulated time (quick: 600)",
+            low=0,
+            low_inclusive=False,
+            high=100000,
+        ),
+        Param(
+            "horizon", 10, "steps", "the thesis's horizon (steps; applied whole)", low=1, high=1000
+        ),
+        Param(
+            "long_horizon",
+            180,
+            "steps",
+            "long-prediction variants: predicted steps",
+            low=1,
+            high=2000,
+        ),
+        Param(
+            "long_apply",
+            10,
+            "steps",
+            "long-prediction variants: steps applied per horizon",
+            low=1,
+            high=2000,
+        ),
+        Param(
+            "block",
+            10,
+            "steps",
+            "long-prediction variants: input blocking (steps per free insulin value)",
+            low=1,
+            high=2000,
+        ),
         Param("G_N", 90.0, "mg/dL", "nominal (reference) blood glucose", low=20, high=400),
-        Param("G_0", 90.0, "mg/dL", "initial glucose (the patient at rest under the insulin that holds it)", low=40, high=250),
+        Param(
+            "G_0",
+            90.0,
+            "mg/dL",
+            "initial glucose (the patient at rest under the insulin that holds it)",
+            low=40,
+            high=250,
+        ),
         Param("meal_first", 60.0, "min", "start of the first meal", low=0),
         Param("meal_period", 240.0, "min", "time between meal starts", low=0, low_inclusive=False),
-        Param("meal_duration", 5.0, "min", "duration of each meal (window [start, start + duration))", low=0, low_inclusive=False),
+        Param(
+            "meal_duration",
+            5.0,
+            "min",
+            "duration of each meal (window [start, start + duration))",
+            low=0,
+            low_inclusive=False,
+        ),
         *_scenario_params(1, 5.0, 5.0, 4.0, 2.0, 4.0, 5.0, 4.0, 10.0),
         *_scenario_params(2, 10.0, 1.0, 4.0, 15.0, 6.0, 5.0, 4.0, 50.0),
-        Param("meals", "", "", 'meals replacing both scenarios\' schedules: a JSON list of {"start": min, "duration": min, "rate": g/min} (empty: the thesis schedule)'),
+        Param(
+            "meals",
+            "",
+            "",
+            'meals replacing both scenarios\' schedules: a JSON list of {"start": min, "duration": min, "rate": g/min} (empty: the thesis schedule)',
+        ),
         Param("B", 1.0, "", "control-term weight B of (2.10) (Table 2.2 gives none)", low=0),
-        Param("control_map", "box", "", "insulin bounds: box (projected Newton on u) or tanh (the map (2.9), u_bias·(1 + tanh v))", choices=("box", "tanh")),
-        Param("V_I_factor", 10.0, "", "scenario1-literal-dL: factor on V_I (10: V_I read in dL)", low=0, low_inclusive=False),
-        Param("max_iter", 100, "", "reference NLP solver: Newton iterations per horizon", low=1, high=1000),
-        Param("cost_scale", 1.0, "", "factor on the running cost sums (the Δt/2 check halves it: Riemann sums)", low=0, low_inclusive=False),
-        Param("cohort", 0, "patients", "virtual cohort size (0: none; --cohort N)", low=0, high=100000),
+        Param(
+            "control_map",
+            "box",
+            "",
+            "insulin bounds: box (projected Newton on u) or tanh (the map (2.9), u_bias·(1 + tanh v))",
+            choices=("box", "tanh"),
+        ),
+        Param(
+            "V_I_factor",
+            10.0,
+            "",
+            "scenario1-literal-dL: factor on V_I (10: V_I read in dL)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "max_iter",
+            100,
+            "",
+            "reference NLP solver: Newton iterations per horizon",
+            low=1,
+            high=1000,
+        ),
+        Param(
+            "cost_scale",
+            1.0,
+            "",
+            "factor on the running cost sums (the Δt/2 check halves it: Riemann sums)",
+            low=0,
+            low_inclusive=False,
+        ),
+        Param(
+            "cohort", 0, "patients", "virtual cohort size (0: none; --cohort N)", low=0, high=100000
+        ),
         Param("seed", 0, "", "cohort random seed (--seed S)", low=0, high=2**31 - 1),
-        Param("cohort_scenario", 1, "", "the scenario the cohort runs (its long-prediction variant, announced meals)", choices=(1, 2)),
+        Param(
+            "cohort_scenario",
+            1,
+            "",
+            "the scenario the cohort runs (its long-prediction variant, announced meals)",
+            choices=(1, 2),
+        ),
     )
 
     def check(self, p):
         for name in ("horizon", "long_horizon"):
             if p[name] * p["dt"] > p["t_end"]:
-                raise BadInput(f"parameter {name}={p[name]!r}: the horizon ({p[name] * p['dt']:g} min) "
-                               f"must not exceed t_end={p['t_end']:g} min")
+                raise BadInput(
+                    f"parameter {name}={p[name]!r}: the horizon ({p[name] * p['dt']:g} min) "
+                    f"must not exceed t_end={p['t_end']:g} min"
+                )
         if p["long_apply"] > p["long_horizon"]:
-            raise BadInput(f"parameter long_apply={p['long_apply']!r}: must be <= long_horizon={p['long_horizon']}")
+            raise BadInput(
+                f"parameter long_apply={p['long_apply']!r}: must be <= long_horizon={p['long_horizon']}"
+            )
         if p["long_horizon"] % p["block"] or p["long_apply"] % p["block"]:
-            raise BadInput(f"parameter block={p['block']!r}: must divide long_horizon={p['long_horizon']} "
-                           f"and long_apply={p['long_apply']}")
+            raise BadInput(
+                f"parameter block={p['block']!r}: must divide long_horizon={p['long_horizon']} "
+                f"and long_apply={p['long_apply']}"
+            )
         _parse_meals(p["meals"])
         gib = _cohort_bytes(p) / 2**30
         if gib > (limit := _max_cohort_gib()):
-            raise BadInput(f"parameter cohort={p['cohort']!r}: the batched run would need about {gib:.0f} GiB "
-                           f"(more than {limit:.0f} GiB, a third of this machine's memory); use fewer patients, "
-                           "a shorter t_end or a shorter long_horizon")
+            raise BadInput(
+                f"parameter cohort={p['cohort']!r}: the batched run would need about {gib:.0f} GiB "
+                f"(more than {limit:.0f} GiB, a third of this machine's memory); use fewer patients, "
+                "a shorter t_end or a shorter long_horizon"
+            )
 
     # ------------------------------------------------------------------------------------
     def _patient(self, p, k: int, announced: bool = True, V_I_factor: float = 1.0) -> T1DM:
@@ -154,15 +280,25 @@ class T1dmRhc(Experiment):
         t_need = p["t_end"] + (p["long_horizon"] + p["horizon"] + 2) * p["dt"]
         given = _parse_meals(p["meals"])
         if given is None:
-            meals = Meals.periodic(p[f"s{k}_rate"], p["meal_duration"], p["meal_first"], p["meal_period"], t_need)
+            meals = Meals.periodic(
+                p[f"s{k}_rate"], p["meal_duration"], p["meal_first"], p["meal_period"], t_need
+            )
         else:
             meals = Meals(*(np.array([m[key] for m in given], dtype=float) for key in _MEAL_KEYS))
         if not announced:
             meals = Meals(meals.start, meals.duration, jnp.zeros_like(meals.rate))
         return T1DM(meals=meals, V_I_per_kg=T1DM().V_I_per_kg * V_I_factor)
 
-    def _loop(self, p, k: int, long: bool, announced: bool, literal: bool = False, V_I_factor: float = 1.0,
-              cohort: bool = False):
+    def _loop(
+        self,
+        p,
+        k: int,
+        long: bool,
+        announced: bool,
+        literal: bool = False,
+        V_I_factor: float = 1.0,
+        cohort: bool = False,
+    ):
         """The run's loop and its insulin bounds. ``cohort``: the loop a batch of patients runs —
         the same horizon problem and iteration, its derivatives from the model's structure
         (:class:`T1dmShooting`, batch-major under ``vmap``), an indefinite Hessian repaired by a
@@ -177,13 +313,17 @@ class T1dmRhc(Experiment):
         model = self._patient(p, k, announced, V_I_factor)
         box = p["control_map"] == "box"
         problem = HorizonProblem(
-            model=model, dt=p["dt"], horizon=p["long_horizon"] if long else p["horizon"],
+            model=model,
+            dt=p["dt"],
+            horizon=p["long_horizon"] if long else p["horizon"],
             tracking=Power(p[f"s{k}_A1"], p[f"s{k}_alpha1"]),
             control=Power(p[f"s{k}_A2"], p[f"s{k}_alpha2"]),
             terminal=Power(p[f"s{k}_A3"], p[f"s{k}_alpha3"]),
-            control_weight=p["B"], running_cost_scale=p["cost_scale"],
+            control_weight=p["B"],
+            running_cost_scale=p["cost_scale"],
             control_map=IdentityMap() if box else BoundedMap(ub, du),
-            control_block=p["block"] if long else 1)
+            control_block=p["block"] if long else 1,
+        )
         bounds = {"lower": ub - du, "upper": ub + du} if box else {}
         # the loop uses positions and controls only: no adjoint multipliers at the end
         # short horizons: first-order sensitivities + the scan-free Hessian of Φ (same iterates,
@@ -191,15 +331,34 @@ class T1dmRhc(Experiment):
         # stop at Ĵ's round-off floor without searching it (docs/decisions.md, "t1dm-rhc: solver speed —
         # rotated warm start and a relative stall test")
         if cohort and box:  # T1dmShooting needs the identity map (box bounds)
-            solver = ReferenceNLP(max_iter=p["max_iter"], derivatives=T1dmShooting(), repair="shift",
-                                  multipliers=False, stall_rtol=STALL_RTOL, halving_rtol=STALL_RTOL, **bounds)
+            solver = ReferenceNLP(
+                max_iter=p["max_iter"],
+                derivatives=T1dmShooting(),
+                repair="shift",
+                multipliers=False,
+                stall_rtol=STALL_RTOL,
+                halving_rtol=STALL_RTOL,
+                **bounds,
+            )
         else:
-            solver = ReferenceNLP(max_iter=p["max_iter"], derivatives="shooting" if long else "sensitivity",
-                                  multipliers=False, stall_rtol=STALL_RTOL, **bounds)
+            solver = ReferenceNLP(
+                max_iter=p["max_iter"],
+                derivatives="shooting" if long else "sensitivity",
+                multipliers=False,
+                stall_rtol=STALL_RTOL,
+                **bounds,
+            )
         # the tanh map's flat tails stall a warm start at a bound: start each horizon cold (v = 0);
         # the thesis horizon is applied whole: start from the previous horizon's profile (warm_roll)
-        return RecedingHorizon(patient, problem, solver, apply_steps=p["long_apply"] if long else None,
-                               observer=OutputInjection((4,)), warm_start=box, warm_roll=not long), (ub - du, ub + du)
+        return RecedingHorizon(
+            patient,
+            problem,
+            solver,
+            apply_steps=p["long_apply"] if long else None,
+            observer=OutputInjection((4,)),
+            warm_start=box,
+            warm_roll=not long,
+        ), (ub - du, ub + du)
 
     def _start(self, p, patient: T1DM):
         """The resting state at G_0 and the insulin u_ss that holds it."""
@@ -212,7 +371,9 @@ class T1dmRhc(Experiment):
         for long in (False, True):
             for k in (1, 2):
                 for announced in (True, False):
-                    name = f"scenario{k}{'-long' if long else ''}{'' if announced else '-unannounced'}"
+                    name = (
+                        f"scenario{k}{'-long' if long else ''}{'' if announced else '-unannounced'}"
+                    )
                     plans[name] = (k, long, announced, False, 1.0)
         plans["scenario1-literal"] = (1, False, True, True, 1.0)
         plans["scenario1-literal-dL"] = (1, False, True, True, p["V_I_factor"])
@@ -230,15 +391,21 @@ class T1dmRhc(Experiment):
             x0, u_ss = self._start(p, loop.plant)
             n_h = max(round(t_end / p["dt"]) // loop.M, 1)
             y_nom = np.full((n_h * loop.M + loop.problem.horizon + 3, 1), p["G_N"])
-            u_init = float(np.clip(u_ss, *bounds)) if p["control_map"] == "box" else float(np.mean(bounds))
+            u_init = (
+                float(np.clip(u_ss, *bounds))
+                if p["control_map"] == "box"
+                else float(np.mean(bounds))
+            )
             res = loop.run(x0, y_nom, n_h, u_init=u_init)
             compile_s += res.compile_s
             run_s += res.run_s
             raw[name] = (res, loop.plant, bounds)
-            runs[name] = RunResult(status="ok" if res.diverged_at is None else "diverged",
-                                   diverged_at=res.diverged_at,
-                                   metrics=_metrics(res, loop.plant, bounds, p),
-                                   data=_dataset(res, loop.plant))
+            runs[name] = RunResult(
+                status="ok" if res.diverged_at is None else "diverged",
+                diverged_at=res.diverged_at,
+                metrics=_metrics(res, loop.plant, bounds, p),
+                data=_dataset(res, loop.plant),
+            )
             progress.advance(1)
         cohort = None
         extra = {"raw": raw, "t_end": t_end}
@@ -247,16 +414,24 @@ class T1dmRhc(Experiment):
             cohort, extra["cohort"] = self._cohort(p, t_end, progress)
             run_s += time.perf_counter() - t0
             progress.advance(1)
-        return ExperimentResult(runs=runs, extra=extra, compile_s=compile_s, run_s=run_s, cohort=cohort)
+        return ExperimentResult(
+            runs=runs, extra=extra, compile_s=compile_s, run_s=run_s, cohort=cohort
+        )
 
     # ------------------------------------------------------------------------------------
     def cohort_factors(self, n: int, seed: int) -> np.ndarray:
         """(n, 6) factors exp(U(ln 0.7, ln 1.3)) on COHORT_PARAMS, from numpy's PCG64 with ``seed``."""
         rng = np.random.default_rng(seed)
-        return np.exp(rng.uniform(np.log(COHORT_RANGE[0]), np.log(COHORT_RANGE[1]), size=(n, len(COHORT_PARAMS))))
+        return np.exp(
+            rng.uniform(
+                np.log(COHORT_RANGE[0]), np.log(COHORT_RANGE[1]), size=(n, len(COHORT_PARAMS))
+            )
+        )
 
     def _cohort(self, p, t_end, progress):
-        return self._cohort_with_factors(p, t_end, self.cohort_factors(p["cohort"], p["seed"]), progress)
+        return self._cohort_with_factors(
+            p, t_end, self.cohort_factors(p["cohort"], p["seed"]), progress
+        )
 
     def _cohort_with_factors(self, p, t_end, factors, progress=None):
         """The batched run of patients with the given (n, 6) factors on COHORT_PARAMS
@@ -270,8 +445,9 @@ class T1dmRhc(Experiment):
 
         n = len(factors)
         t0 = time.perf_counter()
-        xs, us, _, dead, _ = cohort_runs(loop, factors, x0, y_nom, n_h, float(np.clip(u_ss, *bounds)),
-                                         progress=progress)
+        xs, us, _, dead, _ = cohort_runs(
+            loop, factors, x0, y_nom, n_h, float(np.clip(u_ss, *bounds)), progress=progress
+        )
         seconds = time.perf_counter() - t0
         xs = xs.reshape(n, -1, 7)
         us = us.reshape(n, -1)
@@ -286,50 +462,123 @@ class T1dmRhc(Experiment):
                 summary[name] = {"median": None, "p5": None, "p95": None, "worst": None}
                 continue
             worst = np.min(v) if name in _HIGHER_IS_BETTER else np.max(v)
-            summary[name] = {"median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
-                             "p95": float(np.percentile(v, 95)), "worst": float(worst)}
-        block = {"n": n, "seed": p["seed"], "scenario": f"scenario{k}-long",
-                 "factor_range": list(COHORT_RANGE), "varied": list(COHORT_PARAMS),
-                 "diverged": int(np.sum(~ok)), "seconds_incl_compile": seconds, "metrics": summary}
+            summary[name] = {
+                "median": float(np.median(v)),
+                "p5": float(np.percentile(v, 5)),
+                "p95": float(np.percentile(v, 95)),
+                "worst": float(worst),
+            }
+        block = {
+            "n": n,
+            "seed": p["seed"],
+            "scenario": f"scenario{k}-long",
+            "factor_range": list(COHORT_RANGE),
+            "varied": list(COHORT_PARAMS),
+            "diverged": int(np.sum(~ok)),
+            "seconds_incl_compile": seconds,
+            "metrics": summary,
+        }
         return block, {"G": G, "u": us, "ok": ok, "factors": factors, "metrics": metrics}
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
         m = {k: r.metrics for k, r in result.runs.items()}
         out = []
-        says = ("the BG level is inside the predefined range - no hypo- and hyper-glycemia occurred; "
-                "the BG level approaches [oscillates around] the reference G_N")
-        for run, how in (("scenario1-long", "asserted"), ("scenario2-long", "asserted"),
-                         ("scenario1", "thesis setting, reported as measured"),
-                         ("scenario2", "thesis setting, reported as measured")):
+        says = (
+            "the BG level is inside the predefined range - no hypo- and hyper-glycemia occurred; "
+            "the BG level approaches [oscillates around] the reference G_N"
+        )
+        for run, how in (
+            ("scenario1-long", "asserted"),
+            ("scenario2-long", "asserted"),
+            ("scenario1", "thesis setting, reported as measured"),
+            ("scenario2", "thesis setting, reported as measured"),
+        ):
             k = run[8]
             ref = f"§2.2.1.{k}, Fig {'2.4' if k == '1' else '2.9'}"
-            note = "" if "long" in run else ("the 10-step horizon: insulin moves G by ~4e-4 mg/dL per unit inside "
-                                              "the horizon, so the optimiser mostly minimises insulin (docs/decisions.md)")
+            note = (
+                ""
+                if "long" in run
+                else (
+                    "the 10-step horizon: insulin moves G by ~4e-4 mg/dL per unit inside "
+                    "the horizon, so the optimiser mostly minimises insulin (docs/decisions.md)"
+                )
+            )
             kind = "thesis" if "long" in run else "measured"
             # at the thesis's 10-step horizon scenario1 gives almost no insulin: no hypoglycaemia is
             # then a property of that setting, not of the controller (a check)
-            hypo_kind, hypo_note = (("check", "a check: " + note) if run == "scenario1" else (kind, note))
-            out.append(claim(f"{run}-no-hypoglycaemia", f"{run} ({how}): G never below 70 mg/dL; measured: min G [mg/dL]",
-                             ref, says, m[run]["min_G"], ">=", 70.0, note=hypo_note, kind=hypo_kind))
-            out.append(claim(f"{run}-in-range", f"{run} ({how}): G within 70-180 mg/dL for the whole run; measured: time in range [%]",
-                             ref, says, m[run]["time_in_range_pct"], ">=", 100.0, note=note, kind=kind))
+            hypo_kind, hypo_note = (
+                ("check", "a check: " + note) if run == "scenario1" else (kind, note)
+            )
+            out.append(
+                claim(
+                    f"{run}-no-hypoglycaemia",
+                    f"{run} ({how}): G never below 70 mg/dL; measured: min G [mg/dL]",
+                    ref,
+                    says,
+                    m[run]["min_G"],
+                    ">=",
+                    70.0,
+                    note=hypo_note,
+                    kind=hypo_kind,
+                )
+            )
+            out.append(
+                claim(
+                    f"{run}-in-range",
+                    f"{run} ({how}): G within 70-180 mg/dL for the whole run; measured: time in range [%]",
+                    ref,
+                    says,
+                    m[run]["time_in_range_pct"],
+                    ">=",
+                    100.0,
+                    note=note,
+                    kind=kind,
+                )
+            )
             premeal = m[run]["premeal_max_dev"]
-            out.append(claim(f"{run}-premeal-90", f"{run} ({how}): pre-meal G of meals 3-8 within 90 ± 10 mg/dL; measured: max |G(meal start) - 90| [mg/dL] over the meals simulated",
-                             ref, says, premeal, "<=", 10.0, kind=kind,
-                             note=note if premeal is not None and np.isfinite(premeal) else "no meal 3-8 inside the simulated time"))
-        out.append(claim(
-            "literal-map-hypoglycaemia",
-            "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
-            "§2.2.1, (2.9); docs/decisions.md, t1dm-rhc: the literal map", "the controller is able to administer the insulin in accordance to (2.9)-(2.11) where u_i = u_bias + tanh(v_i)",
-            m["scenario1-literal"]["min_G"], "<", 70.0, kind="measured",
-            note=f"resting G under the literal bounds: {m['scenario1-literal']['resting_G_at_upper']:.1f} - {m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL"))
-        out.append(claim(
-            "literal-map-dL-in-range",
-            f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G stays within 70-180 mg/dL; measured: time in range [%]",
-            "§2.2.1, Fig 2.4; docs/decisions.md, t1dm-rhc: the literal map", says, m["scenario1-literal-dL"]["time_in_range_pct"], ">=", 100.0,
-            kind="check", note="a check: the insulin is pinned at its bounds and the solver takes no iteration, so G "
-            f"stays at its resting value; resting G under the literal bounds: {m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - {m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL"))
+            out.append(
+                claim(
+                    f"{run}-premeal-90",
+                    f"{run} ({how}): pre-meal G of meals 3-8 within 90 ± 10 mg/dL; measured: max |G(meal start) - 90| [mg/dL] over the meals simulated",
+                    ref,
+                    says,
+                    premeal,
+                    "<=",
+                    10.0,
+                    kind=kind,
+                    note=note
+                    if premeal is not None and np.isfinite(premeal)
+                    else "no meal 3-8 inside the simulated time",
+                )
+            )
+        out.append(
+            claim(
+                "literal-map-hypoglycaemia",
+                "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
+                "§2.2.1, (2.9); docs/decisions.md, t1dm-rhc: the literal map",
+                "the controller is able to administer the insulin in accordance to (2.9)-(2.11) where u_i = u_bias + tanh(v_i)",
+                m["scenario1-literal"]["min_G"],
+                "<",
+                70.0,
+                kind="measured",
+                note=f"resting G under the literal bounds: {m['scenario1-literal']['resting_G_at_upper']:.1f} - {m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL",
+            )
+        )
+        out.append(
+            claim(
+                "literal-map-dL-in-range",
+                f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G stays within 70-180 mg/dL; measured: time in range [%]",
+                "§2.2.1, Fig 2.4; docs/decisions.md, t1dm-rhc: the literal map",
+                says,
+                m["scenario1-literal-dL"]["time_in_range_pct"],
+                ">=",
+                100.0,
+                kind="check",
+                note="a check: the insulin is pinned at its bounds and the solver takes no iteration, so G "
+                f"stays at its resting value; resting G under the literal bounds: {m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - {m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL",
+            )
+        )
         return out
 
     # ------------------------------------------------------------------------------------
@@ -338,13 +587,25 @@ class T1dmRhc(Experiment):
         figs = []
         numbers = {1: ("2.1", "2.2", "2.3", "2.4", "2.5"), 2: ("2.6", "2.7", "2.8", "2.9", "2.10")}
         for k, nums in numbers.items():
-            runs = {label: raw[name] for label, name in (("thesis horizon", f"scenario{k}"),
-                                                          ("long prediction", f"scenario{k}-long"))}
+            runs = {
+                label: raw[name]
+                for label, name in (
+                    ("thesis horizon", f"scenario{k}"),
+                    ("long prediction", f"scenario{k}-long"),
+                )
+            }
             figs += _scenario_figures(runs, params, outdir, k, nums)
         figs.append(_fig_overview(raw, params, outdir / "glucose_all_runs.png"))
         if "cohort" in result.extra:
-            figs.append(_fig_cohort(result.extra["cohort"], result.cohort, params, result.extra["t_end"],
-                                    outdir / "cohort_glucose.png"))
+            figs.append(
+                _fig_cohort(
+                    result.extra["cohort"],
+                    result.cohort,
+                    params,
+                    result.extra["t_end"],
+                    outdir / "cohort_glucose.png",
+                )
+            )
         return figs
 
 
@@ -398,11 +659,18 @@ class T1dmShooting(eqx.Module):
 def _batch_major(kernel, problem: HorizonProblem, ctx, v):
     """``kernel(problem, t0, x0, y, v)`` on arrays with a leading batch axis (size 1 where the
     argument is not batched; the kernel broadcasts), called unbatched or as ``vmap``'s rule."""
-    if not (isinstance(problem.model, T1DM) and problem.order == 1 and problem.constraint_form == "position"
-            and isinstance(problem.control_map, IdentityMap) and problem.n_u == 1
-            and all(isinstance(c, Power) for c in (problem.tracking, problem.control, problem.terminal))):
-        raise ValueError("T1dmShooting: needs a T1DM model, position-form constraints, the identity "
-                         "control map (box bounds), one input and Power cost terms with a terminal term")
+    if not (
+        isinstance(problem.model, T1DM)
+        and problem.order == 1
+        and problem.constraint_form == "position"
+        and isinstance(problem.control_map, IdentityMap)
+        and problem.n_u == 1
+        and all(isinstance(c, Power) for c in (problem.tracking, problem.control, problem.terminal))
+    ):
+        raise ValueError(
+            "T1dmShooting: needs a T1DM model, position-form constraints, the identity "
+            "control map (box bounds), one input and Power cost terms with a terminal term"
+        )
     dyn, static = eqx.partition(problem, eqx.is_array)
 
     def one(dyn, t0, x0, y, v):
@@ -440,9 +708,15 @@ def _t1dm_forward(P: HorizonProblem, t0, x0, v):
     def step(x, inp):  # as T1DM.response and HorizonProblem.shoot (x + Δt·f), per state
         D1, D2, S1, S2, G, X, I = x
         uj, dj = inp
-        f = (-D1 / m.tau_D + gain * dj, -D2 / m.tau_D + D1 / m.tau_D, -S1 / m.tau_S + uj / m.V_I,
-             -S2 / m.tau_S + S1 / m.tau_S, -(m.p1 + X) * G + m.p1 * m.G_B + D2 / m.tau_D,
-             -m.p2 * X + m.p3 * (I - m.I_B), -m.n * (I - m.I_B) + S2 / m.tau_S)
+        f = (
+            -D1 / m.tau_D + gain * dj,
+            -D2 / m.tau_D + D1 / m.tau_D,
+            -S1 / m.tau_S + uj / m.V_I,
+            -S2 / m.tau_S + S1 / m.tau_S,
+            -(m.p1 + X) * G + m.p1 * m.G_B + D2 / m.tau_D,
+            -m.p2 * X + m.p3 * (I - m.I_B),
+            -m.n * (I - m.I_B) + S2 / m.tau_S,
+        )
         x = tuple(dt * fi + xi for fi, xi in zip(f, x))
         return x, (x[4], x[5])
 
@@ -463,7 +737,11 @@ def _cost_terms(P: HorizonProblem, y, G, u, order: int):
         (h, h1), (_, h2) = jax.jvp(lambda x: (cost(x), d1(x)), (e,), (ones,))
         return h, h1, h2
 
-    return with_derivs(P.tracking, err[:-1]), with_derivs(P.terminal, err[-1]), with_derivs(P.control, u)
+    return (
+        with_derivs(P.tracking, err[:-1]),
+        with_derivs(P.terminal, err[-1]),
+        with_derivs(P.control, u),
+    )
 
 
 def _objective(P, track, term, ctrl):
@@ -504,13 +782,19 @@ def _t1dm_value_grad_hessian(P: HorizonProblem, t0, x0, y, v):
         # carry (no stored s_G)
         (dS1, dS2, dX, dI, sG), A, g = c
         Gj, Xj, ej, hj, muj, dGj = inp
-        s = (dS1 + dt * (-dS1 / m.tau_S + ej / m.V_I), dS2 + dt * (-dS2 / m.tau_S + dS1 / m.tau_S),
-             dX + dt * (-m.p2 * dX + m.p3 * dI), dI + dt * (-m.n * dI + dS2 / m.tau_S),
-             sG + dt * (-(m.p1 + Xj) * sG - Gj * dX[:, None]))
+        s = (
+            dS1 + dt * (-dS1 / m.tau_S + ej / m.V_I),
+            dS2 + dt * (-dS2 / m.tau_S + dS1 / m.tau_S),
+            dX + dt * (-m.p2 * dX + m.p3 * dI),
+            dI + dt * (-m.n * dI + dS2 / m.tau_S),
+            sG + dt * (-(m.p1 + Xj) * sG - Gj * dX[:, None]),
+        )
         Tj = 0.5 * hj * s[4] - dt * muj * s[2][:, None]
         return (s, A + s[4][:, None, :] * Tj[None, :, :], g + dGj * s[4]), None
 
-    E = (jnp.arange(N)[:, None] // blk == jnp.arange(nb)[None, :]).astype(jnp.float64)  # u_j's block
+    E = (jnp.arange(N)[:, None] // blk == jnp.arange(nb)[None, :]).astype(
+        jnp.float64
+    )  # u_j's block
     Bsz = G.shape[1]
     z = jnp.zeros(nb)
     c0 = ((z, z, z, z, jnp.zeros((nb, Bsz))), jnp.zeros((nb, nb, Bsz)), jnp.zeros((nb, Bsz)))
@@ -527,15 +811,29 @@ def cohort_patient(loop: RecedingHorizon, f, x0, y_nom, n_horizons: int, u_init:
 
     Returns (states, inputs, valid horizons, dead, Newton iterations per horizon)."""
     nominal = loop.plant
-    patient = eqx.tree_at(lambda m: [getattr(m, a) for a in COHORT_PARAMS], nominal,
-                          [getattr(nominal, a) * f[i] for i, a in enumerate(COHORT_PARAMS)])
-    carry, (out, valid, rep) = scan_horizons(eqx.tree_at(lambda l: l.plant, loop, patient),
-                                             x0, y_nom, n_horizons, u_init=u_init)
+    patient = eqx.tree_at(
+        lambda m: [getattr(m, a) for a in COHORT_PARAMS],
+        nominal,
+        [getattr(nominal, a) * f[i] for i, a in enumerate(COHORT_PARAMS)],
+    )
+    carry, (out, valid, rep) = scan_horizons(
+        eqx.tree_at(lambda l: l.plant, loop, patient), x0, y_nom, n_horizons, u_init=u_init
+    )
     return out[0], out[2], valid, carry.dead, rep.iterations
 
 
-def cohort_runs(loop: RecedingHorizon, factors, x0, y_nom, n_horizons: int, u_init: float, *,
-                chunk: int = COHORT_CHUNK, workers: int | None = None, progress=None):
+def cohort_runs(
+    loop: RecedingHorizon,
+    factors,
+    x0,
+    y_nom,
+    n_horizons: int,
+    u_init: float,
+    *,
+    chunk: int = COHORT_CHUNK,
+    workers: int | None = None,
+    progress=None,
+):
     """Every patient's run (:func:`cohort_patient`, ``factors`` (n, 6)) as NumPy arrays, batched by
     :func:`banach.batch.batched`: one jitted ``vmap`` per ``chunk`` patients (the last chunk padded
     with copies of the last patient: one executable), the chunks run by ``workers`` threads
@@ -545,10 +843,22 @@ def cohort_runs(loop: RecedingHorizon, factors, x0, y_nom, n_horizons: int, u_in
     unsplit (``batched`` refuses a larger one). ``progress`` (optional) is advanced once per chunk."""
     n = len(factors)
     calls = -(-n // min(n, chunk))
-    run = batched(cohort_patient, in_axes=(None, 0, None, None, None, None), chunk=chunk,
-                  workers=min(calls, workers or os.cpu_count() or 1))
-    out = run(loop, jnp.asarray(factors, dtype=float), x0, y_nom, n_horizons, u_init, progress=progress,
-              label="cohort")
+    run = batched(
+        cohort_patient,
+        in_axes=(None, 0, None, None, None, None),
+        chunk=chunk,
+        workers=min(calls, workers or os.cpu_count() or 1),
+    )
+    out = run(
+        loop,
+        jnp.asarray(factors, dtype=float),
+        x0,
+        y_nom,
+        n_horizons,
+        u_init,
+        progress=progress,
+        label="cohort",
+    )
     return tuple(np.asarray(a) for a in out)
 
 
@@ -562,21 +872,27 @@ def _parse_meals(text: str) -> list[dict] | None:
     try:
         meals = json.loads(text)
     except json.JSONDecodeError as e:
-        raise BadInput(f"parameter meals={text!r}: not JSON ({e.msg}); expected a list of "
-                       '{"start": min, "duration": min, "rate": g/min}') from None
+        raise BadInput(
+            f"parameter meals={text!r}: not JSON ({e.msg}); expected a list of "
+            '{"start": min, "duration": min, "rate": g/min}'
+        ) from None
     if not isinstance(meals, list) or not meals:
         raise BadInput(f"parameter meals={text!r}: must be a non-empty JSON list of meals")
     for i, m in enumerate(meals):
         if not isinstance(m, dict) or set(m) != set(_MEAL_KEYS):
-            raise BadInput(f"parameter meals: meal {i} = {json.dumps(m)} must be an object with exactly "
-                           "the keys start, duration, rate")
+            raise BadInput(
+                f"parameter meals: meal {i} = {json.dumps(m)} must be an object with exactly "
+                "the keys start, duration, rate"
+            )
         for key in _MEAL_KEYS:
             x = m[key]
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
                 raise BadInput(f"parameter meals: meal {i} {key}={x!r} must be a finite number")
         if m["start"] < 0 or m["duration"] <= 0 or m["rate"] < 0:
-            raise BadInput(f"parameter meals: meal {i} = {json.dumps(m)} needs start >= 0, duration > 0 "
-                           "and rate >= 0 (min, min, g/min)")
+            raise BadInput(
+                f"parameter meals: meal {i} = {json.dumps(m)} needs start >= 0, duration > 0 "
+                "and rate >= 0 (min, min, g/min)"
+            )
     return meals
 
 
@@ -588,7 +904,9 @@ def _cohort_bytes(p) -> float:
     steps = p["t_end"] / p["dt"] + p["long_horizon"]
     n_v = p["long_horizon"] // p["block"]
     horizon = 16 * p["long_horizon"] + 4 * n_v * n_v
-    return 8.0 * (p["cohort"] * 40 * steps + min(p["cohort"], COHORT_CHUNK * (os.cpu_count() or 1)) * horizon)
+    return 8.0 * (
+        p["cohort"] * 40 * steps + min(p["cohort"], COHORT_CHUNK * (os.cpu_count() or 1)) * horizon
+    )
 
 
 def _meal_starts(p, t_end):
@@ -618,23 +936,30 @@ def _metrics(r: RHCResult, plant: T1DM, bounds, p) -> dict:
     # a run that blew up has G so large that its SD overflows to inf: that is its result
     with np.errstate(over="ignore", invalid="ignore"):
         if G.size and np.all(G > 0):
-            out = clinical.glucose_metrics(G) | clinical.insulin_metrics(r.u[v, 0], p["dt"], *bounds)
+            out = clinical.glucose_metrics(G) | clinical.insulin_metrics(
+                r.u[v, 0], p["dt"], *bounds
+            )
         else:  # no valid step (diverged at once) or G <= 0: the same metrics (claims read them), NaN
-            out = dict.fromkeys(clinical.glucose_metrics(np.ones(1))
-                                | clinical.insulin_metrics(np.ones(1), p["dt"], *bounds), float("nan"))
+            out = dict.fromkeys(
+                clinical.glucose_metrics(np.ones(1))
+                | clinical.insulin_metrics(np.ones(1), p["dt"], *bounds),
+                float("nan"),
+            )
     ok = np.isin(r.reports["status"], (CONVERGED, STALLED))
     out |= {
         "premeal_max_dev": _premeal_dev(G, p, t_end, p["dt"]) if G.size else float("nan"),
         "final_G": float(G[-1]) if G.size else float("nan"),
         "resting_G_at_lower": float(plant.resting_glucose(max(bounds[0], 0.0))),
         "resting_G_at_upper": float(plant.resting_glucose(bounds[1])),
-        "u_min": float(bounds[0]), "u_max": float(bounds[1]),
+        "u_min": float(bounds[0]),
+        "u_max": float(bounds[1]),
         "solver_optimal_fraction": float(np.mean(ok)),
         "solver_iterations_median": float(np.median(r.reports["iterations"])),
         "solver_iterations_max": float(np.max(r.reports["iterations"])),
         "solver_constraint_residual_max": float(np.max(r.reports["constraint_residual"])),
         "horizons": float(len(r.reports["status"])),
-        "compile_s": r.compile_s, "run_s": r.run_s,
+        "compile_s": r.compile_s,
+        "run_s": r.run_s,
     }
     return out
 
@@ -642,27 +967,67 @@ def _metrics(r: RHCResult, plant: T1DM, bounds, p) -> dict:
 def _dataset(r: RHCResult, plant: T1DM) -> xr.Dataset:
     v = r.valid
     t = r.t[v]
-    data = {name: ("t", r.x[v, i], {"units": unit}) for i, (name, unit) in enumerate(zip(STATE_NAMES, STATE_UNITS))}
+    data = {
+        name: ("t", r.x[v, i], {"units": unit})
+        for i, (name, unit) in enumerate(zip(STATE_NAMES, STATE_UNITS))
+    }
     data |= {
-        "G_ref": ("t", r.y_ref[v, 0], {"units": "mg/dL", "long_name": "nominal (reference) glucose G_N"}),
-        "G_opt": ("t", r.x_opt[v, 4], {"units": "mg/dL", "long_name": "optimised (predicted) glucose"}),
-        "u": ("t", r.u[v, 0], {"units": "mU/min", "long_name": "insulin infusion over (t - dt, t]"}),
-        "d": ("t", np.asarray(jax.vmap(plant.meals)(jnp.asarray(t - (t[1] - t[0] if len(t) > 1 else 1.0)))),
-              {"units": "g/min", "long_name": "carbohydrate intake over (t - dt, t]"}),
+        "G_ref": (
+            "t",
+            r.y_ref[v, 0],
+            {"units": "mg/dL", "long_name": "nominal (reference) glucose G_N"},
+        ),
+        "G_opt": (
+            "t",
+            r.x_opt[v, 4],
+            {"units": "mg/dL", "long_name": "optimised (predicted) glucose"},
+        ),
+        "u": (
+            "t",
+            r.u[v, 0],
+            {"units": "mU/min", "long_name": "insulin infusion over (t - dt, t]"},
+        ),
+        "d": (
+            "t",
+            np.asarray(
+                jax.vmap(plant.meals)(jnp.asarray(t - (t[1] - t[0] if len(t) > 1 else 1.0)))
+            ),
+            {"units": "g/min", "long_name": "carbohydrate intake over (t - dt, t]"},
+        ),
         "horizon_index": ("t", r.horizon_index[v], {"units": "1"}),
     }
     rep = r.reports
     data |= {
-        "cost": ("horizon", rep["objective"], {"units": "1", "long_name": "objective without the lambda terms"}),
+        "cost": (
+            "horizon",
+            rep["objective"],
+            {"units": "1", "long_name": "objective without the lambda terms"},
+        ),
         "iterations": ("horizon", rep["iterations"], {"units": "1"}),
-        "grad_norm_final": ("horizon", rep["grad_norm"], {"units": "1", "long_name": "projected reduced-gradient norm at the solution"}),
-        "solver_status": ("horizon", rep["status"], {"units": "1", "long_name": "0 converged, 1 max_iter, 2 stalled, 3 diverged"}),
+        "grad_norm_final": (
+            "horizon",
+            rep["grad_norm"],
+            {"units": "1", "long_name": "projected reduced-gradient norm at the solution"},
+        ),
+        "solver_status": (
+            "horizon",
+            rep["status"],
+            {"units": "1", "long_name": "0 converged, 1 max_iter, 2 stalled, 3 diverged"},
+        ),
     }
-    return xr.Dataset(data, coords={"t": ("t", t, {"units": "min"}),
-                                    "horizon": ("horizon", np.arange(rep["status"].shape[0]), {"units": "1"})})
+    return xr.Dataset(
+        data,
+        coords={
+            "t": ("t", t, {"units": "min"}),
+            "horizon": ("horizon", np.arange(rep["status"].shape[0]), {"units": "1"}),
+        },
+    )
 
 
-_STYLES = {"thesis horizon": ("-", plotting.COLORS["realised"]), "long prediction": ("-", plotting.COLORS["optimised"])}
+_STYLES = {
+    "thesis horizon": ("-", plotting.COLORS["realised"]),
+    "long prediction": ("-", plotting.COLORS["optimised"]),
+}
 
 
 def _scenario_figures(runs, p, outdir, k, nums):
@@ -672,46 +1037,77 @@ def _scenario_figures(runs, p, outdir, k, nums):
     t = any_r.t
 
     # meal input and insulin, whole run and the 0-40 min zoom (Fig 2.1 / 2.6)
-    fig, ax = plotting.grid(2, 2, f"Scenario {k}: carbohydrate intake and insulin (thesis Fig {nums[0]})")
+    fig, ax = plotting.grid(
+        2, 2, f"Scenario {k}: carbohydrate intake and insulin (thesis Fig {nums[0]})"
+    )
     plant = next(iter(runs.values()))[1]
     d = np.asarray(jax.vmap(plant.meals)(jnp.asarray(t - p["dt"])))
     zoom = t <= 40
     for row, mask in enumerate((np.ones_like(t, bool), zoom)):
         ax[row, 0].step(t[mask], d[mask], where="pre", color=plotting.COLORS["nominal"])
-        ax[row, 0].set(xlabel="t [min]", ylabel="d [g/min]", title="meal input" + (" (0-40 min)" if row else ""))
+        ax[row, 0].set(
+            xlabel="t [min]",
+            ylabel="d [g/min]",
+            title="meal input" + (" (0-40 min)" if row else ""),
+        )
         for label, (r, _, _) in runs.items():
             m = r.valid & mask
             ax[row, 1].step(r.t[m], r.u[m, 0], where="pre", color=_STYLES[label][1], label=label)
-        ax[row, 1].set(xlabel="t [min]", ylabel="u [mU/min]", title="insulin" + (" (0-40 min)" if row else ""))
+        ax[row, 1].set(
+            xlabel="t [min]", ylabel="u [mU/min]", title="insulin" + (" (0-40 min)" if row else "")
+        )
     ax[0, 1].legend(fontsize=8)
     path = outdir / f"scenario{k}_meals_insulin.png"
     plotting.save(fig, path)
-    figs.append({"file": path.name, "thesis_figure": nums[0],
-                 "caption": f"Scenario {k}: meal input d(t) and the insulin of the thesis-horizon and long-prediction runs; bottom: 0-40 min."})
+    figs.append(
+        {
+            "file": path.name,
+            "thesis_figure": nums[0],
+            "caption": f"Scenario {k}: meal input d(t) and the insulin of the thesis-horizon and long-prediction runs; bottom: 0-40 min.",
+        }
+    )
 
-    for num, (a, b), title, stem in ((nums[1], (0, 1), "glucose absorption", "absorption_glucose"),
-                                     (nums[2], (2, 3), "insulin absorption", "absorption_insulin"),
-                                     (nums[4], (6, 5), "blood insulin and insulin action", "insulin_action")):
+    for num, (a, b), title, stem in (
+        (nums[1], (0, 1), "glucose absorption", "absorption_glucose"),
+        (nums[2], (2, 3), "insulin absorption", "absorption_insulin"),
+        (nums[4], (6, 5), "blood insulin and insulin action", "insulin_action"),
+    ):
         fig, ax = plotting.grid(1, 2, f"Scenario {k}: {title} (thesis Fig {num})", size=(11.0, 4.0))
         for col, i in enumerate((a, b)):
             for label, (r, _, _) in runs.items():
                 ax[0, col].plot(r.t[r.valid], r.x[r.valid, i], color=_STYLES[label][1], label=label)
-            ax[0, col].set(xlabel="t [min]", ylabel=f"{STATE_NAMES[i]} [{STATE_UNITS[i]}]", title=STATE_NAMES[i])
+            ax[0, col].set(
+                xlabel="t [min]",
+                ylabel=f"{STATE_NAMES[i]} [{STATE_UNITS[i]}]",
+                title=STATE_NAMES[i],
+            )
         ax[0, 0].legend(fontsize=8)
         path = outdir / f"scenario{k}_{stem}.png"
         plotting.save(fig, path)
-        figs.append({"file": path.name, "thesis_figure": num,
-                     "caption": f"Scenario {k}: {title} states {STATE_NAMES[a]} and {STATE_NAMES[b]}, thesis horizon vs long prediction."})
+        figs.append(
+            {
+                "file": path.name,
+                "thesis_figure": num,
+                "caption": f"Scenario {k}: {title} states {STATE_NAMES[a]} and {STATE_NAMES[b]}, thesis horizon vs long prediction.",
+            }
+        )
 
-    fig, ax = plotting.grid(1, 1, f"Scenario {k}: blood glucose (thesis Fig {nums[3]})", size=(11.0, 4.5))
+    fig, ax = plotting.grid(
+        1, 1, f"Scenario {k}: blood glucose (thesis Fig {nums[3]})", size=(11.0, 4.5)
+    )
     _glucose_axes(ax[0, 0], p)
     for label, (r, _, _) in runs.items():
         ax[0, 0].plot(r.t[r.valid], r.x[r.valid, 4], color=_STYLES[label][1], label=label)
     ax[0, 0].legend(fontsize=8)
     path = outdir / f"scenario{k}_glucose.png"
     plotting.save(fig, path)
-    figs.append({"file": path.name, "thesis_figure": nums[3],
-                 "caption": f"Scenario {k}: blood glucose G with the 70-180 mg/dL band and the reference G_N, thesis horizon vs long prediction."})
+    figs.append(
+        {
+            "file": path.name,
+            "thesis_figure": nums[3],
+            "caption": f"Scenario {k}: blood glucose G with the 70-180 mg/dL band and the reference G_N, thesis horizon vs long prediction.",
+        }
+    )
     return figs
 
 
@@ -728,21 +1124,42 @@ def _fig_overview(raw, p, path):
         ax[0, 0].plot(r.t[r.valid], r.x[r.valid, 4], lw=1, label=name)
     ax[0, 0].legend(fontsize=7, ncol=2)
     plotting.save(fig, path)
-    return {"file": path.name, "thesis_figure": None, "caption": "Blood glucose of all runs (thesis horizon, long prediction, unannounced meals, literal map, V_I in dL)."}
+    return {
+        "file": path.name,
+        "thesis_figure": None,
+        "caption": "Blood glucose of all runs (thesis horizon, long prediction, unannounced meals, literal map, V_I in dL).",
+    }
 
 
 def _fig_cohort(data, block, p, t_end, path):
     G = data["G"][data["ok"]]
     t = p["dt"] * np.arange(1, G.shape[1] + 1)
-    fig, ax = plotting.grid(1, 1, f"Virtual cohort ({block['n']} patients, seed {block['seed']}, {block['scenario']})", size=(11.0, 5.0))
+    fig, ax = plotting.grid(
+        1,
+        1,
+        f"Virtual cohort ({block['n']} patients, seed {block['seed']}, {block['scenario']})",
+        size=(11.0, 5.0),
+    )
     _glucose_axes(ax[0, 0], p)
     if G.size:
-        ax[0, 0].fill_between(t, G.min(0), G.max(0), color=plotting.COLORS["optimised"], alpha=0.2, label="min-max")
-        ax[0, 0].fill_between(t, *np.percentile(G, [5, 95], axis=0), color=plotting.COLORS["optimised"], alpha=0.4, label="5-95 %")
+        ax[0, 0].fill_between(
+            t, G.min(0), G.max(0), color=plotting.COLORS["optimised"], alpha=0.2, label="min-max"
+        )
+        ax[0, 0].fill_between(
+            t,
+            *np.percentile(G, [5, 95], axis=0),
+            color=plotting.COLORS["optimised"],
+            alpha=0.4,
+            label="5-95 %",
+        )
         ax[0, 0].plot(t, np.median(G, 0), color=plotting.COLORS["realised"], label="median")
     ax[0, 0].legend(fontsize=8)
     plotting.save(fig, path)
-    return {"file": path.name, "thesis_figure": None, "caption": "Glucose envelopes of the virtual cohort under the nominal controller (median, 5-95 %, min-max)."}
+    return {
+        "file": path.name,
+        "thesis_figure": None,
+        "caption": "Glucose envelopes of the virtual cohort under the nominal controller (median, 5-95 %, min-max).",
+    }
 
 
 EXPERIMENT = T1dmRhc()

@@ -67,17 +67,53 @@ class VdpFpiRhc(Experiment):
     summary = "Adaptive RHC of van der Pol with the horizon solved by the fixed point iteration on grad Phi (J^T form)"
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
     typical_seconds = 23  # a default (docs/performance.md, \"Experiment times\")
-    key_metrics = ("grad_norm_last", "opt_tracking_rms", "nominal_opt_max", "constraint_residual_max")
+    key_metrics = (
+        "grad_norm_last",
+        "opt_tracking_rms",
+        "nominal_opt_max",
+        "constraint_residual_max",
+    )
     params = (
         Param("dt", 1e-3, "s", "time step (Euler)", low=0, low_inclusive=False, high=0.1),
-        Param("horizon", 8, "steps", "control steps N per horizon; the thesis's G = N + 2 = 10 grid points "
-              "(G < 3, i.e. N < 1, leaves no free point)", low=1, high=1000),
-        Param("t_end", 10.0, "s", "simulated time (quick: x 1/10)", low=0, low_inclusive=False, high=1000),
-        Param("n_iter", 100, "", "inner FPI iterations per horizon (thesis: 100)", low=1, high=100000),
-        Param("tol", 0.0, "", "stop the inner iteration when ||grad Phi|| <= tol; 0 = always n_iter (the thesis)", low=0),
-        Param("A_opt_small", -1e-5, "", "A_opt of run aopt-1e-5 (too slow, Fig 3.1)", exclude=(0.0,)),
+        Param(
+            "horizon",
+            8,
+            "steps",
+            "control steps N per horizon; the thesis's G = N + 2 = 10 grid points "
+            "(G < 3, i.e. N < 1, leaves no free point)",
+            low=1,
+            high=1000,
+        ),
+        Param(
+            "t_end",
+            10.0,
+            "s",
+            "simulated time (quick: x 1/10)",
+            low=0,
+            low_inclusive=False,
+            high=1000,
+        ),
+        Param(
+            "n_iter", 100, "", "inner FPI iterations per horizon (thesis: 100)", low=1, high=100000
+        ),
+        Param(
+            "tol",
+            0.0,
+            "",
+            "stop the inner iteration when ||grad Phi|| <= tol; 0 = always n_iter (the thesis)",
+            low=0,
+        ),
+        Param(
+            "A_opt_small", -1e-5, "", "A_opt of run aopt-1e-5 (too slow, Fig 3.1)", exclude=(0.0,)
+        ),
         Param("A_opt", -1e-2, "", "A_opt of the aopt-1e-2 runs (Figs 3.2-3.5)", exclude=(0.0,)),
-        Param("phi", "linear", "", "phi of (2.12): linear xi/2 + 0.3 (thesis) or atanh", choices=tuple(PHIS)),
+        Param(
+            "phi",
+            "linear",
+            "",
+            "phi of (2.12): linear xi/2 + 0.3 (thesis) or atanh",
+            choices=tuple(PHIS),
+        ),
         Param("A_dc", -0.5, "", "Dineva parameter of the adaptive tracking (§3.4)", exclude=(0.0,)),
         Param("Lambda", 2.0, "1/s", "PD tracking-law rate (§3.4)", low=0, low_inclusive=False),
         Param("A_x", 0.5, "m", "tracking-cost scale", low=0, low_inclusive=False),
@@ -85,43 +121,99 @@ class VdpFpiRhc(Experiment):
         Param("A_u", 100.0, "N", "control-cost scale", low=0, low_inclusive=False),
         Param("alpha_u", 8.0, "", "control-cost exponent", low=0, low_inclusive=False),
         Param("B_u", 100.0, "", "control-cost weight", low=0),
-        Param("cost_eps", 1e-6, "", "smoothing of |e/A| at zero error, in units of A", low=0, high=1e-2),
-        Param("u_ini", 50.0, "N", "initial guess of the controls (first horizon; later: the previous horizon's)"),
-        Param("init", "shoot", "", "initial iterate of each horizon: positions shot from the controls, on the nominal, "
-              "or controls from the model's inverse on the nominal", choices=tuple(i for i in INITS if i != "given")),
-        Param("opt_derivative", "differences", "", "x_opt's second derivative for the tracking law: the grid's second "
-              "difference, or the approximate model f(x_opt, u_opt)", choices=DERIVATIVES),
+        Param(
+            "cost_eps",
+            1e-6,
+            "",
+            "smoothing of |e/A| at zero error, in units of A",
+            low=0,
+            high=1e-2,
+        ),
+        Param(
+            "u_ini",
+            50.0,
+            "N",
+            "initial guess of the controls (first horizon; later: the previous horizon's)",
+        ),
+        Param(
+            "init",
+            "shoot",
+            "",
+            "initial iterate of each horizon: positions shot from the controls, on the nominal, "
+            "or controls from the model's inverse on the nominal",
+            choices=tuple(i for i in INITS if i != "given"),
+        ),
+        Param(
+            "opt_derivative",
+            "differences",
+            "",
+            "x_opt's second derivative for the tracking law: the grid's second "
+            "difference, or the approximate model f(x_opt, u_opt)",
+            choices=DERIVATIVES,
+        ),
         *generator_params(),
-        Param("adaptive_from", 1, "horizon", "index of the first adaptive horizon (thesis: the 2nd = 1)", low=0),
+        Param(
+            "adaptive_from",
+            1,
+            "horizon",
+            "index of the first adaptive horizon (thesis: the 2nd = 1)",
+            low=0,
+        ),
         Param("integrator", "euler", "", "plant integrator", choices=("euler", "rk4")),
-        Param("reference_max_iter", 50, "", "reference NLP solver: Newton iterations per horizon", low=1, high=1000),
-        Param("cost_scale", 1.0, "", "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann sums)", low=0, low_inclusive=False),
+        Param(
+            "reference_max_iter",
+            50,
+            "",
+            "reference NLP solver: Newton iterations per horizon",
+            low=1,
+            high=1000,
+        ),
+        Param(
+            "cost_scale",
+            1.0,
+            "",
+            "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann sums)",
+            low=0,
+            low_inclusive=False,
+        ),
     )
     dt_steps = ("horizon",)
-    decisions = ("vdp-fpi-rhc", "One loop, two small solver classes", "Jᵀ step by a Hessian-vector product",
-                 "The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init=\"shoot\"`)",
-                 "Stagnation floor and spectrum: a diagnostic after the run",
-                 "What the adaptive layer tracks from an FPI point: the grid's second difference",
-                 "Horizon lengths: G = N + 2")
+    decisions = (
+        "vdp-fpi-rhc",
+        "One loop, two small solver classes",
+        "Jᵀ step by a Hessian-vector product",
+        'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+        "Stagnation floor and spectrum: a diagnostic after the run",
+        "What the adaptive layer tracks from an FPI point: the grid's second difference",
+        "Horizon lengths: G = N + 2",
+    )
 
     def check(self, params):
         for a in ("alpha_x", "alpha_u"):
             if params["cost_eps"] == 0 and params[a] < 2:
-                raise BadInput(f"parameter cost_eps=0.0: allowed only when alpha_x and alpha_u are >= 2 "
-                               f"(got {a}={params[a]!r}; |e/A|^alpha has no finite Hessian at 0 below 2)")
+                raise BadInput(
+                    f"parameter cost_eps=0.0: allowed only when alpha_x and alpha_u are >= 2 "
+                    f"(got {a}={params[a]!r}; |e/A|^alpha has no finite Hessian at 0 below 2)"
+                )
         steps = round(params["t_end"] / params["dt"])
         if steps < params["horizon"]:
-            raise BadInput(f"parameter t_end={params['t_end']!r}: must cover at least one horizon "
-                           f"(horizon·dt = {params['horizon'] * params['dt']:g} s)")
+            raise BadInput(
+                f"parameter t_end={params['t_end']!r}: must cover at least one horizon "
+                f"(horizon·dt = {params['horizon'] * params['dt']:g} s)"
+            )
 
     # ------------------------------------------------------------------------------------
     def problem(self, p):
         return HorizonProblem(
-            model=VDP_APPROX, dt=p["dt"], horizon=p["horizon"],
+            model=VDP_APPROX,
+            dt=p["dt"],
+            horizon=p["horizon"],
             tracking=Power(p["A_x"], p["alpha_x"], eps=p["cost_eps"]),
-            control=Power(p["A_u"], p["alpha_u"], eps=p["cost_eps"]), control_weight=p["B_u"],
+            control=Power(p["A_u"], p["alpha_u"], eps=p["cost_eps"]),
+            control_weight=p["B_u"],
             difference_tracking=p["opt_derivative"] == "differences",
-            running_cost_scale=p["cost_scale"])
+            running_cost_scale=p["cost_scale"],
+        )
 
     def plans(self, p):
         other = "model" if p["opt_derivative"] == "differences" else "difference"
@@ -147,22 +239,41 @@ class VdpFpiRhc(Experiment):
         compile_s = run_s = 0.0
         progress.start(len(plans), "vdp-fpi-rhc runs")
         for name, (A, adaptive, diff) in plans.items():
-            problem = eqx.tree_at(lambda q: q.difference_tracking, self.problem(p), jnp.asarray(diff))
-            solver = FPIJacobianTranspose(f64(A), phi=PHIS[p["phi"]], n_iter=p["n_iter"], tol=tol, loop=fpi_loop, start_from=p["init"])
+            problem = eqx.tree_at(
+                lambda q: q.difference_tracking, self.problem(p), jnp.asarray(diff)
+            )
+            solver = FPIJacobianTranspose(
+                f64(A),
+                phi=PHIS[p["phi"]],
+                n_iter=p["n_iter"],
+                tol=tol,
+                loop=fpi_loop,
+                start_from=p["init"],
+            )
             law = TrackingLaw(p["Lambda"], order=2)
             ctrl = AdaptiveController(VDP_APPROX, law, Dineva(f64(p["A_dc"]), PHIS[p["phi"]]))
             # the non-adaptive run: the same law with the deformation never switched on
-            loop = RecedingHorizon(VDP_EXACT, problem, Recorded(solver), ctrl, adaptive=True,
-                                   adaptive_from=p["adaptive_from"] if adaptive else n_h,
-                                   step=get_integrator(p["integrator"]))
+            loop = RecedingHorizon(
+                VDP_EXACT,
+                problem,
+                Recorded(solver),
+                ctrl,
+                adaptive=True,
+                adaptive_from=p["adaptive_from"] if adaptive else n_h,
+                step=get_integrator(p["integrator"]),
+            )
             r = loop.run(x0, nominal[:, :1], n_h, u_init=p["u_ini"])
             runs[name], cmp, cmp_s = evaluate_run(r, problem, solver, reference)
             compile_s += r.compile_s
             run_s += r.run_s + cmp_s
             raw[name], cmps[name], datasets[name] = r, cmp, runs[name].data
             progress.advance(1)
-        return ExperimentResult(runs=runs, extra={"raw": raw, "cmp": cmps, "datasets": datasets, "plans": plans},
-                                compile_s=compile_s, run_s=run_s)
+        return ExperimentResult(
+            runs=runs,
+            extra={"raw": raw, "cmp": cmps, "datasets": datasets, "plans": plans},
+            compile_s=compile_s,
+            run_s=run_s,
+        )
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
@@ -171,101 +282,188 @@ class VdpFpiRhc(Experiment):
         out = []
         fl = fast.get("stagnation_floor", float("nan"))
         r = ratio(fast["grad_norm_last"], fl)
-        out.append(claim(
-            "aopt-1e-2-reaches-stagnation-floor",
-            "A_opt = -1e-2: the median final ||grad Phi|| is within a factor 1.5 of the median stagnation floor; "
-            "measured: max(final/floor, floor/final)",
-            "§3.4, Figs 3.2 and 3.5", "||grad Psi|| went down from the value 15 to ≈0.13 ... the minimal eigenvalue is 0, "
-            "therefore the theoretically expected occurrence of 'stagnation' was substantiated",
-            None if r is None else max(r, 1 / r), "<=", 1.5,
-            note=f"median ||grad Phi||: first {fast['grad_norm_first']:.3g}, last {fast['grad_norm_last']:.3g}, "
-                 f"floor {fl:.3g} (thesis: 15 -> 0.13)"))
+        out.append(
+            claim(
+                "aopt-1e-2-reaches-stagnation-floor",
+                "A_opt = -1e-2: the median final ||grad Phi|| is within a factor 1.5 of the median stagnation floor; "
+                "measured: max(final/floor, floor/final)",
+                "§3.4, Figs 3.2 and 3.5",
+                "||grad Psi|| went down from the value 15 to ≈0.13 ... the minimal eigenvalue is 0, "
+                "therefore the theoretically expected occurrence of 'stagnation' was substantiated",
+                None if r is None else max(r, 1 / r),
+                "<=",
+                1.5,
+                note=f"median ||grad Phi||: first {fast['grad_norm_first']:.3g}, last {fast['grad_norm_last']:.3g}, "
+                f"floor {fl:.3g} (thesis: 15 -> 0.13)",
+            )
+        )
         rr = ratio(fast["grad_reduction"], slow["grad_reduction"])
-        out.append(claim(
-            "aopt-1e-2-reduces-5x-more-than-1e-5",
-            "the median reduction factor ||grad Phi||_first/||grad Phi||_last of A_opt = -1e-2 is at least 5x that of "
-            "A_opt = -1e-5; measured: their ratio",
-            "§3.4, Figs 3.1-3.2", "the internal iteration did not result in good improvement of grad Psi (-1e-5) ... "
-            "went down from the value 15 to ≈0.13 (-1e-2)", rr, ">=", 5.0,
-            note=f"median reduction factors: {fast['grad_reduction']:.3g} (-1e-2), {slow['grad_reduction']:.3g} (-1e-5)"))
-        out.append(claim(
-            "aopt-1e-5-barely-moves",
-            "A_opt = -1e-5 barely moves ||grad Phi||: the median ||grad Phi||_last/||grad Phi||_first stays >= 0.5",
-            "§3.4, Fig 3.1", "the internal iteration did not result in good improvement of grad Psi",
-            slow["grad_last_over_first"], ">=", 0.5,
-            note=f"median ||grad Phi||: first {slow['grad_norm_first']:.3g}, last {slow['grad_norm_last']:.3g}"))
-        out.append(claim(
-            "jtj-ill-conditioned",
-            "A_opt = -1e-2: the median over horizons of lambda_min/lambda_max of J^T J at the FPI point is below 1e-6",
-            "§3.4, Fig 3.5 (LHS)", "the minimal eigenvalue is 0", fast.get("jtj_condition"), "<", 1e-6,
-            note=f"median lambda_max(J^T J) = {fast.get('jtj_eig_max_median', float('nan')):.3g}"))
+        out.append(
+            claim(
+                "aopt-1e-2-reduces-5x-more-than-1e-5",
+                "the median reduction factor ||grad Phi||_first/||grad Phi||_last of A_opt = -1e-2 is at least 5x that of "
+                "A_opt = -1e-5; measured: their ratio",
+                "§3.4, Figs 3.1-3.2",
+                "the internal iteration did not result in good improvement of grad Psi (-1e-5) ... "
+                "went down from the value 15 to ≈0.13 (-1e-2)",
+                rr,
+                ">=",
+                5.0,
+                note=f"median reduction factors: {fast['grad_reduction']:.3g} (-1e-2), {slow['grad_reduction']:.3g} (-1e-5)",
+            )
+        )
+        out.append(
+            claim(
+                "aopt-1e-5-barely-moves",
+                "A_opt = -1e-5 barely moves ||grad Phi||: the median ||grad Phi||_last/||grad Phi||_first stays >= 0.5",
+                "§3.4, Fig 3.1",
+                "the internal iteration did not result in good improvement of grad Psi",
+                slow["grad_last_over_first"],
+                ">=",
+                0.5,
+                note=f"median ||grad Phi||: first {slow['grad_norm_first']:.3g}, last {slow['grad_norm_last']:.3g}",
+            )
+        )
+        out.append(
+            claim(
+                "jtj-ill-conditioned",
+                "A_opt = -1e-2: the median over horizons of lambda_min/lambda_max of J^T J at the FPI point is below 1e-6",
+                "§3.4, Fig 3.5 (LHS)",
+                "the minimal eigenvalue is 0",
+                fast.get("jtj_condition"),
+                "<",
+                1e-6,
+                note=f"median lambda_max(J^T J) = {fast.get('jtj_eig_max_median', float('nan')):.3g}",
+            )
+        )
         ra = ratio(nonad["opt_tracking_rms"], fast["opt_tracking_rms"])
-        out.append(claim(
-            "adaptive-beats-nonadaptive",
-            "A_opt = -1e-2: the realised trajectory follows x_opt more closely with the adaptive deformation than "
-            "without; measured: RMS(x_opt - x) non-adaptive / adaptive",
-            "§3.4, Fig 3.4", "without dynamic adaptivity ... the realized trajectory even does not approach the optimized one",
-            ra, ">", 1.0,
-            note=f"RMS(x_opt - x): adaptive {fast['opt_tracking_rms']:.3g} m, non-adaptive {nonad['opt_tracking_rms']:.3g} m"))
+        out.append(
+            claim(
+                "adaptive-beats-nonadaptive",
+                "A_opt = -1e-2: the realised trajectory follows x_opt more closely with the adaptive deformation than "
+                "without; measured: RMS(x_opt - x) non-adaptive / adaptive",
+                "§3.4, Fig 3.4",
+                "without dynamic adaptivity ... the realized trajectory even does not approach the optimized one",
+                ra,
+                ">",
+                1.0,
+                note=f"RMS(x_opt - x): adaptive {fast['opt_tracking_rms']:.3g} m, non-adaptive {nonad['opt_tracking_rms']:.3g} m",
+            )
+        )
         ref_max = fast.get("reference_nominal_max", float("nan"))
-        out.append(claim(
-            "aopt-1e-2-x-opt-within-A_x",
-            "A_opt = -1e-2: max |x_N - x_opt| over the run stays within A_x (reported with the FPI point's "
-            "constraint residual and the feasible optimum's distance)",
-            "§3.4, Fig 3.2", "the tracking error is practically kept under 0.5 m that is compatible with the setting A_x = 0.5 m",
-            fast["nominal_opt_max"], "<=", params["A_x"],
-            note=(f"max |x_N - x_opt| = {fast['nominal_opt_max']:.3g} m at a largest constraint residual of "
-                  f"{fast['constraint_residual_max']:.3g} m (median {fast['constraint_residual_median']:.3g} m); "
-                  f"the reference optimum of the same horizons stays up to {ref_max:.3g} m from the nominal on the grid "
-                  f"(FPI point: {fast.get('fpi_nominal_max', float('nan')):.3g} m). The FPI point is infeasible: "
-                  f"it is close to the nominal because it does not satisfy the dynamics; "
-                  f"median objective gap to the optimum {fast.get('cost_gap_vs_reference', float('nan')):.3g}.")))
+        out.append(
+            claim(
+                "aopt-1e-2-x-opt-within-A_x",
+                "A_opt = -1e-2: max |x_N - x_opt| over the run stays within A_x (reported with the FPI point's "
+                "constraint residual and the feasible optimum's distance)",
+                "§3.4, Fig 3.2",
+                "the tracking error is practically kept under 0.5 m that is compatible with the setting A_x = 0.5 m",
+                fast["nominal_opt_max"],
+                "<=",
+                params["A_x"],
+                note=(
+                    f"max |x_N - x_opt| = {fast['nominal_opt_max']:.3g} m at a largest constraint residual of "
+                    f"{fast['constraint_residual_max']:.3g} m (median {fast['constraint_residual_median']:.3g} m); "
+                    f"the reference optimum of the same horizons stays up to {ref_max:.3g} m from the nominal on the grid "
+                    f"(FPI point: {fast.get('fpi_nominal_max', float('nan')):.3g} m). The FPI point is infeasible: "
+                    f"it is close to the nominal because it does not satisfy the dynamics; "
+                    f"median objective gap to the optimum {fast.get('cost_gap_vs_reference', float('nan')):.3g}."
+                ),
+            )
+        )
         return out
 
     # ------------------------------------------------------------------------------------
     def figures(self, result, params, outdir):
         raw, ds = result.extra["raw"], result.extra["datasets"]
         figs = [
-            fig_tracking("aopt-1e-5", raw["aopt-1e-5"], ds["aopt-1e-5"], outdir / "tracking_aopt-1e-5.png",
-                         "Trajectory tracking, A_opt = -1e-5 (thesis Fig 3.1)", "3.1"),
-            fig_tracking("aopt-1e-2", raw["aopt-1e-2"], ds["aopt-1e-2"], outdir / "tracking_aopt-1e-2.png",
-                         "Trajectory tracking, A_opt = -1e-2 (thesis Fig 3.2)", "3.2"),
-            fig_derivatives("aopt-1e-2", ds["aopt-1e-2"], outdir / "derivatives_aopt-1e-2.png",
-                            "Second derivatives of the adaptive tracking, A_opt = -1e-2 (thesis Fig 3.3)", "3.3"),
-            fig_tracking("aopt-1e-2-nonadaptive", raw["aopt-1e-2-nonadaptive"], ds["aopt-1e-2-nonadaptive"],
-                         outdir / "tracking_aopt-1e-2-nonadaptive.png",
-                         "Trajectory tracking without dynamic adaptivity, A_opt = -1e-2 (thesis Fig 3.4)", "3.4"),
+            fig_tracking(
+                "aopt-1e-5",
+                raw["aopt-1e-5"],
+                ds["aopt-1e-5"],
+                outdir / "tracking_aopt-1e-5.png",
+                "Trajectory tracking, A_opt = -1e-5 (thesis Fig 3.1)",
+                "3.1",
+            ),
+            fig_tracking(
+                "aopt-1e-2",
+                raw["aopt-1e-2"],
+                ds["aopt-1e-2"],
+                outdir / "tracking_aopt-1e-2.png",
+                "Trajectory tracking, A_opt = -1e-2 (thesis Fig 3.2)",
+                "3.2",
+            ),
+            fig_derivatives(
+                "aopt-1e-2",
+                ds["aopt-1e-2"],
+                outdir / "derivatives_aopt-1e-2.png",
+                "Second derivatives of the adaptive tracking, A_opt = -1e-2 (thesis Fig 3.3)",
+                "3.3",
+            ),
+            fig_tracking(
+                "aopt-1e-2-nonadaptive",
+                raw["aopt-1e-2-nonadaptive"],
+                ds["aopt-1e-2-nonadaptive"],
+                outdir / "tracking_aopt-1e-2-nonadaptive.png",
+                "Trajectory tracking without dynamic adaptivity, A_opt = -1e-2 (thesis Fig 3.4)",
+                "3.4",
+            ),
             self._fig_spectrum(ds["aopt-1e-2"], outdir / "eigenvalues_multipliers_aopt-1e-2.png"),
-            fig_reference(result, ("aopt-1e-5", "aopt-1e-2"), outdir / "reference_comparison.png",
-                          "FPI points against the reference optimum (beyond the thesis)"),
+            fig_reference(
+                result,
+                ("aopt-1e-5", "aopt-1e-2"),
+                outdir / "reference_comparison.png",
+                "FPI points against the reference optimum (beyond the thesis)",
+            ),
         ]
         other = next(n for n in ds if n.endswith("-derivative"))
-        figs.append(fig_tracking(other, raw[other], ds[other], outdir / f"tracking_{other}.png",
-                                 f"Trajectory tracking, run {other} (the other x_opt derivative convention)", None))
+        figs.append(
+            fig_tracking(
+                other,
+                raw[other],
+                ds[other],
+                outdir / f"tracking_{other}.png",
+                f"Trajectory tracking, run {other} (the other x_opt derivative convention)",
+                None,
+            )
+        )
         return figs
 
     def _fig_spectrum(self, ds, path):
-        fig, ax = plotting.grid(2, 2, "Eigenvalues of J^T J, multipliers and controls, A_opt = -1e-2 (thesis Fig 3.5)")
+        fig, ax = plotting.grid(
+            2, 2, "Eigenvalues of J^T J, multipliers and controls, A_opt = -1e-2 (thesis Fig 3.5)"
+        )
         th = ds["horizon_t0"].values
         ax[0, 0].semilogy(th, ds["jtj_eig_max"], color="tab:red", label="max")
         ax[0, 0].semilogy(th, ds["jtj_eig_min"], color="tab:blue", label="min")
-        ax[0, 0].set(xlabel="t [s]", ylabel="eigenvalue of J^T J", title="eigenvalues of J^T J at the FPI point")
+        ax[0, 0].set(
+            xlabel="t [s]",
+            ylabel="eigenvalue of J^T J",
+            title="eigenvalues of J^T J at the FPI point",
+        )
         ax[0, 0].legend(fontsize=8)
         ax[0, 1].semilogy(th, ds["jtj_eig_min"] / ds["jtj_eig_max"], color="k")
-        ax[0, 1].set(xlabel="t [s]", ylabel="min/max", title="condition lambda_min/lambda_max of J^T J")
+        ax[0, 1].set(
+            xlabel="t [s]", ylabel="min/max", title="condition lambda_min/lambda_max of J^T J"
+        )
         lam = ds["lambda_opt"].values
         for j in range(lam.shape[1]):
             ax[1, 0].plot(th, lam[:, j], lw=0.7)
-        ax[1, 0].set(xlabel="t [s]", ylabel="lambda [1/m]", title="Lagrange multipliers (every node)")
+        ax[1, 0].set(
+            xlabel="t [s]", ylabel="lambda [1/m]", title="Lagrange multipliers (every node)"
+        )
         t = ds["t"].values
         ax[1, 1].plot(t, ds["u"], color=plotting.COLORS["realised"], lw=0.7, label="exerted u")
         ax[1, 1].plot(t, ds["u_opt"], color=plotting.COLORS["optimised"], label="u_opt (FPI)")
         ax[1, 1].set(xlabel="t [s]", ylabel="u [N]", title="control forces")
         ax[1, 1].legend(fontsize=8)
         plotting.save(fig, path)
-        return {"file": path.name, "thesis_figure": "3.5",
-                "caption": "Run aopt-1e-2: extreme eigenvalues of J^T J at each horizon's FPI point and their ratio; "
-                           "the Lagrange multipliers and the control forces (optimised and exerted)."}
+        return {
+            "file": path.name,
+            "thesis_figure": "3.5",
+            "caption": "Run aopt-1e-2: extreme eigenvalues of J^T J at each horizon's FPI point and their ratio; "
+            "the Lagrange multipliers and the control forces (optimised and exerted).",
+        }
 
 
 EXPERIMENT = VdpFpiRhc()

@@ -168,9 +168,7 @@ class SerialChain(eqx.Module):
             raise ValueError(f"joint_types must have {n} entries, got {len(joint_types)}")
         for i, t in enumerate(joint_types):
             if t not in JOINT_TYPES:
-                raise ValueError(
-                    f"joint_types[{i}] must be one of {JOINT_TYPES}, got {t!r}"
-                )
+                raise ValueError(f"joint_types[{i}] must be one of {JOINT_TYPES}, got {t!r}")
         if joint_names is None:
             joint_names = tuple(f"q{i + 1}" for i in range(n))
         joint_names = tuple(str(s) for s in joint_names)
@@ -194,9 +192,14 @@ class SerialChain(eqx.Module):
                 raise ValueError(f"{label} must have shape {shape}, got {v.shape}")
 
         where = "SerialChain"
-        for label, v in (("axes", axes), ("shifts", shifts), ("tool_point", tool_point),
-                         ("tool_rotation", tool_rotation), ("base_rotation", base_rotation),
-                         ("base_position", base_position)):
+        for label, v in (
+            ("axes", axes),
+            ("shifts", shifts),
+            ("tool_point", tool_point),
+            ("tool_rotation", tool_rotation),
+            ("base_rotation", base_rotation),
+            ("base_position", base_position),
+        ):
             check(where, label, v, None, "finite (no NaN or inf entries)", traced=False)
         if is_concrete(axes, tool_rotation, base_rotation, lower, upper):
             norms = np.linalg.norm(np.asarray(axes), axis=1)
@@ -210,7 +213,9 @@ class SerialChain(eqx.Module):
             for label, M in (("tool_rotation", tool_rotation), ("base_rotation", base_rotation)):
                 M = np.asarray(M)
                 if not (np.allclose(M.T @ M, np.eye(3), atol=1e-9) and np.linalg.det(M) > 0):
-                    raise ValueError(f"{where}: {label} must be a rotation matrix, got {M.tolist()}")
+                    raise ValueError(
+                        f"{where}: {label} must be a rotation matrix, got {M.tolist()}"
+                    )
             lo, up = np.asarray(lower), np.asarray(upper)
             bad = np.nonzero(np.isnan(lo) | np.isnan(up) | (lo > up))[0]
             if bad.size:
@@ -223,13 +228,23 @@ class SerialChain(eqx.Module):
             shifts = check(where, "shifts", shifts, None, "finite")
             tool_point = check(where, "tool_point", tool_point, None, "finite")
             base_position = check(where, "base_position", base_position, None, "finite")
-            axes = check(where, "axes", axes, lambda a: jnp.abs(jnp.linalg.norm(a, axis=1, keepdims=True) - 1.0) <= 1e-9,
-                         "finite unit vectors")
-            tool_rotation = check(where, "tool_rotation", tool_rotation, _is_rotation, "a rotation matrix")
-            base_rotation = check(where, "base_rotation", base_rotation, _is_rotation, "a rotation matrix")
+            axes = check(
+                where,
+                "axes",
+                axes,
+                lambda a: jnp.abs(jnp.linalg.norm(a, axis=1, keepdims=True) - 1.0) <= 1e-9,
+                "finite unit vectors",
+            )
+            tool_rotation = check(
+                where, "tool_rotation", tool_rotation, _is_rotation, "a rotation matrix"
+            )
+            base_rotation = check(
+                where, "base_rotation", base_rotation, _is_rotation, "a rotation matrix"
+            )
             # the limits are data that few methods read: their run-time check rides on the axes
             axes = eqx.error_if(
-                axes, jnp.any(jnp.isnan(lower) | jnp.isnan(upper) | (lower > upper)),
+                axes,
+                jnp.any(jnp.isnan(lower) | jnp.isnan(upper) | (lower > upper)),
                 f"{where}: lower, upper: must be joint limits with lower <= upper, not NaN (checked at run time)",
             )
 
@@ -312,9 +327,14 @@ class SerialChain(eqx.Module):
             s = _select(rev, jnp.sin(qg), 0.0)[:, None, None]
             v = _select(rev, 2 * jnp.sin(qg / 2) ** 2, 0.0)[:, None, None]
             z = jnp.zeros(g, a.dtype)
-            G = jnp.stack([jnp.stack([z, -a[:, 2], a[:, 1]], -1),
-                           jnp.stack([a[:, 2], z, -a[:, 0]], -1),
-                           jnp.stack([-a[:, 1], a[:, 0], z], -1)], 1)  # hat(e_i) (g, 3, 3)
+            G = jnp.stack(
+                [
+                    jnp.stack([z, -a[:, 2], a[:, 1]], -1),
+                    jnp.stack([a[:, 2], z, -a[:, 0]], -1),
+                    jnp.stack([-a[:, 1], a[:, 0], z], -1),
+                ],
+                1,
+            )  # hat(e_i) (g, 3, 3)
             P = (1 - v) * eye + s * G + v * (a[:, :, None] * a[:, None, :])
             P = jnp.concatenate([mat3(R, P[0])[None], P[1:]])
             d = 1
@@ -327,8 +347,9 @@ class SerialChain(eqx.Module):
             W = jnp.sum(P_prev * a[:, None, :], axis=2)
             U = jnp.sum(P_prev * r[:, None, :], axis=2)
             if not rev.all():  # a prismatic joint j moves every later origin by q_j·ω_j
-                U = U + jnp.concatenate([jnp.zeros_like(W[:1]),
-                                         (_select(rev, 0.0, qg)[:, None] * W)[:-1]])
+                U = U + jnp.concatenate(
+                    [jnp.zeros_like(W[:1]), (_select(rev, 0.0, qg)[:, None] * W)[:-1]]
+                )
             if i0 == 0:
                 start = self.base_position
             else:  # the last origin of the group before (moved by its joint if prismatic)
@@ -339,7 +360,12 @@ class SerialChain(eqx.Module):
             R, o_last = P[-1], O[-1]
         p = o_last if rev_all[-1] else o_last + q[-1] * Ws[-1][-1]
         # the tool transform (R̃, r̃)
-        return mat3(R, self.tool_rotation), p + matvec3(R, self.tool_point), jnp.concatenate(Ws).T, jnp.concatenate(Os).T
+        return (
+            mat3(R, self.tool_rotation),
+            p + matvec3(R, self.tool_point),
+            jnp.concatenate(Ws).T,
+            jnp.concatenate(Os).T,
+        )
 
     def forward(self, q):
         """Forward kinematics (4.7): the end link's rotation R (3, 3) and location p (3,)."""
@@ -420,8 +446,13 @@ class SerialChain(eqx.Module):
             w = _select(self._revolute_mask(), W, 0.0)
             dp = _select(self._revolute_mask(), _cross(W, p[:, None] - O), W)
             # row 3a + b: (ω × R[:, b])_a
-            dR = jnp.stack([w[(a + 1) % 3] * R[(a + 2) % 3, b] - w[(a + 2) % 3] * R[(a + 1) % 3, b]
-                            for a in range(3) for b in range(3)])
+            dR = jnp.stack(
+                [
+                    w[(a + 1) % 3] * R[(a + 2) % 3, b] - w[(a + 2) % 3] * R[(a + 1) % 3, b]
+                    for a in range(3)
+                    for b in range(3)
+                ]
+            )
         return pose_output(R, p), jnp.concatenate([dR, dp], axis=0)
 
     def jacobian_autodiff(self, q):
@@ -522,9 +553,7 @@ def eight_axis_exact(
     A larger mismatch for probes: e.g. ``eight_axis_exact(angles=5 * EIGHT_AXIS_ANGLES)``."""
     angles = np.asarray(angles, dtype=np.float64)
     axes = _rotate_axes(_f64(angles), _f64(EIGHT_AXIS_AXES.T))
-    return SerialChain(
-        axes, eight_axis_shifts(L1, L2, L3).T, tool_point
-    )
+    return SerialChain(axes, eight_axis_shifts(L1, L2, L3).T, tool_point)
 
 
 # --------------------------------------------------------------------------------------------
@@ -591,9 +620,7 @@ def perturb(chain: SerialChain, axis_angles=None, length_scales=1.0, tool_point=
     new_tool = chain.tool_point if tool_point is None else _f64(tool_point)
     if new_tool.shape != (3,):
         raise ValueError(f"tool_point must have shape (3,), got {new_tool.shape}")
-    return eqx.tree_at(
-        lambda c: (c.axes, c.shifts, c.tool_point), chain, (axes, shifts, new_tool)
-    )
+    return eqx.tree_at(lambda c: (c.axes, c.shifts, c.tool_point), chain, (axes, shifts, new_tool))
 
 
 def perturbed(chain: SerialChain, key, axis_angle_std=0.0, length_std=0.0, tool_std=0.0):

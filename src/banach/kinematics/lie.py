@@ -63,8 +63,9 @@ def _check_joint_type(joint_type: str) -> None:
 def _check_leading(where: str, name: str, x, shape: tuple) -> None:
     """A static (trace-time, free) check of the leading dimensions of ``x``."""
     if tuple(x.shape[: len(shape)]) != shape:
-        raise ValueError(f"{where}: {name} has shape {x.shape}: its leading dimensions must be {shape}")
-
+        raise ValueError(
+            f"{where}: {name} has shape {x.shape}: its leading dimensions must be {shape}"
+        )
 
 
 # --------------------------------------------------------------------------------------------

@@ -38,8 +38,6 @@ def parameter(plant: str, name: str, ok=None, allowed: str = "a finite number", 
     return eqx.field(converter=checker(plant, name, ok, allowed, convert=as_f64), **kwargs)
 
 
-
-
 class Plant(eqx.Module):
     """Abstract plant ``q^(k) = f(t, x, u)``.
 
@@ -56,15 +54,21 @@ class Plant(eqx.Module):
         for name in ("order", "n_dof", "n_u"):
             value = getattr(cls, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise TypeError(f"{cls.__name__}: {name}={value!r}: must be an int >= 1 (a class variable)")
+                raise TypeError(
+                    f"{cls.__name__}: {name}={value!r}: must be an int >= 1 (a class variable)"
+                )
 
     @classmethod
     def _declared(cls) -> str:
         """Text naming ``order``, ``n_dof`` and ``n_u``, and which of them the class inherits
         from :class:`Plant`'s defaults (for error messages)."""
-        own = set().union(*(vars(c) for c in cls.__mro__ if c is not Plant and issubclass(c, Plant)))
-        parts = [f"{n}={getattr(cls, n)}" + ("" if n in own else " (Plant's default)")
-                 for n in ("order", "n_dof", "n_u")]
+        own = set().union(
+            *(vars(c) for c in cls.__mro__ if c is not Plant and issubclass(c, Plant))
+        )
+        parts = [
+            f"{n}={getattr(cls, n)}" + ("" if n in own else " (Plant's default)")
+            for n in ("order", "n_dof", "n_u")
+        ]
         return f"{cls.__name__} declares " + ", ".join(parts)
 
     @property
@@ -80,7 +84,7 @@ class Plant(eqx.Module):
         """Continuous-time state derivative ``ẋ = (q̇, …, q^(k-1), q^(k))``."""
         if self.order == 1:
             return self.response(t, x, u)
-        return jnp.concatenate([x[self.n_dof:], self.response(t, x, u)])
+        return jnp.concatenate([x[self.n_dof :], self.response(t, x, u)])
 
     def inverse(self, t, x, r):
         """Input ``u`` that makes the response equal ``r`` (the model inverse of the adaptive loop).

@@ -39,7 +39,9 @@ class CoupledVanDerPol(Plant):
     b: jnp.ndarray = parameter("CoupledVanDerPol", "b")
     d: jnp.ndarray = parameter("CoupledVanDerPol", "d")
     c: jnp.ndarray = parameter("CoupledVanDerPol", "c")
-    e: jnp.ndarray = parameter("CoupledVanDerPol", "e", nonzero, "finite nonzero numbers (the inverse divides by e)")
+    e: jnp.ndarray = parameter(
+        "CoupledVanDerPol", "e", nonzero, "finite nonzero numbers (the inverse divides by e)"
+    )
     kappa: jnp.ndarray = parameter("CoupledVanDerPol", "kappa")
     gamma: jnp.ndarray = parameter("CoupledVanDerPol", "gamma")
 
@@ -47,10 +49,14 @@ class CoupledVanDerPol(Plant):
         for name in ("m", "k", "b", "d", "c", "e"):
             shape = jnp.shape(getattr(self, name))
             if shape not in ((), (2,)):
-                raise ValueError(f"CoupledVanDerPol: {name} must be a scalar or have shape (2,); got shape {shape}")
+                raise ValueError(
+                    f"CoupledVanDerPol: {name} must be a scalar or have shape (2,); got shape {shape}"
+                )
         for name in ("kappa", "gamma"):
             if jnp.shape(getattr(self, name)) != ():
-                raise ValueError(f"CoupledVanDerPol: {name} must be a scalar; got shape {jnp.shape(getattr(self, name))}")
+                raise ValueError(
+                    f"CoupledVanDerPol: {name} must be a scalar; got shape {jnp.shape(getattr(self, name))}"
+                )
 
     def coupling_force(self, q):
         """The coupling force on each oscillator, κΔ + γΔ³ with Δ = x_j − x_i (sums to 0)."""
@@ -72,9 +78,15 @@ class CoupledVanDerPol(Plant):
 
 
 #: Oscillators of Table 3.1, "Exact" column, both; coupling κ = 50 N/m, γ = 20 N/m³ (our choice).
-COUPLED_VDP_EXACT = CoupledVanDerPol(m=1.0, k=100.0, b=1.2, d=1.0, c=0.5, e=2.0, kappa=50.0, gamma=20.0)
+COUPLED_VDP_EXACT = CoupledVanDerPol(
+    m=1.0, k=100.0, b=1.2, d=1.0, c=0.5, e=2.0, kappa=50.0, gamma=20.0
+)
 #: Table 3.1, "Approx." column; coupling κ = 40 N/m, γ = 25 N/m³ (our choice: ≈ the same relative
 #: error as the table's oscillator parameters).
-COUPLED_VDP_APPROX = CoupledVanDerPol(m=2.0, k=130.0, b=1.5, d=1.3, c=0.8, e=1.5, kappa=40.0, gamma=25.0)
+COUPLED_VDP_APPROX = CoupledVanDerPol(
+    m=2.0, k=130.0, b=1.5, d=1.3, c=0.8, e=1.5, kappa=40.0, gamma=25.0
+)
 #: Table 3.1, "Traj. generator" column; coupling κ = 60 N/m, γ = 15 N/m³ (our choice).
-COUPLED_VDP_GENERATOR = CoupledVanDerPol(m=3.0, k=140.0, b=2.0, d=3.0, c=0.6, e=1.0, kappa=60.0, gamma=15.0)
+COUPLED_VDP_GENERATOR = CoupledVanDerPol(
+    m=3.0, k=140.0, b=2.0, d=3.0, c=0.6, e=1.0, kappa=60.0, gamma=15.0
+)

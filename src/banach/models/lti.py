@@ -14,7 +14,9 @@ class FirstOrderLTI(Plant):
     """
 
     c: float = parameter("FirstOrderLTI", "c")
-    d: float = parameter("FirstOrderLTI", "d", nonzero, "a finite nonzero number (the inverse divides by d)")
+    d: float = parameter(
+        "FirstOrderLTI", "d", nonzero, "a finite nonzero number (the inverse divides by d)"
+    )
 
     def response(self, t, x, u):
         return -self.c * x + self.d * u

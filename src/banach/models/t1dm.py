@@ -42,13 +42,19 @@ class Meals(eqx.Module):
     """Carbohydrate intake as data: meal k delivers ``rate[k]`` g/min on [start, start + duration)."""
 
     start: jnp.ndarray = eqx.field(converter=_meal_field("start", None, "finite times (min)"))
-    duration: jnp.ndarray = eqx.field(converter=_meal_field("duration", nonnegative, "finite durations >= 0 (min)"))
-    rate: jnp.ndarray = eqx.field(converter=_meal_field("rate", nonnegative, "finite rates >= 0 (g/min)"))
+    duration: jnp.ndarray = eqx.field(
+        converter=_meal_field("duration", nonnegative, "finite durations >= 0 (min)")
+    )
+    rate: jnp.ndarray = eqx.field(
+        converter=_meal_field("rate", nonnegative, "finite rates >= 0 (g/min)")
+    )
 
     def __check_init__(self):
         shapes = {self.start.shape, self.duration.shape, self.rate.shape}
         if len(shapes) != 1 or len(self.start.shape) != 1:
-            raise ValueError(f"meals: start, duration and rate must have one length, got {sorted(shapes)}")
+            raise ValueError(
+                f"meals: start, duration and rate must have one length, got {sorted(shapes)}"
+            )
 
     @classmethod
     def none(cls) -> "Meals":
@@ -82,13 +88,23 @@ class T1DM(Plant):
     p3: jnp.ndarray = parameter("T1DM", "p3", default=0.00013)  # L/(mU·min)
     n: jnp.ndarray = parameter("T1DM", "n", default=0.23)  # 1/min
     BW: jnp.ndarray = parameter("T1DM", "BW", positive, "a finite number > 0", default=75.0)  # kg
-    V_I_per_kg: jnp.ndarray = parameter("T1DM", "V_I_per_kg", positive, "a finite number > 0", default=0.12)  # L/kg
-    V_G_per_kg: jnp.ndarray = parameter("T1DM", "V_G_per_kg", positive, "a finite number > 0", default=0.16)  # L/kg
-    M_wG: jnp.ndarray = parameter("T1DM", "M_wG", positive, "a finite number > 0", default=180.1558)  # g/mol
+    V_I_per_kg: jnp.ndarray = parameter(
+        "T1DM", "V_I_per_kg", positive, "a finite number > 0", default=0.12
+    )  # L/kg
+    V_G_per_kg: jnp.ndarray = parameter(
+        "T1DM", "V_G_per_kg", positive, "a finite number > 0", default=0.16
+    )  # L/kg
+    M_wG: jnp.ndarray = parameter(
+        "T1DM", "M_wG", positive, "a finite number > 0", default=180.1558
+    )  # g/mol
     A_g: jnp.ndarray = parameter("T1DM", "A_g", default=0.8)
     C: jnp.ndarray = parameter("T1DM", "C", default=18.018)  # mmol/L ↔ mg/dL
-    tau_D: jnp.ndarray = parameter("T1DM", "tau_D", positive, "a finite number > 0", default=40.0)  # min
-    tau_S: jnp.ndarray = parameter("T1DM", "tau_S", positive, "a finite number > 0", default=55.0)  # min
+    tau_D: jnp.ndarray = parameter(
+        "T1DM", "tau_D", positive, "a finite number > 0", default=40.0
+    )  # min
+    tau_S: jnp.ndarray = parameter(
+        "T1DM", "tau_S", positive, "a finite number > 0", default=55.0
+    )  # min
 
     def __check_init__(self):
         if not isinstance(self.meals, Meals):
@@ -112,15 +128,17 @@ class T1DM(Plant):
     def response(self, t, x, u):
         D1, D2, S1, S2, G, X, I = x
         u = jnp.reshape(u, ())
-        return jnp.stack([
-            -D1 / self.tau_D + self.meal_gain * self.meals(t),
-            -D2 / self.tau_D + D1 / self.tau_D,
-            -S1 / self.tau_S + u / self.V_I,
-            -S2 / self.tau_S + S1 / self.tau_S,
-            -(self.p1 + X) * G + self.p1 * self.G_B + D2 / self.tau_D,
-            -self.p2 * X + self.p3 * (I - self.I_B),
-            -self.n * (I - self.I_B) + S2 / self.tau_S,
-        ])
+        return jnp.stack(
+            [
+                -D1 / self.tau_D + self.meal_gain * self.meals(t),
+                -D2 / self.tau_D + D1 / self.tau_D,
+                -S1 / self.tau_S + u / self.V_I,
+                -S2 / self.tau_S + S1 / self.tau_S,
+                -(self.p1 + X) * G + self.p1 * self.G_B + D2 / self.tau_D,
+                -self.p2 * X + self.p3 * (I - self.I_B),
+                -self.n * (I - self.I_B) + S2 / self.tau_S,
+            ]
+        )
 
     def output(self, x):
         """Blood glucose G (mg/dL) — the only measurable state."""

@@ -20,7 +20,9 @@ class VanDerPol(Plant):
     b: float = parameter("VanDerPol", "b")
     d: float = parameter("VanDerPol", "d")
     c: float = parameter("VanDerPol", "c")
-    e: float = parameter("VanDerPol", "e", nonzero, "a finite nonzero number (the inverse divides by e)")
+    e: float = parameter(
+        "VanDerPol", "e", nonzero, "a finite nonzero number (the inverse divides by e)"
+    )
 
     def response(self, t, x, u):
         q, qd = x[:1], x[1:]

@@ -43,8 +43,13 @@ DEFAULT_TOL = 1e-10
 
 def tolerance(value):
     """Field converter of ``tol``: a float64 scalar ≥ 0 (0: off, the whole budget)."""
-    value = check("IK solver", "tol", value, lambda v: (v >= 0) & (np.ndim(v) == 0),
-                  "a finite scalar >= 0 (0: off, the whole budget n_iter)")
+    value = check(
+        "IK solver",
+        "tol",
+        value,
+        lambda v: (v >= 0) & (np.ndim(v) == 0),
+        "a finite scalar >= 0 (0: off, the whole budget n_iter)",
+    )
     return jnp.asarray(value, dtype=jnp.float64)
 
 
@@ -55,8 +60,13 @@ def report(fields: dict, x_target, q_start, errors) -> IKReport:
     pos, ori = errors(fields["x"], x_target)
     zero = jnp.zeros((), fields["x"].dtype)
     fields = {"sigma_changes": jnp.array(0), "xi": zero, "rotation": zero, **fields}
-    return IKReport(pos_err=pos, ori_err=ori, residual=safe_norm(fields["x"] - x_target),
-                    joint_step=jnp.max(jnp.abs(fields["q"] - q_start)), **fields)
+    return IKReport(
+        pos_err=pos,
+        ori_err=ori,
+        residual=safe_norm(fields["x"] - x_target),
+        joint_step=jnp.max(jnp.abs(fields["q"] - q_start)),
+        **fields,
+    )
 
 
 class AbstractIKSolver(AbstractIterativeSolver):
@@ -110,9 +120,15 @@ class AbstractIKSolver(AbstractIterativeSolver):
         """``(state, fields)`` at the end of a point: after :meth:`finish`, the report fields
         that need the loop (:func:`report` adds the rest)."""
         state = self.finish(problem, ctx, state)
-        fields = {"q": state.q, "x": state.x, "inner_step_max": state.step_max,
-                  "inner_step_norm_max": state.step_norm, "iterations": iterations,
-                  "status": jnp.where(state.diverged, Result.DIVERGED, result), "diverged": state.diverged}
+        fields = {
+            "q": state.q,
+            "x": state.x,
+            "inner_step_max": state.step_max,
+            "inner_step_norm_max": state.step_norm,
+            "iterations": iterations,
+            "status": jnp.where(state.diverged, Result.DIVERGED, result),
+            "diverged": state.diverged,
+        }
         return state, fields | self.diagnostics(state)
 
     def postprocess(self, problem: IKProblem, ctx, state: IKState, iterations, result, history):
@@ -130,11 +146,26 @@ class AbstractIKSolver(AbstractIterativeSolver):
         error split of the report (default :func:`pose_errors`).
         """
         _check_kinematics("solve", kinematics)
-        return _solve(self, kinematics, q0, x_target, as_count("solve", "n_iter", n_iter),
-                      _errors("solve", errors))
+        return _solve(
+            self,
+            kinematics,
+            q0,
+            x_target,
+            as_count("solve", "n_iter", n_iter),
+            _errors("solve", errors),
+        )
 
-    def track(self, kinematics: AbstractKinematics, q_ini, x_targets, n_iter, n_iter_first=None, n_first=0,
-              errors=None, warm_start="previous"):
+    def track(
+        self,
+        kinematics: AbstractKinematics,
+        q_ini,
+        x_targets,
+        n_iter,
+        n_iter_first=None,
+        n_first=0,
+        errors=None,
+        warm_start="previous",
+    ):
         """Follow a trajectory ``x_targets`` (S, m), warm-starting each point from the previous.
 
         The first ``n_first`` points get ``n_iter_first`` inner iterations, the rest ``n_iter``
@@ -160,11 +191,24 @@ class AbstractIKSolver(AbstractIterativeSolver):
         """
         _check_kinematics("track", kinematics)
         if warm_start not in WARM_STARTS:
-            raise ValueError(f"track: warm_start={warm_start!r}: must be one of {', '.join(map(repr, WARM_STARTS))}")
+            raise ValueError(
+                f"track: warm_start={warm_start!r}: must be one of {', '.join(map(repr, WARM_STARTS))}"
+            )
         n_iter = as_count("track", "n_iter", n_iter)
-        n_iter_first = n_iter if n_iter_first is None else as_count("track", "n_iter_first", n_iter_first)
-        return _track(self, kinematics, q_ini, x_targets, n_iter, n_iter_first, as_count("track", "n_first", n_first),
-                      _errors("track", errors), warm_start)
+        n_iter_first = (
+            n_iter if n_iter_first is None else as_count("track", "n_iter_first", n_iter_first)
+        )
+        return _track(
+            self,
+            kinematics,
+            q_ini,
+            x_targets,
+            n_iter,
+            n_iter_first,
+            as_count("track", "n_first", n_first),
+            _errors("track", errors),
+            warm_start,
+        )
 
 
 WARM_STARTS = ("previous", "linear")
@@ -172,17 +216,21 @@ WARM_STARTS = ("previous", "linear")
 
 def _check_kinematics(where, kinematics):
     if not isinstance(kinematics, AbstractKinematics):
-        raise TypeError(f"{where}: kinematics=<{type(kinematics).__name__}>: must be a kinematics object: "
-                        "banach.kinematics.ik.Functions(f, jac) for a pose function and a Jacobian "
-                        "function, ChainKinematics(chain) for a SerialChain")
+        raise TypeError(
+            f"{where}: kinematics=<{type(kinematics).__name__}>: must be a kinematics object: "
+            "banach.kinematics.ik.Functions(f, jac) for a pose function and a Jacobian "
+            "function, ChainKinematics(chain) for a SerialChain"
+        )
 
 
 def _errors(where, errors):
     if errors is None:
         return pose_errors
     if not callable(errors):
-        raise TypeError(f"{where}: errors={errors!r}: must be a callable (x, x_target) -> (position error, "
-                        "orientation error) or None")
+        raise TypeError(
+            f"{where}: errors={errors!r}: must be a callable (x, x_target) -> (position error, "
+            "orientation error) or None"
+        )
     return errors
 
 
@@ -193,12 +241,16 @@ def as_count(where, name, n):
     dtype = jax.dtypes.canonicalize_dtype(np.int64)
     if isinstance(n, jax.Array):
         if not jnp.issubdtype(n.dtype, jnp.integer) or n.shape != ():
-            raise ValueError(f"{where}: {name} has dtype {n.dtype} and shape {n.shape}: must be an integer >= 0")
+            raise ValueError(
+                f"{where}: {name} has dtype {n.dtype} and shape {n.shape}: must be an integer >= 0"
+            )
         if is_concrete(n) and int(n) < 0:
             raise ValueError(f"{where}: {name}={int(n)}: must be an integer >= 0")
         return n.astype(dtype)
-    if isinstance(n, bool) or not (isinstance(n, int | np.integer) or (isinstance(n, np.ndarray) and n.shape == ()
-                                                                       and np.issubdtype(n.dtype, np.integer))):
+    if isinstance(n, bool) or not (
+        isinstance(n, int | np.integer)
+        or (isinstance(n, np.ndarray) and n.shape == () and np.issubdtype(n.dtype, np.integer))
+    ):
         raise ValueError(f"{where}: {name}={n!r}: must be an integer >= 0")
     if int(n) < 0:
         raise ValueError(f"{where}: {name}={int(n)}: must be an integer >= 0")
@@ -211,7 +263,9 @@ def _solve(solver, kinematics, q0, x_target, n_iter, errors):
     problem = IKProblem(kinematics, jnp.asarray(x_target, dtype=q0.dtype), errors)
     solver.check(problem, q0)
     state = solver.init(problem, q0, q0)
-    state, iterations, result, _ = iterate_from(solver, problem, q0, state, max_steps=n_iter, record=False)
+    state, iterations, result, _ = iterate_from(
+        solver, problem, q0, state, max_steps=n_iter, record=False
+    )
     return solver.postprocess(problem, q0, state, iterations, result, None)
 
 
@@ -240,7 +294,9 @@ def _track(solver, kinematics, q_ini, x_targets, n_iter, n_iter_first, n_first, 
             state = tree_where((idx >= 2) & ~state.diverged & all_finite(moved), moved, state)
         n = jnp.where(idx < n_first, n_iter_first, n_iter)
         n = jnp.where(idx >= S, 0, n)  # the padding of a chunked loop
-        state, iterations, result, _ = iterate_from(solver, problem, q_last, state, max_steps=n, record=False)
+        state, iterations, result, _ = iterate_from(
+            solver, problem, q_last, state, max_steps=n, record=False
+        )
         state, fields = solver.end_point(problem, q_last, state, iterations, result)
         return (state, q_last, idx + 1), fields
 

@@ -51,8 +51,11 @@ class _Plain(AbstractIKSolver):
 
     def move_to(self, problem, state, q):
         q = _limited(self, problem, q)
-        return new_point(problem, eqx.tree_at(lambda s: (s.q, s.x), state, (q, problem.kinematics.pose(q))),
-                         state.aux)
+        return new_point(
+            problem,
+            eqx.tree_at(lambda s: (s.q, s.x), state, (q, problem.kinematics.pose(q))),
+            state.aux,
+        )
 
     def moved(self, problem, state, q):
         """The state after the inner step to q (projected with ``limits="clip"``)."""
@@ -84,8 +87,12 @@ class PseudoInverse(_Plain):
     by their decrease).
     """
 
-    rcond: jax.Array = eqx.field(converter=checker("PseudoInverse", "rcond", lambda v: v >= 0, "a number >= 0",
-                                                   convert=as_f64), default=1e-10)
+    rcond: jax.Array = eqx.field(
+        converter=checker(
+            "PseudoInverse", "rcond", lambda v: v >= 0, "a number >= 0", convert=as_f64
+        ),
+        default=1e-10,
+    )
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
     limits: str = _limits_field("PseudoInverse")
@@ -113,8 +120,12 @@ class DampedLeastSquares(_Plain):
     iteration can stall at the boundary far from a solution.
     """
 
-    damping: jax.Array = eqx.field(converter=checker("DampedLeastSquares", "damping", positive, "a number > 0",
-                                                     convert=as_f64), default=1e-4)
+    damping: jax.Array = eqx.field(
+        converter=checker(
+            "DampedLeastSquares", "damping", positive, "a number > 0", convert=as_f64
+        ),
+        default=1e-4,
+    )
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
     limits: str = _limits_field("DampedLeastSquares")
@@ -165,8 +176,10 @@ class LevenbergMarquardt(AbstractIKSolver):
     (:func:`banach.kinematics.ik.solve_with_restarts`) are the remedy.
     """
 
-    tau: jax.Array = eqx.field(converter=checker("LevenbergMarquardt", "tau", positive, "a number > 0",
-                                                 convert=as_f64), default=1e-3)
+    tau: jax.Array = eqx.field(
+        converter=checker("LevenbergMarquardt", "tau", positive, "a number > 0", convert=as_f64),
+        default=1e-3,
+    )
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
     limits: str = _limits_field("LevenbergMarquardt")
@@ -180,17 +193,26 @@ class LevenbergMarquardt(AbstractIKSolver):
         q0 = _limited(self, problem, q0)
         x, J = problem.kinematics.pose_and_jacobian(q0)
         mu = self.tau * jnp.max(jnp.sum(J * J, axis=0))
-        return start_state(problem, q0, x, _LMData(mu, jnp.asarray(2.0, q0.dtype), self.execution.carry_jacobian(J)),
-                           check_aux=True)
+        return start_state(
+            problem,
+            q0,
+            x,
+            _LMData(mu, jnp.asarray(2.0, q0.dtype), self.execution.carry_jacobian(J)),
+            check_aux=True,
+        )
 
     def retarget(self, problem, state):
-        return new_point(problem, state, eqx.tree_at(lambda a: a.nu, state.aux, jnp.asarray(2.0, state.q.dtype)))
+        return new_point(
+            problem, state, eqx.tree_at(lambda a: a.nu, state.aux, jnp.asarray(2.0, state.q.dtype))
+        )
 
     def move_to(self, problem, state, q):
         q = _limited(self, problem, q)
         x, J = problem.kinematics.pose_and_jacobian(q)
         moved = eqx.tree_at(lambda s: (s.q, s.x), state, (q, x))
-        return new_point(problem, moved, eqx.tree_at(lambda a: a.J, state.aux, self.execution.carry_jacobian(J)))
+        return new_point(
+            problem, moved, eqx.tree_at(lambda a: a.J, state.aux, self.execution.carry_jacobian(J))
+        )
 
     def finish(self, problem, ctx, state):
         return state

@@ -104,9 +104,13 @@ class SequentialCPU(AbstractExecution):
             def one(j, a):
                 carry, (QF, X) = a
                 carry, fields = point(carry, jax.lax.dynamic_index_in_dim(x_chunk, j, 0, False))
-                row = jnp.concatenate([fields["q"]] + [fields[k].astype(dtype)[None] for k in kinds])
-                return carry, (jax.lax.dynamic_update_index_in_dim(QF, row, j, 0),
-                               jax.lax.dynamic_update_index_in_dim(X, fields["x"], j, 0))
+                row = jnp.concatenate(
+                    [fields["q"]] + [fields[k].astype(dtype)[None] for k in kinds]
+                )
+                return carry, (
+                    jax.lax.dynamic_update_index_in_dim(QF, row, j, 0),
+                    jax.lax.dynamic_update_index_in_dim(X, fields["x"], j, 0),
+                )
 
             a = jax.lax.fori_loop(0, K, one, a)
             return a, a[1]

@@ -36,7 +36,9 @@ from .problem import check_problem, moved_state, new_point, start_state
 
 __all__ = ["AdaptiveAbstractRotation", "FPTJacobianTranspose", "SigmaJacobianFree", "suggest_A"]
 
-_A = checker("FPT solver", "A", nonzero, "a finite number != 0 (A·φ'(ξ*) < 0 converges)", convert=as_f64)
+_A = checker(
+    "FPT solver", "A", nonzero, "a finite number != 0 (A·φ'(ξ*) < 0 converges)", convert=as_f64
+)
 
 
 def suggest_A(J, phi: Phi = phi_linear, fraction: float = 1.0):
@@ -60,7 +62,13 @@ def suggest_A(J, phi: Phi = phi_linear, fraction: float = 1.0):
     Returns:
         A (a scalar array), with the sign that makes A·φ'(ξ*) < 0.
     """
-    check("suggest_A", "fraction", fraction, lambda v: (v > 0) & (v < 2), "a number in (0, 2) (a convergent A)")
+    check(
+        "suggest_A",
+        "fraction",
+        fraction,
+        lambda v: (v > 0) & (v < 2),
+        "a number in (0, 2) (a convergent A)",
+    )
     J = jnp.asarray(J)
     lam_max = jnp.linalg.norm(J, ord=2) ** 2
     return -fraction / (phi.slope * lam_max)
@@ -68,7 +76,11 @@ def suggest_A(J, phi: Phi = phi_linear, fraction: float = 1.0):
 
 def _plain_move(problem, state, q):
     """The state moved to q: q, its pose, the residual; the rest kept."""
-    return new_point(problem, eqx.tree_at(lambda s: (s.q, s.x), state, (q, problem.kinematics.pose(q))), state.aux)
+    return new_point(
+        problem,
+        eqx.tree_at(lambda s: (s.q, s.x), state, (q, problem.kinematics.pose(q))),
+        state.aux,
+    )
 
 
 class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
@@ -102,8 +114,9 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
     phi: Phi = phi_atanh
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
-    limits: str = eqx.field(static=True, default="none", kw_only=True,
-                            converter=limits_option("FPTJacobianTranspose"))
+    limits: str = eqx.field(
+        static=True, default="none", kw_only=True, converter=limits_option("FPTJacobianTranspose")
+    )
 
     def _limited(self, problem, q):
         return q if self.limits == "none" else project(problem.kinematics, q)
@@ -120,8 +133,16 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
     def map(self, problem, ctx, state):
         """G(q) = q + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖, h = J(q)ᵀ(f(q) − x_target) (P∘G with
         ``limits="clip"``)."""
-        return self._limited(problem, dineva_jt_step(state.q, state.x - problem.target,
-                                                     problem.kinematics.jacobian(state.q), self.A, self.phi))
+        return self._limited(
+            problem,
+            dineva_jt_step(
+                state.q,
+                state.x - problem.target,
+                problem.kinematics.jacobian(state.q),
+                self.A,
+                self.phi,
+            ),
+        )
 
     def point(self, state):
         return state.q
@@ -147,11 +168,15 @@ def _weights(name, n_name):
     def convert(w):
         if w is None:
             return None
-        w = check("AdaptiveAbstractRotation", name, w, lambda v: (v > 0) & (v <= 1), "weights in (0, 1]")
+        w = check(
+            "AdaptiveAbstractRotation", name, w, lambda v: (v > 0) & (v <= 1), "weights in (0, 1]"
+        )
         w = as_f64(w)
         if w.ndim != 1:
-            raise ValueError(f"AdaptiveAbstractRotation: {name} has shape {w.shape}: must be the 1-D diagonal "
-                             f"of the weight matrix ({n_name} entries)")
+            raise ValueError(
+                f"AdaptiveAbstractRotation: {name} has shape {w.shape}: must be the 1-D diagonal "
+                f"of the weight matrix ({n_name} entries)"
+            )
         return w
 
     return convert
@@ -236,9 +261,16 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
 
     A: jax.Array = eqx.field(converter=_A, default=-1.0)
     phi: Phi = phi_atanh
-    R_a: jax.Array = eqx.field(converter=checker("AdaptiveAbstractRotation", "R_a", lambda v: v > 1.0,
-                                                 "a number > 1 (larger than the unit vectors it holds)",
-                                                 convert=as_f64), default=100.0)
+    R_a: jax.Array = eqx.field(
+        converter=checker(
+            "AdaptiveAbstractRotation",
+            "R_a",
+            lambda v: v > 1.0,
+            "a number > 1 (larger than the unit vectors it holds)",
+            convert=as_f64,
+        ),
+        default=100.0,
+    )
     lam_a: jax.Array = eqx.field(converter=as_f64, default=5e-4)
     F: jax.Array | None = eqx.field(converter=_weights("F", "m"), default=None)
     W: jax.Array | None = eqx.field(converter=_weights("W", "n"), default=None)
@@ -246,13 +278,19 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
 
     def check(self, problem, q0):
-        n, m = check_problem("AdaptiveAbstractRotation", problem.kinematics, q0, problem.target, True)
+        n, m = check_problem(
+            "AdaptiveAbstractRotation", problem.kinematics, q0, problem.target, True
+        )
         if self.F is not None and jnp.shape(self.F) != (m,):
-            raise ValueError(f"AdaptiveAbstractRotation: F has shape {jnp.shape(self.F)}: must hold the {m} "
-                             "diagonal weights of the output rows")
+            raise ValueError(
+                f"AdaptiveAbstractRotation: F has shape {jnp.shape(self.F)}: must hold the {m} "
+                "diagonal weights of the output rows"
+            )
         if self.W is not None and jnp.shape(self.W) != (n,):
-            raise ValueError(f"AdaptiveAbstractRotation: W has shape {jnp.shape(self.W)}: must hold the {n} "
-                             "diagonal weights of the joints")
+            raise ValueError(
+                f"AdaptiveAbstractRotation: W has shape {jnp.shape(self.W)}: must hold the {n} "
+                "diagonal weights of the joints"
+            )
         return n, m
 
     def _T(self, N, v):
@@ -307,7 +345,9 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
         angle = jnp.where(learn, self.lam_a * xi, 0.0)
         # O_n(λ_a ξ_n)·𝒩 column by column (``rotate``: O is never formed)
         N_new = jax.vmap(lambda col: rotate(e_a, e_b, angle, col), in_axes=1, out_axes=1)(N)
-        return moved_state(problem, state, q, x, _Rotation(N_new, state.aux.xi + angle), checked=False)
+        return moved_state(
+            problem, state, q, x, _Rotation(N_new, state.aux.xi + angle), checked=False
+        )
 
 
 _SMOOTHING = ("per_point", "per_step", None)
@@ -346,16 +386,20 @@ class SigmaJacobianFree(AbstractIKSolver):
 
     A: jax.Array = eqx.field(converter=_A, default=-3.0)
     phi: Phi = phi_atanh
-    dq_max: jax.Array = eqx.field(converter=checker("SigmaJacobianFree", "dq_max", positive, "a number > 0",
-                                                    convert=as_f64), default=8e-3)
+    dq_max: jax.Array = eqx.field(
+        converter=checker("SigmaJacobianFree", "dq_max", positive, "a number > 0", convert=as_f64),
+        default=8e-3,
+    )
     smoothing: str | None = eqx.field(static=True, default="per_point")
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
 
     def __check_init__(self):
         if self.smoothing not in _SMOOTHING:
-            raise ValueError(f"SigmaJacobianFree: smoothing={self.smoothing!r}: must be one of "
-                             f"{', '.join(map(repr, _SMOOTHING))}")
+            raise ValueError(
+                f"SigmaJacobianFree: smoothing={self.smoothing!r}: must be one of "
+                f"{', '.join(map(repr, _SMOOTHING))}"
+            )
 
     def check(self, problem, q0):
         n, m = check_problem("SigmaJacobianFree", problem.kinematics, q0, problem.target, False)
@@ -374,7 +418,9 @@ class SigmaJacobianFree(AbstractIKSolver):
         return _Sigma(one, one, jnp.array(0))
 
     def init(self, problem, ctx, q0):
-        return start_state(problem, q0, problem.kinematics.pose(q0), self._fresh(q0.dtype), check_aux=False)
+        return start_state(
+            problem, q0, problem.kinematics.pose(q0), self._fresh(q0.dtype), check_aux=False
+        )
 
     def retarget(self, problem, state):
         return new_point(problem, state, self._fresh(state.q.dtype))

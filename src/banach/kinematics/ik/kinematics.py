@@ -68,24 +68,33 @@ def _bounds(where, lower, upper, names=None):
     if lower is None and upper is None:
         return None, None
     if lower is None or upper is None:
-        raise ValueError(f"{where}: lower={lower!r}, upper={upper!r}: give both joint limits or neither")
+        raise ValueError(
+            f"{where}: lower={lower!r}, upper={upper!r}: give both joint limits or neither"
+        )
     lower = jnp.asarray(lower, dtype=jnp.float64)
     upper = jnp.asarray(upper, dtype=jnp.float64)
     if lower.ndim != 1 or lower.shape != upper.shape:
-        raise ValueError(f"{where}: lower has shape {lower.shape}, upper {upper.shape}: must be two 1-D "
-                         "arrays of one entry per joint")
+        raise ValueError(
+            f"{where}: lower has shape {lower.shape}, upper {upper.shape}: must be two 1-D "
+            "arrays of one entry per joint"
+        )
     if is_concrete(lower, upper):
         lo, up = np.asarray(lower), np.asarray(upper)
         bad = np.nonzero(np.isnan(lo) | np.isnan(up) | (lo > up))[0]
         if bad.size:
             i = int(bad[0])
             joint = f"joint {names[i]!r} (index {i})" if names else f"joint {i}"
-            raise ValueError(f"{where}: {joint} has limits lower={show(lo[i])}, upper={show(up[i])}: must be "
-                             "numbers (±inf allowed, not NaN) with lower <= upper")
+            raise ValueError(
+                f"{where}: {joint} has limits lower={show(lo[i])}, upper={show(up[i])}: must be "
+                "numbers (±inf allowed, not NaN) with lower <= upper"
+            )
     else:
-        lower = eqx.error_if(lower, jnp.any(jnp.isnan(lower) | jnp.isnan(upper) | (lower > upper)),
-                             f"{where}: lower, upper: must be joint limits with lower <= upper, not NaN "
-                             "(checked at run time)")
+        lower = eqx.error_if(
+            lower,
+            jnp.any(jnp.isnan(lower) | jnp.isnan(upper) | (lower > upper)),
+            f"{where}: lower, upper: must be joint limits with lower <= upper, not NaN "
+            "(checked at run time)",
+        )
     return lower, upper
 
 
@@ -109,8 +118,10 @@ class Functions(AbstractKinematics):
         if not callable(f):
             raise TypeError(f"Functions: f={f!r}: must be a callable q -> x (the measured pose)")
         if jac is not None and not callable(jac):
-            raise TypeError(f"Functions: jac={jac!r}: must be a callable q -> J (m × n) or None "
-                            "(Jacobian-free solvers only)")
+            raise TypeError(
+                f"Functions: jac={jac!r}: must be a callable q -> J (m × n) or None "
+                "(Jacobian-free solvers only)"
+            )
         self.f = f
         self.jac = jac
         self.lower, self.upper = _bounds("Functions", lower, upper)
@@ -154,8 +165,10 @@ class ChainKinematics(AbstractKinematics):
 
     def __check_init__(self):
         if not isinstance(self.chain, SerialChain):
-            raise TypeError(f"ChainKinematics: chain={type(self.chain).__name__}: must be a "
-                            "banach.kinematics.SerialChain (for other functions use Functions(f, jac))")
+            raise TypeError(
+                f"ChainKinematics: chain={type(self.chain).__name__}: must be a "
+                "banach.kinematics.SerialChain (for other functions use Functions(f, jac))"
+            )
         if not isinstance(self.prefix, bool):
             raise TypeError(f"ChainKinematics: prefix={self.prefix!r}: must be True or False")
 

@@ -30,7 +30,9 @@ def limits_option(where: str):
 
     def convert(value):
         if not isinstance(value, str) or value not in LIMITS:
-            raise ValueError(f"{where}: limits={value!r}: must be one of {', '.join(map(repr, LIMITS))}")
+            raise ValueError(
+                f"{where}: limits={value!r}: must be one of {', '.join(map(repr, LIMITS))}"
+            )
         return value
 
     return convert
@@ -43,13 +45,17 @@ def check_bounds(where: str, limits: str, kinematics, n: int) -> None:
         return
     bounds = kinematics.bounds()
     if bounds is None:
-        raise ValueError(f"{where}: limits={limits!r} needs joint limits from the kinematics: "
-                         f"{type(kinematics).__name__} has none (pass Functions(f, jac, lower=..., upper=...), "
-                         "or use ChainKinematics(chain) with the chain's limits)")
+        raise ValueError(
+            f"{where}: limits={limits!r} needs joint limits from the kinematics: "
+            f"{type(kinematics).__name__} has none (pass Functions(f, jac, lower=..., upper=...), "
+            "or use ChainKinematics(chain) with the chain's limits)"
+        )
     for name, b in zip(("lower", "upper"), bounds):
         if jnp.shape(b) != (n,):
-            raise ValueError(f"{where}: kinematics' {name} bounds have shape {jnp.shape(b)}: must be ({n},) "
-                             "(one per joint)")
+            raise ValueError(
+                f"{where}: kinematics' {name} bounds have shape {jnp.shape(b)}: must be ({n},) "
+                "(one per joint)"
+            )
 
 
 def project(kinematics, q) -> jax.Array:

@@ -25,8 +25,11 @@ def all_finite(*trees) -> jax.Array:
     """Whether every floating-point entry of the trees is finite, as one scalar test:
     Σ 0·x is 0 when every x is finite and NaN as soon as one is ±inf or NaN (one small reduction
     per array leaf; integer leaves are not tested)."""
-    leaves = [x for x in jax.tree_util.tree_leaves(trees)
-              if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.inexact)]
+    leaves = [
+        x
+        for x in jax.tree_util.tree_leaves(trees)
+        if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.inexact)
+    ]
     return jnp.isfinite(sum((jnp.sum(0.0 * x) for x in leaves), jnp.zeros(())))
 
 

@@ -31,8 +31,9 @@ def orientation_error(R_flat, R_target_flat):
     angles, where the acos form bottoms out at ≈ 1e-8 rad, and near π; no acos of a number just
     outside [−1, 1] for slightly non-orthogonal measured entries; finite gradient at θ = 0).
     """
-    return geodesic_angle(jnp.reshape(jnp.asarray(R_target_flat), (3, 3)),
-                          jnp.reshape(jnp.asarray(R_flat), (3, 3)))
+    return geodesic_angle(
+        jnp.reshape(jnp.asarray(R_target_flat), (3, 3)), jnp.reshape(jnp.asarray(R_flat), (3, 3))
+    )
 
 
 def pose_errors(x, x_target):
@@ -60,12 +61,16 @@ class IKProblem(eqx.Module):
 
     def __check_init__(self):
         if not isinstance(self.kinematics, AbstractKinematics):
-            raise TypeError(f"IKProblem: kinematics={type(self.kinematics).__name__}: must be a kinematics object "
-                            "(banach.kinematics.ik.Functions(f, jac), ChainKinematics(chain), or an "
-                            "AbstractKinematics)")
+            raise TypeError(
+                f"IKProblem: kinematics={type(self.kinematics).__name__}: must be a kinematics object "
+                "(banach.kinematics.ik.Functions(f, jac), ChainKinematics(chain), or an "
+                "AbstractKinematics)"
+            )
         if not callable(self.errors):
-            raise TypeError(f"IKProblem: errors={self.errors!r}: must be a callable (x, target) -> "
-                            "(position error, orientation error)")
+            raise TypeError(
+                f"IKProblem: errors={self.errors!r}: must be a callable (x, target) -> "
+                "(position error, orientation error)"
+            )
 
 
 class IKState(eqx.Module):
@@ -95,7 +100,9 @@ def new_point(problem: IKProblem, state: IKState, aux) -> IKState:
     """``state`` at the start of a new trajectory point: the residual to the new target, the
     inner-step maxima reset, the solver data ``aux``."""
     zero = jnp.zeros((), state.q.dtype)
-    return IKState(state.q, state.x, residual_norm(state.x, problem.target), aux, zero, zero, state.diverged)
+    return IKState(
+        state.q, state.x, residual_norm(state.x, problem.target), aux, zero, zero, state.diverged
+    )
 
 
 def moved_state(problem: IKProblem, state: IKState, q, x, aux, *, checked: bool) -> IKState:
@@ -108,8 +115,15 @@ def moved_state(problem: IKProblem, state: IKState, q, x, aux, *, checked: bool)
         ok = all_finite(q, x, aux)
         q, x, aux = tree_where(ok, (q, x, aux), (state.q, state.x, state.aux))
     d = q - state.q  # finite: a non-finite step is never taken
-    return IKState(q, x, residual_norm(x, problem.target), aux, jnp.maximum(state.step_max, jnp.max(jnp.abs(d))),
-                   jnp.maximum(state.step_norm, jnp.sqrt(jnp.sum(d * d))), state.diverged | ~ok)
+    return IKState(
+        q,
+        x,
+        residual_norm(x, problem.target),
+        aux,
+        jnp.maximum(state.step_max, jnp.max(jnp.abs(d))),
+        jnp.maximum(state.step_norm, jnp.sqrt(jnp.sum(d * d))),
+        state.diverged | ~ok,
+    )
 
 
 class IKReport(eqx.Module):
@@ -144,16 +158,24 @@ def check_problem(where, kinematics: AbstractKinematics, q0, x_target, needs_jac
     n = q0.shape[0]
     x_shape = jax.eval_shape(kinematics.pose, q0).shape
     if len(x_shape) != 1:
-        raise ValueError(f"{where}: kinematics.pose(q) has shape {x_shape}: must be a 1-D pose vector")
+        raise ValueError(
+            f"{where}: kinematics.pose(q) has shape {x_shape}: must be a 1-D pose vector"
+        )
     m = x_shape[0]
     if jnp.shape(x_target)[-1:] != (m,):
-        raise ValueError(f"{where}: x_target has shape {jnp.shape(x_target)}: must have {m} entries "
-                         "(the size of kinematics.pose(q))")
+        raise ValueError(
+            f"{where}: x_target has shape {jnp.shape(x_target)}: must have {m} entries "
+            "(the size of kinematics.pose(q))"
+        )
     if needs_jacobian:
         if not kinematics.has_jacobian:
-            raise ValueError(f"{where}: kinematics has no Jacobian (jac=None): this solver needs "
-                             f"jac(q) -> J of shape ({m}, {n})")
+            raise ValueError(
+                f"{where}: kinematics has no Jacobian (jac=None): this solver needs "
+                f"jac(q) -> J of shape ({m}, {n})"
+            )
         j_shape = jax.eval_shape(kinematics.jacobian, q0).shape
         if j_shape != (m, n):
-            raise ValueError(f"{where}: kinematics.jacobian(q) has shape {j_shape}: must be (m, n) = ({m}, {n})")
+            raise ValueError(
+                f"{where}: kinematics.jacobian(q) has shape {j_shape}: must be (m, n) = ({m}, {n})"
+            )
     return n, m

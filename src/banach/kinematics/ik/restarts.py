@@ -46,16 +46,20 @@ def _box(where, kinematics):
     """The finite joint box (lower, upper) of ``kinematics``, as NumPy arrays, or ``ValueError``."""
     bounds = kinematics.bounds()
     if bounds is None:
-        raise ValueError(f"{where}: {type(kinematics).__name__} has no joint limits to draw starts from "
-                         "(use ChainKinematics(chain) or Functions(f, jac, lower=..., upper=...))")
+        raise ValueError(
+            f"{where}: {type(kinematics).__name__} has no joint limits to draw starts from "
+            "(use ChainKinematics(chain) or Functions(f, jac, lower=..., upper=...))"
+        )
     lo, up = (np.asarray(b, dtype=np.float64) for b in bounds)
     bad = np.nonzero(~(np.isfinite(lo) & np.isfinite(up)))[0]
     if bad.size:
         i = int(bad[0])
         names = kinematics.chain.joint_names if isinstance(kinematics, ChainKinematics) else None
         joint = f"joint {names[i]!r} (index {i})" if names else f"joint {i}"
-        raise ValueError(f"{where}: {joint} has limits lower={show(lo[i])}, upper={show(up[i])}: random starts need "
-                         "finite limits on every joint")
+        raise ValueError(
+            f"{where}: {joint} has limits lower={show(lo[i])}, upper={show(up[i])}: random starts need "
+            "finite limits on every joint"
+        )
     return lo, up
 
 
@@ -66,8 +70,10 @@ def _key(where, key):
             raise ValueError(f"{where}: key has shape {key.shape}: must be one key (shape ())")
         return key
     if key.dtype != jnp.uint32 or key.shape != (2,):
-        raise ValueError(f"{where}: key has dtype {key.dtype} and shape {key.shape}: must be a jax.random key "
-                         "(jax.random.key(seed) or jax.random.PRNGKey(seed))")
+        raise ValueError(
+            f"{where}: key has dtype {key.dtype} and shape {key.shape}: must be a jax.random key "
+            "(jax.random.key(seed) or jax.random.PRNGKey(seed))"
+        )
     return key
 
 
@@ -93,15 +99,19 @@ def random_starts(kinematics, key, n_starts, q0=None):
     if q0 is not None:
         q0 = jnp.asarray(q0, dtype=jnp.float64)
         if q0.shape != lo.shape:
-            raise ValueError(f"{where}: q0 has shape {q0.shape}: must be ({lo.size},) (one value per joint)")
+            raise ValueError(
+                f"{where}: q0 has shape {q0.shape}: must be ({lo.size},) (one value per joint)"
+            )
         starts = starts.at[0].set(q0)
     return starts
 
 
 def _check_solver(where, solver):
     if not isinstance(solver, AbstractIKSolver):
-        raise TypeError(f"{where}: solver=<{type(solver).__name__}>: must be an IK solver "
-                        "(banach.kinematics.ik.LevenbergMarquardt(limits='clip'), ...)")
+        raise TypeError(
+            f"{where}: solver=<{type(solver).__name__}>: must be an IK solver "
+            "(banach.kinematics.ik.LevenbergMarquardt(limits='clip'), ...)"
+        )
 
 
 def _success(kinematics, report):
@@ -128,9 +138,9 @@ _OVER_STARTS = batched(_solve_one, in_axes=(0, None, None, None, None, None))
 _OVER_TARGETS = batched(_solve_one, in_axes=(0, 0, None, None, None, None))
 
 
-
-
-def solve_with_restarts(solver, kinematics, x_target, key, n_restarts, n_iter, *, q0=None, errors=None):
+def solve_with_restarts(
+    solver, kinematics, x_target, key, n_restarts, n_iter, *, q0=None, errors=None
+):
     """Solve one pose from ``n_restarts`` starts (:func:`random_starts`), all in one batched call
     (:func:`banach.batch.batched` over the starts), and keep the first that converged within the
     joint limits (module docstring).
@@ -145,7 +155,9 @@ def solve_with_restarts(solver, kinematics, x_target, key, n_restarts, n_iter, *
     where = "solve_with_restarts"
     _check_solver(where, solver)
     _check_kinematics(where, kinematics)
-    starts = random_starts(kinematics, _key(where, key), _count(where, "n_restarts", n_restarts), q0)
+    starts = random_starts(
+        kinematics, _key(where, key), _count(where, "n_restarts", n_restarts), q0
+    )
     n_iter = as_count(where, "n_iter", n_iter)
     x_target = jnp.asarray(x_target, dtype=jnp.float64)
     reports = _OVER_STARTS(starts, x_target, solver, kinematics, n_iter, errors)
@@ -170,7 +182,9 @@ def _item_starts(keys, ks, lo, up):
     return jax.vmap(lambda key, k: _start(key, k, lo, up))(keys, ks)
 
 
-def solve_batch_with_restarts(solver, kinematics, x_targets, key, n_restarts, n_iter, *, q0=None, errors=None):
+def solve_batch_with_restarts(
+    solver, kinematics, x_targets, key, n_restarts, n_iter, *, q0=None, errors=None
+):
     """Solve many poses ``x_targets`` (B, m) with restarts, each target restarted only while it
     is unsolved.
 
@@ -193,11 +207,15 @@ def solve_batch_with_restarts(solver, kinematics, x_targets, key, n_restarts, n_
     n_iter = as_count(where, "n_iter", n_iter)
     x_targets = jnp.asarray(x_targets, dtype=jnp.float64)
     if x_targets.ndim != 2 or x_targets.shape[0] < 1:
-        raise ValueError(f"{where}: x_targets has shape {x_targets.shape}: must have shape (B, m), B >= 1")
+        raise ValueError(
+            f"{where}: x_targets has shape {x_targets.shape}: must have shape (B, m), B >= 1"
+        )
     if q0 is not None:
         q0 = jnp.asarray(q0, dtype=jnp.float64)
         if q0.shape != lo.shape:
-            raise ValueError(f"{where}: q0 has shape {q0.shape}: must be ({lo.size},) (one value per joint)")
+            raise ValueError(
+                f"{where}: q0 has shape {q0.shape}: must be ({lo.size},) (one value per joint)"
+            )
     B = x_targets.shape[0]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
     lo_j, up_j = jnp.asarray(lo), jnp.asarray(up)
@@ -212,7 +230,9 @@ def solve_batch_with_restarts(solver, kinematics, x_targets, key, n_restarts, n_
     while not done.all():
         todo = np.nonzero(~done)[0]
         per = max(1, MIN_ROUND // todo.size)
-        ks = next_k[todo, None] + np.arange(per)[None]  # (targets, per): each target's starts, in order
+        ks = (
+            next_k[todo, None] + np.arange(per)[None]
+        )  # (targets, per): each target's starts, in order
         valid = ks < n_restarts
         # the items column by column: column c holds start next_k + c of the targets that have one
         item_t = np.broadcast_to(todo[:, None], ks.shape).T[valid.T]
@@ -220,13 +240,26 @@ def solve_batch_with_restarts(solver, kinematics, x_targets, key, n_restarts, n_
         cols = np.repeat(np.arange(per), valid.sum(axis=0))
         size = item_t.size
         pad = _bucket(size) - size
-        starts = _item_starts(keys[np.concatenate([item_t, np.full(pad, item_t[0])])],
-                              jnp.asarray(np.concatenate([item_k, np.full(pad, item_k[0])])), lo_j, up_j)
+        starts = _item_starts(
+            keys[np.concatenate([item_t, np.full(pad, item_t[0])])],
+            jnp.asarray(np.concatenate([item_k, np.full(pad, item_k[0])])),
+            lo_j,
+            up_j,
+        )
         if q0 is not None:
-            starts = jnp.where(jnp.asarray(np.concatenate([item_k, np.full(pad, item_k[0])]) == 0)[:, None],
-                               q0[None], starts)
-        rep = _OVER_TARGETS(starts, x_targets[np.concatenate([item_t, np.full(pad, item_t[0])])], solver,
-                            kinematics, n_iter, errors)
+            starts = jnp.where(
+                jnp.asarray(np.concatenate([item_k, np.full(pad, item_k[0])]) == 0)[:, None],
+                q0[None],
+                starts,
+            )
+        rep = _OVER_TARGETS(
+            starts,
+            x_targets[np.concatenate([item_t, np.full(pad, item_t[0])])],
+            solver,
+            kinematics,
+            n_iter,
+            errors,
+        )
         rep = jax.tree.map(lambda a: np.asarray(a)[:size], rep)
         if chosen is None:
             chosen = jax.tree.map(lambda a: np.zeros((B,) + a.shape[1:], a.dtype), rep)
@@ -239,8 +272,11 @@ def solve_batch_with_restarts(solver, kinematics, x_targets, key, n_restarts, n_
         for c in range(per):
             j = np.nonzero(cols == c)[0]
             t = item_t[j]
-            better = ~solved[t] & (ok[j] | (inside[j] & ~best_inside[t])
-                                   | ((inside[j] == best_inside[t]) & (res[j] < best_res[t])))
+            better = ~solved[t] & (
+                ok[j]
+                | (inside[j] & ~best_inside[t])
+                | ((inside[j] == best_inside[t]) & (res[j] < best_res[t]))
+            )
             j, t = j[better], t[better]
             for dst, src in zip(jax.tree.leaves(chosen), jax.tree.leaves(rep)):
                 dst[t] = src[j]
@@ -250,4 +286,8 @@ def solve_batch_with_restarts(solver, kinematics, x_targets, key, n_restarts, n_
         done = solved | (next_k >= n_restarts)
     restarts = np.where(solved, index + 1, n_restarts)
     report = jax.tree.map(jnp.asarray, chosen)
-    return report.q, report, RestartInfo(jnp.asarray(solved), jnp.asarray(index), jnp.asarray(restarts))
+    return (
+        report.q,
+        report,
+        RestartInfo(jnp.asarray(solved), jnp.asarray(index), jnp.asarray(restarts)),
+    )
