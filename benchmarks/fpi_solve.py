@@ -340,8 +340,10 @@ def solver_rows(
         rep, ref = reps[key], reps[f"ref_{key}"]
         ok = ref_ok(key)
         note = (
-            f"{labels[key]} {case.n_iter} it.: norm(gradPhi) {rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g} "
-            f"(residual {rep['constraint_residual']:.2g}); ReferenceNLP {ref['iterations']} Newton it. "
+            f"{labels[key]} {case.n_iter} it.: norm(gradPhi) {rep['grad_norm_first']:.3g} -> "
+            f"{rep['grad_norm']:.3g} "
+            f"(residual {rep['constraint_residual']:.2g}); ReferenceNLP {ref['iterations']} "
+            "Newton it. "
             f"(from {ref['grad_norm_first']:.3g}, feasible start, adjoint multipliers)"
         )
         if ref["iterations"] == 0:
@@ -378,7 +380,8 @@ def solver_rows(
                     "ms",
                     "SLSQP, same jitted derivatives",
                     None,
-                    note=f"SLSQP did not reach norm(gradPhi) <= {targets[key]:.3g} in {len(sl_hist)} iterations "
+                    note=f"SLSQP did not reach norm(gradPhi) <= {targets[key]:.3g} in "
+                    f"{len(sl_hist)} iterations "
                     f"(lowest {min(sl_hist, default=float('nan')):.3g}; {sl_res.message})",
                     extra=common | {"banach_ms": ms(t[key]), "slsqp_history": sl_hist},
                 )
@@ -391,7 +394,8 @@ def solver_rows(
                     "ms",
                     f"scipy {scipy.__version__} SLSQP, same jitted derivatives, {k} it.",
                     t[f"slsqp_{key}"] / t[key],
-                    note=f"SLSQP's iterate {k} is the first with norm(gradPhi) {sl_hist[k - 1]:.3g} <= "
+                    note=f"SLSQP's iterate {k} is the first with norm(gradPhi) "
+                    f"{sl_hist[k - 1]:.3g} <= "
                     f"{targets[key]:.3g} (adjoint multipliers, residual included)",
                     extra=common
                     | {
@@ -412,8 +416,10 @@ def solver_rows(
             note = f"{labels[key]} reached {TOL:g} in {rep['iterations']} iterations"
         else:
             note = (
-                f"{labels[key]}: not reached in {budget} iterations ({rep['status']}; norm(gradPhi) "
-                f"{rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g}); value = time of the {rep['iterations']} iterations"
+                f"{labels[key]}: not reached in {budget} iterations ({rep['status']}; "
+                "norm(gradPhi) "
+                f"{rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g}); value = time of the "
+                f"{rep['iterations']} iterations"
             )
         note += f"; ReferenceNLP: {ref['iterations']} Newton it., {ref['status']}, norm(gradPhi) {ref['grad_norm']:.2g}"
         ratio = t["ref_tol"] / t[f"{key}_tol"] if reached and ref_reached else None
@@ -538,13 +544,15 @@ def batch_rows(case: Case, repeat: int, batch: int = BATCH, lax_map: bool = True
     nd = common["diverged"]
     notes = [
         (
-            f"{batch} horizons x {case.n_iter} it., {ms(t['vmap']) * 1e3 / batch:.3g} us per horizon batched, "
+            f"{batch} horizons x {case.n_iter} it., {ms(t['vmap']) * 1e3 / batch:.3g} us per "
+            "horizon batched, "
             f"{ms(t['sequential']) * 1e3 / batch:.3g} us sequential"
         )
     ]
     if nd:
         notes.append(
-            f"{nd} of {batch} horizons diverged (caught, status diverged; their remaining iterations "
+            f"{nd} of {batch} horizons diverged (caught, status diverged; their remaining "
+            "iterations "
             "are skipped when sequential, masked when batched)"
         )
     if not ok:
@@ -701,7 +709,8 @@ def anderson_rows(
             )
             tp, ta = times["plain"]["median_s"], times["anderson"]["median_s"]
             note = (
-                f"to norm(gradPhi) <= {target:.3g}: plain {rp['iterations']} it. ({rp['status']}), Anderson m = "
+                f"to norm(gradPhi) <= {target:.3g}: plain {rp['iterations']} it. "
+                f"({rp['status']}), Anderson m = "
                 f"{ANDERSON_MEMORY} {ra['iterations']} it. ({ra['status']})"
             )
             both = all(reached.values())

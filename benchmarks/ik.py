@@ -361,7 +361,8 @@ def restarts(repeat):
     if rtb_runs is None:
         ref_us, ref = (
             RTB_RESTARTS_US,
-            f"rtb C++ ik_LM with restarts ({RTB_RESTARTS_US:g} us/pose, 100 %: issue 14, not measured here)",
+            f"rtb C++ ik_LM with restarts ({RTB_RESTARTS_US:g} us/pose, 100 %: issue 14, not "
+            "measured here)",
         )
         rtb_text = "roboticstoolbox not importable: reference not measured here"
     else:
@@ -382,11 +383,14 @@ def restarts(repeat):
             target=">= 0.99 within limits, faster per pose than rtb with restarts",
             target_met=bool(ok.mean() >= 0.99 and us < ref_us),
             note=(
-                f"success within limits (pos <= 1e-6 m, ori <= 1e-6 rad, every joint in its limits) {ok.mean():.3f} "
-                f"of {BATCH} random poses (pose alone {pose_ok.mean():.3f}); LM limits='clip', tol {RESTART_TOL:g}, "
-                f"<= {RESTART_ITER} it per start, <= {RESTARTS} starts (ready pose first), mean starts "
-                f"{float(np.mean(info.restarts)):.2f}, max {int(np.max(info.restarts))}; cpu {cpu / BATCH * 1e6:.3g} us/pose; "
-                + rtb_text
+                "success within limits (pos <= 1e-6 m, ori <= 1e-6 rad, every joint in its "
+                f"limits) {ok.mean():.3f} "
+                f"of {BATCH} random poses (pose alone {pose_ok.mean():.3f}); LM limits='clip', "
+                f"tol {RESTART_TOL:g}, "
+                f"<= {RESTART_ITER} it per start, <= {RESTARTS} starts (ready pose first), mean "
+                "starts "
+                f"{float(np.mean(info.restarts)):.2f}, max {int(np.max(info.restarts))}; cpu "
+                f"{cpu / BATCH * 1e6:.3g} us/pose; " + rtb_text
             ),
             extra={
                 "success_rate": float(ok.mean()),
@@ -458,7 +462,8 @@ def anderson(repeat):
         out[key]["us_per_waypoint"] = times[key]["median_s"] / WAYPOINTS * 1e6
     a, p, lm = out["fpt-jt+anderson"], out["fpt-jt"], out["lm"]
     text = "; ".join(
-        f"{k}: {v['us_per_waypoint']:.3g} us, {v['mean_iterations']:.1f} it (max {v['max_iterations']}), "
+        f"{k}: {v['us_per_waypoint']:.3g} us, {v['mean_iterations']:.1f} it (max "
+        f"{v['max_iterations']}), "
         f"max {v['max_pos_err_m']:.1e} m"
         for k, v in out.items()
     )
@@ -470,7 +475,8 @@ def anderson(repeat):
             "plain FPT-Jt, same driver and tolerance",
             p["us_per_waypoint"] / a["us_per_waypoint"],
             note=(
-                f"every waypoint to residual <= {ANDERSON_TOL:g} from the previous one, budget {ANDERSON_BUDGET}; "
+                f"every waypoint to residual <= {ANDERSON_TOL:g} from the previous one, budget "
+                f"{ANDERSON_BUDGET}; "
                 f"Anderson m = {ANDERSON_MEMORY}; A = {A:.4g}; " + text
             ),
             extra={"runs": out, "A": A, "lm_ratio": a["us_per_waypoint"] / lm["us_per_waypoint"]},

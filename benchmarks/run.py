@@ -192,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(table(results))
         print(
-            "ratio = reference time / banach time, same process, medians; >1 means banach is faster."
+            "ratio = reference time / banach time, same process, medians; >1 means banach is "
+            "faster."
         )
     return 1 if failed else 0

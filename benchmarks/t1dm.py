@@ -465,8 +465,10 @@ def cohort_rows(
             )
         if n == 1000:
             notes.append(
-                f"N = 1000 in {tb:.1f} s at this t_end, ~{tb * scale_full:.0f} s estimated for 2000 min "
-                f"({'under' if tb * scale_full < COHORT_LIMIT_S else 'NOT under'} {COHORT_LIMIT_S:g} s)"
+                f"N = 1000 in {tb:.1f} s at this t_end, ~{tb * scale_full:.0f} s estimated for "
+                "2000 min "
+                f"({'under' if tb * scale_full < COHORT_LIMIT_S else 'NOT under'} "
+                f"{COHORT_LIMIT_S:g} s)"
             )
         rows.append(
             Result(

@@ -94,9 +94,12 @@ def test_batch_rows_sharded():
     """With two CPU devices (a fresh interpreter), the ``/sharded`` row: the batch split over
     them gives the sequential solves' results (``accuracy_ok``; an odd batch, padded)."""
     code = (
-        f"import sys; sys.path.insert(0, {str(ROOT)!r}); import banach.batch as b; b.use_cpu_cores(2); "
-        "import benchmarks.fpi_solve as F; rows = F.batch_rows(F.build_case('vdp-G10'), 1, batch=5, lax_map=False); "
-        "print([(r.name, r.extra['accuracy_ok'], r.extra.get('devices'), r.ratio > 0) for r in rows])"
+        f"import sys; sys.path.insert(0, {str(ROOT)!r}); import banach.batch as b; "
+        "b.use_cpu_cores(2); "
+        "import benchmarks.fpi_solve as F; rows = F.batch_rows(F.build_case('vdp-G10'), 1, "
+        "batch=5, lax_map=False); "
+        "print([(r.name, r.extra['accuracy_ok'], r.extra.get('devices'), r.ratio > 0) for r in "
+        "rows])"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr

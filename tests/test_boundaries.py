@@ -225,7 +225,8 @@ def test_nominal_derivatives_arguments():
         nominal_derivatives(x, DT, 2)
     with pytest.raises(
         ValueError,
-        match=r"x_nom has shape \(2, 1\): must have shape \(T \+ order, n\) = \(T \+ 2, n\) with T >= 1",
+        match=r"x_nom has shape \(2, 1\): must have shape \(T \+ order, n\) = \(T \+ 2, n\) with "
+        r"T >= 1",
     ):
         nominal_derivatives(x[:2, None], DT, 2)
     with pytest.raises(
@@ -365,7 +366,8 @@ def test_simulate_tracking_initial_state():
         simulate_tracking(c, VDP_EXACT, jnp.array([NAN, 0.0]), nom, DT)
     with pytest.raises(
         ValueError,
-        match=r"simulate_tracking: x0 has shape \(1,\): must have shape \(2,\).*VanDerPol declares order=2",
+        match=r"simulate_tracking: x0 has shape \(1,\): must have shape \(2,\).*VanDerPol "
+        r"declares order=2",
     ):
         simulate_tracking(c, VDP_EXACT, jnp.zeros(1), nom, DT)
     run = jax.jit(lambda x0, dt: simulate_tracking(c, VDP_EXACT, x0, nom, dt)[0])
@@ -415,7 +417,8 @@ def test_adaptive_controller_arguments():
         AdaptiveController(VDP_APPROX, law, 1.0)
     with pytest.raises(
         ValueError,
-        match=r"AdaptiveController: u_limits=\(5.0, -5.0\): must be \(u_min, u_max\) with u_min <= u_max",
+        match=r"AdaptiveController: u_limits=\(5.0, -5.0\): must be \(u_min, u_max\) with u_min "
+        r"<= u_max",
     ):
         AdaptiveController(VDP_APPROX, law, u_limits=(5.0, -5.0))
     with pytest.raises(ValueError, match=r"u_limits=\(nan, 5.0\)"):

@@ -862,7 +862,8 @@ def test_list_and_help_do_not_import_jax(tmp_path):
         "import sys\nfrom banach.cli import main\n"
         "codes = [main(['list']), main(['list', '--names']), main(['run', 'lti-rhc', '--help']),"
         " main(['run', 't1dm-rhc', '-h'])]\n"
-        "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'numpy')"
+        "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', "
+        "'numpy')"
         " or m.startswith('banach.experiments.') and m != 'banach.experiments._catalog'"
         " and m != 'banach.experiments.base'))\n"
     )

@@ -666,7 +666,8 @@ def test_cohort_options_set_the_parameters(monkeypatch, tmp_path):
         ("float64 at import", "float64-at-import"),
         ("Horizon lengths: G = N + 2", "horizon-lengths-g--n--2"),
         (
-            'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+            "The initial iterate of a horizon: the controls given, positions shot, λ = 0 "
+            '(`init="shoot"`)',
             "the-initial-iterate-of-a-horizon-the-controls-given-positions-shot-λ--0-initshoot",
         ),
         ("§3.7: tamed tracking term only", "37-tamed-tracking-term-only"),

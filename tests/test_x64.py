@@ -16,7 +16,8 @@ def test_import_enables_x64_in_a_fresh_process():
         "import jax, jax.numpy as jnp\n"
         "before = bool(jax.config.jax_enable_x64)\n"
         "import banach\n"
-        "print(before, bool(jax.config.jax_enable_x64), jnp.zeros(2).dtype, jnp.asarray(1.5).dtype)\n"
+        "print(before, bool(jax.config.jax_enable_x64), jnp.zeros(2).dtype, "
+        "jnp.asarray(1.5).dtype)\n"
     )
     proc = subprocess.run(
         [sys.executable, "-c", code],

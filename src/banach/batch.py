@@ -289,7 +289,8 @@ def batched(
             here = f" ({c} items per call for this batch)" if c != chunk else ""
             raise ValueError(
                 f"batched: chunk={chunk}{here} exceeds {limit}, the largest chunk for which jaxlib "
-                f"{jaxlib.__version__} runs every LAPACK call of {getattr(fn, '__name__', 'fn')} inline; "
+                f"{jaxlib.__version__} runs every LAPACK call of {getattr(fn, '__name__', 'fn')} "
+                "inline; "
                 f"a split call can deadlock XLA:CPU (banach.batch); use chunk <= {limit} or None"
             )
         return c

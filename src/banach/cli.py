@@ -843,7 +843,8 @@ def _report_tally(out: str, experiments: dict[str, Experiment]) -> str:
     entries = collect(out, experiments)
     counts = count_claims(entries)
     return (
-        f"{counts['total']} claims — {tally([c for e in entries if e.summary for c in e.summary['claims']])}"
+        f"{counts['total']} claims — "
+        f"{tally([c for e in entries if e.summary for c in e.summary['claims']])}"
         + (f"; {counts['missing']} experiment(s) without results" if counts["missing"] else "")
     )
 

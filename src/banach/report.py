@@ -314,7 +314,8 @@ def _figure(entry: Entry, fig: dict) -> str:
     except OSError:
         return (
             f'<figure><p class="missing" data-missing-file="{_e(file)}">figure {_e(file)} '
-            f"is listed in {SUMMARY} but missing from {_e(entry.directory.name)}/</p>{caption}</figure>"
+            f"is listed in {SUMMARY} but missing from "
+            f"{_e(entry.directory.name)}/</p>{caption}</figure>"
         )
     mime = (
         "image/png"
@@ -388,7 +389,8 @@ def _dt_check(block: dict) -> str:
         flag = '<span class="flag">flagged</span>' if key in flagged else "within"
         rows.append(
             f'<tr data-dt-metric="{_e(key)}"><td><code>{_e(key)}</code></td><td>{_e(v.get("run", "—"))}</td>'
-            f'<td class="n">{_e(_num(v.get("dt")))}</td><td class="n">{_e(_num(v.get("dt_half")))}</td>'
+            f'<td class="n">{_e(_num(v.get("dt")))}</td><td '
+            f'class="n">{_e(_num(v.get("dt_half")))}</td>'
             f'<td class="n">{_e("—" if rel is None else f"{100 * rel:.3g} %")}</td><td>{flag}'
             + (f'<br><span class="muted">{_e(notes[key])}</span>' if key in notes else "")
             + "</td></tr>"
@@ -405,7 +407,8 @@ def _dt_check(block: dict) -> str:
         f"relative change (largest over the runs that have it).</p>"
         + (f'<p class="muted">Parameters changed: {_e(what)}</p>' if what else "")
         + (
-            f'<p class="muted" data-dt-left-out>Left out of the comparison (diverged): {_e(gone)}</p>'
+            '<p class="muted" data-dt-left-out>Left out of the comparison (diverged): '
+            f"{_e(gone)}</p>"
             if gone
             else ""
         )
@@ -427,7 +430,8 @@ def _cohort(block: dict) -> str:
             + "</tr>"
         )
     return (
-        f"<h3>Cohort</h3><p>{_e(block.get('n'))} virtual patients, seed {_e(block.get('seed'))}.</p>"
+        f"<h3>Cohort</h3><p>{_e(block.get('n'))} virtual patients, seed "
+        f"{_e(block.get('seed'))}.</p>"
         "<table><tr><th>metric</th><th>median</th><th>p5</th><th>p95</th><th>worst</th></tr>"
         + "".join(rows)
         + "</table>"
@@ -445,16 +449,16 @@ def _runs(summary: dict) -> str:
             f"<tr><td>{_e(name)}</td><td>{status}</td><td>{_e(r.get('file') or '—')}</td></tr>"
         )
     return (
-        "<details><summary>Runs</summary><table><tr><th>run</th><th>status</th><th>data file</th></tr>"
-        + "".join(rows)
-        + "</table></details>"
+        "<details><summary>Runs</summary><table><tr><th>run</th><th>status</th><th>data "
+        "file</th></tr>" + "".join(rows) + "</table></details>"
     )
 
 
 def _parameters(summary: dict) -> str:
     units = summary.get("parameter_units") or {}
     rows = "".join(
-        f'<tr><td><code>{_e(k)}</code></td><td class="n">{_value(v)}</td><td>{_e(units.get(k, ""))}</td></tr>'
+        f"<tr><td><code>{_e(k)}</code></td><td "
+        f'class="n">{_value(v)}</td><td>{_e(units.get(k, ""))}</td></tr>'
         for k, v in (summary.get("parameters") or {}).items()
     )
     return (
@@ -493,7 +497,8 @@ def _decisions(
         anchor = headings.get(h)
         if href is not None and anchor is not None:
             items.append(
-                f'<li><a href="{_e(href)}#{_e(anchor)}" data-decision="{_e(anchor)}">{_e(h)}</a></li>'
+                f'<li><a href="{_e(href)}#{_e(anchor)}" '
+                f'data-decision="{_e(anchor)}">{_e(h)}</a></li>'
             )
         else:
             items.append(
@@ -512,7 +517,8 @@ def _section(
     what = f"<p>{_e(exp.summary)}</p>" if exp is not None else ""
     if s is None:
         return (
-            f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}" data-missing="true">'
+            f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}" '
+            'data-missing="true">'
             f'{title}{what}<p class="missing">{_e(entry.problem)}</p></section>'
         )
     figs = ", ".join(s.get("thesis_figures") or []) or "—"
@@ -551,7 +557,8 @@ def _overview(entries: list[Entry]) -> str:
         link = f'<a href="#{_slug(e.name)}">{_e(e.name)}</a>'
         if e.summary is None:
             rows.append(
-                f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td colspan="7" class="missing">{_e(e.problem)}</td></tr>'
+                f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td colspan="7" '
+                f'class="missing">{_e(e.problem)}</td></tr>'
             )
             continue
         c = count_claims([e])
@@ -574,13 +581,15 @@ def _overview(entries: list[Entry]) -> str:
         )
     t = count_claims(entries)
     rows.append(
-        f'<tr data-overview-total="true"><th colspan="2">all experiments</th><th class="n holds">{t["holds"]}</th>'
+        '<tr data-overview-total="true"><th colspan="2">all experiments</th><th class="n '
+        f'holds">{t["holds"]}</th>'
         f'<th class="n fails">{t["fails"]}</th><th class="n unknown">{t["unknown"]}</th>'
         f'<th class="n">{t["total"]}</th><th>{_e(_all_tally(entries))}</th><th></th><th></th></tr>'
     )
     return (
         '<table class="overview"><tr><th>experiment</th><th>thesis</th><th>reproduce / hold</th>'
-        "<th>do not</th><th>could not be evaluated</th><th>claims</th><th>by kind</th><th>runs diverged</th>"
+        "<th>do not</th><th>could not be evaluated</th><th>claims</th><th>by kind</th><th>runs "
+        "diverged</th>"
         "<th>Δt/2 check</th></tr>" + "".join(rows) + "</table>"
     )
 
@@ -624,8 +633,10 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
             "<h1>banach — reproduction of the thesis experiments</h1>",
             (
                 f'<p class="muted">banach {_e(", ".join(versions) or "?")}; runs started '
-                f"{_e(started[0] if started else '?')} … {_e(started[-1] if started else '?')} (UTC). "
-                "Each claim is computed by the experiment's own code; “holds” is never typed in.</p>"
+                f"{_e(started[0] if started else '?')} … {_e(started[-1] if started else '?')} "
+                "(UTC). "
+                "Each claim is computed by the experiment's own code; “holds” is never typed "
+                "in.</p>"
             ),
             f"<p><b>{t['total']} claims</b> — {_e(_all_tally(entries))}"
             + (
@@ -633,8 +644,10 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
                 if t["missing"]
                 else ""
             )
-            + '. <span class="muted">thesis: statements of the thesis; measured: runs in the thesis\'s setting '
-            "whose outcome the thesis reports; checks: properties of this implementation.</span></p>",
+            + '. <span class="muted">thesis: statements of the thesis; measured: runs in the '
+            "thesis's setting "
+            "whose outcome the thesis reports; checks: properties of this "
+            "implementation.</span></p>",
             _overview(entries),
             "<details open><summary>Every claim</summary>",
             all_claims or "<p>no claims</p>",

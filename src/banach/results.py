@@ -273,7 +273,8 @@ def check_output_dir(
                 if any(out.iterdir()):
                     raise BadInput(
                         f"output directory {shown}: exists and is not a banach output directory "
-                        f"(no readable {SUMMARY}); choose another --out or pass --force to replace it"
+                        f"(no readable {SUMMARY}); choose another --out or pass --force to "
+                        "replace it"
                     )
             else:
                 old_exp = summary.get("experiment")

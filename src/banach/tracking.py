@@ -60,8 +60,10 @@ class TrackingLaw(eqx.Module):
         n = nominal.shape[-1]
         if nominal.ndim != 2 or nominal.shape[0] != r + 1 or jnp.shape(x) != (r * n,):
             raise ValueError(
-                f"TrackingLaw.desired: nominal has shape {nominal.shape} and x shape {jnp.shape(x)}: "
-                f"an order-{r} law needs nominal of shape ({r + 1}, n_dof) and x of shape ({r} * n_dof,)"
+                f"TrackingLaw.desired: nominal has shape {nominal.shape} and x shape "
+                f"{jnp.shape(x)}: "
+                f"an order-{r} law needs nominal of shape ({r + 1}, n_dof) and x of shape ({r} * "
+                "n_dof,)"
             )
         errors = nominal[:r] - x.reshape(r, n)  # e, ė, …, e^(r-1)
         if self.integral:

@@ -79,7 +79,8 @@ def differences(measured: dict, golden: dict) -> list[str]:
     for exp in sorted(set(golden) | set(measured)):
         if exp not in measured or exp not in golden:
             out.append(
-                f"{exp}: {'missing from the run' if exp not in measured else 'not in the golden file'}"
+                f"{exp}: "
+                f"{'missing from the run' if exp not in measured else 'not in the golden file'}"
             )
             continue
         m, g = measured[exp], golden[exp]
@@ -106,11 +107,13 @@ def differences(measured: dict, golden: dict) -> list[str]:
             for k in sorted(set(gr["metrics"]) | set(mr["metrics"])):
                 if k not in mr["metrics"] or k not in gr["metrics"]:
                     out.append(
-                        f"{exp} run {run} metric {k}: {'missing' if k not in mr['metrics'] else 'new'}"
+                        f"{exp} run {run} metric {k}: "
+                        f"{'missing' if k not in mr['metrics'] else 'new'}"
                     )
                 elif not _close(mr["metrics"][k], gr["metrics"][k]):
                     out.append(
-                        f"{exp} run {run} metric {k}: {mr['metrics'][k]!r} (golden {gr['metrics'][k]!r})"
+                        f"{exp} run {run} metric {k}: {mr['metrics'][k]!r} (golden "
+                        f"{gr['metrics'][k]!r})"
                     )
     return out
 

@@ -82,7 +82,8 @@ class AdaptiveController(eqx.Module):
         if self.law.order != self.model.order:
             raise ValueError(
                 f"{where}: law.order={self.law.order}: must equal model.order={self.model.order} "
-                f"(the law prescribes the model's highest derivative; {type(self.model)._declared()})"
+                "(the law prescribes the model's highest derivative; "
+                f"{type(self.model)._declared()})"
             )
         if self.deformation is not None and not callable(self.deformation):
             raise TypeError(
@@ -146,7 +147,8 @@ def nominal_derivatives(x_nom, dt, order):
     x_nom = jnp.asarray(x_nom, dtype=jnp.float64)
     if x_nom.ndim != 2 or x_nom.shape[0] <= order:
         raise ValueError(
-            f"{where}: x_nom has shape {x_nom.shape}: must have shape (T + order, n) = (T + {order}, n) "
+            f"{where}: x_nom has shape {x_nom.shape}: must have shape (T + order, n) = (T + "
+            f"{order}, n) "
             f"with T >= 1 (one row per time step; x_nom[:, None] for one coordinate)"
         )
     x_nom = check(where, "x_nom", x_nom, None, "finite (no NaN or inf entries)")

@@ -155,7 +155,8 @@ def nominal_controls(problem: HorizonProblem, ctx: HorizonContext):
     """
     if problem.control_block != 1:
         raise ValueError(
-            f"nominal_controls: control_block={problem.control_block}: needs one control per step (1)"
+            f"nominal_controls: control_block={problem.control_block}: needs one control per step "
+            "(1)"
         )
     k, N = problem.order, problem.horizon
     y = jnp.asarray(ctx.y_nom, dtype=jnp.float64).reshape(N + k, problem.n)

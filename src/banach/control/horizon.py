@@ -118,7 +118,8 @@ class HorizonProblem(eqx.Module):
                 check("HorizonProblem", name, getattr(self, name), ok, allowed)
         if self.control_block < 1 or self.horizon % self.control_block:
             raise ValueError(
-                f"control_block={self.control_block}: must be >= 1 and divide horizon={self.horizon}"
+                f"control_block={self.control_block}: must be >= 1 and divide "
+                f"horizon={self.horizon}"
             )
         if self.constraint_form not in ("position", "derivative"):
             raise ValueError(

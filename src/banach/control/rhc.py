@@ -293,8 +293,10 @@ class RecedingHorizon(eqx.Module):
         x0 = jnp.asarray(x0, dtype=jnp.float64)
         if x0.shape != (P.order * P.n,):
             raise ValueError(
-                f"RecedingHorizon.run: x0 has shape {x0.shape}: must have shape ({P.order * P.n},), "
-                f"the state [q, q', ...] of the order-{P.order} plant with {P.n} degree(s) of freedom"
+                f"RecedingHorizon.run: x0 has shape {x0.shape}: must have shape "
+                f"({P.order * P.n},), "
+                f"the state [q, q', ...] of the order-{P.order} plant with {P.n} degree(s) of "
+                "freedom"
             )
         x0 = check("RecedingHorizon.run", "x0", x0, allowed="finite (no NaN or inf entries)")
         size = min(n_horizons, chunk or max(1, n_horizons // 20))

@@ -309,7 +309,8 @@ def run_dataset(r: RHCResult, cmp: dict | None, valid_h: np.ndarray, problem) ->
                 cmp["jtj_eig_min"],
                 {
                     "units": "1",
-                    "long_name": "smallest eigenvalue of J^T J (J = Hessian of Phi) at the FPI point",
+                    "long_name": "smallest eigenvalue of J^T J (J = Hessian of Phi) at the FPI "
+                    "point",
                 },
             ),
             "jtj_eig_max": (
@@ -322,7 +323,8 @@ def run_dataset(r: RHCResult, cmp: dict | None, valid_h: np.ndarray, problem) ->
                 cmp["stagnation_floor"],
                 {
                     "units": "1",
-                    "long_name": "norm of the slow part of grad Phi at the initial iterate (issue 4)",
+                    "long_name": "norm of the slow part of grad Phi at the initial iterate (issue "
+                    "4)",
                 },
             ),
             "nominal_distance": (
@@ -546,7 +548,8 @@ def fig_derivatives(name: str, ds: xr.Dataset, path, title: str, thesis_fig: str
     return {
         "file": path.name,
         "thesis_figure": thesis_fig,
-        "caption": f"Run {name}: desired, deformed and realised second derivatives of the adaptive tracking (bottom: zoom).",
+        "caption": f"Run {name}: desired, deformed and realised second derivatives of the "
+        "adaptive tracking (bottom: zoom).",
     }
 
 
@@ -596,8 +599,10 @@ def fig_reference(result: ExperimentResult, names, path, title: str) -> dict:
     return {
         "file": path.name,
         "thesis_figure": None,
-        "caption": "Beyond the thesis: each horizon's FPI point against the reference NLP optimum from the same "
-        "start — objectives, the FPI point's constraint residual, distances from the nominal and between the points.",
+        "caption": "Beyond the thesis: each horizon's FPI point against the reference NLP optimum "
+        "from the same "
+        "start — objectives, the FPI point's constraint residual, distances from the nominal and "
+        "between the points.",
     }
 
 

@@ -127,7 +127,8 @@ class CoupledVdpRhc(Experiment):
     decisions = (
         "σ rule: the step just taken, reset per horizon, flips counted between steps taken",
         "§3.7: tamed tracking term only, exact derivative, the Jᵀ comparison with the same budget",
-        'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+        "The initial iterate of a horizon: the controls given, positions shot, λ = 0 "
+        '(`init="shoot"`)',
         "Stagnation floor and spectrum: a diagnostic after the run",
         "Horizon lengths: G = N + 2",
         "Two van der Pol oscillators coupled by a linear-plus-cubic spring (our model)",
@@ -202,7 +203,8 @@ class CoupledVdpRhc(Experiment):
     def check(self, params):
         if params["cost_eps"] == 0 and params["alpha_u"] < 2:
             raise BadInput(
-                f"parameter cost_eps=0.0: allowed only when alpha_u >= 2 (got alpha_u={params['alpha_u']!r})"
+                "parameter cost_eps=0.0: allowed only when alpha_u >= 2 (got "
+                f"alpha_u={params['alpha_u']!r})"
             )
         steps = round(params["t_end"] / params["dt"])
         if steps < params["horizon"]:
@@ -321,21 +323,25 @@ class CoupledVdpRhc(Experiment):
         def red(x):
             return (
                 f"{x['grad_norm_first']:.3g} -> {x['grad_norm_last']:.3g} (median last/first "
-                f"{x['grad_last_over_first']:.3g}, per component {x.get('grad_rms_per_component_first', float('nan')):.3g} "
+                f"{x['grad_last_over_first']:.3g}, per component "
+                f"{x.get('grad_rms_per_component_first', float('nan')):.3g} "
                 f"-> {x.get('grad_rms_per_component_last', float('nan')):.3g})"
             )
 
         out.append(
             claim(
                 "coupled-sigma-less-successful",
-                "the sigma form reduces ||grad Phi|| less on the coupled oscillators than on the single one: measured: median "
+                "the sigma form reduces ||grad Phi|| less on the coupled oscillators than on the "
+                "single one: measured: median "
                 "||grad Phi||_last/||grad Phi||_first of coupled-sigma over that of single-sigma",
                 "§3.6",
-                "extended ... for two coupled van der Pol oscillators and found to be less successful",
+                "extended ... for two coupled van der Pol oscillators and found to be less "
+                "successful",
                 ratio(cs["grad_last_over_first"], ss["grad_last_over_first"]),
                 ">",
                 1.0,
-                note=f"median ||grad Phi|| first -> last: coupled {red(cs)}, single {red(ss)}; sigma changes: coupled "
+                note=f"median ||grad Phi|| first -> last: coupled {red(cs)}, single {red(ss)}; "
+                "sigma changes: coupled "
                 f"{cs['sigma_changes_total']:g}, single {ss['sigma_changes_total']:g}. Run status: "
                 + ", ".join(f"{n} {st[n]}" for n in RUNS),
             )
@@ -344,19 +350,25 @@ class CoupledVdpRhc(Experiment):
         out.append(
             claim(
                 "coupled-spectrum-richer",
-                "the Hessian of Phi of the coupled horizon has a wider spectrum than the single oscillator's: measured: median "
+                "the Hessian of Phi of the coupled horizon has a wider spectrum than the single "
+                "oscillator's: measured: median "
                 "log10(max|eig|/min|eig|) at the initial iterates, coupled minus single",
                 "§3.6",
-                "the very rich spectrum of the matrix that determines the possible convergence and divergence ... "
+                "the very rich spectrum of the matrix that determines the possible convergence "
+                "and divergence ... "
                 "'cannot be kept under control'",
                 cs[sp] - ss[sp] if np.isfinite(cs[sp]) and np.isfinite(ss[sp]) else None,
                 ">",
                 0.0,
                 note="; ".join(
-                    f"{n}: dim {m[n]['spectrum_dim']:.0f}, spread 10^{m[n][sp]:.3g}, |eig| {m[n]['spectrum_eig_abs_min']:.3g}"
-                    f"..{m[n]['spectrum_eig_abs_max']:.3g}, negative {m[n]['spectrum_negative_fraction']:.3g}, expanding under "
-                    f"sigma = +1 {m[n]['spectrum_sigma_expanding_fraction']:.3g}, too slow for the sigma budget "
-                    f"{m[n]['spectrum_sigma_slow_fraction']:.3g}, too slow for a J^T budget {m[n]['spectrum_jt_slow_fraction']:.3g}, "
+                    f"{n}: dim {m[n]['spectrum_dim']:.0f}, spread 10^{m[n][sp]:.3g}, |eig| "
+                    f"{m[n]['spectrum_eig_abs_min']:.3g}"
+                    f"..{m[n]['spectrum_eig_abs_max']:.3g}, negative "
+                    f"{m[n]['spectrum_negative_fraction']:.3g}, expanding under "
+                    f"sigma = +1 {m[n]['spectrum_sigma_expanding_fraction']:.3g}, too slow for "
+                    "the sigma budget "
+                    f"{m[n]['spectrum_sigma_slow_fraction']:.3g}, too slow for a J^T budget "
+                    f"{m[n]['spectrum_jt_slow_fraction']:.3g}, "
                     f"J^T-unstable {m[n]['spectrum_jt_unstable_fraction']:.3g}"
                     for n in RUNS
                 ),
@@ -365,16 +377,21 @@ class CoupledVdpRhc(Experiment):
         out.append(
             claim(
                 "coupled-sigma-x-opt-within-A_x",
-                "does it work: on the coupled oscillators the sigma form keeps max |x_N - x_opt| (both oscillators) within A_x",
+                "does it work: on the coupled oscillators the sigma form keeps max |x_N - x_opt| "
+                "(both oscillators) within A_x",
                 "§3.6 (and §3.7, Fig 3.17 for the single oscillator)",
                 "found to be less successful",
                 cs["nominal_opt_max"],
                 "<=",
                 params["A_x"],
-                note=f"max |x_N - x_opt|: coupled {cs['nominal_opt_max']:.3g} m, single {ss['nominal_opt_max']:.3g} m; largest "
-                f"constraint residual {cs['constraint_residual_max']:.3g} / {ss['constraint_residual_max']:.3g} m; "
-                f"RMS(x_opt - x) {cs['opt_tracking_rms']:.3g} / {ss['opt_tracking_rms']:.3g} m; the reference optimum's "
-                f"max distance from the nominal {cs.get('reference_nominal_max', float('nan')):.3g} / "
+                note=f"max |x_N - x_opt|: coupled {cs['nominal_opt_max']:.3g} m, single "
+                f"{ss['nominal_opt_max']:.3g} m; largest "
+                f"constraint residual {cs['constraint_residual_max']:.3g} / "
+                f"{ss['constraint_residual_max']:.3g} m; "
+                f"RMS(x_opt - x) {cs['opt_tracking_rms']:.3g} / {ss['opt_tracking_rms']:.3g} m; "
+                "the reference optimum's "
+                "max distance from the nominal "
+                f"{cs.get('reference_nominal_max', float('nan')):.3g} / "
                 f"{ss.get('reference_nominal_max', float('nan')):.3g} m (coupled / single)",
             )
         )
@@ -507,9 +524,12 @@ class CoupledVdpRhc(Experiment):
         return {
             "file": path.name,
             "thesis_figure": None,
-            "caption": "Eigenvalues of the Hessian of Phi at the FPI's initial iterates, coupled (60 variables) vs "
-            "single (30) van der Pol: sorted at a middle horizon, histograms by sign over the sampled "
-            "horizons, the spread per horizon, and the median fall of ||grad Phi|| in the inner iterations.",
+            "caption": "Eigenvalues of the Hessian of Phi at the FPI's initial iterates, coupled "
+            "(60 variables) vs "
+            "single (30) van der Pol: sorted at a middle horizon, histograms by sign over the "
+            "sampled "
+            "horizons, the spread per horizon, and the median fall of ||grad Phi|| in the inner "
+            "iterations.",
         }
 
 

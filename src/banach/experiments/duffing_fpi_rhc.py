@@ -98,7 +98,8 @@ class DuffingFpiRhc(Experiment):
     decisions = (
         "One loop, two small solver classes",
         "Jᵀ step by a Hessian-vector product",
-        'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+        "The initial iterate of a horizon: the controls given, positions shot, λ = 0 "
+        '(`init="shoot"`)',
         "Stagnation floor and spectrum: a diagnostic after the run",
         "What the adaptive layer tracks from an FPI point: the grid's second difference",
         "Horizon lengths: G = N + 2",
@@ -355,7 +356,8 @@ class DuffingFpiRhc(Experiment):
         diverged = [n for n, r in result.runs.items() if r.status != "ok"]
         # a diverged run is a result: its metrics cover the horizons before the divergence
         why = (
-            f"runs diverged (status and diverged_at in runs): {', '.join(diverged)}; a claim is not evaluated "
+            f"runs diverged (status and diverged_at in runs): {', '.join(diverged)}; a claim is "
+            "not evaluated "
             f"when a run has no valid horizon. "
             if diverged
             else ""
@@ -367,7 +369,8 @@ class DuffingFpiRhc(Experiment):
             return None if not all(np.isfinite(vals)) else max(vals)
 
         listing = "; ".join(
-            f"{n.removeprefix('duffing-')}: {m[n]['grad_norm_first']:.4g} -> {m[n]['grad_norm_last']:.4g} "
+            f"{n.removeprefix('duffing-')}: {m[n]['grad_norm_first']:.4g} -> "
+            f"{m[n]['grad_norm_last']:.4g} "
             f"(median last/first {m[n]['grad_last_over_first']:.6g}, floor "
             f"{m[n].get('stagnation_floor', float('nan')):.4g})"
             for n in m
@@ -375,7 +378,8 @@ class DuffingFpiRhc(Experiment):
         out.append(
             claim(
                 "grad-decreases-within-horizons",
-                "in every run ||grad Phi|| decreases visibly within the horizons: the largest (over the 8 runs) median "
+                "in every run ||grad Phi|| decreases visibly within the horizons: the largest "
+                "(over the 8 runs) median "
                 "||grad Phi||_last/||grad Phi||_first is at most 0.99 (a 1 % decrease)",
                 "§3.5.1, Figs 3.6-3.13",
                 "The gradient trajectories are decreasing with a consistent form, whereas in some "
@@ -408,8 +412,10 @@ class DuffingFpiRhc(Experiment):
             out.append(
                 claim(
                     f"{key}-approaches-nominal",
-                    f"in every run the {what} trajectory approaches the nominal after the initial jump: RMS(x_N - x_{key}) "
-                    f"over the last half of the run is at most a fifth of that over the first tenth; measured: the largest "
+                    f"in every run the {what} trajectory approaches the nominal after the initial "
+                    f"jump: RMS(x_N - x_{key}) "
+                    "over the last half of the run is at most a fifth of that over the first "
+                    "tenth; measured: the largest "
                     f"ratio over the 8 runs",
                     "§3.5.1, Figs 3.6-3.13",
                     says,
@@ -417,7 +423,8 @@ class DuffingFpiRhc(Experiment):
                     "<=",
                     0.2,
                     note=why
-                    + f"RMS error first tenth -> last half per run: {per}. The FPI point's largest constraint residual: "
+                    + f"RMS error first tenth -> last half per run: {per}. The FPI point's "
+                    "largest constraint residual: "
                     + ", ".join(f"{m[n]['constraint_residual_max']:.3g} m" for n in m)
                     + f"; nominal max |x_N| {m[next(iter(m))]['nominal_max_abs']:.3g} m.",
                 )
@@ -485,7 +492,8 @@ class DuffingFpiRhc(Experiment):
         return {
             "file": path.name,
             "thesis_figure": None,
-            "caption": "RMS of the nominal-minus-optimised and nominal-minus-realised errors over the first tenth "
+            "caption": "RMS of the nominal-minus-optimised and nominal-minus-realised errors over "
+            "the first tenth "
             "and the last half of every run (the claim: last half <= first tenth / 5).",
         }
 

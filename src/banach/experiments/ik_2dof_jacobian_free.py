@@ -228,7 +228,8 @@ class Ik2DofJacobianFree(Experiment):
         out = [
             claim(
                 "smoothing-bounds-joint-step",
-                "with per-point smoothing every per-point joint step is at most Δq_max (all smoothed "
+                "with per-point smoothing every per-point joint step is at most Δq_max (all "
+                "smoothed "
                 "runs); measured: the largest per-point joint step / Δq_max",
                 "§4.4, Figs 4.12-4.13",
                 "the smoothing limits the joint speed between grid points",
@@ -245,7 +246,8 @@ class Ik2DofJacobianFree(Experiment):
         out.append(
             claim(
                 "more-inner-steps-lower-median-error",
-                "L2 = 0.5, smoothed: the median position error with 200 inner steps is below that with "
+                "L2 = 0.5, smoothed: the median position error with 200 inner steps is below that "
+                "with "
                 "15; measured: median(200)/median(15)",
                 "§4.5, Figs 4.15-4.16",
                 "increasing the number of inner iterations improves the precision",
@@ -382,7 +384,8 @@ def _comparison_figures(raw, s, q_nom, params, outdir):
         {
             "file": path.name,
             "thesis_figure": "4.11",
-            "caption": "Generating and computed joint coordinates: with J, σ without and with smoothing.",
+            "caption": "Generating and computed joint coordinates: with J, σ without and with "
+            "smoothing.",
         }
     )
     path = outdir / "cartesian_L1.0.png"
@@ -416,7 +419,8 @@ def _comparison_figures(raw, s, q_nom, params, outdir):
         {
             "file": path.name,
             "thesis_figure": "4.12",
-            "caption": "Nominal and realised end-point coordinates of the three L1 = L2 = 1 m runs.",
+            "caption": "Nominal and realised end-point coordinates of the three L1 = L2 = 1 m "
+            "runs.",
         }
     )
     path = outdir / "errors_L1.0.png"
@@ -449,7 +453,8 @@ def _comparison_figures(raw, s, q_nom, params, outdir):
         {
             "file": path.name,
             "thesis_figure": "4.13",
-            "caption": "Position error against s with the nominal's distance from the nearest critical point; dotted: 1 cm.",
+            "caption": "Position error against s with the nominal's distance from the nearest "
+            "critical point; dotted: 1 cm.",
         }
     )
     path = outdir / "sigma_changes.png"
@@ -467,7 +472,8 @@ def _comparison_figures(raw, s, q_nom, params, outdir):
         {
             "file": path.name,
             "thesis_figure": "4.14",
-            "caption": "Number of σ sign changes in each point's 15 inner steps, without (top) and with (bottom) smoothing.",
+            "caption": "Number of σ sign changes in each point's 15 inner steps, without (top) "
+            "and with (bottom) smoothing.",
         }
     )
     return figs

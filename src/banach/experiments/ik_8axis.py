@@ -230,7 +230,8 @@ class Ik8Axis(Experiment):
         out.append(
             claim(
                 "initial-error-relaxes",
-                f"run identity: position error at s = {params['s_relax']:g} is at most 0.1 x the error "
+                f"run identity: position error at s = {params['s_relax']:g} is at most 0.1 x the "
+                "error "
                 "at s = 0 (after the first point's inner steps); measured: their ratio",
                 "§4.2, Figs 4.3-4.5",
                 "the initial error caused by the r̃ mismatch relaxes",
@@ -245,7 +246,8 @@ class Ik8Axis(Experiment):
         out.append(
             claim(
                 "pose-half-degrades-orientation",
-                "median orientation error (geodesic angle) with F_ii = 0.5 on the 9 rotation rows is "
+                "median orientation error (geodesic angle) with F_ii = 0.5 on the 9 rotation rows "
+                "is "
                 "larger than with F = I; measured: median(pose-half)/median(identity)",
                 "§4.2, Figs 4.7-4.8",
                 "reducing the weight of the pose rows degrades the orientation",
@@ -262,7 +264,8 @@ class Ik8Axis(Experiment):
         out.append(
             claim(
                 "small-W-blocks-q7-q8",
-                "with W_77 = W_88 = 0.01 the range (max - min over s) of q7 and of q8 is at most 0.1 x "
+                "with W_77 = W_88 = 0.01 the range (max - min over s) of q7 and of q8 is at most "
+                "0.1 x "
                 "its range in the W = I run; measured: the larger of the two ratios",
                 "§4.2, Figs 4.9-4.10",
                 "small W_ii values block the motion of the given joints",
@@ -286,7 +289,8 @@ class Ik8Axis(Experiment):
             fig, ax = plotting.grid(
                 1,
                 4,
-                f"Tool position, nominal vs realised, and orientation error (run {name}; thesis Fig {fig_no})",
+                f"Tool position, nominal vs realised, and orientation error (run {name}; thesis "
+                f"Fig {fig_no})",
                 size=(15, 4),
             )
             for c in range(3):
@@ -307,7 +311,8 @@ class Ik8Axis(Experiment):
                 {
                     "file": path.name,
                     "thesis_figure": fig_no,
-                    "caption": f"Nominal (canonical model) and realised (exact arm) tool position and the geodesic orientation error, run {name}.",
+                    "caption": "Nominal (canonical model) and realised (exact arm) tool position "
+                    f"and the geodesic orientation error, run {name}.",
                 }
             )
         # errors of every run
@@ -351,7 +356,8 @@ class Ik8Axis(Experiment):
                 {
                     "file": path.name,
                     "thesis_figure": fig_no,
-                    "caption": f"Joint coordinates of run {name} (solid) and the nominal q1 (dotted).",
+                    "caption": f"Joint coordinates of run {name} (solid) and the nominal q1 "
+                    "(dotted).",
                 }
             )
         # abstract rotation
@@ -368,7 +374,8 @@ class Ik8Axis(Experiment):
             {
                 "file": path.name,
                 "thesis_figure": "4.6",
-                "caption": "Angle 2·asin(‖N − I‖_F/(2√2)) of the learned rotation after each point.",
+                "caption": "Angle 2·asin(‖N − I‖_F/(2√2)) of the learned rotation after each "
+                "point.",
             }
         )
         # q7, q8 comparison

@@ -646,7 +646,8 @@ class IkCompare(Experiment):
             claim(
                 "open-loop-misses-by-model-error",
                 "every open-loop solver (solve on the model, apply q to the exact arm) misses the "
-                "target by about the model error: median position error / median model error within "
+                "target by about the model error: median position error / median model error "
+                "within "
                 "a factor 2 for every solver and arm; measured: the largest max(r, 1/r)",
                 "beyond §4",
                 "model-trusting solvers miss by the model error",
@@ -674,7 +675,8 @@ class IkCompare(Experiment):
         out.append(
             claim(
                 "closed-loop-final-errors",
-                "closing the loop (measured pose in the residual, J̌ in the step) lowers every solver's "
+                "closing the loop (measured pose in the residual, J̌ in the step) lowers every "
+                "solver's "
                 "final position error below its open-loop one; measured: the largest closed/open "
                 "ratio of final position errors over solvers and arms",
                 "beyond §4",
@@ -716,7 +718,8 @@ class IkCompare(Experiment):
                     + "; ".join(
                         f"{arm} {loop}: ratio {g[arm, loop]:.3g}, largest step per waypoint "
                         f"{m[f'{arm}-pinv-{loop}']['joint_step_max']:.3g} rad at σ_min "
-                        f"{m[f'{arm}-pinv-{loop}']['sigma_min_at_joint_step_max']:.3g} (smallest σ_min "
+                        f"{m[f'{arm}-pinv-{loop}']['sigma_min_at_joint_step_max']:.3g} (smallest "
+                        "σ_min "
                         f"{m[f'{arm}-pinv-{loop}']['sigma_min_min']:.3g}); others' largest step: "
                         + ", ".join(
                             f"{sv} {m[f'{arm}-{sv}-{loop}']['joint_step_max']:.3g}"
@@ -747,7 +750,8 @@ class IkCompare(Experiment):
                 "<",
                 0.81,
                 kind="check",
-                note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates at "
+                note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates "
+                "at "
                 "a large initial error); largest inner-step norm of pinv: "
                 + ", ".join(
                     f"{arm} {m[f'{arm}-pinv-closed']['inner_step_norm_max']:.3g}" for arm in arms
@@ -771,7 +775,8 @@ class IkCompare(Experiment):
             out.append(
                 claim(
                     f"fpt-jt-failure-mismatch-{arm}",
-                    f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's mismatch; "
+                    f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's "
+                    "mismatch; "
                     "measured: the smallest sweep scale at which it fails (median error over the "
                     "second half > fail_fraction x model error, or diverged)",
                     "§4.2 (issue 5 probe)",
@@ -803,8 +808,10 @@ class IkCompare(Experiment):
             out.append(
                 claim(
                     f"adaptive-at-failure-mismatch-{arm}",
-                    f"{arm}: at the smallest mismatch where plain FPT-Jᵀ fails, the better of the two "
-                    "adaptive settings does not fail; measured: its median error (second half) / the "
+                    f"{arm}: at the smallest mismatch where plain FPT-Jᵀ fails, the better of the "
+                    "two "
+                    "adaptive settings does not fail; measured: its median error (second half) / "
+                    "the "
                     "failure limit fail_fraction x model error",
                     "§4.2, (4.3), (4.11)",
                     "the adaptive solver with abstract rotations helps where the "
@@ -1044,7 +1051,8 @@ def _dataset(s, x_nom, rep, model_err, arm, solver, loop, a) -> xr.Dataset:
             rep["model_residual"],
             {
                 "units": "1",
-                "long_name": "‖f(q) − x_nom‖ (12 rows) the solver saw (open: model; closed: exact arm)",
+                "long_name": "‖f(q) − x_nom‖ (12 rows) the solver saw (open: model; closed: exact "
+                "arm)",
             },
         ),
         "sigma_min": (

@@ -145,7 +145,8 @@ class LtiRhc(Experiment):
             "cost_scale",
             1.0,
             "",
-            "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann sums)",
+            "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann "
+            "sums)",
             low=0,
             low_inclusive=False,
         ),
@@ -283,7 +284,8 @@ class LtiRhc(Experiment):
             out.append(
                 claim(
                     f"classic-error-grows-within-horizon-{s}",
-                    f"classic RHC: RMS(x_opt - x) over the second half of the horizons exceeds that over the first half ({label}); measured: their ratio",
+                    "classic RHC: RMS(x_opt - x) over the second half of the horizons exceeds "
+                    f"that over the first half ({label}); measured: their ratio",
                     ref,
                     says,
                     ratio(
@@ -301,21 +303,26 @@ class LtiRhc(Experiment):
         out.append(
             claim(
                 "rfpt-robust-to-Kc-Ac",
-                "adaptive RMS(x_opt - x) of (K_c, A_c) = (1e4, 1.3e-4), (1e2, 1.3e-2), (1e3, 1.3e-3) agree within a factor 2; measured: max/min",
+                "adaptive RMS(x_opt - x) of (K_c, A_c) = (1e4, 1.3e-4), (1e2, 1.3e-2), (1e3, "
+                "1.3e-3) agree within a factor 2; measured: max/min",
                 "§2.3.1, last paragraph",
-                "for the alternative adaptive parameter settings quite similar results were obtained",
+                "for the alternative adaptive parameter settings quite similar results were "
+                "obtained",
                 ratio(max(kc), min(kc)) if all(np.isfinite(kc)) else None,
                 "<=",
                 2.0,
                 kind="check",
-                note="a check, not a test of the thesis's statement: the three settings share K_c·A_c = 1.3, "
-                "the product that sets the RFPT's correction near its fixed point, so they agree by arithmetic",
+                note="a check, not a test of the thesis's statement: the three settings share "
+                "K_c·A_c = 1.3, "
+                "the product that sets the RFPT's correction near its fixed point, so they agree "
+                "by arithmetic",
             )
         )
         sweep = result.extra["sweep"]
         says_h = (
             "in contrast to the traditional RHC, in which decreasing horizon length improves the "
-            "tracking precision, in my case some increase in the horizon length improves the precision"
+            "tracking precision, in my case some increase in the horizon length improves the "
+            "precision"
         )
         a = [m[f"sweep-adaptive-under-N{n}"]["rms_opt"] for n in sweep]
         r = [m[f"sweep-adaptive-restarted-under-N{n}"]["rms_opt"] for n in sweep]
@@ -326,7 +333,8 @@ class LtiRhc(Experiment):
                 "adaptive-longer-horizon-more-precise",
                 "the adaptive state carried over horizon boundaries",
                 a,
-                "restarted at every horizon start (the other convention: claim adaptive-longer-horizon-more-precise-restarted)",
+                "restarted at every horizon start (the other convention: claim "
+                "adaptive-longer-horizon-more-precise-restarted)",
             ),
             (
                 "adaptive-longer-horizon-more-precise-restarted",
@@ -338,8 +346,10 @@ class LtiRhc(Experiment):
             out.append(
                 claim(
                     cid,
-                    f"adaptive RHC ({label}; adaptivity on from t = {t_on:g} s for every N): the longest horizon "
-                    f"(N={sweep[-1]}) tracks x_opt more precisely than the shortest (N={sweep[0]}); "
+                    f"adaptive RHC ({label}; adaptivity on from t = {t_on:g} s for every N): the "
+                    "longest horizon "
+                    f"(N={sweep[-1]}) tracks x_opt more precisely than the shortest "
+                    f"(N={sweep[0]}); "
                     f"measured: RMS(N={sweep[0]})/RMS(N={sweep[-1]})",
                     "Chapter 2 introduction",
                     says_h,
@@ -348,13 +358,15 @@ class LtiRhc(Experiment):
                     1.0,
                     note="RMS(x_opt - x) by horizon: "
                     + ", ".join(f"N={n}: {x:.3g} m" for n, x in zip(sweep, v))
-                    + f"; the thesis does not say whether its adaptive state was carried over or {other}",
+                    + "; the thesis does not say whether its adaptive state was carried over or "
+                    f"{other}",
                 )
             )
         out.append(
             claim(
                 "classic-shorter-horizon-more-precise",
-                f"classic RHC: the shortest horizon (N={sweep[0]}) tracks x_opt more precisely than the longest (N={sweep[-1]}); measured: RMS(N={sweep[-1]})/RMS(N={sweep[0]})",
+                f"classic RHC: the shortest horizon (N={sweep[0]}) tracks x_opt more precisely "
+                f"than the longest (N={sweep[-1]}); measured: RMS(N={sweep[-1]})/RMS(N={sweep[0]})",
                 "Chapter 2 introduction",
                 says_h,
                 ratio(c[-1], c[0]),
@@ -494,7 +506,8 @@ def _fig_trajectories(c: RHCResult, a: RHCResult, path, series):
     fig, ax = plotting.grid(
         2,
         2,
-        f"Trajectory tracking, simulation series {series} (thesis Fig {'2.11' if series == 1 else '2.14'})",
+        f"Trajectory tracking, simulation series {series} (thesis Fig "
+        f"{'2.11' if series == 1 else '2.14'})",
     )
     for col, (r, label) in enumerate(((c, "classic RHC"), (a, "adaptive RHC"))):
         v = r.valid
@@ -518,7 +531,8 @@ def _fig_trajectories(c: RHCResult, a: RHCResult, path, series):
     plotting.save(fig, path)
     return {
         "file": path.name,
-        "caption": f"Reference, optimised and realised trajectories of classic (left) and adaptive (right) RHC, series {series}; bottom: zoom.",
+        "caption": "Reference, optimised and realised trajectories of classic (left) and "
+        f"adaptive (right) RHC, series {series}; bottom: zoom.",
     }
 
 
@@ -526,7 +540,8 @@ def _fig_errors(c: RHCResult, a: RHCResult, path, series):
     fig, ax = plotting.grid(
         2,
         2,
-        f"Tracking errors x_opt - x, simulation series {series} (thesis Fig {'2.12' if series == 1 else '2.15'})",
+        f"Tracking errors x_opt - x, simulation series {series} (thesis Fig "
+        f"{'2.12' if series == 1 else '2.15'})",
     )
     for col, (r, label) in enumerate(((c, "classic RHC"), (a, "adaptive RHC"))):
         v = r.valid
@@ -539,7 +554,8 @@ def _fig_errors(c: RHCResult, a: RHCResult, path, series):
     plotting.save(fig, path)
     return {
         "file": path.name,
-        "caption": f"Tracking error of the optimised trajectory, classic (left) and adaptive (right), series {series}; bottom: zoom.",
+        "caption": "Tracking error of the optimised trajectory, classic (left) and adaptive "
+        f"(right), series {series}; bottom: zoom.",
     }
 
 
@@ -573,7 +589,8 @@ def _fig_forces(c: RHCResult, a: RHCResult, path, series):
     plotting.save(fig, path)
     return {
         "file": path.name,
-        "caption": "Control forces of classic and adaptive RHC, and the desired, deformed and realised derivatives of the adaptive loop (zoom).",
+        "caption": "Control forces of classic and adaptive RHC, and the desired, deformed and "
+        "realised derivatives of the adaptive loop (zoom).",
     }
 
 
@@ -592,7 +609,8 @@ def _fig_sweep(result: ExperimentResult, path):
     return {
         "file": path.name,
         "thesis_figure": None,
-        "caption": "RMS tracking error of the optimised trajectory against the horizon length (beyond the thesis: its Chapter 2 remark tested).",
+        "caption": "RMS tracking error of the optimised trajectory against the horizon length "
+        "(beyond the thesis: its Chapter 2 remark tested).",
     }
 
 

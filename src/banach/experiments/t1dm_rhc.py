@@ -202,14 +202,16 @@ class T1dmRhc(Experiment):
             "meals",
             "",
             "",
-            'meals replacing both scenarios\' schedules: a JSON list of {"start": min, "duration": min, "rate": g/min} (empty: the thesis schedule)',
+            "meals replacing both scenarios' schedules: a JSON list of "
+            '{"start": min, "duration": min, "rate": g/min} (empty: the thesis schedule)',
         ),
         Param("B", 1.0, "", "control-term weight B of (2.10) (Table 2.2 gives none)", low=0),
         Param(
             "control_map",
             "box",
             "",
-            "insulin bounds: box (projected Newton on u) or tanh (the map (2.9), u_bias·(1 + tanh v))",
+            "insulin bounds: box (projected Newton on u) or tanh (the map (2.9), u_bias·(1 + tanh "
+            "v))",
             choices=("box", "tanh"),
         ),
         Param(
@@ -258,7 +260,8 @@ class T1dmRhc(Experiment):
                 )
         if p["long_apply"] > p["long_horizon"]:
             raise BadInput(
-                f"parameter long_apply={p['long_apply']!r}: must be <= long_horizon={p['long_horizon']}"
+                f"parameter long_apply={p['long_apply']!r}: must be <= "
+                f"long_horizon={p['long_horizon']}"
             )
         if p["long_horizon"] % p["block"] or p["long_apply"] % p["block"]:
             raise BadInput(
@@ -270,7 +273,8 @@ class T1dmRhc(Experiment):
         if gib > (limit := _max_cohort_gib()):
             raise BadInput(
                 f"parameter cohort={p['cohort']!r}: the batched run would need about {gib:.0f} GiB "
-                f"(more than {limit:.0f} GiB, a third of this machine's memory); use fewer patients, "
+                f"(more than {limit:.0f} GiB, a third of this machine's memory); use fewer "
+                "patients, "
                 "a shorter t_end or a shorter long_horizon"
             )
 
@@ -526,7 +530,8 @@ class T1dmRhc(Experiment):
             out.append(
                 claim(
                     f"{run}-in-range",
-                    f"{run} ({how}): G within 70-180 mg/dL for the whole run; measured: time in range [%]",
+                    f"{run} ({how}): G within 70-180 mg/dL for the whole run; measured: time in "
+                    "range [%]",
                     ref,
                     says,
                     m[run]["time_in_range_pct"],
@@ -540,7 +545,8 @@ class T1dmRhc(Experiment):
             out.append(
                 claim(
                     f"{run}-premeal-90",
-                    f"{run} ({how}): pre-meal G of meals 3-8 within 90 ± 10 mg/dL; measured: max |G(meal start) - 90| [mg/dL] over the meals simulated",
+                    f"{run} ({how}): pre-meal G of meals 3-8 within 90 ± 10 mg/dL; measured: max "
+                    "|G(meal start) - 90| [mg/dL] over the meals simulated",
                     ref,
                     says,
                     premeal,
@@ -555,28 +561,36 @@ class T1dmRhc(Experiment):
         out.append(
             claim(
                 "literal-map-hypoglycaemia",
-                "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
+                "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 "
+                "mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
                 "§2.2.1, (2.9); docs/decisions.md, t1dm-rhc: the literal map",
-                "the controller is able to administer the insulin in accordance to (2.9)-(2.11) where u_i = u_bias + tanh(v_i)",
+                "the controller is able to administer the insulin in accordance to (2.9)-(2.11) "
+                "where u_i = u_bias + tanh(v_i)",
                 m["scenario1-literal"]["min_G"],
                 "<",
                 70.0,
                 kind="measured",
-                note=f"resting G under the literal bounds: {m['scenario1-literal']['resting_G_at_upper']:.1f} - {m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL",
+                note="resting G under the literal bounds: "
+                f"{m['scenario1-literal']['resting_G_at_upper']:.1f} - "
+                f"{m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL",
             )
         )
         out.append(
             claim(
                 "literal-map-dL-in-range",
-                f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G stays within 70-180 mg/dL; measured: time in range [%]",
+                f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G "
+                "stays within 70-180 mg/dL; measured: time in range [%]",
                 "§2.2.1, Fig 2.4; docs/decisions.md, t1dm-rhc: the literal map",
                 says,
                 m["scenario1-literal-dL"]["time_in_range_pct"],
                 ">=",
                 100.0,
                 kind="check",
-                note="a check: the insulin is pinned at its bounds and the solver takes no iteration, so G "
-                f"stays at its resting value; resting G under the literal bounds: {m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - {m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL",
+                note="a check: the insulin is pinned at its bounds and the solver takes no "
+                "iteration, so G "
+                "stays at its resting value; resting G under the literal bounds: "
+                f"{m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - "
+                f"{m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL",
             )
         )
         return out
@@ -1063,7 +1077,8 @@ def _scenario_figures(runs, p, outdir, k, nums):
         {
             "file": path.name,
             "thesis_figure": nums[0],
-            "caption": f"Scenario {k}: meal input d(t) and the insulin of the thesis-horizon and long-prediction runs; bottom: 0-40 min.",
+            "caption": f"Scenario {k}: meal input d(t) and the insulin of the thesis-horizon and "
+            "long-prediction runs; bottom: 0-40 min.",
         }
     )
 
@@ -1088,7 +1103,8 @@ def _scenario_figures(runs, p, outdir, k, nums):
             {
                 "file": path.name,
                 "thesis_figure": num,
-                "caption": f"Scenario {k}: {title} states {STATE_NAMES[a]} and {STATE_NAMES[b]}, thesis horizon vs long prediction.",
+                "caption": f"Scenario {k}: {title} states {STATE_NAMES[a]} and {STATE_NAMES[b]}, "
+                "thesis horizon vs long prediction.",
             }
         )
 
@@ -1105,7 +1121,8 @@ def _scenario_figures(runs, p, outdir, k, nums):
         {
             "file": path.name,
             "thesis_figure": nums[3],
-            "caption": f"Scenario {k}: blood glucose G with the 70-180 mg/dL band and the reference G_N, thesis horizon vs long prediction.",
+            "caption": f"Scenario {k}: blood glucose G with the 70-180 mg/dL band and the "
+            "reference G_N, thesis horizon vs long prediction.",
         }
     )
     return figs
@@ -1127,7 +1144,8 @@ def _fig_overview(raw, p, path):
     return {
         "file": path.name,
         "thesis_figure": None,
-        "caption": "Blood glucose of all runs (thesis horizon, long prediction, unannounced meals, literal map, V_I in dL).",
+        "caption": "Blood glucose of all runs (thesis horizon, long prediction, unannounced "
+        "meals, literal map, V_I in dL).",
     }
 
 
@@ -1158,7 +1176,8 @@ def _fig_cohort(data, block, p, t_end, path):
     return {
         "file": path.name,
         "thesis_figure": None,
-        "caption": "Glucose envelopes of the virtual cohort under the nominal controller (median, 5-95 %, min-max).",
+        "caption": "Glucose envelopes of the virtual cohort under the nominal controller (median, "
+        "5-95 %, min-max).",
     }
 
 

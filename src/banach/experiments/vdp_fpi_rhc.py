@@ -172,7 +172,8 @@ class VdpFpiRhc(Experiment):
             "cost_scale",
             1.0,
             "",
-            "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann sums)",
+            "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann "
+            "sums)",
             low=0,
             low_inclusive=False,
         ),
@@ -182,7 +183,8 @@ class VdpFpiRhc(Experiment):
         "vdp-fpi-rhc",
         "One loop, two small solver classes",
         "Jᵀ step by a Hessian-vector product",
-        'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+        "The initial iterate of a horizon: the controls given, positions shot, λ = 0 "
+        '(`init="shoot"`)',
         "Stagnation floor and spectrum: a diagnostic after the run",
         "What the adaptive layer tracks from an FPI point: the grid's second difference",
         "Horizon lengths: G = N + 2",
@@ -285,15 +287,18 @@ class VdpFpiRhc(Experiment):
         out.append(
             claim(
                 "aopt-1e-2-reaches-stagnation-floor",
-                "A_opt = -1e-2: the median final ||grad Phi|| is within a factor 1.5 of the median stagnation floor; "
+                "A_opt = -1e-2: the median final ||grad Phi|| is within a factor 1.5 of the "
+                "median stagnation floor; "
                 "measured: max(final/floor, floor/final)",
                 "§3.4, Figs 3.2 and 3.5",
-                "||grad Psi|| went down from the value 15 to ≈0.13 ... the minimal eigenvalue is 0, "
+                "||grad Psi|| went down from the value 15 to ≈0.13 ... the minimal eigenvalue is "
+                "0, "
                 "therefore the theoretically expected occurrence of 'stagnation' was substantiated",
                 None if r is None else max(r, 1 / r),
                 "<=",
                 1.5,
-                note=f"median ||grad Phi||: first {fast['grad_norm_first']:.3g}, last {fast['grad_norm_last']:.3g}, "
+                note=f"median ||grad Phi||: first {fast['grad_norm_first']:.3g}, last "
+                f"{fast['grad_norm_last']:.3g}, "
                 f"floor {fl:.3g} (thesis: 15 -> 0.13)",
             )
         )
@@ -301,7 +306,8 @@ class VdpFpiRhc(Experiment):
         out.append(
             claim(
                 "aopt-1e-2-reduces-5x-more-than-1e-5",
-                "the median reduction factor ||grad Phi||_first/||grad Phi||_last of A_opt = -1e-2 is at least 5x that of "
+                "the median reduction factor ||grad Phi||_first/||grad Phi||_last of A_opt = "
+                "-1e-2 is at least 5x that of "
                 "A_opt = -1e-5; measured: their ratio",
                 "§3.4, Figs 3.1-3.2",
                 "the internal iteration did not result in good improvement of grad Psi (-1e-5) ... "
@@ -309,65 +315,80 @@ class VdpFpiRhc(Experiment):
                 rr,
                 ">=",
                 5.0,
-                note=f"median reduction factors: {fast['grad_reduction']:.3g} (-1e-2), {slow['grad_reduction']:.3g} (-1e-5)",
+                note=f"median reduction factors: {fast['grad_reduction']:.3g} (-1e-2), "
+                f"{slow['grad_reduction']:.3g} (-1e-5)",
             )
         )
         out.append(
             claim(
                 "aopt-1e-5-barely-moves",
-                "A_opt = -1e-5 barely moves ||grad Phi||: the median ||grad Phi||_last/||grad Phi||_first stays >= 0.5",
+                "A_opt = -1e-5 barely moves ||grad Phi||: the median ||grad Phi||_last/||grad "
+                "Phi||_first stays >= 0.5",
                 "§3.4, Fig 3.1",
                 "the internal iteration did not result in good improvement of grad Psi",
                 slow["grad_last_over_first"],
                 ">=",
                 0.5,
-                note=f"median ||grad Phi||: first {slow['grad_norm_first']:.3g}, last {slow['grad_norm_last']:.3g}",
+                note=f"median ||grad Phi||: first {slow['grad_norm_first']:.3g}, last "
+                f"{slow['grad_norm_last']:.3g}",
             )
         )
         out.append(
             claim(
                 "jtj-ill-conditioned",
-                "A_opt = -1e-2: the median over horizons of lambda_min/lambda_max of J^T J at the FPI point is below 1e-6",
+                "A_opt = -1e-2: the median over horizons of lambda_min/lambda_max of J^T J at the "
+                "FPI point is below 1e-6",
                 "§3.4, Fig 3.5 (LHS)",
                 "the minimal eigenvalue is 0",
                 fast.get("jtj_condition"),
                 "<",
                 1e-6,
-                note=f"median lambda_max(J^T J) = {fast.get('jtj_eig_max_median', float('nan')):.3g}",
+                note="median lambda_max(J^T J) = "
+                f"{fast.get('jtj_eig_max_median', float('nan')):.3g}",
             )
         )
         ra = ratio(nonad["opt_tracking_rms"], fast["opt_tracking_rms"])
         out.append(
             claim(
                 "adaptive-beats-nonadaptive",
-                "A_opt = -1e-2: the realised trajectory follows x_opt more closely with the adaptive deformation than "
+                "A_opt = -1e-2: the realised trajectory follows x_opt more closely with the "
+                "adaptive deformation than "
                 "without; measured: RMS(x_opt - x) non-adaptive / adaptive",
                 "§3.4, Fig 3.4",
-                "without dynamic adaptivity ... the realized trajectory even does not approach the optimized one",
+                "without dynamic adaptivity ... the realized trajectory even does not approach "
+                "the optimized one",
                 ra,
                 ">",
                 1.0,
-                note=f"RMS(x_opt - x): adaptive {fast['opt_tracking_rms']:.3g} m, non-adaptive {nonad['opt_tracking_rms']:.3g} m",
+                note=f"RMS(x_opt - x): adaptive {fast['opt_tracking_rms']:.3g} m, non-adaptive "
+                f"{nonad['opt_tracking_rms']:.3g} m",
             )
         )
         ref_max = fast.get("reference_nominal_max", float("nan"))
         out.append(
             claim(
                 "aopt-1e-2-x-opt-within-A_x",
-                "A_opt = -1e-2: max |x_N - x_opt| over the run stays within A_x (reported with the FPI point's "
+                "A_opt = -1e-2: max |x_N - x_opt| over the run stays within A_x (reported with "
+                "the FPI point's "
                 "constraint residual and the feasible optimum's distance)",
                 "§3.4, Fig 3.2",
-                "the tracking error is practically kept under 0.5 m that is compatible with the setting A_x = 0.5 m",
+                "the tracking error is practically kept under 0.5 m that is compatible with the "
+                "setting A_x = 0.5 m",
                 fast["nominal_opt_max"],
                 "<=",
                 params["A_x"],
                 note=(
-                    f"max |x_N - x_opt| = {fast['nominal_opt_max']:.3g} m at a largest constraint residual of "
-                    f"{fast['constraint_residual_max']:.3g} m (median {fast['constraint_residual_median']:.3g} m); "
-                    f"the reference optimum of the same horizons stays up to {ref_max:.3g} m from the nominal on the grid "
-                    f"(FPI point: {fast.get('fpi_nominal_max', float('nan')):.3g} m). The FPI point is infeasible: "
+                    f"max |x_N - x_opt| = {fast['nominal_opt_max']:.3g} m at a largest constraint "
+                    "residual of "
+                    f"{fast['constraint_residual_max']:.3g} m (median "
+                    f"{fast['constraint_residual_median']:.3g} m); "
+                    f"the reference optimum of the same horizons stays up to {ref_max:.3g} m from "
+                    "the nominal on the grid "
+                    f"(FPI point: {fast.get('fpi_nominal_max', float('nan')):.3g} m). The FPI "
+                    "point is infeasible: "
                     f"it is close to the nominal because it does not satisfy the dynamics; "
-                    f"median objective gap to the optimum {fast.get('cost_gap_vs_reference', float('nan')):.3g}."
+                    "median objective gap to the optimum "
+                    f"{fast.get('cost_gap_vs_reference', float('nan')):.3g}."
                 ),
             )
         )
@@ -461,7 +482,8 @@ class VdpFpiRhc(Experiment):
         return {
             "file": path.name,
             "thesis_figure": "3.5",
-            "caption": "Run aopt-1e-2: extreme eigenvalues of J^T J at each horizon's FPI point and their ratio; "
+            "caption": "Run aopt-1e-2: extreme eigenvalues of J^T J at each horizon's FPI point "
+            "and their ratio; "
             "the Lagrange multipliers and the control forces (optimised and exerted).",
         }
 

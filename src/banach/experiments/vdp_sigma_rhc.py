@@ -198,7 +198,8 @@ class VdpSigmaRhc(Experiment):
             "cost_scale",
             1.0,
             "",
-            "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann sums)",
+            "factor on the running cost sums (1: the thesis; the Δt/2 check halves it: Riemann "
+            "sums)",
             low=0,
             low_inclusive=False,
         ),
@@ -208,14 +209,16 @@ class VdpSigmaRhc(Experiment):
         "vdp-sigma-rhc",
         "σ rule: the step just taken, reset per horizon, flips counted between steps taken",
         "§3.7: tamed tracking term only, exact derivative, the Jᵀ comparison with the same budget",
-        'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+        "The initial iterate of a horizon: the controls given, positions shot, λ = 0 "
+        '(`init="shoot"`)',
         "Horizon lengths: G = N + 2",
     )
 
     def check(self, params):
         if params["cost_eps"] == 0 and params["alpha_u"] < 2:
             raise BadInput(
-                f"parameter cost_eps=0.0: allowed only when alpha_u >= 2 (got alpha_u={params['alpha_u']!r}; "
+                "parameter cost_eps=0.0: allowed only when alpha_u >= 2 (got "
+                f"alpha_u={params['alpha_u']!r}; "
                 "|u/A_u|^alpha_u has no finite Hessian at 0 below 2)"
             )
         steps = round(params["t_end"] / params["dt"])
@@ -321,10 +324,12 @@ class VdpSigmaRhc(Experiment):
         out.append(
             claim(
                 "max-deviation-nonincreasing-in-alpha",
-                "max |x_N - x_opt| does not increase with alpha_x (1.01, 1.8, 2, 6); measured: the largest ratio "
+                "max |x_N - x_opt| does not increase with alpha_x (1.01, 1.8, 2, 6); measured: "
+                "the largest ratio "
                 "max|x_N - x_opt|(alpha_next)/max|x_N - x_opt|(alpha)",
                 "§3.7, Figs 3.14-3.17",
-                "to improve the optimized tracking alpha_x was increased ... considerable improvement",
+                "to improve the optimized tracking alpha_x was increased ... considerable "
+                "improvement",
                 None if any(s is None for s in steps) else max(steps),
                 "<=",
                 1.0,
@@ -336,7 +341,8 @@ class VdpSigmaRhc(Experiment):
                 "ax6-within-A_x",
                 "alpha_x = 6 keeps max |x_N - x_opt| within A_x",
                 "§3.7, Fig 3.17",
-                "for alpha_x = 6.0 the controller is quite tolerant for the small tracking error in the "
+                "for alpha_x = 6.0 the controller is quite tolerant for the small tracking error "
+                "in the "
                 "range ±0.3 that ... does not allow the occurrence of higher tracking errors",
                 dev["sigma-ax6"],
                 "<=",
@@ -348,10 +354,12 @@ class VdpSigmaRhc(Experiment):
         out.append(
             claim(
                 "ax-below-6-exceed-A_x",
-                "only alpha_x = 6 stays within A_x: every alpha_x < 6 exceeds it; measured: the smallest max |x_N - x_opt| "
+                "only alpha_x = 6 stays within A_x: every alpha_x < 6 exceeds it; measured: the "
+                "smallest max |x_N - x_opt| "
                 "of alpha_x = 1.01, 1.8, 2",
                 "§3.7, Fig 3.16",
-                "this parameter still allows considerable tracking error max. ±1.1 that is greater than A_x = 0.6",
+                "this parameter still allows considerable tracking error max. ±1.1 that is "
+                "greater than A_x = 0.6",
                 min(below) if all(np.isfinite(below)) else None,
                 ">",
                 A_x,
@@ -362,9 +370,11 @@ class VdpSigmaRhc(Experiment):
         out.append(
             claim(
                 "ax6-no-sigma-changes",
-                "the alpha_x = 6 runs (G = 12 and 24) need no change of sigma; measured: the total number of sigma changes",
+                "the alpha_x = 6 runs (G = 12 and 24) need no change of sigma; measured: the "
+                "total number of sigma changes",
                 "§3.7, after Fig 3.19",
-                "in the case of the really good results (Figs 3.17 and 3.18) the value of the parameter "
+                "in the case of the really good results (Figs 3.17 and 3.18) the value of the "
+                "parameter "
                 "sigma was constant in the internal iteration",
                 flips,
                 "<=",
@@ -380,26 +390,33 @@ class VdpSigmaRhc(Experiment):
         out.append(
             claim(
                 "G24-reduces-grad-more",
-                "G = 24 reduces ||grad Phi|| more than G = 12 (alpha_x = 6): measured: median ||grad Phi||_last/||grad Phi||_first "
+                "G = 24 reduces ||grad Phi|| more than G = 12 (alpha_x = 6): measured: median "
+                "||grad Phi||_last/||grad Phi||_first "
                 "of G = 24 over that of G = 12",
                 "§3.7, Fig 3.18",
                 "the higher grid-length resulted in more considerable reduction in |grad Phi|",
                 ratio(g24["grad_last_over_first"], g12["grad_last_over_first"]),
                 "<",
                 1.0,
-                note=f"median last/first: G = 12 {g12['grad_last_over_first']:.3g}, G = 24 {g24['grad_last_over_first']:.3g}; "
-                f"median per-component RMS of the final grad Phi: G = 12 {g12.get('grad_rms_per_component_last', float('nan')):.3g}, "
-                f"G = 24 {g24.get('grad_rms_per_component_last', float('nan')):.3g}; max |x_N - x_opt|: "
+                note=f"median last/first: G = 12 {g12['grad_last_over_first']:.3g}, G = 24 "
+                f"{g24['grad_last_over_first']:.3g}; "
+                "median per-component RMS of the final grad Phi: G = 12 "
+                f"{g12.get('grad_rms_per_component_last', float('nan')):.3g}, "
+                f"G = 24 {g24.get('grad_rms_per_component_last', float('nan')):.3g}; max |x_N - "
+                "x_opt|: "
                 f"{g12['nominal_opt_max']:.3g} m, {g24['nominal_opt_max']:.3g} m",
             )
         )
         out.append(
             claim(
                 "G24-per-component-rms-not-larger",
-                "G = 24 vs 12 (alpha_x = 6) with the gradient's length taken out: the median per-component RMS of the final "
-                "grad Phi (||grad Phi||/sqrt(dim z)) of G = 24 is not larger; measured: G = 24 over G = 12",
+                "G = 24 vs 12 (alpha_x = 6) with the gradient's length taken out: the median "
+                "per-component RMS of the final "
+                "grad Phi (||grad Phi||/sqrt(dim z)) of G = 24 is not larger; measured: G = 24 "
+                "over G = 12",
                 "§3.7, Fig 3.18",
-                "the doubled horizon length results about doubled number of the components of approximately "
+                "the doubled horizon length results about doubled number of the components of "
+                "approximately "
                 "the same values in grad Phi",
                 ratio(
                     g24.get("grad_rms_per_component_last", float("nan")),
@@ -407,8 +424,10 @@ class VdpSigmaRhc(Experiment):
                 ),
                 "<=",
                 1.0,
-                note=f"median per-component RMS of the final grad Phi: G = 12 {g12.get('grad_rms_per_component_last', float('nan')):.3g}, "
-                f"G = 24 {g24.get('grad_rms_per_component_last', float('nan')):.3g}; of the first: G = 12 "
+                note="median per-component RMS of the final grad Phi: G = 12 "
+                f"{g12.get('grad_rms_per_component_last', float('nan')):.3g}, "
+                f"G = 24 {g24.get('grad_rms_per_component_last', float('nan')):.3g}; of the "
+                "first: G = 12 "
                 f"{g12.get('grad_rms_per_component_first', float('nan')):.3g}, G = 24 "
                 f"{g24.get('grad_rms_per_component_first', float('nan')):.3g}",
             )
@@ -417,27 +436,33 @@ class VdpSigmaRhc(Experiment):
         out.append(
             claim(
                 "jt-lower-final-grad-than-sigma-ax2",
-                "alpha_x = 2: the J^T form ends with a lower median ||grad Phi|| than the sigma form; measured: sigma over J^T",
+                "alpha_x = 2: the J^T form ends with a lower median ||grad Phi|| than the sigma "
+                "form; measured: sigma over J^T",
                 "§3.7, Fig 3.19",
                 "the original algorithm provided more precise results",
                 ratio(sg["grad_norm_last"], jt["grad_norm_last"]),
                 ">",
                 1.0,
-                note=f"median final ||grad Phi||: sigma {sg['grad_norm_last']:.3g}, J^T {jt['grad_norm_last']:.3g}; median max "
-                f"eig of J^T J at the FPI point: sigma run {sg.get('jtj_eig_max_median', float('nan')):.3g}, "
-                f"J^T run {jt.get('jtj_eig_max_median', float('nan')):.3g} (thesis: squares 16-36 and about 35)",
+                note=f"median final ||grad Phi||: sigma {sg['grad_norm_last']:.3g}, J^T "
+                f"{jt['grad_norm_last']:.3g}; median max "
+                "eig of J^T J at the FPI point: sigma run "
+                f"{sg.get('jtj_eig_max_median', float('nan')):.3g}, "
+                f"J^T run {jt.get('jtj_eig_max_median', float('nan')):.3g} (thesis: squares 16-36 "
+                "and about 35)",
             )
         )
         out.append(
             claim(
                 "jt-lower-rms-than-sigma-ax2",
-                "alpha_x = 2: the J^T form tracks the nominal by x_opt more precisely; measured: RMS(x_N - x_opt) sigma over J^T",
+                "alpha_x = 2: the J^T form tracks the nominal by x_opt more precisely; measured: "
+                "RMS(x_N - x_opt) sigma over J^T",
                 "§3.7, Fig 3.19",
                 "the original algorithm provided more precise results",
                 ratio(sg["nominal_opt_rms"], jt["nominal_opt_rms"]),
                 ">",
                 1.0,
-                note=f"RMS(x_N - x_opt): sigma {sg['nominal_opt_rms']:.3g} m, J^T {jt['nominal_opt_rms']:.3g} m",
+                note=f"RMS(x_N - x_opt): sigma {sg['nominal_opt_rms']:.3g} m, J^T "
+                f"{jt['nominal_opt_rms']:.3g} m",
             )
         )
         return out
@@ -515,7 +540,8 @@ class VdpSigmaRhc(Experiment):
         return {
             "file": path.name,
             "thesis_figure": None,
-            "caption": "Largest deviation of the optimised trajectory from the nominal (with the FPI points' largest "
+            "caption": "Largest deviation of the optimised trajectory from the nominal (with the "
+            "FPI points' largest "
             "constraint residual) and the median reduction of ||grad Phi|| against alpha_x.",
         }
 

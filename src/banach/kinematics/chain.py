@@ -221,8 +221,10 @@ class SerialChain(eqx.Module):
             if bad.size:
                 i = int(bad[0])
                 raise ValueError(
-                    f"{where}: joint {joint_names[i]!r} (index {i}) has limits lower={show(lo[i])}, "
-                    f"upper={show(up[i])}: must be numbers (±inf allowed, not NaN) with lower <= upper"
+                    f"{where}: joint {joint_names[i]!r} (index {i}) has limits "
+                    f"lower={show(lo[i])}, "
+                    f"upper={show(up[i])}: must be numbers (±inf allowed, not NaN) with lower <= "
+                    "upper"
                 )
         else:  # built from traced values: the same conditions, checked at run time
             shifts = check(where, "shifts", shifts, None, "finite")
@@ -245,7 +247,8 @@ class SerialChain(eqx.Module):
             axes = eqx.error_if(
                 axes,
                 jnp.any(jnp.isnan(lower) | jnp.isnan(upper) | (lower > upper)),
-                f"{where}: lower, upper: must be joint limits with lower <= upper, not NaN (checked at run time)",
+                f"{where}: lower, upper: must be joint limits with lower <= upper, not NaN "
+                "(checked at run time)",
             )
 
         self.axes = axes

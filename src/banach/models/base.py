@@ -104,7 +104,8 @@ class Plant(eqx.Module):
         kind = "best fit: r is not realised exactly" if self.n_u < self.n_dof else "minimum-norm u"
         warnings.warn(
             f"{type(self).__name__}.inverse: n_u={self.n_u} != n_dof={self.n_dof}: the default "
-            f"inverse falls back to least squares ({kind}); override inverse() if that is not meant",
+            f"inverse falls back to least squares ({kind}); override inverse() if that is not "
+            "meant",
             LeastSquaresInverseWarning,
             stacklevel=2,
         )
@@ -144,7 +145,9 @@ def check_state(where: str, plant: Plant, x, t=0.0, name: str = "x0"):
         ) from exc
     if getattr(r, "shape", None) != (plant.n_dof,):
         raise ValueError(
-            f"{where}: {type(plant).__name__}.response returns shape {getattr(r, 'shape', r)} for u "
-            f"of shape ({plant.n_u},): must be ({plant.n_dof},) = (n_dof,) ({type(plant)._declared()})"
+            f"{where}: {type(plant).__name__}.response returns shape {getattr(r, 'shape', r)} for "
+            "u "
+            f"of shape ({plant.n_u},): must be ({plant.n_dof},) = (n_dof,) "
+            f"({type(plant)._declared()})"
         )
     return x

@@ -50,12 +50,14 @@ class CoupledVanDerPol(Plant):
             shape = jnp.shape(getattr(self, name))
             if shape not in ((), (2,)):
                 raise ValueError(
-                    f"CoupledVanDerPol: {name} must be a scalar or have shape (2,); got shape {shape}"
+                    f"CoupledVanDerPol: {name} must be a scalar or have shape (2,); got shape "
+                    f"{shape}"
                 )
         for name in ("kappa", "gamma"):
             if jnp.shape(getattr(self, name)) != ():
                 raise ValueError(
-                    f"CoupledVanDerPol: {name} must be a scalar; got shape {jnp.shape(getattr(self, name))}"
+                    f"CoupledVanDerPol: {name} must be a scalar; got shape "
+                    f"{jnp.shape(getattr(self, name))}"
                 )
 
     def coupling_force(self, q):

@@ -192,7 +192,8 @@ class AbstractIKSolver(AbstractIterativeSolver):
         _check_kinematics("track", kinematics)
         if warm_start not in WARM_STARTS:
             raise ValueError(
-                f"track: warm_start={warm_start!r}: must be one of {', '.join(map(repr, WARM_STARTS))}"
+                f"track: warm_start={warm_start!r}: must be one of "
+                f"{', '.join(map(repr, WARM_STARTS))}"
             )
         n_iter = as_count("track", "n_iter", n_iter)
         n_iter_first = (

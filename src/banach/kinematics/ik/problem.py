@@ -62,7 +62,8 @@ class IKProblem(eqx.Module):
     def __check_init__(self):
         if not isinstance(self.kinematics, AbstractKinematics):
             raise TypeError(
-                f"IKProblem: kinematics={type(self.kinematics).__name__}: must be a kinematics object "
+                f"IKProblem: kinematics={type(self.kinematics).__name__}: must be a kinematics "
+                "object "
                 "(banach.kinematics.ik.Functions(f, jac), ChainKinematics(chain), or an "
                 "AbstractKinematics)"
             )

@@ -57,7 +57,8 @@ def _box(where, kinematics):
         names = kinematics.chain.joint_names if isinstance(kinematics, ChainKinematics) else None
         joint = f"joint {names[i]!r} (index {i})" if names else f"joint {i}"
         raise ValueError(
-            f"{where}: {joint} has limits lower={show(lo[i])}, upper={show(up[i])}: random starts need "
+            f"{where}: {joint} has limits lower={show(lo[i])}, upper={show(up[i])}: random starts "
+            "need "
             "finite limits on every joint"
         )
     return lo, up
