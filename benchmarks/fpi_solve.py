@@ -43,8 +43,8 @@ every ratio = reference time / banach time from the same process):
    target ≥ 10×; ``…/lax-map``: against a ``lax.map`` over them inside one jit (the loop without
    Python's dispatch; no target); ``…/sharded`` (when JAX has several CPU devices, as the
    runner's default ``--cpu-devices`` gives it): the same vmap with the batch split over the
-   devices by :func:`banach.batch.batched` (``devices``), one core each — against the same sequential
-   solves, target ≥ 10×. The contexts are ``batch`` consecutive horizons of the nominal
+   devices by :func:`banach.batch.batched` (``devices``), one core each — against the same
+   sequential solves, target ≥ 10×. The contexts are ``batch`` consecutive horizons of the nominal
    (every N steps from t₀) with random offsets of the measured state.
 4. ``fpi-solve/hvp/<case>``: FPI-Jᵀ with the Hessian-vector product (the library) against the
    same loop with the dense autodiff Hessian times ∇Φ (PERFORMANCE-NOTES: ≈ 12×).
@@ -234,7 +234,8 @@ class Slsqp:
     def iterations_to(
         self, targets: dict[str, float]
     ) -> tuple[dict[str, int | None], list[float], object]:
-        """{key: first iteration (≥ 1) whose ‖∇Φ‖ ≤ target, or None}, the recorded norms, the result."""
+        """{key: first iteration (≥ 1) whose ‖∇Φ‖ ≤ target, or None}, the recorded norms, the
+        result."""
         hist: list[float] = []
         lowest = min(targets.values())
 
@@ -347,9 +348,15 @@ def solver_rows(
             f"(from {ref['grad_norm_first']:.3g}, feasible start, adjoint multipliers)"
         )
         if ref["iterations"] == 0:
-            note += " - reached at the start point: the adjoint multipliers alone do better than the FPI budget"
+            note += (
+                " - reached at the start point: the adjoint multipliers alone do better than the "
+                "FPI budget"
+            )
         if not ok:
-            note += f"; REFERENCE DID NOT REACH THE TARGET: {ref['status']}, norm(gradPhi) {ref['grad_norm']:.3g}"
+            note += (
+                f"; REFERENCE DID NOT REACH THE TARGET: {ref['status']}, "
+                f"norm(gradPhi) {ref['grad_norm']:.3g}"
+            )
         ratio = t[f"ref_{key}"] / t[key]
         out.append(
             Result(
@@ -421,7 +428,10 @@ def solver_rows(
                 f"{rep['grad_norm_first']:.3g} -> {rep['grad_norm']:.3g}); value = time of the "
                 f"{rep['iterations']} iterations"
             )
-        note += f"; ReferenceNLP: {ref['iterations']} Newton it., {ref['status']}, norm(gradPhi) {ref['grad_norm']:.2g}"
+        note += (
+            f"; ReferenceNLP: {ref['iterations']} Newton it., {ref['status']}, "
+            f"norm(gradPhi) {ref['grad_norm']:.2g}"
+        )
         ratio = t["ref_tol"] / t[f"{key}_tol"] if reached and ref_reached else None
         out.append(
             Result(
@@ -443,7 +453,10 @@ def solver_rows(
             )
         )
     k = sl_first["tol"]
-    note = f"ReferenceNLP: {ref['iterations']} Newton it. to norm(gradPhi) {ref['grad_norm']:.2g} ({ref['status']})"
+    note = (
+        f"ReferenceNLP: {ref['iterations']} Newton it. to norm(gradPhi) {ref['grad_norm']:.2g} "
+        f"({ref['status']})"
+    )
     if k is None:
         note += (
             f"; SLSQP did not reach {TOL:g} in {len(sl_hist)} iterations (lowest "

@@ -4,8 +4,8 @@ Work–precision along a dense trajectory (issue 5): on the 8-axis arm (canonica
 Jacobian: this measures the solvers, not the model error) and on the Panda
 (:func:`banach.kinematics.robots.panda`), the target is the arm's own 12-row output along
 q(s) = q_0 + 0.3·sin(2π·f_j·s) (f_j = 1 + (j − 1)/(n − 1) ∈ [1, 2] per joint; s ∈ [0, 1], 1000
-waypoints, joint steps ≤ 3.8e-3 rad per waypoint), each solver warm-started from the previous waypoint, the
-whole trajectory in one jitted ``track`` (compile excluded, ``block_until_ready``).
+waypoints, joint steps ≤ 3.8e-3 rad per waypoint), each solver warm-started from the previous
+waypoint, the whole trajectory in one jitted ``track`` (compile excluded, ``block_until_ready``).
 Settings per solver:
 
 - ``lm``, ``pinv``, ``dls``: at most 100 inner iterations per waypoint, stop at
@@ -20,9 +20,10 @@ Settings per solver:
 Each row reports the time per waypoint [µs] at the fastest setting whose *largest* position
 error over the trajectory is ≤ 1e-6 m (None if none), and the whole curve (setting, µs per
 waypoint, max and median position error, mean inner iterations per waypoint) in ``curve``.
-Target for LM on the Panda (rows ``lm`` and ``lm-linear``): ≤ 10 µs per waypoint at 1e-6 m; peer number (not measured here): roboticstoolbox's C++ ``ik_LM`` seeded along
-a dense trajectory, 9.6 µs per waypoint on a Panda on a machine of this kind (a published
-number; docs/performance.md) — ``ratio`` = 9.6 µs / banach's.
+Target for LM on the Panda (rows ``lm`` and ``lm-linear``): ≤ 10 µs per waypoint at 1e-6 m; peer
+number (not measured here): roboticstoolbox's C++ ``ik_LM`` seeded along a dense trajectory, 9.6 µs
+per waypoint on a Panda on a machine of this kind (a published number; docs/performance.md) —
+``ratio`` = 9.6 µs / banach's.
 
 Batched single-pose solves: 1000 random reachable Panda poses (joints uniform within the limits,
 seed 0), each solved from the ready pose by LM (≤ 100 iterations, tol 1e-9), with ``jax.vmap``

@@ -38,13 +38,13 @@ on new factors of the same shape (above 50 patients the vmap runs in chunks of
 ``COHORT_CHUNK`` = 50, one jitted call per chunk as in the experiment, ``t1dm_rhc.cohort_runs``
 through ``banach.batch.batched``: a chunk above 103 lets jaxlib split the batched Cholesky over
 XLA:CPU's thread pool, which deadlocked the plain vmap of 1000 patients, see ``COHORT_CHUNK``; the
-chunks run by one thread per core, as in the experiment); against N sequential single-patient runs (one jitted unbatched run of the
-same function in one thread, timed on a few patients, the median multiplied by N — stated in the
-row). Targets: ratio ≥ 10× at N = 1000 and N = 1000 in
+chunks run by one thread per core, as in the experiment); against N sequential single-patient runs
+(one jitted unbatched run of the same function in one thread, timed on a few patients, the median
+multiplied by N — stated in the row). Targets: ratio ≥ 10× at N = 1000 and N = 1000 in
 under 60 s. The simulated time is the experiment's 2000 min (``COHORT_T_END``: N = 1000 takes
 about 45–50 s per call here with the cohort loop's structured derivatives and two threads; before,
-30 min stood in for it, scaled ×66.7), stated in each row with a 2000-min figure (× 2000 / t_end: the
-measured time itself at 2000 min).
+30 min stood in for it, scaled ×66.7), stated in each row with a 2000-min figure (× 2000 / t_end:
+the measured time itself at 2000 min).
 """
 
 from __future__ import annotations
@@ -89,7 +89,8 @@ COHORT_SINGLE_RUNS = 3
 # patients per vmap chunk: the experiment's COHORT_CHUNK. XLA:CPU (jaxlib 0.10.2) hung in the plain
 # vmap of 1000 patients on this machine (all threads idle in futex waits; 3 of 3 tries at t_end =
 # 10 min, one with --xla_cpu_multi_thread_eigen=false, and again with the cohort loop): jaxlib's
-# split of the batched Cholesky over the intra-op pool (banach.batch; docs/decisions.md, "Batched solves cannot wedge XLA:CPU")
+# split of the batched Cholesky over the intra-op pool (banach.batch; docs/decisions.md, "Batched
+# solves cannot wedge XLA:CPU")
 TARGET_COHORT, COHORT_LIMIT_S = 10.0, 60.0
 
 
@@ -119,7 +120,8 @@ def build(name: str, n_horizons: int = N_HORIZONS, overrides: dict | None = None
 
 @eqx.filter_jit
 def banach_run(case: Case):
-    """The whole run (one jitted scan over horizons): (G per step, objective and status per horizon)."""
+    """The whole run (one jitted scan over horizons): (G per step, objective and status per
+    horizon)."""
     carry, (out, _valid, rep) = scan_horizons(
         case.loop, case.x0, case.y_nom, case.n_h, u_init=case.u_init
     )
@@ -360,7 +362,8 @@ def scenario_rows(
 
 # ---- the cohort -------------------------------------------------------------------------
 def build_cohort(t_end: float, overrides: dict | None = None) -> Case:
-    """The cohort run of ``t1dm-rhc`` as ``T1dmRhc._cohort_with_factors`` builds it (nominal plant)."""
+    """The cohort run of ``t1dm-rhc`` as ``T1dmRhc._cohort_with_factors`` builds it (nominal
+    plant)."""
     p = EXPERIMENT.resolve(dict(overrides or {}))
     loop, bounds = EXPERIMENT._loop(p, p["cohort_scenario"], True, True, cohort=True)
     x0, u_ss = EXPERIMENT._start(p, loop.plant)

@@ -181,15 +181,15 @@ def test_two_devices_split_the_batch_and_agree():
         e0 = jax.jit(jax.vmap(lambda x: jnp.linalg.eigvalsh(jnp.eye(20) * x)))(a[:, 0])
         np.testing.assert_array_equal(np.asarray(e), np.asarray(e0))
         print("ok")
-    """)
+    """)  # noqa: E501
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "ok"
 
 
 #: 1000 van der Pol horizons of N = 20 (ReferenceNLP, eigenvalue repair): the plain
-#: jit(vmap) of them deadlocks with jaxlib 0.10.2 (docs/decisions.md, "Batched solves cannot wedge XLA:CPU"); through ``batched``
-#: they must finish, and agree with single solves
+#: jit(vmap) of them deadlocks with jaxlib 0.10.2 (docs/decisions.md, "Batched solves cannot wedge
+#: XLA:CPU"); through ``batched`` they must finish, and agree with single solves
 _VDP_1000 = textwrap.dedent("""
     import time
     import numpy as np, jax, jax.numpy as jnp
@@ -225,7 +225,7 @@ _VDP_1000 = textwrap.dedent("""
         assert int(ri.status) == status[i], (i, int(ri.status), status[i])
         np.testing.assert_allclose(z[i], np.asarray(zi), rtol=1e-9, atol=1e-9 * np.max(np.abs(z[i])))
     print(f"ok {seconds:.1f}")
-""")
+""")  # noqa: E501
 
 
 def test_1000_vdp_horizons_complete():

@@ -64,7 +64,8 @@ def test_solver_rows(case):
         r = by[f"{base}/{key}"]
         assert _finite(r.ratio) and r.extra["accuracy_ok"], r.note
         rep = r.extra["banach_report"]
-        # the FPI budget lowers ||grad Phi|| (issue's probe: 2.6 -> 0.22 for J^T) and the reference reaches it
+        # the FPI budget lowers ||grad Phi|| (issue's probe: 2.6 -> 0.22 for J^T) and the reference
+        # reaches it
         assert rep["iterations"] == case.n_iter and rep["grad_norm"] < rep["grad_norm_first"]
         assert r.extra["reference_report"]["grad_norm"] <= r.extra["target_grad_norm"] * (1 + 1e-9)
         assert _finite(by[f"{base}/{key}-vs-slsqp"].ratio)

@@ -3,7 +3,8 @@ is allowed — at construction for concrete values, at run time (``equinox.error
 ones — and the least-squares fallback of the default inverse warns.
 
 Inputs are errors; a NaN that appears inside a loop is a divergence, returned as it is
-(docs/decisions.md, "Where NaN is an error and where it is a divergence"): the last test pins that down.
+(docs/decisions.md, "Where NaN is an error and where it is a divergence"): the last test pins that
+down.
 """
 
 from __future__ import annotations

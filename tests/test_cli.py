@@ -584,7 +584,7 @@ def test_unwritable_parent(dummy, runner, tmp_path):
     assert r.exit_code == 2 and "not a directory" in r.stderr
 
 
-# ------------------------------------------------------------------------------ failures: exit 3 / 130
+# --------------------------------------------------------------------------- failures: exit 3 / 130
 @pytest.mark.parametrize("mode", ["raise", "fail_write"])
 def test_internal_failure_exit_3_nothing_written(dummy, runner, tmp_path, mode):
     out = tmp_path / "out"

@@ -12,7 +12,8 @@ G = np.array([50.0, 60.0, 70.0, 100.0, 180.0, 200.0, 260.0, 112.5])
 
 def test_time_in_ranges_by_hand():
     m = glucose_metrics(G)
-    # in range: 70, 100, 180, 112.5 -> 4/8; below 70: 50, 60; below 54: 50; above 180: 200, 260; above 250: 260
+    # in range: 70, 100, 180, 112.5 -> 4/8; below 70: 50, 60; below 54: 50; above 180: 200, 260;
+    # above 250: 260
     assert m["time_in_range_pct"] == pytest.approx(50.0)
     assert m["time_below_70_pct"] == pytest.approx(25.0)
     assert m["time_below_54_pct"] == pytest.approx(12.5)

@@ -283,8 +283,8 @@ def rel_diff_315(e, alpha, A=A, M=M, W=W):
 
 @pytest.mark.parametrize("alpha", [1.0] + TAMED_ALPHAS)
 def test_315_quoted_differences(alpha):
-    # (3.15) against autodiff: 49 % at e = 0.02, 36 % at 0.1, 2.9 % at 0.3 (W = 0.1, A = 0.6, M = 0.6);
-    # measured 49.34 %, 35.54 %, 2.889 % (for every alpha); quoted values ±1 percentage point
+    # (3.15) against autodiff: 49 % at e = 0.02, 36 % at 0.1, 2.9 % at 0.3 (W = 0.1, A = 0.6, M =
+    # 0.6); measured 49.34 %, 35.54 %, 2.889 % (for every alpha); quoted values ±1 percentage point
     r = rel_diff_315(np.array([0.02, 0.1, 0.3, -0.02, -0.1, -0.3]), alpha)
     np.testing.assert_allclose(r, [0.49, 0.36, 0.029] * 2, rtol=0, atol=0.01)
 

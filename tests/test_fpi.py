@@ -162,7 +162,8 @@ def test_sigma_rule_indexing_matches_the_step_just_taken(eigs, flips):
 
 
 def test_one_step_late_sigma_rule_would_differ():
-    """Guard for the indexing test: on the negative definite case a late rule takes two bad steps."""
+    """Guard for the indexing test: on the negative definite case a late rule takes two bad
+    steps."""
     P, H, b, _ = quadratic(np.array([-0.5, -1.0, -2.0]), seed=2)
     z0 = RNG.standard_normal(3)
     _, rep = solve(FPISigma(-0.1, n_iter=3, start_from="given"), P, z0)
@@ -385,7 +386,8 @@ def test_comparison_with_the_reference(vdp):
     assert c.objective_gap == pytest.approx(
         (rep.objective - c.ref_objective) / abs(c.ref_objective)
     )
-    # the issue's probe: the FPI point 0.21 m from the nominal at a 0.09 m residual, the optimum 0.30 m
+    # the issue's probe: the FPI point 0.21 m from the nominal at a 0.09 m residual, the optimum
+    # 0.30 m
     assert 0.17 < c.nominal_distance < 0.25 and 0.27 < c.ref_nominal_distance < 0.33
     assert c.nominal_distance < c.ref_nominal_distance
     assert c.position_distance > 0.05

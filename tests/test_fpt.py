@@ -1,4 +1,5 @@
-"""Tests for banach.fpt (thesis (2.12), (3.11), (3.12), (4.4)–(4.5), Table 2.3): φ maps, Dineva/Jᵀ/σ iterations, RFPT, abstract rotations.
+"""Tests for banach.fpt (thesis (2.12), (3.11), (3.12), (4.4)–(4.5), Table 2.3): φ maps, Dineva/Jᵀ/σ
+iterations, RFPT, abstract rotations.
 
 Every numerical check has an independent reference (closed forms, finite differences, NumPy
 loops, mpmath, jax.scipy.linalg.expm) and an explicit tolerance; rates are tested against the

@@ -1,4 +1,5 @@
-"""The horizon problem (thesis (2.8), (3.2), (3.5), (3.7); the horizon-boundary conventions of docs/decisions.md).
+"""The horizon problem (thesis (2.8), (3.2), (3.5), (3.7); the horizon-boundary conventions of
+docs/decisions.md).
 
 References: the objective and the auxiliary function written out in NumPy from the equations,
 central finite differences for ∇Φ and ∇∇Φ, the dense Hessian for the Hessian-vector product, the
@@ -40,7 +41,8 @@ class Case:
 
 
 def _jit(problem, name):
-    """jax.jit of a method, closing over the problem (its Python-float cost parameters stay static)."""
+    """jax.jit of a method, closing over the problem (its Python-float cost parameters stay
+    static)."""
     method = getattr(problem, name)
     return jax.jit(lambda *args: method(*args))
 

@@ -1,5 +1,6 @@
-"""Plants and integrators (thesis Tables 2.1, 3.1, 3.2): thesis parameter tables, the printed equations, model inverses,
-user plants, Euler/RK4 against plain NumPy loops and their convergence orders, vmap and no recompilation.
+"""Plants and integrators (thesis Tables 2.1, 3.1, 3.2): thesis parameter tables, the printed
+equations, model inverses, user plants, Euler/RK4 against plain NumPy loops and their convergence
+orders, vmap and no recompilation.
 
 References are independent: the numbers of thesis Tables 2.1, 3.1–3.2 typed in here, the
 equations (2.13), (3.4), (3.6) written in plain NumPy, closed-form solutions of the linear plant.
@@ -51,7 +52,8 @@ TABLES = {
     "LTI_EXACT": (LTI_EXACT, {"c": 2.0, "d": 5.0}),
     "LTI_APPROX_UNDER": (LTI_APPROX_UNDER, {"c": 1.0, "d": 4.0}),
     "LTI_APPROX_OVER": (LTI_APPROX_OVER, {"c": 3.0, "d": 6.0}),
-    # Table 3.1: m 1.0/2.0/3.0, k 100/130/140, b 1.2/1.5/2.0, d 1.0/1.3/3.0, c 0.5/0.8/0.6, e 2.0/1.5/1.0
+    # Table 3.1: m 1.0/2.0/3.0, k 100/130/140, b 1.2/1.5/2.0, d 1.0/1.3/3.0, c 0.5/0.8/0.6, e
+    # 2.0/1.5/1.0
     "VDP_EXACT": (VDP_EXACT, {"m": 1.0, "k": 100.0, "b": 1.2, "d": 1.0, "c": 0.5, "e": 2.0}),
     "VDP_APPROX": (VDP_APPROX, {"m": 2.0, "k": 130.0, "b": 1.5, "d": 1.3, "c": 0.8, "e": 1.5}),
     "VDP_GENERATOR": (
@@ -204,7 +206,8 @@ class Pendulum(Plant):
 
 
 class TwoLink(Plant):
-    """A 2-DoF toy with coupled inputs: q̈ = −K q − sin(q̇) + B(q) u, B(q) = [[2, cos q1], [0.5, 3]]."""
+    """A 2-DoF toy with coupled inputs: q̈ = −K q − sin(q̇) + B(q) u, B(q) = [[2, cos q1], [0.5,
+    3]]."""
 
     order = 2
     n_dof = 2
@@ -345,7 +348,8 @@ def test_vmap_over_parameters():
         return simulate_open_loop(plant, jnp.array([1.0]), us, dt)[-1, 0]
 
     batch = jax.vmap(final_state)(cs, ds)
-    # Euler on the linear plant has the closed form x_n = a^n x0 + (1 − a^n)/(1 − a)·dt·d·u, a = 1 − c dt
+    # Euler on the linear plant has the closed form x_n = a^n x0 + (1 − a^n)/(1 − a)·dt·d·u, a = 1 −
+    # c dt
     for c, d, got in zip(np.asarray(cs), np.asarray(ds), np.asarray(batch)):
         a = 1 - c * dt
         ref = a**n * 1.0 + (1 - a**n) / (1 - a) * dt * d * u

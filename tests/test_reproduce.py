@@ -171,7 +171,8 @@ def parse_report(path: pathlib.Path) -> _Report:
 
 
 def check_report(out: pathlib.Path, names) -> _Report:
-    """The issue's test: every experiment present, every claim measured or marked, every figure in."""
+    """The issue's test: every experiment present, every claim measured or marked, every figure
+    in."""
     rep = parse_report(out / "report.html")
     for name in names:
         assert name in rep.sections, f"experiment {name} is missing from the report"
@@ -704,7 +705,8 @@ def test_builtin_decisions_exist_in_docs():
 
 
 def test_builtin_halve_dt_follows_spec():
-    """The Δt/2 check (thesis §1.3): the same horizon duration, the same iteration counts and A; the s step halves."""
+    """The Δt/2 check (thesis §1.3): the same horizon duration, the same iteration counts and A; the
+    s step halves."""
     from banach.experiments import registry
 
     exps = registry()
@@ -727,7 +729,8 @@ def test_builtin_halve_dt_follows_spec():
 
 
 def test_every_experiment_has_a_dt_check():
-    """Thesis §1.3's reliability check: every experiment also runs at Δt/2 on request (`halve_dt`, or `dt_param`)."""
+    """Thesis §1.3's reliability check: every experiment also runs at Δt/2 on request (`halve_dt`,
+    or `dt_param`)."""
     from banach.experiments import registry
 
     missing = []
@@ -973,7 +976,8 @@ def test_reproduce_jobs_child_failure(tmp_path, monkeypatch):
 
 
 def _two_tiny_results(tmp_path, monkeypatch):
-    """``res/`` with the results of tiny-one and tiny-two (importable by children), and its files."""
+    """``res/`` with the results of tiny-one and tiny-two (importable by children), and its
+    files."""
     _extra_modules(
         tmp_path,
         monkeypatch,

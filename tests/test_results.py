@@ -1,4 +1,5 @@
-"""Parameters, claims, the registry and the atomic output write (banach.experiments, banach.results)."""
+"""Parameters, claims, the registry and the atomic output write (banach.experiments,
+banach.results)."""
 
 from __future__ import annotations
 
@@ -465,9 +466,10 @@ def test_get_imports_only_the_named_builtin(monkeypatch):
 
 
 def test_catalog_is_current():
-    """The catalogue `banach list` and `banach run NAME --help` read (banach/experiments/_catalog.py)
-    matches the built-in modules; regenerate it with `python -c "import banach.experiments as e;
-    e.write_catalog()"` after changing an experiment's parameters, summary or metrics."""
+    """The catalogue `banach list` and `banach run NAME --help` read
+    (banach/experiments/_catalog.py) matches the built-in modules; regenerate it with `python -c
+    "import banach.experiments as e; e.write_catalog()"` after changing an experiment's parameters,
+    summary or metrics."""
     from banach.experiments._catalog import CATALOG
 
     assert experiments.catalog_data() == CATALOG, "stale: run banach.experiments.write_catalog()"

@@ -1,4 +1,5 @@
-"""The reference NLP solver (beyond the thesis, which used Excel's GRG Solver) against an independent solver.
+"""The reference NLP solver (beyond the thesis, which used Excel's GRG Solver) against an
+independent solver.
 
 The reference is scipy's SLSQP solving the SAME problem in FULL SPACE: the free positions and the
 controls are the variables, ``problem.constraints`` are equality constraints, objective gradient
@@ -305,8 +306,8 @@ def test_projected_newton_matches_lbfgsb(block):
 @pytest.mark.parametrize("G0", [75.0, 120.0])
 def test_stall_rtol_stops_at_the_round_off_floor(G0):
     """stall_rtol = 1e-15 stops (stalled) when the Newton decrement on the free variables is
-    below 1e-15·|Ĵ|: fewer iterations, the same objective to round-off (Ĵ ≈ 6e5 / 1.5e7 here, where the
-    absolute gtol is out of reach) and the same controls except the last block, on which Ĵ is
+    below 1e-15·|Ĵ|: fewer iterations, the same objective to round-off (Ĵ ≈ 6e5 / 1.5e7 here, where
+    the absolute gtol is out of reach) and the same controls except the last block, on which Ĵ is
     flat (it acts on G only after the horizon); both objectives at most scipy's L-BFGS-B's."""
     P = _t1dm_problem(16, 4)
     ctx = _t1dm_ctx(P, G0=G0)

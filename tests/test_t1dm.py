@@ -1,4 +1,5 @@
-"""The modified minimal model (2.1)–(2.7) against independent reference numbers (Euler, Δt = 1 min)."""
+"""The modified minimal model (2.1)–(2.7) against independent reference numbers (Euler, Δt = 1
+min)."""
 
 import jax
 import jax.numpy as jnp

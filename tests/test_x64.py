@@ -1,4 +1,5 @@
-"""banach switches JAX to float64 at import (STYLE item 9; docs/decisions.md "float64 at import")."""
+"""banach switches JAX to float64 at import (STYLE item 9; docs/decisions.md "float64 at
+import")."""
 
 import subprocess
 import sys

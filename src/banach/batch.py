@@ -85,7 +85,8 @@ def use_cpu_cores(n: int | None = None) -> int:
 
 # ---- which chunks keep every LAPACK call inline ------------------------------------------------
 def _lapack_cost(eqn) -> tuple[int, int] | None:
-    """(matrices per call, jaxlib's flop estimate per matrix) of a LAPACK-backed equation, else None.
+    """(matrices per call, jaxlib's flop estimate per matrix) of a LAPACK-backed equation, else
+    None.
 
     Cholesky, ``eigh`` and triangular solves as jaxlib 0.10 counts them; every other LAPACK-backed
     primitive at 30·m·n·max(m, n), above each of jaxlib's estimates (an overestimate only makes the
@@ -165,7 +166,8 @@ def _positive(name: str, value, allowed: str):
 def batched(
     fn: Callable, *, in_axes=0, chunk: int | None = None, workers: int = 1, devices=None
 ) -> Callable:
-    """``fn`` mapped over the leading axis of its batched arguments, ``chunk`` items per compiled call.
+    """``fn`` mapped over the leading axis of its batched arguments, ``chunk`` items per compiled
+    call.
 
     ``in_axes``: 0 (every positional argument batched) or a tuple with one entry per argument, 0
     (a pytree of arrays whose leaves share the leading batch size) or None (passed whole to every

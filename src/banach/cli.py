@@ -559,8 +559,8 @@ def _is_open(fd: int) -> bool:
 
 
 class _Checked:
-    """A :class:`Progress` that first raises a signal whose exception was lost (:func:`_check_signals`),
-    so that a run stops at its next progress step."""
+    """A :class:`Progress` that first raises a signal whose exception was lost
+    (:func:`_check_signals`), so that a run stops at its next progress step."""
 
     def __init__(self, progress: Progress) -> None:
         self._progress = progress
@@ -736,7 +736,8 @@ def reproduce_command(
     """
     from .report import REPORT, write_report
 
-    _persistent_compilation_cache()  # before the experiment modules (which may compile) are imported
+    # before the experiment modules (which may compile) are imported
+    _persistent_compilation_cache()
     experiments = registry()
     names = _only(only, experiments)
     parallel = _jobs(jobs, len(names))

@@ -236,8 +236,8 @@ def _split_smoothed_power(s2, eps2, q):
     .. math::
 
         (s^2+\varepsilon^2)^q - \varepsilon^{2q} = \varepsilon^{2f}\left[P_n\,(1 + m) +
-        \varepsilon^{2n} m\right], \quad P_n = \sum_{k=1}^{n} \binom{n}{k}\varepsilon^{2(n-k)} s^{2k},
-        \quad m = \operatorname{expm1}(f\operatorname{log1p}(r)),
+        \varepsilon^{2n} m\right], \quad P_n = \sum_{k=1}^{n} \binom{n}{k}\varepsilon^{2(n-k)}
+        s^{2k}, \quad m = \operatorname{expm1}(f\operatorname{log1p}(r)),
 
     where ``P_n = (s² + eps²)^n − eps^{2n}`` is a polynomial in ``s²`` (Horner; for integer q,
     e.g. alpha = 8, the whole term) and ``m = (1 + r)^f − 1``. Every term is ``>= 0``: no
@@ -246,8 +246,8 @@ def _split_smoothed_power(s2, eps2, q):
     (value, first and second derivative: three more) in the general form. XLA:CPU compiles a
     float64 ``pow`` and ``log`` (also inside ``log1p``) to one scalar C-library call per element
     (≈ 14 and 6–8 ns measured here; ``exp``, ``expm1``, ``tanh`` are inline polynomials, a
-    multiplication < 0.5 ns): they dominated the batched FPI solves (docs/performance.md, fpi-solve).
-    Overflow sets in where ``(s² + eps²)^q`` itself overflows (``P_n`` has no ``r^n``).
+    multiplication < 0.5 ns): they dominated the batched FPI solves (docs/performance.md,
+    fpi-solve). Overflow sets in where ``(s² + eps²)^q`` itself overflows (``P_n`` has no ``r^n``).
     """
     n = int(np.floor(q))
     f = q - n

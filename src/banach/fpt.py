@@ -410,7 +410,8 @@ def spectral_radius(A, J, phi: Phi = phi_linear):
 
 
 # --------------------------------------------------------------------------------------------
-# Deformations used in the adaptive control loop (thesis §2.3: Dineva's (2.12) and Tar's RFPT, Table 2.3)
+# Deformations used in the adaptive control loop (thesis §2.3: Dineva's (2.12) and Tar's RFPT,
+# Table 2.3)
 # --------------------------------------------------------------------------------------------
 
 
@@ -428,7 +429,8 @@ class Deformation(eqx.Module):
 
 
 class Dineva(Deformation):
-    """Dineva's transformation in control form (thesis (2.12), Ch. 3 "A_dc"; A. Dineva's PhD thesis, Óbuda 2016, eq. (3.5)).
+    """Dineva's transformation in control form (thesis (2.12), Ch. 3 "A_dc"; A. Dineva's PhD thesis,
+    Óbuda 2016, eq. (3.5)).
 
         r_def = r_def_prev + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖ ,   h = r_real_prev − r_des
 
@@ -449,8 +451,8 @@ class Dineva(Deformation):
 
 
 class RFPT(Deformation):
-    """Tar's scalar Robust Fixed Point Transformation (thesis §2.3, Table 2.3; K. Kósi's FPTControl.jl
-    ``G_SISO``), elementwise.
+    """Tar's scalar Robust Fixed Point Transformation (thesis §2.3, Table 2.3; K. Kósi's
+    FPTControl.jl ``G_SISO``), elementwise.
 
         r_def = (r_def_prev + K_c)·[1 + B_c·tanh(A_c·(r_real_prev − r_des))] − K_c
 

@@ -23,8 +23,8 @@ def check_dt(where: str, dt, *, traced: bool = True):
 def euler_step(plant, t, x, u, dt):
     """Explicit Euler: x_{n+1} = x_n + Δt·ẋ(t_n, x_n, u_n).
 
-    For a second-order plant this gives q_{n+2} − 2q_{n+1} + q_n = Δt²·f(q_n, (q_{n+1} − q_n)/Δt, u_n),
-    the discretisation of the horizon constraint (3.5). ``dt`` must be > 0 (checked when
+    For a second-order plant this gives q_{n+2} − 2q_{n+1} + q_n = Δt²·f(q_n, (q_{n+1} − q_n)/Δt,
+    u_n), the discretisation of the horizon constraint (3.5). ``dt`` must be > 0 (checked when
     concrete; a traced ``dt`` is checked by the loops, at their entry).
     """
     dt = check_dt("euler_step", dt, traced=False)
@@ -32,7 +32,8 @@ def euler_step(plant, t, x, u, dt):
 
 
 def rk4_step(plant, t, x, u, dt):
-    """Classical fourth-order Runge–Kutta with u constant over the step (``dt`` as :func:`euler_step`)."""
+    """Classical fourth-order Runge–Kutta with u constant over the step (``dt`` as
+    :func:`euler_step`)."""
     dt = check_dt("rk4_step", dt, traced=False)
     k1 = plant.dynamics(t, x, u)
     k2 = plant.dynamics(t + dt / 2, x + dt / 2 * k1, u)

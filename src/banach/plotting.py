@@ -1,4 +1,5 @@
-"""Shared figure helpers (matplotlib, headless ``Agg``). The core never plots; figures take results."""
+"""Shared figure helpers (matplotlib, headless ``Agg``). The core never plots; figures take
+results."""
 
 from __future__ import annotations
 

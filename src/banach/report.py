@@ -148,7 +148,8 @@ def claim_kind(c: dict) -> str:
 
 
 def tally(claims: list[dict]) -> str:
-    """The claims counted by kind: ``"thesis: 5/6 reproduce (1 not evaluated); checks: 1/1 hold"``."""
+    """The claims counted by kind: ``"thesis: 5/6 reproduce (1 not evaluated); checks: 1/1
+    hold"``."""
     parts = []
     for kind, (label, verb, _, _) in KIND_WORDS.items():
         mine = [c for c in claims if claim_kind(c) == kind]
@@ -161,7 +162,8 @@ def tally(claims: list[dict]) -> str:
 
 
 def count_claims(entries: list[Entry]) -> dict[str, int]:
-    """Claims over every entry: ``total``, ``holds``, ``fails``, ``unknown``; ``missing`` entries."""
+    """Claims over every entry: ``total``, ``holds``, ``fails``, ``unknown``; ``missing``
+    entries."""
     c = {"total": 0, "holds": 0, "fails": 0, "unknown": 0, "missing": 0}
     for e in entries:
         if e.summary is None:
@@ -214,7 +216,8 @@ def github_anchor(heading: str) -> str:
 
 
 def decision_headings(path: pathlib.Path | None = None) -> dict[str, str]:
-    """``{heading text: anchor}`` of every heading of ``docs/decisions.md`` (duplicates get -1, -2)."""
+    """``{heading text: anchor}`` of every heading of ``docs/decisions.md`` (duplicates get -1,
+    -2)."""
     path = path or decisions_path()
     if path is None:
         return {}
@@ -340,7 +343,8 @@ def _claims_table(entry: Entry, claims: list[dict]) -> str:
 
 
 def _claim_rows(entry: Entry, claims: list[dict], overview: bool) -> list[str]:
-    """One row per claim; the overview's rows name the experiment and leave out the thesis's words."""
+    """One row per claim; the overview's rows name the experiment and leave out the thesis's
+    words."""
     rows = []
     for c in claims:
         cid = str(c.get("id", ""))
@@ -388,9 +392,10 @@ def _dt_check(block: dict) -> str:
         v = values.get(key) or {}
         flag = '<span class="flag">flagged</span>' if key in flagged else "within"
         rows.append(
-            f'<tr data-dt-metric="{_e(key)}"><td><code>{_e(key)}</code></td><td>{_e(v.get("run", "—"))}</td>'
-            f'<td class="n">{_e(_num(v.get("dt")))}</td><td '
-            f'class="n">{_e(_num(v.get("dt_half")))}</td>'
+            f'<tr data-dt-metric="{_e(key)}"><td><code>{_e(key)}</code></td>'
+            f"<td>{_e(v.get('run', '—'))}</td>"
+            f'<td class="n">{_e(_num(v.get("dt")))}</td>'
+            f'<td class="n">{_e(_num(v.get("dt_half")))}</td>'
             f'<td class="n">{_e("—" if rel is None else f"{100 * rel:.3g} %")}</td><td>{flag}'
             + (f'<br><span class="muted">{_e(notes[key])}</span>' if key in notes else "")
             + "</td></tr>"
@@ -463,7 +468,8 @@ def _parameters(summary: dict) -> str:
     )
     return (
         f'<details><summary>Parameters used</summary><p class="muted">parameters_hash '
-        f"{_e(summary.get('parameters_hash', ''))}</p><table><tr><th>key</th><th>value</th><th>unit</th></tr>"
+        f"{_e(summary.get('parameters_hash', ''))}</p>"
+        "<table><tr><th>key</th><th>value</th><th>unit</th></tr>"
         f"{rows}</table></details>"
     )
 
@@ -525,7 +531,10 @@ def _section(
     quick = ""
     if s.get("quick"):
         note = exp.quick_note if exp is not None and exp.quick_note else "shorter simulated time"
-        quick = f'<p class="unknown">Quick run (--quick): {_e(note)}. The claims are those of the quick run.</p>'
+        quick = (
+            f'<p class="unknown">Quick run (--quick): {_e(note)}. '
+            "The claims are those of the quick run.</p>"
+        )
     parts = [
         f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}">',
         title,
@@ -574,10 +583,13 @@ def _overview(entries: list[Entry]) -> str:
         else:
             dt = "not run"
         rows.append(
-            f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td>§{_e(e.summary.get("thesis_section", ""))}</td>'
+            f'<tr data-overview="{_e(e.name)}"><td>{link}</td>'
+            f"<td>§{_e(e.summary.get('thesis_section', ''))}</td>"
             f'<td class="n holds">{c["holds"]}</td><td class="n fails">{c["fails"]}</td>'
             f'<td class="n unknown">{c["unknown"]}</td><td class="n">{c["total"]}</td>'
-            f'<td>{_e(tally(e.summary.get("claims") or []))}</td><td class="n">{div}/{len(runs)}</td><td>{dt}{" (quick)" if e.summary.get("quick") else ""}</td></tr>'
+            f"<td>{_e(tally(e.summary.get('claims') or []))}</td>"
+            f'<td class="n">{div}/{len(runs)}</td>'
+            f"<td>{dt}{' (quick)' if e.summary.get('quick') else ''}</td></tr>"
         )
     t = count_claims(entries)
     rows.append(

@@ -189,7 +189,8 @@ def _git_commit() -> str | None:
 
 
 def provenance() -> dict:
-    """Who/what/when produced a run: versions, git commit, x64, machine, XLA_FLAGS, start time (UTC)."""
+    """Who/what/when produced a run: versions, git commit, x64, machine, XLA_FLAGS, start time
+    (UTC)."""
     import jax
     import jaxlib
 
@@ -480,7 +481,8 @@ def write_experiment(
     provenance: dict | None = None,
     before_replace: Callable[[], None] | None = None,
 ) -> dict:
-    """Write ``outdir`` atomically: ``<run>.nc`` files, figures, ``summary.json``; return the summary.
+    """Write ``outdir`` atomically: ``<run>.nc`` files, figures, ``summary.json``; return the
+    summary.
 
     Everything is written into a temporary directory beside ``outdir`` (same parent, name
     ``"." + outdir.name + ".tmp-<random>"``), then an existing ``outdir`` is renamed away, the
@@ -554,7 +556,8 @@ def load_summary(outdir: os.PathLike | str) -> dict:
 
 # ------------------------------------------------------------------------------------- Δt/2 check
 DT_CHECK_THRESHOLD = 0.05
-"""A key metric whose relative change at Δt/2 exceeds this is flagged (the reliability check of thesis §1.3: 5 %)."""
+"""A key metric whose relative change at Δt/2 exceeds this is flagged (the reliability check of
+thesis §1.3: 5 %)."""
 
 
 def _snake(name: str) -> str:

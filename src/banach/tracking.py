@@ -1,4 +1,5 @@
-"""Kinematic tracking laws (thesis §2.3, §3.4; Kósi's FPTControl.jl ``KB``): the *desired* highest derivative.
+"""Kinematic tracking laws (thesis §2.3, §3.4; Kósi's FPTControl.jl ``KB``): the *desired* highest
+derivative.
 
 With the tracking error e = x_N − x (nominal minus realised), a law of order r prescribes
 the error dynamics (d/dt + Λ)^r e = 0 (PD type) or (d/dt + Λ)^(r+1) ∫e = 0 (PID type):

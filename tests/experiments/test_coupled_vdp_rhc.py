@@ -159,7 +159,8 @@ def test_netcdf_contract(quick):
     for var in ("x_ref", "x_opt", "x", "xdot", "u", "u_opt", "xd2_des", "xd2_def", "xd2_real"):
         assert ds[var].dims == ("t", "dof"), var
     assert ds["lambda_opt"].dims == ("horizon", "node", "dof") and ds.sizes["dof"] == 2
-    # the generator's unequal forces make the two oscillators' nominals differ (the coupling is loaded)
+    # the generator's unequal forces make the two oscillators' nominals differ (the coupling is
+    # loaded)
     assert float(np.max(np.abs(ds["x_ref"].values[:, 0] - ds["x_ref"].values[:, 1]))) > 0.1
     single = xr.open_dataset(out / "single-sigma.nc")
     assert single["x"].dims == ("t",)

@@ -116,7 +116,8 @@ def test_the_eight_runs_share_one_executable(quick):
 
 def test_acceleration_form_stability_and_stagnation(quick):
     """Why the controls never leave u_ini: A_opt is inside the stability bound set by the 1/Δt²
-    multiplier rows, and the controls' own eigenvalues of JᵀJ are ~1e-3, so n_iter·|A_opt|·φ'·μ ≪ 1."""
+    multiplier rows, and the controls' own eigenvalues of JᵀJ are ~1e-3, so n_iter·|A_opt|·φ'·μ ≪
+    1."""
     out, _, _, params = quick
     for name in RUNS:
         ds = xr.open_dataset(out / f"{name}.nc")
@@ -181,7 +182,8 @@ def test_netcdf_contract(quick):
     ],
 )
 def test_bad_input_exit_2(setting, words, tmp_path):
-    """`banach run duffing-fpi-rhc --set ...`: a one-line message naming the key and value, exit 2, nothing written."""
+    """`banach run duffing-fpi-rhc --set ...`: a one-line message naming the key and value, exit 2,
+    nothing written."""
     from banach.cli import cli
 
     args = [a for kv in setting.split(" ") for a in ("--set", kv)]
@@ -202,9 +204,10 @@ def test_full_run_claims(tmp_path_factory):
     out, summary, result, params = _run(tmp_path_factory, False)
     assert summary["quick"] is False
     _check(out, summary, result, params)
-    # the issue's literal claim, "||grad Phi|| decreases within the horizons": in every run the median
-    # horizon ends lower than it started (the claim's own criterion, a 1 % fall, is measured only:
-    # the loose-sharp runs' gradient is almost all the controls' unreachable part, see decisions)
+    # the issue's literal claim, "||grad Phi|| decreases within the horizons": in every run the
+    # median horizon ends lower than it started (the claim's own criterion, a 1 % fall, is measured
+    # only: the loose-sharp runs' gradient is almost all the controls' unreachable part, see
+    # decisions)
     for name in RUNS:
         assert result.runs[name].metrics["grad_last_over_first"] < 1.0, name
     print(json.dumps([(c["id"], c["measured"], c["holds"]) for c in summary["claims"]], indent=1))
@@ -212,8 +215,8 @@ def test_full_run_claims(tmp_path_factory):
 
 def test_a_diverging_A_opt_is_reported_not_propagated(quick, tmp_path):
     """A_opt = -1e-11 is 30x beyond the acceleration form's stability bound: every run diverges in
-    its first horizon; the runs say where, the files hold no NaN, the claims are not evaluated and say
-    why. (Same shapes as the quick run: its compiled executables are reused.)"""
+    its first horizon; the runs say where, the files hold no NaN, the claims are not evaluated and
+    say why. (Same shapes as the quick run: its compiled executables are reused.)"""
     params = EXPERIMENT.resolve({"A_opt": -1e-11})
     result = EXPERIMENT.run(params, True, NullProgress())
     summary = write_experiment(tmp_path / "o", EXPERIMENT, params, True, result, force=False)

@@ -293,7 +293,8 @@ def test_bad_input_through_the_real_command_line(tmp_path):
 
 
 def test_halve_dt_halves_the_s_step():
-    """The Δt/2 check (thesis §1.3): for IK the s step halves; n_first doubles (same s stretch), nothing else moves."""
+    """The Δt/2 check (thesis §1.3): for IK the s step halves; n_first doubles (same s stretch),
+    nothing else moves."""
     p = EXPERIMENT.defaults()
     half = EXPERIMENT.halve_dt(p)
     changed = {k: half[k] for k in half if half[k] != p[k]}

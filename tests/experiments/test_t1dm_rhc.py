@@ -135,9 +135,9 @@ def test_quick_run_simulates_the_patient(quick):
 
 
 def test_quick_literal_map_and_dl_hypothesis(quick):
-    """The thesis's literal map u_bias + tanh(v) (2.9) holds insulin in u_bias ± 1, whose resting glucose is below 70
-    (57.98 mg/dL at u = 10); with V_I in dL (×10) the scenarios' u_bias = 10 and 50 mU/min rest
-    at 100.9 and 75.9 mg/dL (the issue's numbers)."""
+    """The thesis's literal map u_bias + tanh(v) (2.9) holds insulin in u_bias ± 1, whose resting
+    glucose is below 70 (57.98 mg/dL at u = 10); with V_I in dL (×10) the scenarios' u_bias = 10 and
+    50 mU/min rest at 100.9 and 75.9 mg/dL (the issue's numbers)."""
     _, summary, result, params = quick
     lit = result.runs["scenario1-literal"].metrics
     dl = result.runs["scenario1-literal-dL"].metrics

@@ -29,7 +29,8 @@ EXPECTED_TO_HOLD = (
     "adaptive-beats-nonadaptive",
     "aopt-1e-2-x-opt-within-A_x",
 )
-#: computed, but not reached (the thesis's 15 -> 0.13 needs errors the A_opt = -1e-2 iteration diverges on)
+#: computed, but not reached (the thesis's 15 -> 0.13 needs errors the A_opt = -1e-2 iteration
+#: diverges on)
 MEASURED_ONLY = ("aopt-1e-2-reduces-5x-more-than-1e-5",)
 
 

@@ -8,9 +8,9 @@ A change that flips a verdict or moves a measured value beyond the tolerances fa
     python tests/golden/golden.py results           # rewrite full_mode.json from results/
 
 What is compared (docs/output.md names every field): per experiment, each claim's ``holds`` and
-``kind`` (equal) and ``measured`` (within the tolerances), each run's ``status`` and ``diverged_at`` (equal) and
-its metrics (within the tolerances). Wall-clock metrics (:data:`TIMING_METRICS`) are left out:
-they measure the machine, not the method.
+``kind`` (equal) and ``measured`` (within the tolerances), each run's ``status`` and ``diverged_at``
+(equal) and its metrics (within the tolerances). Wall-clock metrics (:data:`TIMING_METRICS`) are
+left out: they measure the machine, not the method.
 """
 
 from __future__ import annotations

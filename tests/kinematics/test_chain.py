@@ -486,7 +486,8 @@ def test_task6_error_derivative_and_known_offsets():
 
 
 def test_eight_axis_exact_axis_errors():
-    # e^(i) = O1(φ1)O2(φ2)O3(φ3)ě^(i), angles twice Table 4.1: errors 1.8°–15.4° (Table 4.1's "2×" entries)
+    # e^(i) = O1(φ1)O2(φ2)O3(φ3)ě^(i), angles twice Table 4.1: errors 1.8°–15.4° (Table 4.1's "2×"
+    # entries)
     ref = np.stack(
         [
             Rotation.from_euler("XYZ", EIGHT_AXIS_ANGLES[i]).apply(EIGHT_AXIS_AXES[:, i])

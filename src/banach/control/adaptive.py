@@ -5,17 +5,18 @@ One control step at Δt:
 1. the kinematic tracking law gives the *desired* highest derivative r_des from the nominal
    (x_N, ẋ_N, …) and the measured state;
 2. a fixed point transformation (RFPT §1.4 or Dineva §1.1) *deforms* it, using the deformed
-   value and the *realised* response of the previous step: r_def = G(r_def_prev, r_real_prev, r_des);
+   value and the *realised* response of the previous step: r_def = G(r_def_prev, r_real_prev,
+   r_des);
 3. the approximate model's inverse turns r_def into the control force u;
 4. the exact plant moves; its realised highest derivative is observed for the next step.
 
 Without a deformation (``deformation=None`` or ``adaptive=False``) the same law drives the
 approximate inverse directly: the non-adaptive controller the thesis compares against (Fig 3.4).
 
-Actuator limits and wind-up: with ``u_limits = (u_min, u_max)`` the input is clipped; the deformation state then
-stores the response the *approximate model* predicts for the clipped input (back-calculation),
-so the fixed-point iteration continues from the value the actuator could realise instead of
-integrating an unreachable one.
+Actuator limits and wind-up: with ``u_limits = (u_min, u_max)`` the input is clipped; the
+deformation state then stores the response the *approximate model* predicts for the clipped input
+(back-calculation), so the fixed-point iteration continues from the value the actuator could realise
+instead of integrating an unreachable one.
 """
 
 from __future__ import annotations

@@ -147,7 +147,8 @@ def _floor(g0, H0, A, n_iter, phi: Phi, sigma):
 
 
 def nominal_controls(problem: HorizonProblem, ctx: HorizonContext):
-    """Control variables v_j with f̌(x_N,j, u(v_j)) = Δ^k y_N,j/Δt^k: the model's inverse on the nominal.
+    """Control variables v_j with f̌(x_N,j, u(v_j)) = Δ^k y_N,j/Δt^k: the model's inverse on the
+    nominal.
 
     States and k-th differences of ``ctx.y_nom`` on the grid, the approximate model's
     ``inverse``, mapped back through ``problem.control_map.inverse``. Needs the tracked output to
@@ -270,7 +271,8 @@ class FPISolver(AbstractFixedPointIteration):
 
     # ---- the protocol ------------------------------------------------------------------------
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
-        """Drive ∇Φ towards 0 from the initial iterate of ``start_from``; returns ``(z, FPIReport)``."""
+        """Drive ∇Φ towards 0 from the initial iterate of ``start_from``; returns ``(z,
+        FPIReport)``."""
         return iterate(self, problem, ctx, z0, max_steps=self.n_iter, loop=self.loop)
 
     def init(self, problem: HorizonProblem, ctx: HorizonContext, z0) -> _FPIState:

@@ -2,7 +2,8 @@
 
 Over a horizon of ``N`` control *steps* at Δt a plant of order k has the grid positions
 q_0 … q_{N+k-1}. The first k are fixed by the measured state (explicit Euler:
-q_j = Σ_i C(j, i) Δt^i q^(i)(t_0), e.g. q_1 = q_0 + Δt·q̇_0; docs/decisions.md, "The fixed points of a horizon come from the measured state by Euler"); the free variables are
+q_j = Σ_i C(j, i) Δt^i q^(i)(t_0), e.g. q_1 = q_0 + Δt·q̇_0; docs/decisions.md, "The fixed points of
+a horizon come from the measured state by Euler"); the free variables are
 
     z = (q_k … q_{N+k-1},  v_0 … v_{N-1},  λ_0 … λ_{N-1})      (positions, controls, multipliers)
 
@@ -60,7 +61,8 @@ class IdentityMap(eqx.Module):
 
 
 class BoundedMap(eqx.Module):
-    """u = u_bias + Δu·tanh(v) (2.9; Δu = 1 in the thesis's literal form), u ∈ (u_bias − Δu, u_bias + Δu)."""
+    """u = u_bias + Δu·tanh(v) (2.9; Δu = 1 in the thesis's literal form), u ∈ (u_bias − Δu,
+    u_bias + Δu)."""
 
     u_bias: jax.Array = eqx.field(converter=as_f64)
     du: jax.Array = eqx.field(converter=as_f64)
@@ -322,11 +324,11 @@ class HorizonProblem(eqx.Module):
         """(x_opt at steps 0 … N (N + 1, k·n), u_opt (N, n_u), nominal for tracking (N, k + 1, n)).
 
         The tracking nominal holds x_opt, its forward-difference derivatives and, as the
-        highest derivative, ẍ_opt,j = f̌(x_j, (x_{j+1} − x_j)/Δt, u_j) (docs/decisions.md, "What the adaptive RHC tracks") — or, with
-        ``difference_tracking``, the grid's k-th difference Δ^k q_j/Δt^k. The two agree at a
-        feasible point; an FPI point is not feasible and its controls hardly leave their start,
-        so f̌ then describes the model under the initial controls, not the optimised positions
-        (docs/decisions.md, "What the adaptive layer tracks from an FPI point").
+        highest derivative, ẍ_opt,j = f̌(x_j, (x_{j+1} − x_j)/Δt, u_j) (docs/decisions.md, "What the
+        adaptive RHC tracks") — or, with ``difference_tracking``, the grid's k-th difference Δ^k
+        q_j/Δt^k. The two agree at a feasible point; an FPI point is not feasible and its controls
+        hardly leave their start, so f̌ then describes the model under the initial controls, not the
+        optimised positions (docs/decisions.md, "What the adaptive layer tracks from an FPI point").
         """
         q_free, v, _ = self.split(z)
         q = self.grid(q_free, ctx)

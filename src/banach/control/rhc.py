@@ -96,8 +96,8 @@ class RecedingHorizon(eqx.Module):
     compile to one executable (the classic one still runs the controller, unused).
     ``adaptive_from_time`` (static, default None: off) also holds the deformation off before that
     time, step by step — a switch-on at the same *time* for loops of different horizon lengths,
-    where ``adaptive_from`` counts horizons. ``restart_adaptation`` (static, default False): restart the
-    controller's adaptive state (:meth:`AdaptiveController.init`: the deformation's memory and
+    where ``adaptive_from`` counts horizons. ``restart_adaptation`` (static, default False): restart
+    the controller's adaptive state (:meth:`AdaptiveController.init`: the deformation's memory and
     the tracking law's integral) at every horizon start instead of carrying it over the horizon
     boundary — the thesis does not say which of the two it used (docs/decisions.md, "lti-rhc:
     the horizon claim is measured at the ends of the sweep"). Both are structure: a loop that

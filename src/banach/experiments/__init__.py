@@ -238,7 +238,8 @@ def _source_hash(module: str) -> str:
 
 
 def _catalog_entry(module: str, experiment: Experiment) -> dict:
-    """The plain data of a built-in experiment (:data:`_INFO`, its params), and its source's hash."""
+    """The plain data of a built-in experiment (:data:`_INFO`, its params), and its source's
+    hash."""
 
     def plain(v):
         return tuple(plain(x) for x in v) if isinstance(v, (tuple, list)) else v

@@ -1,4 +1,5 @@
-"""The experiment interface (one per simulation study of the thesis): parameters as data, then ``run``, ``figures``, ``claims``.
+"""The experiment interface (one per simulation study of the thesis): parameters as data, then
+``run``, ``figures``, ``claims``.
 
 An experiment is a small final subclass of :class:`Experiment` that declares its thesis
 section, figures and parameters (:class:`Param`, with the thesis defaults) and implements three
@@ -405,9 +406,11 @@ class Experiment(abc.ABC):
     decisions: tuple[str, ...] = ()
     """Headings of ``docs/decisions.md`` this experiment depends on (the report links them)."""
     dt_param: str | None = "dt"
-    """The parameter holding the time step Δt (None: no time step; then override :meth:`halve_dt`)."""
+    """The parameter holding the time step Δt (None: no time step; then override
+    :meth:`halve_dt`)."""
     dt_steps: tuple[str, ...] = ()
-    """Integer parameters that count time steps (a horizon length): :meth:`halve_dt` doubles them."""
+    """Integer parameters that count time steps (a horizon length): :meth:`halve_dt` doubles
+    them."""
     typical_seconds: float | None = None
     """Rough compile + run time of the full mode, in seconds: a default, not measured on the
     machine that runs it (the values and where they come from: docs/performance.md, "Experiment

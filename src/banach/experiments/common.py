@@ -120,7 +120,8 @@ def _max(x) -> float:
 
 
 def ratio(a, b):
-    """a/b as a float, None where either is not finite or b ≤ 0 (a claim then cannot be evaluated)."""
+    """a/b as a float, None where either is not finite or b ≤ 0 (a claim then cannot be
+    evaluated)."""
     return float(a / b) if np.isfinite(a) and np.isfinite(b) and b > 0 else None
 
 

@@ -96,18 +96,21 @@ def spectrum_metrics(w: np.ndarray, A: float, slope: float, n_iter: int) -> dict
 
 
 def _hessian_eigenvalues(problem, t0, x0, y_nom, z):
-    """All eigenvalues of ∇∇Φ at the point ``z`` of the horizon (t0, x0, y_nom) — dense, a diagnostic."""
+    """All eigenvalues of ∇∇Φ at the point ``z`` of the horizon (t0, x0, y_nom) — dense, a
+    diagnostic."""
     return jnp.linalg.eigvalsh(problem.hessian(z, HorizonContext(t0, x0, y_nom)))
 
 
-#: the eigenvalues over many horizons, in chunks that keep jaxlib's batched eigh inline (banach.batch)
+#: the eigenvalues over many horizons, in chunks that keep jaxlib's batched eigh inline
+#: (banach.batch)
 _eigenvalues = batched(_hessian_eigenvalues, in_axes=(None, 0, 0, 0, 0))
 
 
 def sample_spectrum(
     problem, rep: dict, valid_h: np.ndarray, n_sample: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Eigenvalues of ∇∇Φ at the initial iterates of up to ``n_sample`` evenly spaced valid horizons."""
+    """Eigenvalues of ∇∇Φ at the initial iterates of up to ``n_sample`` evenly spaced valid
+    horizons."""
     idx = np.flatnonzero(valid_h)
     idx = idx[np.unique(np.linspace(0, idx.size - 1, min(n_sample, idx.size)).round().astype(int))]
     args = tuple(jnp.asarray(np.asarray(rep[k])[idx]) for k in ("t0", "x0", "y_nom", "z_start"))
@@ -118,7 +121,10 @@ class CoupledVdpRhc(Experiment):
     name = "coupled-vdp-rhc"
     thesis_section = "3.6"
     thesis_figures = ()
-    summary = "Jacobian-free sigma FPI horizon optimiser on two nonlinearly coupled van der Pol oscillators vs one"
+    summary = (
+        "Jacobian-free sigma FPI horizon optimiser on two nonlinearly coupled van der Pol "
+        "oscillators vs one"
+    )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
     typical_seconds = 28  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("grad_norm_last", "nominal_opt_max", "opt_tracking_rms")

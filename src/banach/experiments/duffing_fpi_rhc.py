@@ -89,7 +89,10 @@ class DuffingFpiRhc(Experiment):
     name = "duffing-fpi-rhc"
     thesis_section = "3.5"
     thesis_figures = tuple(FIGS.values())
-    summary = "Adaptive RHC of the Duffing oscillator, horizon (3.7) solved by the fixed point iteration on grad Phi (J^T form)"
+    summary = (
+        "Adaptive RHC of the Duffing oscillator, horizon (3.7) solved by the fixed point "
+        "iteration on grad Phi (J^T form)"
+    )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
     typical_seconds = 47  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("grad_norm_last", "opt_tracking_rms", "tracking_rms", "nominal_opt_max")
@@ -257,7 +260,8 @@ class DuffingFpiRhc(Experiment):
 
     # ------------------------------------------------------------------------------------
     def nominal(self, p, n_steps: int) -> np.ndarray:
-        """Table 3.2's generator under the constant force F_gen (Euler, Δt): states (n_steps + 1, 2)."""
+        """Table 3.2's generator under the constant force F_gen (Euler, Δt): states (n_steps + 1,
+        2)."""
         gen = Duffing(m=p["gen_m"], k=p["gen_k"], l=p["gen_l"], b=p["gen_b"])
         u = jnp.full((n_steps, 1), p["F_gen"], dtype=jnp.float64)
         return np.asarray(

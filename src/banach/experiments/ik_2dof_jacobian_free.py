@@ -145,9 +145,9 @@ class Ik2DofJacobianFree(Experiment):
     )
 
     def halve_dt(self, params):
-        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the same s range; the per-point
-        joint-step limit Δq_max halves with it (the same limit per unit of s). A and the inner
-        step counts are unchanged."""
+        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the
+        same s range; the per-point joint-step limit Δq_max halves with it (the same limit per unit
+        of s). A and the inner step counts are unchanged."""
         return self.resolve(
             dict(params, points=2 * (params["points"] - 1) + 1, dq_max=params["dq_max"] / 2)
         )

@@ -1,5 +1,6 @@
-"""Experiment ``ik-compare`` — beyond the thesis (Chapter 4's solvers side by side): every IK solver, open and
-closed loop, on a miscalibrated arm along a path that approaches a singular configuration.
+"""Experiment ``ik-compare`` — beyond the thesis (Chapter 4's solvers side by side): every IK
+solver, open and closed loop, on a miscalibrated arm along a path that approaches a singular
+configuration.
 
 Two arms, each as a *model* (what the controller knows) and an *exact* arm (what moves):
 
@@ -531,9 +532,9 @@ class IkCompare(Experiment):
             _vector(params["q_end"], n, "q_end", "end (target) of the path")
 
     def halve_dt(self, params):
-        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the same path; the thesis
-        schedule's first points (n_first) double so that they cover the same stretch of s. A,
-        the inner step counts, tolerances and the mismatch are unchanged."""
+        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the
+        same path; the thesis schedule's first points (n_first) double so that they cover the same
+        stretch of s. A, the inner step counts, tolerances and the mismatch are unchanged."""
         return self.resolve(
             dict(params, points=2 * (params["points"] - 1) + 1, n_first=2 * params["n_first"])
         )

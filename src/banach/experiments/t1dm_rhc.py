@@ -14,8 +14,8 @@ Runs (docs/output.md, "t1dm-rhc"; choices in docs/decisions.md, "t1dm-rhc: …")
 - each of the four also ``-unannounced``: the controller's model sees no meals;
 - ``scenario1-literal`` — the thesis's literal map u = u_bias + tanh v (u within u_bias ± 1);
 - ``scenario1-literal-dL`` — the same with V_I in dL (×10) in patient and model, the hypothesis
-  under which the literal map would match what the thesis reports (docs/decisions.md, "t1dm-rhc: the literal
-  map and the V_I-in-dL hypothesis").
+  under which the literal map would match what the thesis reports (docs/decisions.md, "t1dm-rhc: the
+  literal map and the V_I-in-dL hypothesis").
 
 Insulin is bounded to [0, 2·u_bias] (literal: [u_bias − 1, u_bias + 1]): by default as box
 constraints solved by the reference solver's projected Newton (``control_map=box``), optionally
@@ -81,7 +81,8 @@ def _max_cohort_gib() -> float:  # the batched cohort run may use a third of thi
 COHORT_CHUNK = 50
 _MEAL_KEYS = ("start", "duration", "rate")
 #: ReferenceNLP.stall_rtol of every run: stop when the Newton decrement on the free controls is
-#: below 1e-15·|Ĵ| (≈ 4.5 ulps; objectives reach 1e5 and more here, where gtol = 1e-10 is out of reach)
+#: below 1e-15·|Ĵ| (≈ 4.5 ulps; objectives reach 1e5 and more here, where gtol = 1e-10 is out of
+#: reach)
 STALL_RTOL = 1e-15
 
 
@@ -116,7 +117,10 @@ class T1dmRhc(Experiment):
     summary = (
         "Receding-horizon insulin control of a type 1 diabetic patient (modified minimal model)"
     )
-    quick_note = "simulated time 600 min instead of 2000 (60 horizons instead of 200: meals 1-3); every other parameter unchanged"
+    quick_note = (
+        "simulated time 600 min instead of 2000 (60 horizons instead of 200: meals 1-3); every "
+        "other parameter unchanged"
+    )
     typical_seconds = 62  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = (
         "mean_G_scenario1_long",
@@ -280,7 +284,8 @@ class T1dmRhc(Experiment):
 
     # ------------------------------------------------------------------------------------
     def _patient(self, p, k: int, announced: bool = True, V_I_factor: float = 1.0) -> T1DM:
-        """Scenario k's patient (meals as data; ``announced=False`` zeroes their rate, same shape)."""
+        """Scenario k's patient (meals as data; ``announced=False`` zeroes their rate, same
+        shape)."""
         t_need = p["t_end"] + (p["long_horizon"] + p["horizon"] + 2) * p["dt"]
         given = _parse_meals(p["meals"])
         if given is None:
@@ -332,8 +337,8 @@ class T1dmRhc(Experiment):
         # the loop uses positions and controls only: no adjoint multipliers at the end
         # short horizons: first-order sensitivities + the scan-free Hessian of Φ (same iterates,
         # ~15 % faster at 10 steps); long ones: the Hessian through the scan (faster at 180 steps);
-        # stop at Ĵ's round-off floor without searching it (docs/decisions.md, "t1dm-rhc: solver speed —
-        # rotated warm start and a relative stall test")
+        # stop at Ĵ's round-off floor without searching it (docs/decisions.md, "t1dm-rhc: solver
+        # speed — rotated warm start and a relative stall test")
         if cohort and box:  # T1dmShooting needs the identity map (box bounds)
             solver = ReferenceNLP(
                 max_iter=p["max_iter"],
@@ -424,7 +429,8 @@ class T1dmRhc(Experiment):
 
     # ------------------------------------------------------------------------------------
     def cohort_factors(self, n: int, seed: int) -> np.ndarray:
-        """(n, 6) factors exp(U(ln 0.7, ln 1.3)) on COHORT_PARAMS, from numpy's PCG64 with ``seed``."""
+        """(n, 6) factors exp(U(ln 0.7, ln 1.3)) on COHORT_PARAMS, from numpy's PCG64 with
+        ``seed``."""
         rng = np.random.default_rng(seed)
         return np.exp(
             rng.uniform(
@@ -854,7 +860,8 @@ def cohort_runs(
     (default: one per core; JAX releases the GIL while a chunk runs, and a chunk's own kernels keep
     about one core busy). The patients are independent: the result does not depend on ``workers``
     (bitwise) nor, to round-off, on ``chunk``. ``chunk`` must keep the solver's LAPACK calls
-    unsplit (``batched`` refuses a larger one). ``progress`` (optional) is advanced once per chunk."""
+    unsplit (``batched`` refuses a larger one). ``progress`` (optional) is advanced once per
+    chunk."""
     n = len(factors)
     calls = -(-n // min(n, chunk))
     run = batched(
@@ -953,7 +960,8 @@ def _metrics(r: RHCResult, plant: T1DM, bounds, p) -> dict:
             out = clinical.glucose_metrics(G) | clinical.insulin_metrics(
                 r.u[v, 0], p["dt"], *bounds
             )
-        else:  # no valid step (diverged at once) or G <= 0: the same metrics (claims read them), NaN
+        else:
+            # no valid step (diverged at once) or G <= 0: the same metrics (claims read them), NaN
             out = dict.fromkeys(
                 clinical.glucose_metrics(np.ones(1))
                 | clinical.insulin_metrics(np.ones(1), p["dt"], *bounds),

@@ -64,7 +64,10 @@ class VdpFpiRhc(Experiment):
     name = "vdp-fpi-rhc"
     thesis_section = "3.4"
     thesis_figures = ("3.1", "3.2", "3.3", "3.4", "3.5")
-    summary = "Adaptive RHC of van der Pol with the horizon solved by the fixed point iteration on grad Phi (J^T form)"
+    summary = (
+        "Adaptive RHC of van der Pol with the horizon solved by the fixed point iteration on "
+        "grad Phi (J^T form)"
+    )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
     typical_seconds = 23  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = (

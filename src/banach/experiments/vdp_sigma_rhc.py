@@ -73,7 +73,10 @@ class VdpSigmaRhc(Experiment):
     name = "vdp-sigma-rhc"
     thesis_section = "3.7"
     thesis_figures = ("3.14", "3.15", "3.16", "3.17", "3.18", "3.19")
-    summary = "Adaptive RHC of van der Pol with the Jacobian-free sigma-switching FPI on grad Phi (tamed costs)"
+    summary = (
+        "Adaptive RHC of van der Pol with the Jacobian-free sigma-switching FPI on grad Phi "
+        "(tamed costs)"
+    )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
     typical_seconds = 46  # a default (docs/performance.md, \"Experiment times\")
     key_metrics = ("nominal_opt_max", "grad_norm_last", "opt_tracking_rms")

@@ -1,4 +1,5 @@
-"""Serial chains: forward kinematics, 12-row and 6-row Jacobians, the thesis arms (thesis §4.2, (4.7)–(4.16), Table 4.1).
+"""Serial chains: forward kinematics, 12-row and 6-row Jacobians, the thesis arms (thesis §4.2,
+(4.7)–(4.16), Table 4.1).
 
 A :class:`SerialChain` is the product of homogeneous matrices of the thesis (4.7),
 
@@ -12,9 +13,9 @@ base frame — the thesis's columns of E and R in (4.8)–(4.10). Every URDF cha
 this way (the rotations of the joint origins are pushed through to the tool, see
 :func:`banach.kinematics.chain_from_urdf`).
 
-The output f(q) ∈ ℝ¹² (thesis §4.2.1: "the 12 rows") is the end link's rotation R, row-major (rows 1–9, the
-"pose"), followed by its location p (rows 10–12). Its Jacobian comes from the SE(3) tangents
-T_i = P_{i−1}·(dH_i/dq_i·H_i⁻¹)·P_{i−1}⁻¹ = [[Ω_i, v_i], [0ᵀ, 0]] (4.14)–(4.16) through
+The output f(q) ∈ ℝ¹² (thesis §4.2.1: "the 12 rows") is the end link's rotation R, row-major (rows
+1–9, the "pose"), followed by its location p (rows 10–12). Its Jacobian comes from the SE(3)
+tangents T_i = P_{i−1}·(dH_i/dq_i·H_i⁻¹)·P_{i−1}⁻¹ = [[Ω_i, v_i], [0ᵀ, 0]] (4.14)–(4.16) through
 
     ∂vec(R)/∂q_i = vec(Ω_i·R),    ∂p/∂q_i = Ω_i·p + v_i,
 
@@ -309,13 +310,13 @@ class SerialChain(eqx.Module):
         P_i = B·O_1⋯O_i by ⌈log₂ n⌉ batched 3×3 products (Hillis–Steele: P_i ← P_{i−d}·P_i for
         i ≥ d, d = 1, 2, 4, …), and the origins o_i as masked sums of the shifts P_{i−1}·r^(i)
         (and q_j·ω_j of the prismatic joints j < i). Joints go in groups of at most
-        ``_PREFIX_GROUP`` (each (g, 3, 3) array ≤ 512 B, see ``banach.kinematics.ik.SMALL_BYTES``), a group
-        starting from the last product of the one before. About half the kernels of the
+        ``_PREFIX_GROUP`` (each (g, 3, 3) array ≤ 512 B, see ``banach.kinematics.ik.SMALL_BYTES``),
+        a group starting from the last product of the one before. About half the kernels of the
         joint-by-joint product, the same values up to the association of the products
-        (≈ 1e-15). Faster in a sequential loop on CPU (``AbstractIKSolver.track`` under the CPU strategy, the points
-        one after the other), slower under ``vmap`` (B × (n, 3, 3) broadcast products): so
-        ``track`` evaluates :meth:`_output_and_jacobian_prefix`, while ``solve`` (vmapped over
-        targets by users) and every public method keep :meth:`_kinematics`.
+        (≈ 1e-15). Faster in a sequential loop on CPU (``AbstractIKSolver.track`` under the CPU
+        strategy, the points one after the other), slower under ``vmap`` (B × (n, 3, 3) broadcast
+        products): so ``track`` evaluates :meth:`_output_and_jacobian_prefix`, while ``solve``
+        (vmapped over targets by users) and every public method keep :meth:`_kinematics`.
         """
         q = self._check_q(q)
         rev_all = np.asarray([t == "revolute" for t in self.joint_types])

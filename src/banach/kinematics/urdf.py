@@ -1,4 +1,5 @@
-"""URDF import: the serial chain between two links of a robot description (real robot models, beside the thesis's 8-axis arm of §4.2).
+"""URDF import: the serial chain between two links of a robot description (real robot models, beside
+the thesis's 8-axis arm of §4.2).
 
 The file is parsed by `yourdfpy <https://github.com/clemense/yourdfpy>`_ (no meshes are loaded,
 nothing is fetched). The joints on the path from ``base_link`` to ``tip_link`` become a
@@ -78,7 +79,10 @@ def _check_joint_elements(root, path: str) -> None:
             if problem is None and (el is None or not el.get("link")):
                 problem = f'has no <{tag} link="..."/>'
             elif problem is None and el.get("link") not in declared:
-                problem = f'has <{tag} link="{el.get("link")}"/>: no <link name="{el.get("link")}"> is declared'
+                problem = (
+                    f'has <{tag} link="{el.get("link")}"/>: '
+                    f'no <link name="{el.get("link")}"> is declared'
+                )
         for tag, attrs in (("origin", ("xyz", "rpy")), ("axis", ("xyz",))):
             el = joint.find(tag)
             for attr in attrs:

@@ -1,4 +1,5 @@
-"""Plants (thesis (2.1)–(2.7), (2.13), (3.4), (3.6)): one module per model, every thesis parameter set as a named constant."""
+"""Plants (thesis (2.1)–(2.7), (2.13), (3.4), (3.6)): one module per model, every thesis parameter
+set as a named constant."""
 
 from .base import Plant as Plant
 from .duffing import DUFFING_APPROX as DUFFING_APPROX

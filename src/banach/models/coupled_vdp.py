@@ -2,11 +2,11 @@
 
 The thesis names the system ("two coupled van der Pol oscillators", a 2-DoF, 2nd-order plant on
 which the Jacobian-free FPI was "less successful") but gives neither the model nor its
-parameters, and [A.6] was not found (in no public source we searched). This is our definition (docs/decisions.md,
-"coupled-vdp-rhc"): two copies of the van der Pol oscillator (3.4), each actuated by its own
-force, joined by a spring with a linear and a cubic part — the diffusive coupling
-κ(x_j − x_i) of Rand & Holmes (1980) plus a hardening term γ(x_j − x_i)³ that makes the coupling
-nonlinear:
+parameters, and [A.6] was not found (in no public source we searched). This is our definition
+(docs/decisions.md, "coupled-vdp-rhc"): two copies of the van der Pol oscillator (3.4), each
+actuated by its own force, joined by a spring with a linear and a cubic part — the diffusive
+coupling κ(x_j − x_i) of Rand & Holmes (1980) plus a hardening term γ(x_j − x_i)³ that makes the
+coupling nonlinear:
 
     m_i ẍ_i = −k_i x_i − b_i (x_i² − d_i) ẋ_i − c_i x_i³
               + κ (x_j − x_i) + γ (x_j − x_i)³ + e_i u_i,        (i, j) ∈ {(1, 2), (2, 1)}.

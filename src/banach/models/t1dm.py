@@ -39,7 +39,8 @@ def _meal_field(name, ok, allowed):
 
 
 class Meals(eqx.Module):
-    """Carbohydrate intake as data: meal k delivers ``rate[k]`` g/min on [start, start + duration)."""
+    """Carbohydrate intake as data: meal k delivers ``rate[k]`` g/min on [start, start +
+    duration)."""
 
     start: jnp.ndarray = eqx.field(converter=_meal_field("start", None, "finite times (min)"))
     duration: jnp.ndarray = eqx.field(

@@ -140,10 +140,10 @@ class AbstractIKSolver(AbstractIterativeSolver):
         """Solve one pose: at most ``n_iter`` inner iterations from ``q0`` (fewer with ``tol``).
 
         Equivalent to a one-point :meth:`track` (to round-off where the execution strategy gives
-        ``track`` another form of the kinematics: on CPU a chain's prefix products). Returns ``(q, report)`` with an
-        :class:`IKReport` of scalars. ``vmap`` over ``x_target`` (or ``q0``) solves a batch.
-        ``n_iter`` is passed as an array, so changing it does not recompile. ``errors``: the
-        error split of the report (default :func:`pose_errors`).
+        ``track`` another form of the kinematics: on CPU a chain's prefix products). Returns ``(q,
+        report)`` with an :class:`IKReport` of scalars. ``vmap`` over ``x_target`` (or ``q0``)
+        solves a batch. ``n_iter`` is passed as an array, so changing it does not recompile.
+        ``errors``: the error split of the report (default :func:`pose_errors`).
         """
         _check_kinematics("solve", kinematics)
         return _solve(

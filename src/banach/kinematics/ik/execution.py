@@ -77,7 +77,8 @@ class SequentialCPU(AbstractExecution):
         return _blockwise_normal_equations(blocks, r)
 
     def track_kinematics(self, kinematics):
-        """:meth:`AbstractKinematics.sequential` (for a chain: prefix-product forward kinematics)."""
+        """:meth:`AbstractKinematics.sequential` (for a chain: prefix-product forward
+        kinematics)."""
         return kinematics.sequential()
 
     def scan_points(self, point, carry, x_targets):

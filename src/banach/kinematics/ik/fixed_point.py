@@ -2,8 +2,8 @@
 (4.6), the adaptive form with abstract rotations (4.3), (4.4)–(4.5), (4.11), and the
 Jacobian-free σ form (3.12) of §4.4–4.5.
 
-Sign rule (thesis §2.3, (2.12)): near the solution the Jᵀ-form error maps by I + φ'(ξ*)·A·JᵀJ with JᵀJ
-positive semi-definite, so choose A·φ'(ξ*) < 0 and |A| < 2/(|φ'(ξ*)|·λ_max(JᵀJ));
+Sign rule (thesis §2.3, (2.12)): near the solution the Jᵀ-form error maps by I + φ'(ξ*)·A·JᵀJ with
+JᵀJ positive semi-definite, so choose A·φ'(ξ*) < 0 and |A| < 2/(|φ'(ξ*)|·λ_max(JᵀJ));
 :func:`suggest_A` picks A = −1/(φ'(ξ*)·λ_max).
 """
 
@@ -42,7 +42,8 @@ _A = checker(
 
 
 def suggest_A(J, phi: Phi = phi_linear, fraction: float = 1.0):
-    """A for the Jᵀ-form FPT from the largest eigenvalue of JᵀJ (thesis (3.11), §4.2; docs/decisions.md, "ik-8axis: A from suggest_A at q_ini, φ_atanh").
+    """A for the Jᵀ-form FPT from the largest eigenvalue of JᵀJ (thesis (3.11), §4.2;
+    docs/decisions.md, "ik-8axis: A from suggest_A at q_ini, φ_atanh").
 
         A = −fraction / (φ'(ξ*) · λ_max(JᵀJ)),    λ_max(JᵀJ) = σ_max(J)²
 
@@ -94,8 +95,8 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
     redundancy) give stagnation along their directions, never large steps: with ``phi_atanh`` every
     inner step is bounded by ≈ 0.81 in norm whatever J does. With an approximate model Jacobian J̌
     the error maps by I + A·φ'·J̌ᵀJ, which still converges while the eigenvalues of J̌ᵀJ keep
-    positive real parts (small mismatch). Csanádi's analysis of this form: on the 2-DoF arm L1 = L2 = 1 with
-    φ_atanh, A = −3 does not converge (λ_max(JᵀJ) up to 4 puts 1 + Aφ'λ below −1).
+    positive real parts (small mismatch). Csanádi's analysis of this form: on the 2-DoF arm L1 = L2
+    = 1 with φ_atanh, A = −3 does not converge (λ_max(JᵀJ) up to 4 puts 1 + Aφ'λ below −1).
 
     A fixed-point iteration (:class:`banach.solve.AbstractFixedPointIteration`): ``map`` is the
     Dineva step from the state's q (the Jacobian at q, the pose already in the state),
@@ -108,7 +109,7 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
     (:mod:`banach.kinematics.ik.limits`) — a fixed point of P∘G inside the box is one of G —, and
     the start and every point ``restart`` receives (an Anderson mix may leave the box) are
     projected too.
-    """
+    """  # noqa: E501
 
     A: jax.Array = eqx.field(converter=_A, default=-1.0)
     phi: Phi = phi_atanh
@@ -197,8 +198,8 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
     gives the equation W·𝒩(n+1)·J̌ᵀ·F·x^N = W·𝒩(n+1)·J̌ᵀ·F·f(q), the primitive (4.4)–(4.5) and
     R_a = 100, λ_a = 5e-4, but not what the rotation acts on. What we built:
 
-    *The step.* With J̌ = ``kinematics.jacobian(q)`` (the model) and f = ``kinematics.pose`` (the exact arm),
-    g = J̌ᵀ·F·(f(q) − x_target) and
+    *The step.* With J̌ = ``kinematics.jacobian(q)`` (the model) and f = ``kinematics.pose`` (the
+    exact arm), g = J̌ᵀ·F·(f(q) − x_target) and
 
         h = W·T_𝒩(g),    q ← dineva_step(q, h, A, φ),
 
@@ -370,8 +371,9 @@ class SigmaJacobianFree(AbstractIKSolver):
 
     For square tasks only (dim q = dim x, e.g. the 2-DoF arm's planar position): ``check`` raises
     a ``ValueError`` naming both dimensions otherwise. No Jacobian is used (``Functions(f)``,
-    without ``jac``, will do). σ resets to +1 at every trajectory point (a decision, docs/decisions.md). With
-    φ_atanh every inner step has norm < 0.81 (the step factor is bounded to ≈ (−0.81, 0.29)).
+    without ``jac``, will do). σ resets to +1 at every trajectory point (a decision,
+    docs/decisions.md). With φ_atanh every inner step has norm < 0.81 (the step factor is bounded to
+    ≈ (−0.81, 0.29)).
 
     Joint-step smoothing (§4.4): Δq ← Δq_max·tanh(Δq/Δq_max) per component, Δq_max = ``dq_max``
     (8e-3 rad). ``smoothing='per_point'`` (default) applies it to the increment of a trajectory
