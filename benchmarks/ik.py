@@ -4,8 +4,8 @@ Work–precision along a dense trajectory (issue 5): on the 8-axis arm (canonica
 Jacobian: this measures the solvers, not the model error) and on the Panda
 (:func:`banach.kinematics.robots.panda`), the target is the arm's own 12-row output along
 q(s) = q_0 + 0.3·sin(2π·f_j·s) (f_j = 1 + (j − 1)/(n − 1) ∈ [1, 2] per joint; s ∈ [0, 1], 1000
-waypoints, joint steps ≤ 3.8e-3 rad per waypoint), each solver warm-started from the previous waypoint, the
-whole trajectory in one jitted ``track`` (compile excluded, ``block_until_ready``).
+waypoints, joint steps ≤ 3.8e-3 rad per waypoint), each solver warm-started from the previous
+waypoint, the whole trajectory in one jitted ``track`` (compile excluded, ``block_until_ready``).
 Settings per solver:
 
 - ``lm``, ``pinv``, ``dls``: at most 100 inner iterations per waypoint, stop at
@@ -20,9 +20,10 @@ Settings per solver:
 Each row reports the time per waypoint [µs] at the fastest setting whose *largest* position
 error over the trajectory is ≤ 1e-6 m (None if none), and the whole curve (setting, µs per
 waypoint, max and median position error, mean inner iterations per waypoint) in ``curve``.
-Target for LM on the Panda (rows ``lm`` and ``lm-linear``): ≤ 10 µs per waypoint at 1e-6 m; peer number (not measured here): roboticstoolbox's C++ ``ik_LM`` seeded along
-a dense trajectory, 9.6 µs per waypoint on a Panda on a machine of this kind (a published
-number; docs/performance.md) — ``ratio`` = 9.6 µs / banach's.
+Target for LM on the Panda (rows ``lm`` and ``lm-linear``): ≤ 10 µs per waypoint at 1e-6 m; peer
+number (not measured here): roboticstoolbox's C++ ``ik_LM`` seeded along a dense trajectory, 9.6 µs
+per waypoint on a Panda on a machine of this kind (a published number; docs/performance.md) —
+``ratio`` = 9.6 µs / banach's.
 
 Batched single-pose solves: 1000 random reachable Panda poses (joints uniform within the limits,
 seed 0), each solved from the ready pose by LM (≤ 100 iterations, tol 1e-9), with ``jax.vmap``
@@ -361,7 +362,8 @@ def restarts(repeat):
     if rtb_runs is None:
         ref_us, ref = (
             RTB_RESTARTS_US,
-            f"rtb C++ ik_LM with restarts ({RTB_RESTARTS_US:g} us/pose, 100 %: issue 14, not measured here)",
+            f"rtb C++ ik_LM with restarts ({RTB_RESTARTS_US:g} us/pose, 100 %: issue 14, not "
+            "measured here)",
         )
         rtb_text = "roboticstoolbox not importable: reference not measured here"
     else:
@@ -382,11 +384,14 @@ def restarts(repeat):
             target=">= 0.99 within limits, faster per pose than rtb with restarts",
             target_met=bool(ok.mean() >= 0.99 and us < ref_us),
             note=(
-                f"success within limits (pos <= 1e-6 m, ori <= 1e-6 rad, every joint in its limits) {ok.mean():.3f} "
-                f"of {BATCH} random poses (pose alone {pose_ok.mean():.3f}); LM limits='clip', tol {RESTART_TOL:g}, "
-                f"<= {RESTART_ITER} it per start, <= {RESTARTS} starts (ready pose first), mean starts "
-                f"{float(np.mean(info.restarts)):.2f}, max {int(np.max(info.restarts))}; cpu {cpu / BATCH * 1e6:.3g} us/pose; "
-                + rtb_text
+                "success within limits (pos <= 1e-6 m, ori <= 1e-6 rad, every joint in its "
+                f"limits) {ok.mean():.3f} "
+                f"of {BATCH} random poses (pose alone {pose_ok.mean():.3f}); LM limits='clip', "
+                f"tol {RESTART_TOL:g}, "
+                f"<= {RESTART_ITER} it per start, <= {RESTARTS} starts (ready pose first), mean "
+                "starts "
+                f"{float(np.mean(info.restarts)):.2f}, max {int(np.max(info.restarts))}; cpu "
+                f"{cpu / BATCH * 1e6:.3g} us/pose; " + rtb_text
             ),
             extra={
                 "success_rate": float(ok.mean()),
@@ -458,7 +463,8 @@ def anderson(repeat):
         out[key]["us_per_waypoint"] = times[key]["median_s"] / WAYPOINTS * 1e6
     a, p, lm = out["fpt-jt+anderson"], out["fpt-jt"], out["lm"]
     text = "; ".join(
-        f"{k}: {v['us_per_waypoint']:.3g} us, {v['mean_iterations']:.1f} it (max {v['max_iterations']}), "
+        f"{k}: {v['us_per_waypoint']:.3g} us, {v['mean_iterations']:.1f} it (max "
+        f"{v['max_iterations']}), "
         f"max {v['max_pos_err_m']:.1e} m"
         for k, v in out.items()
     )
@@ -470,7 +476,8 @@ def anderson(repeat):
             "plain FPT-Jt, same driver and tolerance",
             p["us_per_waypoint"] / a["us_per_waypoint"],
             note=(
-                f"every waypoint to residual <= {ANDERSON_TOL:g} from the previous one, budget {ANDERSON_BUDGET}; "
+                f"every waypoint to residual <= {ANDERSON_TOL:g} from the previous one, budget "
+                f"{ANDERSON_BUDGET}; "
                 f"Anderson m = {ANDERSON_MEMORY}; A = {A:.4g}; " + text
             ),
             extra={"runs": out, "A": A, "lm_ratio": a["us_per_waypoint"] / lm["us_per_waypoint"]},

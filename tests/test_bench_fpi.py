@@ -64,7 +64,8 @@ def test_solver_rows(case):
         r = by[f"{base}/{key}"]
         assert _finite(r.ratio) and r.extra["accuracy_ok"], r.note
         rep = r.extra["banach_report"]
-        # the FPI budget lowers ||grad Phi|| (issue's probe: 2.6 -> 0.22 for J^T) and the reference reaches it
+        # the FPI budget lowers ||grad Phi|| (issue's probe: 2.6 -> 0.22 for J^T) and the reference
+        # reaches it
         assert rep["iterations"] == case.n_iter and rep["grad_norm"] < rep["grad_norm_first"]
         assert r.extra["reference_report"]["grad_norm"] <= r.extra["target_grad_norm"] * (1 + 1e-9)
         assert _finite(by[f"{base}/{key}-vs-slsqp"].ratio)
@@ -94,9 +95,12 @@ def test_batch_rows_sharded():
     """With two CPU devices (a fresh interpreter), the ``/sharded`` row: the batch split over
     them gives the sequential solves' results (``accuracy_ok``; an odd batch, padded)."""
     code = (
-        f"import sys; sys.path.insert(0, {str(ROOT)!r}); import banach.batch as b; b.use_cpu_cores(2); "
-        "import benchmarks.fpi_solve as F; rows = F.batch_rows(F.build_case('vdp-G10'), 1, batch=5, lax_map=False); "
-        "print([(r.name, r.extra['accuracy_ok'], r.extra.get('devices'), r.ratio > 0) for r in rows])"
+        f"import sys; sys.path.insert(0, {str(ROOT)!r}); import banach.batch as b; "
+        "b.use_cpu_cores(2); "
+        "import benchmarks.fpi_solve as F; rows = F.batch_rows(F.build_case('vdp-G10'), 1, "
+        "batch=5, lax_map=False); "
+        "print([(r.name, r.extra['accuracy_ok'], r.extra.get('devices'), r.ratio > 0) for r in "
+        "rows])"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr

@@ -584,7 +584,7 @@ def test_unwritable_parent(dummy, runner, tmp_path):
     assert r.exit_code == 2 and "not a directory" in r.stderr
 
 
-# ------------------------------------------------------------------------------ failures: exit 3 / 130
+# --------------------------------------------------------------------------- failures: exit 3 / 130
 @pytest.mark.parametrize("mode", ["raise", "fail_write"])
 def test_internal_failure_exit_3_nothing_written(dummy, runner, tmp_path, mode):
     out = tmp_path / "out"
@@ -862,7 +862,8 @@ def test_list_and_help_do_not_import_jax(tmp_path):
         "import sys\nfrom banach.cli import main\n"
         "codes = [main(['list']), main(['list', '--names']), main(['run', 'lti-rhc', '--help']),"
         " main(['run', 't1dm-rhc', '-h'])]\n"
-        "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'numpy')"
+        "print(codes, sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', "
+        "'numpy')"
         " or m.startswith('banach.experiments.') and m != 'banach.experiments._catalog'"
         " and m != 'banach.experiments.base'))\n"
     )

@@ -171,7 +171,8 @@ def parse_report(path: pathlib.Path) -> _Report:
 
 
 def check_report(out: pathlib.Path, names) -> _Report:
-    """The issue's test: every experiment present, every claim measured or marked, every figure in."""
+    """The issue's test: every experiment present, every claim measured or marked, every figure
+    in."""
     rep = parse_report(out / "report.html")
     for name in names:
         assert name in rep.sections, f"experiment {name} is missing from the report"
@@ -666,7 +667,8 @@ def test_cohort_options_set_the_parameters(monkeypatch, tmp_path):
         ("float64 at import", "float64-at-import"),
         ("Horizon lengths: G = N + 2", "horizon-lengths-g--n--2"),
         (
-            'The initial iterate of a horizon: the controls given, positions shot, λ = 0 (`init="shoot"`)',
+            "The initial iterate of a horizon: the controls given, positions shot, λ = 0 "
+            '(`init="shoot"`)',
             "the-initial-iterate-of-a-horizon-the-controls-given-positions-shot-λ--0-initshoot",
         ),
         ("§3.7: tamed tracking term only", "37-tamed-tracking-term-only"),
@@ -703,7 +705,8 @@ def test_builtin_decisions_exist_in_docs():
 
 
 def test_builtin_halve_dt_follows_spec():
-    """The Δt/2 check (thesis §1.3): the same horizon duration, the same iteration counts and A; the s step halves."""
+    """The Δt/2 check (thesis §1.3): the same horizon duration, the same iteration counts and A; the
+    s step halves."""
     from banach.experiments import registry
 
     exps = registry()
@@ -726,7 +729,8 @@ def test_builtin_halve_dt_follows_spec():
 
 
 def test_every_experiment_has_a_dt_check():
-    """Thesis §1.3's reliability check: every experiment also runs at Δt/2 on request (`halve_dt`, or `dt_param`)."""
+    """Thesis §1.3's reliability check: every experiment also runs at Δt/2 on request (`halve_dt`,
+    or `dt_param`)."""
     from banach.experiments import registry
 
     missing = []
@@ -972,7 +976,8 @@ def test_reproduce_jobs_child_failure(tmp_path, monkeypatch):
 
 
 def _two_tiny_results(tmp_path, monkeypatch):
-    """``res/`` with the results of tiny-one and tiny-two (importable by children), and its files."""
+    """``res/`` with the results of tiny-one and tiny-two (importable by children), and its
+    files."""
     _extra_modules(
         tmp_path,
         monkeypatch,

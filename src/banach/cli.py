@@ -559,8 +559,8 @@ def _is_open(fd: int) -> bool:
 
 
 class _Checked:
-    """A :class:`Progress` that first raises a signal whose exception was lost (:func:`_check_signals`),
-    so that a run stops at its next progress step."""
+    """A :class:`Progress` that first raises a signal whose exception was lost
+    (:func:`_check_signals`), so that a run stops at its next progress step."""
 
     def __init__(self, progress: Progress) -> None:
         self._progress = progress
@@ -736,7 +736,8 @@ def reproduce_command(
     """
     from .report import REPORT, write_report
 
-    _persistent_compilation_cache()  # before the experiment modules (which may compile) are imported
+    # before the experiment modules (which may compile) are imported
+    _persistent_compilation_cache()
     experiments = registry()
     names = _only(only, experiments)
     parallel = _jobs(jobs, len(names))
@@ -843,7 +844,8 @@ def _report_tally(out: str, experiments: dict[str, Experiment]) -> str:
     entries = collect(out, experiments)
     counts = count_claims(entries)
     return (
-        f"{counts['total']} claims — {tally([c for e in entries if e.summary for c in e.summary['claims']])}"
+        f"{counts['total']} claims — "
+        f"{tally([c for e in entries if e.summary for c in e.summary['claims']])}"
         + (f"; {counts['missing']} experiment(s) without results" if counts["missing"] else "")
     )
 

@@ -148,7 +148,8 @@ def claim_kind(c: dict) -> str:
 
 
 def tally(claims: list[dict]) -> str:
-    """The claims counted by kind: ``"thesis: 5/6 reproduce (1 not evaluated); checks: 1/1 hold"``."""
+    """The claims counted by kind: ``"thesis: 5/6 reproduce (1 not evaluated); checks: 1/1
+    hold"``."""
     parts = []
     for kind, (label, verb, _, _) in KIND_WORDS.items():
         mine = [c for c in claims if claim_kind(c) == kind]
@@ -161,7 +162,8 @@ def tally(claims: list[dict]) -> str:
 
 
 def count_claims(entries: list[Entry]) -> dict[str, int]:
-    """Claims over every entry: ``total``, ``holds``, ``fails``, ``unknown``; ``missing`` entries."""
+    """Claims over every entry: ``total``, ``holds``, ``fails``, ``unknown``; ``missing``
+    entries."""
     c = {"total": 0, "holds": 0, "fails": 0, "unknown": 0, "missing": 0}
     for e in entries:
         if e.summary is None:
@@ -214,7 +216,8 @@ def github_anchor(heading: str) -> str:
 
 
 def decision_headings(path: pathlib.Path | None = None) -> dict[str, str]:
-    """``{heading text: anchor}`` of every heading of ``docs/decisions.md`` (duplicates get -1, -2)."""
+    """``{heading text: anchor}`` of every heading of ``docs/decisions.md`` (duplicates get -1,
+    -2)."""
     path = path or decisions_path()
     if path is None:
         return {}
@@ -314,7 +317,8 @@ def _figure(entry: Entry, fig: dict) -> str:
     except OSError:
         return (
             f'<figure><p class="missing" data-missing-file="{_e(file)}">figure {_e(file)} '
-            f"is listed in {SUMMARY} but missing from {_e(entry.directory.name)}/</p>{caption}</figure>"
+            f"is listed in {SUMMARY} but missing from "
+            f"{_e(entry.directory.name)}/</p>{caption}</figure>"
         )
     mime = (
         "image/png"
@@ -339,7 +343,8 @@ def _claims_table(entry: Entry, claims: list[dict]) -> str:
 
 
 def _claim_rows(entry: Entry, claims: list[dict], overview: bool) -> list[str]:
-    """One row per claim; the overview's rows name the experiment and leave out the thesis's words."""
+    """One row per claim; the overview's rows name the experiment and leave out the thesis's
+    words."""
     rows = []
     for c in claims:
         cid = str(c.get("id", ""))
@@ -387,8 +392,10 @@ def _dt_check(block: dict) -> str:
         v = values.get(key) or {}
         flag = '<span class="flag">flagged</span>' if key in flagged else "within"
         rows.append(
-            f'<tr data-dt-metric="{_e(key)}"><td><code>{_e(key)}</code></td><td>{_e(v.get("run", "—"))}</td>'
-            f'<td class="n">{_e(_num(v.get("dt")))}</td><td class="n">{_e(_num(v.get("dt_half")))}</td>'
+            f'<tr data-dt-metric="{_e(key)}"><td><code>{_e(key)}</code></td>'
+            f"<td>{_e(v.get('run', '—'))}</td>"
+            f'<td class="n">{_e(_num(v.get("dt")))}</td>'
+            f'<td class="n">{_e(_num(v.get("dt_half")))}</td>'
             f'<td class="n">{_e("—" if rel is None else f"{100 * rel:.3g} %")}</td><td>{flag}'
             + (f'<br><span class="muted">{_e(notes[key])}</span>' if key in notes else "")
             + "</td></tr>"
@@ -405,7 +412,8 @@ def _dt_check(block: dict) -> str:
         f"relative change (largest over the runs that have it).</p>"
         + (f'<p class="muted">Parameters changed: {_e(what)}</p>' if what else "")
         + (
-            f'<p class="muted" data-dt-left-out>Left out of the comparison (diverged): {_e(gone)}</p>'
+            '<p class="muted" data-dt-left-out>Left out of the comparison (diverged): '
+            f"{_e(gone)}</p>"
             if gone
             else ""
         )
@@ -427,7 +435,8 @@ def _cohort(block: dict) -> str:
             + "</tr>"
         )
     return (
-        f"<h3>Cohort</h3><p>{_e(block.get('n'))} virtual patients, seed {_e(block.get('seed'))}.</p>"
+        f"<h3>Cohort</h3><p>{_e(block.get('n'))} virtual patients, seed "
+        f"{_e(block.get('seed'))}.</p>"
         "<table><tr><th>metric</th><th>median</th><th>p5</th><th>p95</th><th>worst</th></tr>"
         + "".join(rows)
         + "</table>"
@@ -445,21 +454,22 @@ def _runs(summary: dict) -> str:
             f"<tr><td>{_e(name)}</td><td>{status}</td><td>{_e(r.get('file') or '—')}</td></tr>"
         )
     return (
-        "<details><summary>Runs</summary><table><tr><th>run</th><th>status</th><th>data file</th></tr>"
-        + "".join(rows)
-        + "</table></details>"
+        "<details><summary>Runs</summary><table><tr><th>run</th><th>status</th><th>data "
+        "file</th></tr>" + "".join(rows) + "</table></details>"
     )
 
 
 def _parameters(summary: dict) -> str:
     units = summary.get("parameter_units") or {}
     rows = "".join(
-        f'<tr><td><code>{_e(k)}</code></td><td class="n">{_value(v)}</td><td>{_e(units.get(k, ""))}</td></tr>'
+        f"<tr><td><code>{_e(k)}</code></td><td "
+        f'class="n">{_value(v)}</td><td>{_e(units.get(k, ""))}</td></tr>'
         for k, v in (summary.get("parameters") or {}).items()
     )
     return (
         f'<details><summary>Parameters used</summary><p class="muted">parameters_hash '
-        f"{_e(summary.get('parameters_hash', ''))}</p><table><tr><th>key</th><th>value</th><th>unit</th></tr>"
+        f"{_e(summary.get('parameters_hash', ''))}</p>"
+        "<table><tr><th>key</th><th>value</th><th>unit</th></tr>"
         f"{rows}</table></details>"
     )
 
@@ -493,7 +503,8 @@ def _decisions(
         anchor = headings.get(h)
         if href is not None and anchor is not None:
             items.append(
-                f'<li><a href="{_e(href)}#{_e(anchor)}" data-decision="{_e(anchor)}">{_e(h)}</a></li>'
+                f'<li><a href="{_e(href)}#{_e(anchor)}" '
+                f'data-decision="{_e(anchor)}">{_e(h)}</a></li>'
             )
         else:
             items.append(
@@ -512,14 +523,18 @@ def _section(
     what = f"<p>{_e(exp.summary)}</p>" if exp is not None else ""
     if s is None:
         return (
-            f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}" data-missing="true">'
+            f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}" '
+            'data-missing="true">'
             f'{title}{what}<p class="missing">{_e(entry.problem)}</p></section>'
         )
     figs = ", ".join(s.get("thesis_figures") or []) or "—"
     quick = ""
     if s.get("quick"):
         note = exp.quick_note if exp is not None and exp.quick_note else "shorter simulated time"
-        quick = f'<p class="unknown">Quick run (--quick): {_e(note)}. The claims are those of the quick run.</p>'
+        quick = (
+            f'<p class="unknown">Quick run (--quick): {_e(note)}. '
+            "The claims are those of the quick run.</p>"
+        )
     parts = [
         f'<section id="{_slug(entry.name)}" data-experiment="{_e(entry.name)}">',
         title,
@@ -551,7 +566,8 @@ def _overview(entries: list[Entry]) -> str:
         link = f'<a href="#{_slug(e.name)}">{_e(e.name)}</a>'
         if e.summary is None:
             rows.append(
-                f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td colspan="7" class="missing">{_e(e.problem)}</td></tr>'
+                f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td colspan="7" '
+                f'class="missing">{_e(e.problem)}</td></tr>'
             )
             continue
         c = count_claims([e])
@@ -567,20 +583,25 @@ def _overview(entries: list[Entry]) -> str:
         else:
             dt = "not run"
         rows.append(
-            f'<tr data-overview="{_e(e.name)}"><td>{link}</td><td>§{_e(e.summary.get("thesis_section", ""))}</td>'
+            f'<tr data-overview="{_e(e.name)}"><td>{link}</td>'
+            f"<td>§{_e(e.summary.get('thesis_section', ''))}</td>"
             f'<td class="n holds">{c["holds"]}</td><td class="n fails">{c["fails"]}</td>'
             f'<td class="n unknown">{c["unknown"]}</td><td class="n">{c["total"]}</td>'
-            f'<td>{_e(tally(e.summary.get("claims") or []))}</td><td class="n">{div}/{len(runs)}</td><td>{dt}{" (quick)" if e.summary.get("quick") else ""}</td></tr>'
+            f"<td>{_e(tally(e.summary.get('claims') or []))}</td>"
+            f'<td class="n">{div}/{len(runs)}</td>'
+            f"<td>{dt}{' (quick)' if e.summary.get('quick') else ''}</td></tr>"
         )
     t = count_claims(entries)
     rows.append(
-        f'<tr data-overview-total="true"><th colspan="2">all experiments</th><th class="n holds">{t["holds"]}</th>'
+        '<tr data-overview-total="true"><th colspan="2">all experiments</th><th class="n '
+        f'holds">{t["holds"]}</th>'
         f'<th class="n fails">{t["fails"]}</th><th class="n unknown">{t["unknown"]}</th>'
         f'<th class="n">{t["total"]}</th><th>{_e(_all_tally(entries))}</th><th></th><th></th></tr>'
     )
     return (
         '<table class="overview"><tr><th>experiment</th><th>thesis</th><th>reproduce / hold</th>'
-        "<th>do not</th><th>could not be evaluated</th><th>claims</th><th>by kind</th><th>runs diverged</th>"
+        "<th>do not</th><th>could not be evaluated</th><th>claims</th><th>by kind</th><th>runs "
+        "diverged</th>"
         "<th>Δt/2 check</th></tr>" + "".join(rows) + "</table>"
     )
 
@@ -624,8 +645,10 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
             "<h1>banach — reproduction of the thesis experiments</h1>",
             (
                 f'<p class="muted">banach {_e(", ".join(versions) or "?")}; runs started '
-                f"{_e(started[0] if started else '?')} … {_e(started[-1] if started else '?')} (UTC). "
-                "Each claim is computed by the experiment's own code; “holds” is never typed in.</p>"
+                f"{_e(started[0] if started else '?')} … {_e(started[-1] if started else '?')} "
+                "(UTC). "
+                "Each claim is computed by the experiment's own code; “holds” is never typed "
+                "in.</p>"
             ),
             f"<p><b>{t['total']} claims</b> — {_e(_all_tally(entries))}"
             + (
@@ -633,8 +656,10 @@ def render(entries: list[Entry], outdir: os.PathLike | str) -> str:
                 if t["missing"]
                 else ""
             )
-            + '. <span class="muted">thesis: statements of the thesis; measured: runs in the thesis\'s setting '
-            "whose outcome the thesis reports; checks: properties of this implementation.</span></p>",
+            + '. <span class="muted">thesis: statements of the thesis; measured: runs in the '
+            "thesis's setting "
+            "whose outcome the thesis reports; checks: properties of this "
+            "implementation.</span></p>",
             _overview(entries),
             "<details open><summary>Every claim</summary>",
             all_claims or "<p>no claims</p>",

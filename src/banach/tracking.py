@@ -1,4 +1,5 @@
-"""Kinematic tracking laws (thesis §2.3, §3.4; Kósi's FPTControl.jl ``KB``): the *desired* highest derivative.
+"""Kinematic tracking laws (thesis §2.3, §3.4; Kósi's FPTControl.jl ``KB``): the *desired* highest
+derivative.
 
 With the tracking error e = x_N − x (nominal minus realised), a law of order r prescribes
 the error dynamics (d/dt + Λ)^r e = 0 (PD type) or (d/dt + Λ)^(r+1) ∫e = 0 (PID type):
@@ -60,8 +61,10 @@ class TrackingLaw(eqx.Module):
         n = nominal.shape[-1]
         if nominal.ndim != 2 or nominal.shape[0] != r + 1 or jnp.shape(x) != (r * n,):
             raise ValueError(
-                f"TrackingLaw.desired: nominal has shape {nominal.shape} and x shape {jnp.shape(x)}: "
-                f"an order-{r} law needs nominal of shape ({r + 1}, n_dof) and x of shape ({r} * n_dof,)"
+                f"TrackingLaw.desired: nominal has shape {nominal.shape} and x shape "
+                f"{jnp.shape(x)}: "
+                f"an order-{r} law needs nominal of shape ({r + 1}, n_dof) and x of shape ({r} * "
+                "n_dof,)"
             )
         errors = nominal[:r] - x.reshape(r, n)  # e, ė, …, e^(r-1)
         if self.integral:

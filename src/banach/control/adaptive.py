@@ -5,17 +5,18 @@ One control step at Δt:
 1. the kinematic tracking law gives the *desired* highest derivative r_des from the nominal
    (x_N, ẋ_N, …) and the measured state;
 2. a fixed point transformation (RFPT §1.4 or Dineva §1.1) *deforms* it, using the deformed
-   value and the *realised* response of the previous step: r_def = G(r_def_prev, r_real_prev, r_des);
+   value and the *realised* response of the previous step: r_def = G(r_def_prev, r_real_prev,
+   r_des);
 3. the approximate model's inverse turns r_def into the control force u;
 4. the exact plant moves; its realised highest derivative is observed for the next step.
 
 Without a deformation (``deformation=None`` or ``adaptive=False``) the same law drives the
 approximate inverse directly: the non-adaptive controller the thesis compares against (Fig 3.4).
 
-Actuator limits and wind-up: with ``u_limits = (u_min, u_max)`` the input is clipped; the deformation state then
-stores the response the *approximate model* predicts for the clipped input (back-calculation),
-so the fixed-point iteration continues from the value the actuator could realise instead of
-integrating an unreachable one.
+Actuator limits and wind-up: with ``u_limits = (u_min, u_max)`` the input is clipped; the
+deformation state then stores the response the *approximate model* predicts for the clipped input
+(back-calculation), so the fixed-point iteration continues from the value the actuator could realise
+instead of integrating an unreachable one.
 """
 
 from __future__ import annotations
@@ -82,7 +83,8 @@ class AdaptiveController(eqx.Module):
         if self.law.order != self.model.order:
             raise ValueError(
                 f"{where}: law.order={self.law.order}: must equal model.order={self.model.order} "
-                f"(the law prescribes the model's highest derivative; {type(self.model)._declared()})"
+                "(the law prescribes the model's highest derivative; "
+                f"{type(self.model)._declared()})"
             )
         if self.deformation is not None and not callable(self.deformation):
             raise TypeError(
@@ -146,7 +148,8 @@ def nominal_derivatives(x_nom, dt, order):
     x_nom = jnp.asarray(x_nom, dtype=jnp.float64)
     if x_nom.ndim != 2 or x_nom.shape[0] <= order:
         raise ValueError(
-            f"{where}: x_nom has shape {x_nom.shape}: must have shape (T + order, n) = (T + {order}, n) "
+            f"{where}: x_nom has shape {x_nom.shape}: must have shape (T + order, n) = (T + "
+            f"{order}, n) "
             f"with T >= 1 (one row per time step; x_nom[:, None] for one coordinate)"
         )
     x_nom = check(where, "x_nom", x_nom, None, "finite (no NaN or inf entries)")

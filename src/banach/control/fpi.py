@@ -147,7 +147,8 @@ def _floor(g0, H0, A, n_iter, phi: Phi, sigma):
 
 
 def nominal_controls(problem: HorizonProblem, ctx: HorizonContext):
-    """Control variables v_j with f̌(x_N,j, u(v_j)) = Δ^k y_N,j/Δt^k: the model's inverse on the nominal.
+    """Control variables v_j with f̌(x_N,j, u(v_j)) = Δ^k y_N,j/Δt^k: the model's inverse on the
+    nominal.
 
     States and k-th differences of ``ctx.y_nom`` on the grid, the approximate model's
     ``inverse``, mapped back through ``problem.control_map.inverse``. Needs the tracked output to
@@ -155,7 +156,8 @@ def nominal_controls(problem: HorizonProblem, ctx: HorizonContext):
     """
     if problem.control_block != 1:
         raise ValueError(
-            f"nominal_controls: control_block={problem.control_block}: needs one control per step (1)"
+            f"nominal_controls: control_block={problem.control_block}: needs one control per step "
+            "(1)"
         )
     k, N = problem.order, problem.horizon
     y = jnp.asarray(ctx.y_nom, dtype=jnp.float64).reshape(N + k, problem.n)
@@ -269,7 +271,8 @@ class FPISolver(AbstractFixedPointIteration):
 
     # ---- the protocol ------------------------------------------------------------------------
     def solve(self, problem: HorizonProblem, ctx: HorizonContext, z0):
-        """Drive ∇Φ towards 0 from the initial iterate of ``start_from``; returns ``(z, FPIReport)``."""
+        """Drive ∇Φ towards 0 from the initial iterate of ``start_from``; returns ``(z,
+        FPIReport)``."""
         return iterate(self, problem, ctx, z0, max_steps=self.n_iter, loop=self.loop)
 
     def init(self, problem: HorizonProblem, ctx: HorizonContext, z0) -> _FPIState:

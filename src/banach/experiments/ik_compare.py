@@ -1,5 +1,6 @@
-"""Experiment ``ik-compare`` — beyond the thesis (Chapter 4's solvers side by side): every IK solver, open and
-closed loop, on a miscalibrated arm along a path that approaches a singular configuration.
+"""Experiment ``ik-compare`` — beyond the thesis (Chapter 4's solvers side by side): every IK
+solver, open and closed loop, on a miscalibrated arm along a path that approaches a singular
+configuration.
 
 Two arms, each as a *model* (what the controller knows) and an *exact* arm (what moves):
 
@@ -531,9 +532,9 @@ class IkCompare(Experiment):
             _vector(params["q_end"], n, "q_end", "end (target) of the path")
 
     def halve_dt(self, params):
-        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the same path; the thesis
-        schedule's first points (n_first) double so that they cover the same stretch of s. A,
-        the inner step counts, tolerances and the mismatch are unchanged."""
+        """The s step halves (the Δt/2 check of thesis §1.3, for IK): twice the intervals on the
+        same path; the thesis schedule's first points (n_first) double so that they cover the same
+        stretch of s. A, the inner step counts, tolerances and the mismatch are unchanged."""
         return self.resolve(
             dict(params, points=2 * (params["points"] - 1) + 1, n_first=2 * params["n_first"])
         )
@@ -646,7 +647,8 @@ class IkCompare(Experiment):
             claim(
                 "open-loop-misses-by-model-error",
                 "every open-loop solver (solve on the model, apply q to the exact arm) misses the "
-                "target by about the model error: median position error / median model error within "
+                "target by about the model error: median position error / median model error "
+                "within "
                 "a factor 2 for every solver and arm; measured: the largest max(r, 1/r)",
                 "beyond §4",
                 "model-trusting solvers miss by the model error",
@@ -674,7 +676,8 @@ class IkCompare(Experiment):
         out.append(
             claim(
                 "closed-loop-final-errors",
-                "closing the loop (measured pose in the residual, J̌ in the step) lowers every solver's "
+                "closing the loop (measured pose in the residual, J̌ in the step) lowers every "
+                "solver's "
                 "final position error below its open-loop one; measured: the largest closed/open "
                 "ratio of final position errors over solvers and arms",
                 "beyond §4",
@@ -716,7 +719,8 @@ class IkCompare(Experiment):
                     + "; ".join(
                         f"{arm} {loop}: ratio {g[arm, loop]:.3g}, largest step per waypoint "
                         f"{m[f'{arm}-pinv-{loop}']['joint_step_max']:.3g} rad at σ_min "
-                        f"{m[f'{arm}-pinv-{loop}']['sigma_min_at_joint_step_max']:.3g} (smallest σ_min "
+                        f"{m[f'{arm}-pinv-{loop}']['sigma_min_at_joint_step_max']:.3g} (smallest "
+                        "σ_min "
                         f"{m[f'{arm}-pinv-{loop}']['sigma_min_min']:.3g}); others' largest step: "
                         + ", ".join(
                             f"{sv} {m[f'{arm}-{sv}-{loop}']['joint_step_max']:.3g}"
@@ -747,7 +751,8 @@ class IkCompare(Experiment):
                 "<",
                 0.81,
                 kind="check",
-                note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates at "
+                note=f"sup of the step {bound:.7f} rad (reached to round-off when tanh saturates "
+                "at "
                 "a large initial error); largest inner-step norm of pinv: "
                 + ", ".join(
                     f"{arm} {m[f'{arm}-pinv-closed']['inner_step_norm_max']:.3g}" for arm in arms
@@ -771,7 +776,8 @@ class IkCompare(Experiment):
             out.append(
                 claim(
                     f"fpt-jt-failure-mismatch-{arm}",
-                    f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's mismatch; "
+                    f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's "
+                    "mismatch; "
                     "measured: the smallest sweep scale at which it fails (median error over the "
                     "second half > fail_fraction x model error, or diverged)",
                     "§4.2 (issue 5 probe)",
@@ -803,8 +809,10 @@ class IkCompare(Experiment):
             out.append(
                 claim(
                     f"adaptive-at-failure-mismatch-{arm}",
-                    f"{arm}: at the smallest mismatch where plain FPT-Jᵀ fails, the better of the two "
-                    "adaptive settings does not fail; measured: its median error (second half) / the "
+                    f"{arm}: at the smallest mismatch where plain FPT-Jᵀ fails, the better of the "
+                    "two "
+                    "adaptive settings does not fail; measured: its median error (second half) / "
+                    "the "
                     "failure limit fail_fraction x model error",
                     "§4.2, (4.3), (4.11)",
                     "the adaptive solver with abstract rotations helps where the "
@@ -1044,7 +1052,8 @@ def _dataset(s, x_nom, rep, model_err, arm, solver, loop, a) -> xr.Dataset:
             rep["model_residual"],
             {
                 "units": "1",
-                "long_name": "‖f(q) − x_nom‖ (12 rows) the solver saw (open: model; closed: exact arm)",
+                "long_name": "‖f(q) − x_nom‖ (12 rows) the solver saw (open: model; closed: exact "
+                "arm)",
             },
         ),
         "sigma_min": (

@@ -14,8 +14,8 @@ Runs (docs/output.md, "t1dm-rhc"; choices in docs/decisions.md, "t1dm-rhc: …")
 - each of the four also ``-unannounced``: the controller's model sees no meals;
 - ``scenario1-literal`` — the thesis's literal map u = u_bias + tanh v (u within u_bias ± 1);
 - ``scenario1-literal-dL`` — the same with V_I in dL (×10) in patient and model, the hypothesis
-  under which the literal map would match what the thesis reports (docs/decisions.md, "t1dm-rhc: the literal
-  map and the V_I-in-dL hypothesis").
+  under which the literal map would match what the thesis reports (docs/decisions.md, "t1dm-rhc: the
+  literal map and the V_I-in-dL hypothesis").
 
 Insulin is bounded to [0, 2·u_bias] (literal: [u_bias − 1, u_bias + 1]): by default as box
 constraints solved by the reference solver's projected Newton (``control_map=box``), optionally
@@ -81,7 +81,8 @@ def _max_cohort_gib() -> float:  # the batched cohort run may use a third of thi
 COHORT_CHUNK = 50
 _MEAL_KEYS = ("start", "duration", "rate")
 #: ReferenceNLP.stall_rtol of every run: stop when the Newton decrement on the free controls is
-#: below 1e-15·|Ĵ| (≈ 4.5 ulps; objectives reach 1e5 and more here, where gtol = 1e-10 is out of reach)
+#: below 1e-15·|Ĵ| (≈ 4.5 ulps; objectives reach 1e5 and more here, where gtol = 1e-10 is out of
+#: reach)
 STALL_RTOL = 1e-15
 
 
@@ -116,7 +117,10 @@ class T1dmRhc(Experiment):
     summary = (
         "Receding-horizon insulin control of a type 1 diabetic patient (modified minimal model)"
     )
-    quick_note = "simulated time 600 min instead of 2000 (60 horizons instead of 200: meals 1-3); every other parameter unchanged"
+    quick_note = (
+        "simulated time 600 min instead of 2000 (60 horizons instead of 200: meals 1-3); every "
+        "other parameter unchanged"
+    )
     typical_seconds = 62  # full mode, compile + run (measured 2026-12-17, 2 cores)
     key_metrics = (
         "mean_G_scenario1_long",
@@ -202,14 +206,16 @@ class T1dmRhc(Experiment):
             "meals",
             "",
             "",
-            'meals replacing both scenarios\' schedules: a JSON list of {"start": min, "duration": min, "rate": g/min} (empty: the thesis schedule)',
+            "meals replacing both scenarios' schedules: a JSON list of "
+            '{"start": min, "duration": min, "rate": g/min} (empty: the thesis schedule)',
         ),
         Param("B", 1.0, "", "control-term weight B of (2.10) (Table 2.2 gives none)", low=0),
         Param(
             "control_map",
             "box",
             "",
-            "insulin bounds: box (projected Newton on u) or tanh (the map (2.9), u_bias·(1 + tanh v))",
+            "insulin bounds: box (projected Newton on u) or tanh (the map (2.9), u_bias·(1 + tanh "
+            "v))",
             choices=("box", "tanh"),
         ),
         Param(
@@ -258,7 +264,8 @@ class T1dmRhc(Experiment):
                 )
         if p["long_apply"] > p["long_horizon"]:
             raise BadInput(
-                f"parameter long_apply={p['long_apply']!r}: must be <= long_horizon={p['long_horizon']}"
+                f"parameter long_apply={p['long_apply']!r}: must be <= "
+                f"long_horizon={p['long_horizon']}"
             )
         if p["long_horizon"] % p["block"] or p["long_apply"] % p["block"]:
             raise BadInput(
@@ -270,13 +277,15 @@ class T1dmRhc(Experiment):
         if gib > (limit := _max_cohort_gib()):
             raise BadInput(
                 f"parameter cohort={p['cohort']!r}: the batched run would need about {gib:.0f} GiB "
-                f"(more than {limit:.0f} GiB, a third of this machine's memory); use fewer patients, "
+                f"(more than {limit:.0f} GiB, a third of this machine's memory); use fewer "
+                "patients, "
                 "a shorter t_end or a shorter long_horizon"
             )
 
     # ------------------------------------------------------------------------------------
     def _patient(self, p, k: int, announced: bool = True, V_I_factor: float = 1.0) -> T1DM:
-        """Scenario k's patient (meals as data; ``announced=False`` zeroes their rate, same shape)."""
+        """Scenario k's patient (meals as data; ``announced=False`` zeroes their rate, same
+        shape)."""
         t_need = p["t_end"] + (p["long_horizon"] + p["horizon"] + 2) * p["dt"]
         given = _parse_meals(p["meals"])
         if given is None:
@@ -328,8 +337,8 @@ class T1dmRhc(Experiment):
         # the loop uses positions and controls only: no adjoint multipliers at the end
         # short horizons: first-order sensitivities + the scan-free Hessian of Φ (same iterates,
         # ~15 % faster at 10 steps); long ones: the Hessian through the scan (faster at 180 steps);
-        # stop at Ĵ's round-off floor without searching it (docs/decisions.md, "t1dm-rhc: solver speed —
-        # rotated warm start and a relative stall test")
+        # stop at Ĵ's round-off floor without searching it (docs/decisions.md, "t1dm-rhc: solver
+        # speed — rotated warm start and a relative stall test")
         if cohort and box:  # T1dmShooting needs the identity map (box bounds)
             solver = ReferenceNLP(
                 max_iter=p["max_iter"],
@@ -420,7 +429,8 @@ class T1dmRhc(Experiment):
 
     # ------------------------------------------------------------------------------------
     def cohort_factors(self, n: int, seed: int) -> np.ndarray:
-        """(n, 6) factors exp(U(ln 0.7, ln 1.3)) on COHORT_PARAMS, from numpy's PCG64 with ``seed``."""
+        """(n, 6) factors exp(U(ln 0.7, ln 1.3)) on COHORT_PARAMS, from numpy's PCG64 with
+        ``seed``."""
         rng = np.random.default_rng(seed)
         return np.exp(
             rng.uniform(
@@ -526,7 +536,8 @@ class T1dmRhc(Experiment):
             out.append(
                 claim(
                     f"{run}-in-range",
-                    f"{run} ({how}): G within 70-180 mg/dL for the whole run; measured: time in range [%]",
+                    f"{run} ({how}): G within 70-180 mg/dL for the whole run; measured: time in "
+                    "range [%]",
                     ref,
                     says,
                     m[run]["time_in_range_pct"],
@@ -540,7 +551,8 @@ class T1dmRhc(Experiment):
             out.append(
                 claim(
                     f"{run}-premeal-90",
-                    f"{run} ({how}): pre-meal G of meals 3-8 within 90 ± 10 mg/dL; measured: max |G(meal start) - 90| [mg/dL] over the meals simulated",
+                    f"{run} ({how}): pre-meal G of meals 3-8 within 90 ± 10 mg/dL; measured: max "
+                    "|G(meal start) - 90| [mg/dL] over the meals simulated",
                     ref,
                     says,
                     premeal,
@@ -555,28 +567,36 @@ class T1dmRhc(Experiment):
         out.append(
             claim(
                 "literal-map-hypoglycaemia",
-                "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
+                "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 "
+                "mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
                 "§2.2.1, (2.9); docs/decisions.md, t1dm-rhc: the literal map",
-                "the controller is able to administer the insulin in accordance to (2.9)-(2.11) where u_i = u_bias + tanh(v_i)",
+                "the controller is able to administer the insulin in accordance to (2.9)-(2.11) "
+                "where u_i = u_bias + tanh(v_i)",
                 m["scenario1-literal"]["min_G"],
                 "<",
                 70.0,
                 kind="measured",
-                note=f"resting G under the literal bounds: {m['scenario1-literal']['resting_G_at_upper']:.1f} - {m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL",
+                note="resting G under the literal bounds: "
+                f"{m['scenario1-literal']['resting_G_at_upper']:.1f} - "
+                f"{m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL",
             )
         )
         out.append(
             claim(
                 "literal-map-dL-in-range",
-                f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G stays within 70-180 mg/dL; measured: time in range [%]",
+                f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G "
+                "stays within 70-180 mg/dL; measured: time in range [%]",
                 "§2.2.1, Fig 2.4; docs/decisions.md, t1dm-rhc: the literal map",
                 says,
                 m["scenario1-literal-dL"]["time_in_range_pct"],
                 ">=",
                 100.0,
                 kind="check",
-                note="a check: the insulin is pinned at its bounds and the solver takes no iteration, so G "
-                f"stays at its resting value; resting G under the literal bounds: {m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - {m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL",
+                note="a check: the insulin is pinned at its bounds and the solver takes no "
+                "iteration, so G "
+                "stays at its resting value; resting G under the literal bounds: "
+                f"{m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - "
+                f"{m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL",
             )
         )
         return out
@@ -840,7 +860,8 @@ def cohort_runs(
     (default: one per core; JAX releases the GIL while a chunk runs, and a chunk's own kernels keep
     about one core busy). The patients are independent: the result does not depend on ``workers``
     (bitwise) nor, to round-off, on ``chunk``. ``chunk`` must keep the solver's LAPACK calls
-    unsplit (``batched`` refuses a larger one). ``progress`` (optional) is advanced once per chunk."""
+    unsplit (``batched`` refuses a larger one). ``progress`` (optional) is advanced once per
+    chunk."""
     n = len(factors)
     calls = -(-n // min(n, chunk))
     run = batched(
@@ -939,7 +960,8 @@ def _metrics(r: RHCResult, plant: T1DM, bounds, p) -> dict:
             out = clinical.glucose_metrics(G) | clinical.insulin_metrics(
                 r.u[v, 0], p["dt"], *bounds
             )
-        else:  # no valid step (diverged at once) or G <= 0: the same metrics (claims read them), NaN
+        else:
+            # no valid step (diverged at once) or G <= 0: the same metrics (claims read them), NaN
             out = dict.fromkeys(
                 clinical.glucose_metrics(np.ones(1))
                 | clinical.insulin_metrics(np.ones(1), p["dt"], *bounds),
@@ -1063,7 +1085,8 @@ def _scenario_figures(runs, p, outdir, k, nums):
         {
             "file": path.name,
             "thesis_figure": nums[0],
-            "caption": f"Scenario {k}: meal input d(t) and the insulin of the thesis-horizon and long-prediction runs; bottom: 0-40 min.",
+            "caption": f"Scenario {k}: meal input d(t) and the insulin of the thesis-horizon and "
+            "long-prediction runs; bottom: 0-40 min.",
         }
     )
 
@@ -1088,7 +1111,8 @@ def _scenario_figures(runs, p, outdir, k, nums):
             {
                 "file": path.name,
                 "thesis_figure": num,
-                "caption": f"Scenario {k}: {title} states {STATE_NAMES[a]} and {STATE_NAMES[b]}, thesis horizon vs long prediction.",
+                "caption": f"Scenario {k}: {title} states {STATE_NAMES[a]} and {STATE_NAMES[b]}, "
+                "thesis horizon vs long prediction.",
             }
         )
 
@@ -1105,7 +1129,8 @@ def _scenario_figures(runs, p, outdir, k, nums):
         {
             "file": path.name,
             "thesis_figure": nums[3],
-            "caption": f"Scenario {k}: blood glucose G with the 70-180 mg/dL band and the reference G_N, thesis horizon vs long prediction.",
+            "caption": f"Scenario {k}: blood glucose G with the 70-180 mg/dL band and the "
+            "reference G_N, thesis horizon vs long prediction.",
         }
     )
     return figs
@@ -1127,7 +1152,8 @@ def _fig_overview(raw, p, path):
     return {
         "file": path.name,
         "thesis_figure": None,
-        "caption": "Blood glucose of all runs (thesis horizon, long prediction, unannounced meals, literal map, V_I in dL).",
+        "caption": "Blood glucose of all runs (thesis horizon, long prediction, unannounced "
+        "meals, literal map, V_I in dL).",
     }
 
 
@@ -1158,7 +1184,8 @@ def _fig_cohort(data, block, p, t_end, path):
     return {
         "file": path.name,
         "thesis_figure": None,
-        "caption": "Glucose envelopes of the virtual cohort under the nominal controller (median, 5-95 %, min-max).",
+        "caption": "Glucose envelopes of the virtual cohort under the nominal controller (median, "
+        "5-95 %, min-max).",
     }
 
 

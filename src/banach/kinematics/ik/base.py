@@ -140,10 +140,10 @@ class AbstractIKSolver(AbstractIterativeSolver):
         """Solve one pose: at most ``n_iter`` inner iterations from ``q0`` (fewer with ``tol``).
 
         Equivalent to a one-point :meth:`track` (to round-off where the execution strategy gives
-        ``track`` another form of the kinematics: on CPU a chain's prefix products). Returns ``(q, report)`` with an
-        :class:`IKReport` of scalars. ``vmap`` over ``x_target`` (or ``q0``) solves a batch.
-        ``n_iter`` is passed as an array, so changing it does not recompile. ``errors``: the
-        error split of the report (default :func:`pose_errors`).
+        ``track`` another form of the kinematics: on CPU a chain's prefix products). Returns ``(q,
+        report)`` with an :class:`IKReport` of scalars. ``vmap`` over ``x_target`` (or ``q0``)
+        solves a batch. ``n_iter`` is passed as an array, so changing it does not recompile.
+        ``errors``: the error split of the report (default :func:`pose_errors`).
         """
         _check_kinematics("solve", kinematics)
         return _solve(
@@ -192,7 +192,8 @@ class AbstractIKSolver(AbstractIterativeSolver):
         _check_kinematics("track", kinematics)
         if warm_start not in WARM_STARTS:
             raise ValueError(
-                f"track: warm_start={warm_start!r}: must be one of {', '.join(map(repr, WARM_STARTS))}"
+                f"track: warm_start={warm_start!r}: must be one of "
+                f"{', '.join(map(repr, WARM_STARTS))}"
             )
         n_iter = as_count("track", "n_iter", n_iter)
         n_iter_first = (
