@@ -221,7 +221,10 @@ def test_equal_structures_share_one_compilation(carrying):
         carrying["off"],
         [carrying[k] for k in ("adaptive", "over", "blowup", "overflow")],
     )
-    assert first.compile_s > 0.5  # the first run compiled (measured 3–5 s)
+    # the first run compiled, or loaded its executable from the persistent compilation cache that
+    # the CLI tests switch on in this worker (≈ 0.4 s); either way a later run that recompiled
+    # would cost about as much, so the bound is relative
+    assert first.compile_s > 0.0
     for res in later:
         assert res.compile_s < 0.1 * first.compile_s, (res.compile_s, first.compile_s)
 
