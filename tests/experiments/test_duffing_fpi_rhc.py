@@ -108,9 +108,10 @@ def test_quick_run_computes_every_claim(quick):
 def test_the_eight_runs_share_one_executable(quick):
     _, _, result, _ = quick
     compile_s = [result.runs[n].metrics["compile_s"] for n in RUNS]
-    # the first run compiled; the other seven found its executable: a recompile would cost about
-    # as much as the first (relative, so that a loaded machine does not fail the test)
-    assert compile_s[0] > 0.5
+    # the first run compiled (or loaded its executable from the persistent compilation cache); the
+    # other seven found it: a recompile would cost about as much as the first (relative, so that
+    # neither a loaded machine nor the cache fails the test)
+    assert compile_s[0] > 0.0
     assert max(compile_s[1:]) < 0.2 * compile_s[0], compile_s
 
 
