@@ -48,6 +48,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._checks import as_f64, checker
+
 __all__ = [
     "RUNNING",
     "AbstractFixedPointIteration",
@@ -312,7 +314,10 @@ class Anderson(AbstractIterativeSolver):
     solver: AbstractFixedPointIteration
     memory: int = eqx.field(static=True, default=5)
     regularisation: jax.Array = eqx.field(
-        converter=lambda a: jnp.asarray(a, dtype=jnp.float64), default=1e-12
+        converter=checker(
+            "Anderson", "regularisation", lambda v: v >= 0, "a finite number >= 0", convert=as_f64
+        ),
+        default=1e-12,
     )
 
     def __check_init__(self):
@@ -323,14 +328,6 @@ class Anderson(AbstractIterativeSolver):
             )
         if isinstance(self.memory, bool) or not isinstance(self.memory, int) or self.memory < 0:
             raise ValueError(f"Anderson: memory={self.memory!r}: must be an integer >= 0")
-        r = self.regularisation
-        if not isinstance(r, jax.core.Tracer) and (
-            r.shape != () or not 0 <= float(r) < float("inf")
-        ):
-            raise ValueError(
-                f"Anderson: regularisation={float(r) if r.shape == () else r!r}: "
-                "must be a finite number >= 0"
-            )
 
     @property
     def budget(self) -> int:

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 
 from ..fpt import Phi, dineva_step, phi_linear, sigma_rule
-from ..models.base import as_f64
+from .._checks import as_f64, checker
 from .horizon import HorizonContext, HorizonProblem
 from ..solve import RUNNING, AbstractFixedPointIteration, iterate
 from .solvers import CONVERGED, DIVERGED, ReferenceNLP, SolverReport, report_point
@@ -186,15 +186,6 @@ class _FPIState(eqx.Module):
     flip_next: jax.Array
 
 
-def _tolerance(value):
-    t = as_f64(value)
-    if not isinstance(t, jax.core.Tracer) and (t.shape != () or not 0 <= float(t) < float("inf")):
-        raise ValueError(
-            f"tol={value!r}: must be a finite number >= 0 (0: always the whole budget n_iter)"
-        )
-    return t
-
-
 class FPISolver(AbstractFixedPointIteration):
     """Common iteration of the FPI solvers: Dineva steps (2.12) on a direction built from ∇Φ.
 
@@ -216,7 +207,16 @@ class FPISolver(AbstractFixedPointIteration):
     A_opt: jax.Array = eqx.field(converter=as_f64)
     phi: Phi = phi_linear
     n_iter: int = eqx.field(static=True, default=100)
-    tol: jax.Array = eqx.field(converter=_tolerance, default=0.0)
+    tol: jax.Array = eqx.field(
+        converter=checker(
+            "FPISolver",
+            "tol",
+            lambda v: v >= 0,
+            "a finite number >= 0 (0: always the whole budget n_iter)",
+            convert=as_f64,
+        ),
+        default=0.0,
+    )
     loop: str = eqx.field(static=True, default="scan")
     start_from: str = eqx.field(static=True, default="shoot")
     spectrum: bool = eqx.field(static=True, default=False)

@@ -24,7 +24,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..models.base import as_f64
+from .._checks import as_f64, checker
 from ..solve import RUNNING, AbstractIterativeSolver, Result, iterate, result_name
 from .horizon import HorizonContext, HorizonProblem
 
@@ -142,12 +142,9 @@ class _NewtonState(eqx.Module):
     stalled: jax.Array
 
 
-def _nonnegative(name: str, value):
-    """``value`` as a float64 array; a concrete value must be a finite scalar ≥ 0."""
-    a = as_f64(value)
-    if not isinstance(a, jax.core.Tracer) and (a.shape != () or not 0 <= float(a) < float("inf")):
-        raise ValueError(f"ReferenceNLP: {name}={value!r}: must be a finite number >= 0")
-    return a
+def _nonnegative(name: str):
+    """The field converter of a tolerance: a finite float64 ≥ 0 (:func:`banach._checks.checker`)."""
+    return checker("ReferenceNLP", name, lambda v: v >= 0, "a finite number >= 0", convert=as_f64)
 
 
 class ReferenceNLP(AbstractIterativeSolver):
@@ -211,17 +208,11 @@ class ReferenceNLP(AbstractIterativeSolver):
     """
 
     max_iter: int = eqx.field(static=True, default=50)
-    gtol: jax.Array = eqx.field(converter=lambda a: _nonnegative("gtol", a), default=1e-10)
-    rel_floor: jax.Array = eqx.field(
-        converter=lambda a: _nonnegative("rel_floor", a), default=1e-12
-    )
+    gtol: jax.Array = eqx.field(converter=_nonnegative("gtol"), default=1e-10)
+    rel_floor: jax.Array = eqx.field(converter=_nonnegative("rel_floor"), default=1e-12)
     max_halvings: int = eqx.field(static=True, default=40)
-    stall_rtol: jax.Array = eqx.field(
-        converter=lambda a: _nonnegative("stall_rtol", a), default=0.0
-    )
-    halving_rtol: jax.Array = eqx.field(
-        converter=lambda a: _nonnegative("halving_rtol", a), default=0.0
-    )
+    stall_rtol: jax.Array = eqx.field(converter=_nonnegative("stall_rtol"), default=0.0)
+    halving_rtol: jax.Array = eqx.field(converter=_nonnegative("halving_rtol"), default=0.0)
     derivatives: object = eqx.field(static=True, default="adjoint")
     multipliers: bool = eqx.field(static=True, default=True)
     repair: str = eqx.field(static=True, default="eigh")
