@@ -19,7 +19,7 @@ import pytest
 from banach.cli import QUICK_XLA_FLAGS
 from golden.golden import GOLDEN, TIMING_METRICS, differences, extract
 
-#: a full reproduction takes 1.5–2.5 min in the suite here; the limit only keeps a hang from stalling CI
+#: a full reproduction takes 1.5–2.5 min in the suite here; the limit only stops a hang
 TIMEOUT_S = 1500
 
 
