@@ -440,3 +440,26 @@ def test_plot_rhc_draws_a_library_run(carrying, tmp_path):
         bp.plot_rhc(res, coordinate=3)
     with pytest.raises(TypeError, match="plot_rhc: result=dict"):
         bp.plot_rhc({})
+
+
+def test_plotting_leaves_the_backend_to_the_user():
+    """Importing the plotting helpers keeps the user's matplotlib backend (a notebook's inline
+    one); only the command line chooses the headless Agg."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import banach.plotting, matplotlib; print(matplotlib.get_backend())"
+    env = dict(os.environ, MPLBACKEND="svg")
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "svg"
+    code = "import banach.cli, matplotlib; print(matplotlib.get_backend())"
+    env.pop("MPLBACKEND")
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().lower() == "agg"

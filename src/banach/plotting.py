@@ -1,13 +1,13 @@
-"""Shared figure helpers (matplotlib, headless ``Agg``). The core never plots; figures take
-results."""
+"""Shared figure helpers (matplotlib). The core never plots; figures take results.
+
+The module leaves matplotlib's backend to the user (a notebook shows :func:`plot_rhc`'s figure
+inline); the command line writes its figures headless (it sets ``MPLBACKEND=Agg``), and
+:func:`save` closes every figure it writes.
+"""
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
 #: the thesis's curve names and a fixed colour per role
 COLORS = {
