@@ -98,6 +98,65 @@ def test_lm_clip_solves_a_panda_pose_with_a_joint_near_its_limit(chain):
     )
 
 
+def fpt_solvers(limits):
+    """The adaptive and the Jacobian-free σ solver (the σ solver's default A = −3, unsmoothed:
+    a free pose solve)."""
+    return {
+        "adaptive": ik.AdaptiveAbstractRotation(A=-0.3, limits=limits, tol=1e-8),
+        "sigma": ik.SigmaJacobianFree(smoothing=None, limits=limits, tol=1e-8),
+    }
+
+
+@pytest.mark.parametrize("name", ["adaptive", "sigma"])
+def test_fpt_solvers_keep_every_iterate_within_the_limits(name):
+    # the target and start of the test above: unconstrained, both solvers leave the box for the
+    # mirror image (elbow down); clipped, every iterate stays in it and they reach q*
+    kin = ik.Functions(planar, planar_jac, lower=LO, upper=UP)
+    q_star = np.array([0.4, 0.99])
+    x = planar(jnp.asarray(q_star))
+    q0 = jnp.array([1.2, -0.6])
+    free, clip = fpt_solvers("none")[name], fpt_solvers("clip")[name]
+    q_free, rep_free = free.solve(kin, q0, x, 3000)
+    assert float(rep_free.residual) < 1e-7 and not _inside(q_free, LO, UP)
+    for k in list(range(12)) + [3000]:
+        q, rep = clip.solve(kin, q0, x, k)
+        assert _inside(q, LO, UP), (k, q)
+    assert int(rep.status) == Result.CONVERGED
+    np.testing.assert_allclose(q, q_star, atol=1e-6)
+
+
+def test_sigma_tracking_with_smoothing_stays_within_the_limits():
+    # per-point smoothing moves each joint between the previous point and the clipped end
+    # point, so the smoothed trajectory stays in the box as well
+    kin = ik.Functions(planar, planar_jac, lower=LO, upper=UP)
+    path = jax.vmap(planar)(jnp.stack([jnp.full(150, 0.4), jnp.linspace(0.7, 1.3, 150)], axis=1))
+    q0 = jnp.array([0.4, 0.7])
+    qs, _ = ik.SigmaJacobianFree(limits="clip").track(kin, q0, path, 50)
+    assert _inside(qs, LO, UP)
+    assert float(np.max(np.asarray(qs)[:, 1])) > 0.99  # it went up to the limit
+    free, _ = ik.SigmaJacobianFree().track(kin, q0, path, 50)
+    assert not _inside(free, LO, UP)
+
+
+@pytest.mark.parametrize("name", ["adaptive", "sigma"])
+def test_fpt_clip_with_infinite_bounds_is_the_unconstrained_solver(name):
+    kin = ik.Functions(planar, planar_jac, lower=np.full(2, -np.inf), upper=np.full(2, np.inf))
+    x = planar(jnp.array([0.4, 0.99]))
+    q0 = jnp.array([1.2, -0.6])
+    q_free, _ = fpt_solvers("none")[name].solve(kin, q0, x, 7)
+    q_clip, _ = fpt_solvers("clip")[name].solve(kin, q0, x, 7)
+    np.testing.assert_array_equal(q_clip, q_free)
+
+
+@pytest.mark.parametrize("name", ["adaptive", "sigma"])
+def test_fpt_clip_without_bounds_is_a_clear_error(name):
+    solver = fpt_solvers("clip")[name]
+    with pytest.raises(ValueError, match=f"{type(solver).__name__}: limits='clip' needs joint"):
+        solver.solve(ik.Functions(planar, planar_jac), jnp.zeros(2), planar(jnp.ones(2)), 5)
+    with pytest.raises(ValueError, match="limits='box': must be one of 'none', 'clip'"):
+        type(solver)(limits="box")
+
+
 @pytest.mark.parametrize("name", ["pinv", "dls", "lm", "fpt-jt"])
 def test_clip_with_infinite_bounds_is_the_unconstrained_solver(name):
     kin = ik.Functions(planar, planar_jac, lower=np.full(2, -np.inf), upper=np.full(2, np.inf))

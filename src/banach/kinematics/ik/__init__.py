@@ -30,11 +30,11 @@ point and the largest inner joint step (max-abs and 2-norm), the inner iteration
 :class:`banach.solve.Result` status, the σ changes (σ solver), the abstract-rotation angles
 (adaptive solver) and the divergence flag.
 
-Joint limits: PseudoInverse, DampedLeastSquares, LevenbergMarquardt and FPTJacobianTranspose take
-``limits="clip"`` (default ``"none"``): every iterate is projected onto the kinematics' box
-``bounds()`` (:mod:`.limits`). Global solves: :func:`solve_with_restarts` (one pose, random starts
-within the limits in one batched call) and :func:`solve_batch_with_restarts` (many poses, each
-restarted while unsolved) keep the first start that converged within the limits.
+Joint limits: every solver takes ``limits="clip"`` (default ``"none"``): every iterate is
+projected onto the kinematics' box ``bounds()`` (:mod:`.limits`). Global solves:
+:func:`solve_with_restarts` (one pose, random starts within the limits in one batched call) and
+:func:`solve_batch_with_restarts` (many poses, each restarted while unsolved) keep the first
+start that converged within the limits.
 
 Modules: :mod:`.kinematics` (the kinematics interface), :mod:`.limits` (the ``limits`` option:
 joint limits enforced by projection), :mod:`.restarts` (random restarts for global solves),

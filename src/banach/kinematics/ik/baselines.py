@@ -9,7 +9,8 @@ import jax.numpy as jnp
 from ..._checks import as_f64, checker, positive
 from .base import DEFAULT_TOL, AbstractIKSolver, tolerance
 from .execution import AbstractExecution, default_execution
-from .limits import check_bounds, limits_option, project
+from .limits import check_bounds, limits_field
+from .limits import limited
 from .linalg import all_finite, dls_direction, spd_solve, tree_where
 from .problem import (
     IKProblem,
@@ -23,15 +24,6 @@ from .problem import (
 __all__ = ["DampedLeastSquares", "LevenbergMarquardt", "PseudoInverse"]
 
 
-def _limited(solver, problem, q):
-    """q projected onto the joint limits with ``limits="clip"``, q itself with ``"none"``."""
-    return q if solver.limits == "none" else project(problem.kinematics, q)
-
-
-def _limits_field(where):
-    return eqx.field(static=True, default="none", kw_only=True, converter=limits_option(where))
-
-
 class _Plain(AbstractIKSolver):
     """The common part of the solvers whose state is q and its pose alone (``aux = ()``): each
     inner step evaluates the model's Jacobian at q and the pose at the new q. With
@@ -43,14 +35,14 @@ class _Plain(AbstractIKSolver):
         return n, m
 
     def init(self, problem, ctx, q0):
-        q0 = _limited(self, problem, q0)
+        q0 = limited(self, problem, q0)
         return start_state(problem, q0, problem.kinematics.pose(q0), (), check_aux=False)
 
     def retarget(self, problem, state):
         return new_point(problem, state, state.aux)
 
     def move_to(self, problem, state, q):
-        q = _limited(self, problem, q)
+        q = limited(self, problem, q)
         return new_point(
             problem,
             eqx.tree_at(lambda s: (s.q, s.x), state, (q, problem.kinematics.pose(q))),
@@ -59,7 +51,7 @@ class _Plain(AbstractIKSolver):
 
     def moved(self, problem, state, q):
         """The state after the inner step to q (projected with ``limits="clip"``)."""
-        q = _limited(self, problem, q)
+        q = limited(self, problem, q)
         return moved_state(problem, state, q, problem.kinematics.pose(q), (), checked=False)
 
     def finish(self, problem, ctx, state):
@@ -95,7 +87,7 @@ class PseudoInverse(_Plain):
     )
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
-    limits: str = _limits_field("PseudoInverse")
+    limits: str = limits_field("PseudoInverse")
 
     def step(self, problem, ctx, state):
         J = problem.kinematics.jacobian(state.q)
@@ -128,7 +120,7 @@ class DampedLeastSquares(_Plain):
     )
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
-    limits: str = _limits_field("DampedLeastSquares")
+    limits: str = limits_field("DampedLeastSquares")
 
     def step(self, problem, ctx, state):
         J = problem.kinematics.jacobian(state.q)
@@ -182,7 +174,7 @@ class LevenbergMarquardt(AbstractIKSolver):
     )
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
-    limits: str = _limits_field("LevenbergMarquardt")
+    limits: str = limits_field("LevenbergMarquardt")
 
     def check(self, problem, q0):
         n, m = check_problem("LevenbergMarquardt", problem.kinematics, q0, problem.target, True)
@@ -190,7 +182,7 @@ class LevenbergMarquardt(AbstractIKSolver):
         return n, m
 
     def init(self, problem, ctx, q0):
-        q0 = _limited(self, problem, q0)
+        q0 = limited(self, problem, q0)
         x, J = problem.kinematics.pose_and_jacobian(q0)
         mu = self.tau * jnp.max(jnp.sum(J * J, axis=0))
         return start_state(
@@ -207,7 +199,7 @@ class LevenbergMarquardt(AbstractIKSolver):
         )
 
     def move_to(self, problem, state, q):
-        q = _limited(self, problem, q)
+        q = limited(self, problem, q)
         x, J = problem.kinematics.pose_and_jacobian(q)
         moved = eqx.tree_at(lambda s: (s.q, s.x), state, (q, x))
         return new_point(
@@ -228,7 +220,7 @@ class LevenbergMarquardt(AbstractIKSolver):
         dq = -spd_solve(JtJ + mu * jnp.eye(n, dtype=r.dtype), g)
         q_new = state.q + dq
         if self.limits != "none":
-            q_new = _limited(self, problem, q_new)
+            q_new = limited(self, problem, q_new)
             dq = q_new - state.q
         x_new, J_new = problem.kinematics.pose_and_jacobian(q_new)
         J_new = self.execution.carry_jacobian(J_new)

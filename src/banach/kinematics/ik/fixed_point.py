@@ -30,7 +30,7 @@ from ...solve import AbstractFixedPointIteration
 from ..lie import rotation_angle
 from .base import DEFAULT_TOL, AbstractIKSolver, tolerance
 from .execution import AbstractExecution, default_execution
-from .limits import check_bounds, limits_option, project
+from .limits import check_bounds, limited, limits_field
 from .linalg import all_finite, tree_where
 from .problem import check_problem, moved_state, new_point, start_state
 
@@ -76,7 +76,8 @@ def suggest_A(J, phi: Phi = phi_linear, fraction: float = 1.0):
 
 
 def _plain_move(problem, state, q):
-    """The state moved to q: q, its pose, the residual; the rest kept."""
+    """The state moved to q: q, its pose, the residual; the rest kept. (The caller projects q
+    onto the joint limits first where its ``limits`` say so.)"""
     return new_point(
         problem,
         eqx.tree_at(lambda s: (s.q, s.x), state, (q, problem.kinematics.pose(q))),
@@ -115,12 +116,7 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
     phi: Phi = phi_atanh
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
-    limits: str = eqx.field(
-        static=True, default="none", kw_only=True, converter=limits_option("FPTJacobianTranspose")
-    )
-
-    def _limited(self, problem, q):
-        return q if self.limits == "none" else project(problem.kinematics, q)
+    limits: str = limits_field("FPTJacobianTranspose")
 
     def check(self, problem, q0):
         n, m = check_problem("FPTJacobianTranspose", problem.kinematics, q0, problem.target, True)
@@ -128,13 +124,14 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
         return n, m
 
     def init(self, problem, ctx, q0):
-        q0 = self._limited(problem, q0)
+        q0 = limited(self, problem, q0)
         return start_state(problem, q0, problem.kinematics.pose(q0), (), check_aux=False)
 
     def map(self, problem, ctx, state):
         """G(q) = q + [φ(A‖h‖ + ξ*) − ξ*]·h/‖h‖, h = J(q)ᵀ(f(q) − x_target) (P∘G with
         ``limits="clip"``)."""
-        return self._limited(
+        return limited(
+            self,
             problem,
             dineva_jt_step(
                 state.q,
@@ -149,14 +146,14 @@ class FPTJacobianTranspose(AbstractIKSolver, AbstractFixedPointIteration):
         return state.q
 
     def restart(self, problem, ctx, state, z):
-        z = self._limited(problem, z)
+        z = limited(self, problem, z)
         return moved_state(problem, state, z, problem.kinematics.pose(z), (), checked=False)
 
     def retarget(self, problem, state):
         return new_point(problem, state, ())
 
     def move_to(self, problem, state, q):
-        return _plain_move(problem, state, self._limited(problem, q))
+        return _plain_move(problem, state, limited(self, problem, q))
 
     def finish(self, problem, ctx, state):
         return state
@@ -258,6 +255,9 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
         lam_a: the fraction λ_a of each learned rotation that is applied.
         F: diagonal of 𝓕 (m,), 0 < F_ii ≤ 1, or None for I (pose rows against position rows).
         W: diagonal of 𝓦 (n,), 0 < W_ii ≤ 1, or None for I (joint activity).
+        limits: ``"clip"`` projects the start and every step's q onto the joint limits
+            (:mod:`banach.kinematics.ik.limits`); the rotation learns from the projected step,
+            the one the arm made. Default ``"none"``.
     """
 
     A: jax.Array = eqx.field(converter=_A, default=-1.0)
@@ -277,11 +277,13 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
     W: jax.Array | None = eqx.field(converter=_weights("W", "n"), default=None)
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
+    limits: str = limits_field("AdaptiveAbstractRotation")
 
     def check(self, problem, q0):
         n, m = check_problem(
             "AdaptiveAbstractRotation", problem.kinematics, q0, problem.target, True
         )
+        check_bounds("AdaptiveAbstractRotation", self.limits, problem.kinematics, n)
         if self.F is not None and jnp.shape(self.F) != (m,):
             raise ValueError(
                 f"AdaptiveAbstractRotation: F has shape {jnp.shape(self.F)}: must hold the {m} "
@@ -303,6 +305,7 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
         return jnp.where(pos, nv, 0.0) * w
 
     def init(self, problem, ctx, q0):
+        q0 = limited(self, problem, q0)
         n = q0.shape[0]
         aux = _Rotation(jnp.eye(n + 1, dtype=q0.dtype), jnp.zeros((), q0.dtype))
         return start_state(problem, q0, problem.kinematics.pose(q0), aux, check_aux=False)
@@ -311,7 +314,7 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
         return new_point(problem, state, _Rotation(state.aux.N, jnp.zeros((), state.q.dtype)))
 
     def move_to(self, problem, state, q):
-        return _plain_move(problem, state, q)
+        return _plain_move(problem, state, limited(self, problem, q))
 
     def finish(self, problem, ctx, state):
         return state
@@ -329,9 +332,9 @@ class AdaptiveAbstractRotation(AbstractIKSolver):
         JtF = Jm.T * F  # J̌ᵀ·F (n, m)
         g = JtF @ (state.x - problem.target)
         h = W * self._T(N, g)
-        q = dineva_step(state.q, h, self.A, self.phi)
+        q = limited(self, problem, dineva_step(state.q, h, self.A, self.phi))
         x = problem.kinematics.pose(q)
-        dq, dx = q - state.q, x - state.x
+        dq, dx = q - state.q, x - state.x  # the step taken (projected): what the model learns
         b_raw = JtF @ dx
         a_raw = JtF @ (Jm @ dq)
         nb = _norm(b_raw)
@@ -384,6 +387,13 @@ class SigmaJacobianFree(AbstractIKSolver):
     per-point smoothing a single solve also moves each joint by less than Δq_max (use
     ``smoothing=None`` for a free single-pose solve). σ changes are counted in the sequence of σ
     actually used by the point's steps (as :func:`banach.fpt.sigma_iterate` does).
+
+    ``limits="clip"`` (default ``"none"``): the start and every inner step's q are projected onto
+    the joint limits (:mod:`banach.kinematics.ik.limits`) before the pose is evaluated, so σ is
+    judged on the step actually taken; per-point smoothing then moves each joint between two
+    points of the box and stays in it. The projected σ step is no descent step: it reaches a
+    solution on the boundary's side for a large enough |A| and can stall on the boundary for a
+    small one (tests/kinematics/test_ik_limits.py).
     """
 
     A: jax.Array = eqx.field(converter=_A, default=-3.0)
@@ -395,6 +405,7 @@ class SigmaJacobianFree(AbstractIKSolver):
     smoothing: str | None = eqx.field(static=True, default="per_point")
     tol: jax.Array = eqx.field(converter=tolerance, default=DEFAULT_TOL, kw_only=True)
     execution: AbstractExecution = eqx.field(default_factory=default_execution, kw_only=True)
+    limits: str = limits_field("SigmaJacobianFree")
 
     def __check_init__(self):
         if self.smoothing not in _SMOOTHING:
@@ -410,6 +421,7 @@ class SigmaJacobianFree(AbstractIKSolver):
                 f"SigmaJacobianFree needs a square task (dim q = dim x): dim q = {n} but "
                 f"dim x = {m}; use FPTJacobianTranspose or AdaptiveAbstractRotation instead"
             )
+        check_bounds("SigmaJacobianFree", self.limits, problem.kinematics, n)
         return n, m
 
     def _smooth(self, dq):
@@ -420,6 +432,7 @@ class SigmaJacobianFree(AbstractIKSolver):
         return _Sigma(one, one, jnp.array(0))
 
     def init(self, problem, ctx, q0):
+        q0 = limited(self, problem, q0)
         return start_state(
             problem, q0, problem.kinematics.pose(q0), self._fresh(q0.dtype), check_aux=False
         )
@@ -428,7 +441,7 @@ class SigmaJacobianFree(AbstractIKSolver):
         return new_point(problem, state, self._fresh(state.q.dtype))
 
     def move_to(self, problem, state, q):
-        return _plain_move(problem, state, q)
+        return _plain_move(problem, state, limited(self, problem, q))
 
     def diagnostics(self, state):
         return {"sigma_changes": state.aux.flips}
@@ -438,6 +451,7 @@ class SigmaJacobianFree(AbstractIKSolver):
         q = dineva_step(state.q, sigma * (state.x - problem.target), self.A, self.phi)
         if self.smoothing == "per_step":
             q = state.q + self._smooth(q - state.q)
+        q = limited(self, problem, q)
         x = problem.kinematics.pose(q)
         sigma_new = sigma_rule(q - state.q, x - state.x).astype(q.dtype)
         flips = state.aux.flips + (sigma != last_used).astype(state.aux.flips.dtype)

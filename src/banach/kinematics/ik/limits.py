@@ -16,6 +16,7 @@ it was given. A solver's ``limits`` (static) says what it does with them:
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -36,6 +37,17 @@ def limits_option(where: str):
         return value
 
     return convert
+
+
+def limits_field(where: str):
+    """A solver's ``limits`` field: static, keyword-only, default ``"none"``."""
+    return eqx.field(static=True, default="none", kw_only=True, converter=limits_option(where))
+
+
+def limited(solver, problem, q) -> jax.Array:
+    """q projected onto the joint limits when ``solver.limits == "clip"``, q itself with
+    ``"none"``."""
+    return q if solver.limits == "none" else project(problem.kinematics, q)
 
 
 def check_bounds(where: str, limits: str, kinematics, n: int) -> None:
