@@ -276,6 +276,18 @@ def test_reproduce_unwritable_out(dummies, tmp_path):
     assert r.exit_code == 2 and "exists and is not a directory" in r.stderr
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc")
+@pytest.mark.parametrize("command", ["run", "reproduce"])
+def test_an_out_where_nothing_can_be_created_is_refused_before_running(dummies, command):
+    # /proc passes os.access's permission check (root passes every one) but takes no new
+    # directory: the output directory is tried, not trusted, before anything runs
+    args = ["run", "tiny-a"] if command == "run" else ["reproduce"]
+    r = invoke(*args, "--out", "/proc/banach-results")
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.count("\n") == 1 and "/proc/banach-results" in r.stderr
+    assert "cannot create it in /proc" in r.stderr
+
+
 def test_reproduce_different_parameters_need_force_checked_before_running(dummies, tmp_path):
     out = tmp_path / "res"
     assert invoke("reproduce", "--out", str(out)).exit_code == 0

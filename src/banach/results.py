@@ -255,7 +255,8 @@ def check_output_dir(
       a non-empty directory without ``summary.json`` (not a banach output directory);
     - the parent cannot be created or is not writable (the path is named).
 
-    The same parameters are replaced silently. Nothing is created.
+    The same parameters are replaced silently. Nothing is left behind (whether the parent takes
+    a new directory is tried with an empty one, removed at once).
     """
     out = _paths(outdir)
     shown = os.fspath(outdir)
@@ -306,6 +307,14 @@ def check_creatable(path: os.PathLike | str, label: str) -> None:
         raise BadInput(f"{label}: cannot create it, {parent} is not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise BadInput(f"{label}: cannot create it, {parent} is not writable")
+    # os.access answers for the permission bits only (always yes for root); a read-only or
+    # special file system (/proc, a full disk) says no only when asked: try it
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".banach-probe-", dir=parent))
+    except OSError as e:
+        raise BadInput(
+            f"{label}: cannot create it in {parent}: {os.strerror(e.errno or 0)}"
+        ) from None
 
 
 # ------------------------------------------------------------------------------------- writing
