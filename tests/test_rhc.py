@@ -351,6 +351,11 @@ def test_warm_roll_rotates_the_previous_controls(apply_steps):
         ({"horizon": 2.0}, "horizon=2.0"),
         ({"control_weight": -1.0}, "control_weight=-1.0"),
         ({"running_cost_scale": 0.0}, "running_cost_scale=0.0"),
+        ({"control_block": 2}, "HorizonProblem: control_block=2: must be >= 1 and divide"),
+        ({"constraint_form": "x"}, "HorizonProblem: constraint_form='x'"),
+        ({"tracking": 3.0}, r"HorizonProblem: tracking=3.0: must be a cost term"),
+        ({"terminal": "quadratic"}, r"HorizonProblem: terminal='quadratic': must be a cost term"),
+        ({"model": "lti"}, "HorizonProblem: model=str: must be a banach.models.Plant"),
     ],
 )
 def test_bad_horizon_problem(kwargs, words):
@@ -364,7 +369,7 @@ def test_bad_horizon_problem(kwargs, words):
         )
         | kwargs
     )
-    with pytest.raises(ValueError, match=words):
+    with pytest.raises((ValueError, TypeError), match=words):
         HorizonProblem(**args)
 
 
@@ -383,6 +388,10 @@ def test_bad_run_arguments():
             loop.run(x0, y, 2)
     with pytest.raises(ValueError, match="n_horizons=0"):
         loop.run([0.0], y, 0)
+    # a reference shorter than the run is an error, not the last value held for the rest
+    with pytest.raises(ValueError, match=r"y_nom_full has shape \(40, 1\): must be \(T, n_y\) "):
+        loop.run([0.0], y, 9)
+    assert loop.run([0.0], y, 8).valid.all()  # 8 horizons of 5 steps: the look-ahead is padded
 
 
 def test_adaptive_from_time_and_restart_adaptation():

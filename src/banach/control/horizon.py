@@ -155,6 +155,18 @@ class HorizonProblem(eqx.Module):
     state_penalty: jax.Array | None = eqx.field(converter=lambda r: _penalty(r), default=None)
 
     def __check_init__(self):
+        if not isinstance(self.model, Plant):
+            raise TypeError(
+                f"HorizonProblem: model={type(self.model).__name__}: must be a banach.models.Plant"
+            )
+        for name in ("tracking", "control", "terminal"):
+            term = getattr(self, name)
+            if not callable(term) and not (name == "terminal" and term is None):
+                raise TypeError(
+                    f"HorizonProblem: {name}={term!r}: must be a cost term (a banach.costs."
+                    "CostTerm such as Power(A, alpha), or a callable e -> elementwise penalty)"
+                    + (" or None" if name == "terminal" else "")
+                )
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"HorizonProblem: horizon={self.horizon!r}: must be an integer >= 1")
         if is_concrete(self.dt, self.control_weight, self.running_cost_scale):
@@ -166,12 +178,13 @@ class HorizonProblem(eqx.Module):
                 check("HorizonProblem", name, getattr(self, name), ok, allowed)
         if self.control_block < 1 or self.horizon % self.control_block:
             raise ValueError(
-                f"control_block={self.control_block}: must be >= 1 and divide "
+                f"HorizonProblem: control_block={self.control_block}: must be >= 1 and divide "
                 f"horizon={self.horizon}"
             )
         if self.constraint_form not in ("position", "derivative"):
             raise ValueError(
-                f"constraint_form={self.constraint_form!r}: must be 'position' or 'derivative'"
+                f"HorizonProblem: constraint_form={self.constraint_form!r}: must be 'position' or "
+                "'derivative'"
             )
         for name, n in (("control_bounds", self.model.n_u), ("state_bounds", self.order * self.n)):
             b = getattr(self, name)

@@ -356,6 +356,7 @@ class RecedingHorizon(eqx.Module):
             (P.horizon + P.order, _n_y(P)),
             "the nominal output on the horizon's grid, (N + k, n_y)",
         )
+        t = _checked(where, "t", t, (), "the time of the sample (a scalar)")
         if disturbance is not None:
             disturbance = _checked(
                 where,
@@ -548,8 +549,9 @@ class RecedingHorizon(eqx.Module):
         """Run ``n_horizons`` horizons of the closed loop with ``plant`` from x0 against the
         nominal output ``y_nom_full``.
 
-        ``y_nom_full[i]`` is the nominal output at t_i = i·Δt (shape (T, n_y)); it is padded with
-        its last value when shorter than the run needs. ``disturbance`` (optional, shape
+        ``y_nom_full[i]`` is the nominal output at t_i = i·Δt (shape (T, n_y)), T at least the
+        run's ``n_horizons``·M steps (M = ``apply_steps``); the last horizons' look-ahead past T
+        is padded with its last value. ``disturbance`` (optional, shape
         (T, plant.n_d)): the plant's disturbance input at every step; ``forecast`` (optional,
         shape (T, model.n_d)): what the controller is told of it — each horizon's solve gets the
         forecast over its steps, the model's prediction the forecast of the step (None: the
@@ -575,6 +577,12 @@ class RecedingHorizon(eqx.Module):
         y = jnp.asarray(y_nom_full, dtype=jnp.float64)
         if y.ndim == 1:
             y = y[:, None]
+        if y.ndim != 2 or y.shape[0] < n_horizons * M:
+            raise ValueError(
+                f"{where}: y_nom_full has shape {y.shape}: must be (T, n_y) with T >= "
+                f"n_horizons·apply_steps = {n_horizons}·{M} = {n_horizons * M}, the nominal "
+                "output at every step of the run (the look-ahead past its end is padded)"
+            )
         if y.shape[0] < need:
             y = jnp.concatenate([y, jnp.repeat(y[-1:], need - y.shape[0], axis=0)])
         d_plant = _sequence(where, "disturbance", disturbance, self.plant, need)
