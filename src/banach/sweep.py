@@ -20,7 +20,10 @@ A point whose target raises is recorded (its ``error`` column) and never stops t
 
 Workers get only the target's import path and plain data (never a jitted function: that would
 recompile per task: docs/decisions.md, "Sweeps: Engines"); a JAX target builds its kernel once per
-process (:func:`rfpt_lti_tracking`). Nothing here imports JAX until a JAX target runs.
+process (:func:`rfpt_lti_tracking`). A *batched target* — one with a ``batch`` attribute, as
+:func:`rfpt_lti_tracking` has — is called once per task with every point's parameters as NumPy
+arrays and runs them as one ``vmap`` (:func:`run_task`). Nothing here imports JAX until a JAX
+target runs.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import pathlib
 import platform
 import re
 import shutil
+import sys
 import threading
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
@@ -454,13 +458,38 @@ def _task_points(sweep: Sweep, points: list[dict], task: int) -> list[dict]:
     ]
 
 
-def run_task(target: str, task: int, points: list[dict], metrics: Sequence[str]) -> list[dict]:
+def run_task(
+    target: str,
+    task: int,
+    points: list[dict],
+    metrics: Sequence[str],
+    pad_to: int | None = None,
+    jax_cache: tuple[str, float] | None = None,
+) -> list[dict]:
     """Run one task's points (a plain module-level function: what a worker is sent).
 
     Returns one row per point: ``task``, ``point``, ``seed``, the metrics (float) and ``error``
     (None, or ``"ExcType: message"`` when the target raised or returned something else than a
-    dict of numbers — that point's metrics are then NaN)."""
+    dict of numbers — that point's metrics are then NaN).
+
+    A target with a ``batch`` attribute (a *batched target*) is called once for the whole task:
+    ``target.batch({name: NumPy array of the points' values})`` returns ``{metric: array}``,
+    one value per point. The columns are first padded to ``pad_to`` points with copies of the
+    last point (dropped from the result), so that every task of a sweep has one shape: one
+    compiled kernel per worker process. A batch that raises is run again point by point (the
+    target itself), so a failing point is recorded as it would be by a plain target.
+    ``jax_cache``: ``(directory, minimum compile seconds)`` of JAX's persistent compilation cache,
+    set in a worker process before the target compiles (the driver's, for process and Dask
+    workers).
+    """
+    if jax_cache is not None:
+        _use_jax_cache(*jax_cache)
     fn = _resolve_target(target)
+    batch = getattr(fn, "batch", None)
+    if callable(batch) and points:
+        rows = _run_batch(batch, task, points, metrics, pad_to)
+        if rows is not None:
+            return rows
     rows = []
     for p in points:
         row: dict = {"task": task, "point": p["point"], SEED_KEY: p[SEED_KEY], "error": None}
@@ -476,10 +505,98 @@ def run_task(target: str, task: int, points: list[dict], metrics: Sequence[str])
                 values[m] = float(out[m])
             row["metrics"] = values
         except Exception as e:  # a failing point is a result
-            row["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"[:2000]
+            row["error"] = _error_text(e)
             row["metrics"] = {}
         rows.append(row)
     return rows
+
+
+def _error_text(e: BaseException) -> str:
+    return f"{type(e).__name__}: {' '.join(str(e).split())}"[:2000]
+
+
+def _run_batch(batch, task, points, metrics, pad_to) -> list[dict] | None:
+    """The rows of one call of a batched target; None when the batch raised (the caller then
+    runs the points one by one). A result that is not one number per point per metric is an
+    error of every point (a bug of the target, not of a point)."""
+    import numpy as np
+
+    n = len(points)
+    size = max(n, pad_to or 0)
+    names = list(points[0]["params"])
+    for p in points:
+        if list(p["params"]) != names:  # the same keys for every point of a sweep
+            return None
+    columns = {}
+    for k in names:
+        values = [p["params"][k] for p in points]
+        values += [values[-1]] * (size - n)
+        columns[k] = np.asarray(values)
+    try:
+        out = batch(columns)
+    except Exception:  # retried point by point: the rows then say which point failed
+        return None
+    error = None
+    values: dict = {}
+    if not isinstance(out, Mapping):
+        error = TypeError(f"the batch returned {type(out).__name__}, not a dict of metric arrays")
+    else:
+        keep = list(metrics) if metrics else sorted(out)
+        for m in keep:
+            if m not in out:
+                error = KeyError(f"the batch returned no metric {m!r} (it has {sorted(out)})")
+                break
+            try:
+                v = np.asarray(out[m], dtype=np.float64)
+            except (TypeError, ValueError):
+                v = None
+            if v is None or v.shape != (size,):
+                error = TypeError(
+                    f"the batch returned metric {m!r} of shape {np.shape(out[m])}: must be "
+                    f"({size},), one number per point"
+                )
+                break
+            values[m] = v[:n]
+    rows = []
+    for i, p in enumerate(points):
+        row: dict = {"task": task, "point": p["point"], SEED_KEY: p[SEED_KEY], "error": None}
+        if error is not None:
+            row["error"], row["metrics"] = _error_text(error), {}
+        else:
+            row["metrics"] = {m: float(v[i]) for m, v in values.items()}
+        rows.append(row)
+    return rows
+
+
+_CACHE_SET: list = []
+
+
+def _use_jax_cache(where: str, min_compile_s: float) -> None:
+    """Point JAX's persistent compilation cache at ``where`` in this process (once)."""
+    if _CACHE_SET:
+        return
+    with _KERNEL_LOCK:
+        if _CACHE_SET:
+            return
+        with contextlib.suppress(Exception):  # a cache that cannot be used only costs time
+            import jax
+
+            if not jax.config.jax_compilation_cache_dir:
+                jax.config.update("jax_compilation_cache_dir", where)
+                jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
+        _CACHE_SET.append(where)
+
+
+def _driver_jax_cache() -> tuple[str, float] | None:
+    """This process's persistent compilation cache, to hand to process and Dask workers (None:
+    none set, or JAX not imported: the target then compiles without one)."""
+    jax = sys.modules.get("jax")
+    if jax is None:
+        return None
+    where = jax.config.jax_compilation_cache_dir
+    if not where:
+        return None
+    return str(where), float(jax.config.jax_persistent_cache_min_compile_time_secs)
 
 
 # -------------------------------------------------------------------------------------------- store
@@ -721,6 +838,7 @@ def _run(sweep, store, executor, workers, restart, progress, scheduler) -> Sweep
     resumed = n_tasks - len(todo)
     metrics = list(sweep.metrics)
     n_workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    cache = None if executor == "threads" else _driver_jax_cache()  # threads: this process's
     finished, failed_tasks = resumed, 0
     if todo:
         with _executor(executor, n_workers, scheduler) as (pool, max_in_flight):
@@ -732,7 +850,8 @@ def _run(sweep, store, executor, workers, restart, progress, scheduler) -> Sweep
             def refill() -> None:
                 while len(futures) < max_in_flight and (t := next(queue, None)) is not None:
                     chunk = _task_points(sweep, points, t)
-                    futures[pool.submit(run_task, sweep.target, t, chunk, sweep.metrics)] = t
+                    job = (sweep.target, t, chunk, sweep.metrics, sweep.points_per_task, cache)
+                    futures[pool.submit(run_task, *job)] = t
 
             refill()
             if progress is not None:
@@ -824,42 +943,87 @@ def load_results(store: os.PathLike | str):
 # ---------------------------------------------------------------------------- a built-in target
 _KERNELS: dict = {}
 _KERNEL_LOCK = threading.Lock()
+#: the parameters of :func:`rfpt_lti_tracking`'s closed loop, in the kernel's argument order
+#: (``dt`` and ``duration`` fix the loop's length: one compiled kernel per pair)
+_LTI_ARGS = ("K_c", "B_c", "A_c", "Lambda", "c", "d", "model_error", "amp", "omega", "x0")
 
 
-def _rfpt_lti_kernel(steps: int, dt: float):
-    """The jitted closed loop for one (steps, dt), built once per process (a lock: threads)."""
-    key = (steps, dt)
+def _rfpt_lti_loop(steps: int, dt: float):
+    """The closed loop of :func:`rfpt_lti_tracking` for one (steps, dt), as a function of its
+    scalar parameters (traced: one executable for every value)."""
+    import jax.numpy as jnp
+
+    from .control.adaptive import AdaptiveController, simulate_tracking
+    from .fpt import RFPT
+    from .models.lti import FirstOrderLTI
+    from .tracking import TrackingLaw
+
+    t = dt * jnp.arange(steps + 1)
+    late = steps - steps // 4  # the last quarter of the steps: the steady state
+
+    def loop(K_c, B_c, A_c, Lambda, c_exact, d_exact, model_error, amp, omega, x0, mx):
+        plant = FirstOrderLTI(c=c_exact, d=d_exact)
+        model = FirstOrderLTI(c=c_exact, d=d_exact * model_error)
+        ctrl = AdaptiveController(model, TrackingLaw(Lambda), RFPT(K_c, B_c, A_c))
+        x_n = amp * jnp.sin(omega * t)
+        nominal = jnp.stack([x_n[:-1], (x_n[1:] - x_n[:-1]) / dt], axis=1)[:, :, None]
+        xs, rec = simulate_tracking(ctrl, plant, jnp.reshape(x0, (1,)), nominal, dt, max_error=mx)
+        err = xs[1:, 0] - x_n[1:]
+        valid = rec.valid
+        n_ok = jnp.sum(valid)
+        rms = jnp.sqrt(jnp.sum(jnp.where(valid, err**2, 0.0)) / jnp.maximum(n_ok, 1))
+        diverged = ~jnp.all(valid)
+        at = jnp.where(diverged, jnp.argmin(valid), -1)
+        h = (rec.r_real - rec.r_des)[late:, 0]  # the fixed point's residual r_real - r_des
+        nan = jnp.nan
+        late_residual = jnp.where(diverged, nan, jnp.sqrt(jnp.mean(h**2)))
+        late_error = jnp.where(diverged, nan, jnp.max(jnp.abs(err[late:])))
+        return rms, diverged, at, late_residual, late_error
+
+    return loop
+
+
+def _rfpt_lti_kernel(steps: int, dt: float, batch: bool = False):
+    """The compiled closed loop for one (steps, dt) — ``jax.jit`` of one loop, or (``batch``) the
+    loop mapped by :func:`banach.batch.batched` — built once per process (a lock: threads)."""
+    key = (steps, dt, batch)
     with _KERNEL_LOCK:
         if key not in _KERNELS:
-            import jax
-            import jax.numpy as jnp
+            loop = _rfpt_lti_loop(steps, dt)
+            if batch:
+                from .batch import batched
 
-            from .control.adaptive import AdaptiveController, simulate_tracking
-            from .fpt import RFPT
-            from .models.lti import FirstOrderLTI
-            from .tracking import TrackingLaw
+                _KERNELS[key] = batched(loop)
+            else:
+                import jax
 
-            t = dt * jnp.arange(steps + 1)
-
-            def loop(K_c, B_c, A_c, Lambda, c_exact, d_exact, model_error, amp, omega, x0, mx):
-                plant = FirstOrderLTI(c=c_exact, d=d_exact)
-                model = FirstOrderLTI(c=c_exact, d=d_exact * model_error)
-                ctrl = AdaptiveController(model, TrackingLaw(Lambda), RFPT(K_c, B_c, A_c))
-                x_n = amp * jnp.sin(omega * t)
-                nominal = jnp.stack([x_n[:-1], (x_n[1:] - x_n[:-1]) / dt], axis=1)[:, :, None]
-                xs, rec = simulate_tracking(
-                    ctrl, plant, jnp.reshape(x0, (1,)), nominal, dt, max_error=mx
-                )
-                err = xs[1:, 0] - x_n[1:]
-                valid = rec.valid
-                n_ok = jnp.sum(valid)
-                rms = jnp.sqrt(jnp.sum(jnp.where(valid, err**2, 0.0)) / jnp.maximum(n_ok, 1))
-                diverged = ~jnp.all(valid)
-                at = jnp.where(diverged, jnp.argmin(valid), -1)
-                return rms, diverged, at
-
-            _KERNELS[key] = jax.jit(loop)
+                _KERNELS[key] = jax.jit(loop)
     return _KERNELS[key]
+
+
+def _lti_steps(duration, dt) -> int:
+    dt, duration = float(dt), float(duration)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt = {dt!r}: must be a finite time step > 0 (s)")
+    if not math.isfinite(duration):
+        raise ValueError(f"duration = {duration!r}: must be finite (s)")
+    steps = int(round(duration / dt))
+    if steps < 4:
+        raise ValueError(f"duration = {duration!r}: must be at least 4 steps dt = {dt!r}")
+    return steps
+
+
+def _lti_metrics(dt: float, rms, diverged, at, late_residual, late_error) -> dict:
+    import numpy as np
+
+    diverged = np.asarray(diverged, dtype=bool)
+    return {
+        "rms_error": np.asarray(rms, dtype=np.float64),
+        "diverged": diverged.astype(np.float64),
+        "diverged_at": np.where(diverged, np.asarray(at, dtype=np.float64) * dt, np.nan),
+        "late_residual": np.asarray(late_residual, dtype=np.float64),
+        "late_error": np.asarray(late_error, dtype=np.float64),
+    }
 
 
 def rfpt_lti_tracking(params: dict) -> dict:
@@ -868,29 +1032,75 @@ def rfpt_lti_tracking(params: dict) -> dict:
 
     Parameters (:data:`rfpt_lti_tracking.PARAMETERS` gives the defaults): ``K_c``, ``B_c``,
     ``A_c`` (RFPT), ``Lambda`` (1/s, the tracking law), ``model_error`` (d̂/d), ``c``, ``d`` (the
-    plant), ``amp`` (m), ``omega`` (rad/s), ``x0`` (m), ``dt`` (s), ``duration`` (s),
-    ``max_error`` (m: a step whose |x − x_N| exceeds it ends the run as diverged); ``seed`` is
-    ignored (deterministic). Metrics: ``rms_error`` (m, over the valid steps), ``diverged``
-    (1.0 or 0.0), ``diverged_at`` (s; NaN when it did not diverge).
+    plant), ``amp`` (m), ``omega`` (rad/s), ``x0`` (m), ``dt`` (s), ``duration`` (s, at least
+    four steps), ``max_error`` (m: a step whose |x − x_N| exceeds it ends the run as diverged);
+    ``seed`` is ignored (deterministic). Metrics: ``rms_error`` (m, over the valid steps),
+    ``diverged`` (1.0 or 0.0), ``diverged_at`` (s; NaN when it did not diverge), and over the
+    last quarter of the steps (NaN when the run diverged) ``late_residual`` (m/s, the RMS of the
+    fixed point's residual ẋ_real − ẋ_des) and ``late_error`` (m, max |x − x_N|).
+
+    ``rfpt_lti_tracking.batch`` is the same for many points at once (what a sweep calls): a dict
+    of parameter arrays, one entry per point, in; a dict of metric arrays out. It runs one
+    ``vmap`` of the same closed loop per (dt, duration) through :func:`banach.batch.batched`.
     """
     p = {**rfpt_lti_tracking.PARAMETERS, **params}
     p.pop(SEED_KEY, None)
     dt = float(p["dt"])
-    steps = int(round(float(p["duration"]) / dt))
-    if steps < 1:
-        raise ValueError(f"duration = {p['duration']!r}: must be at least one step dt = {dt}")
+    steps = _lti_steps(p["duration"], dt)
     kernel = _rfpt_lti_kernel(steps, dt)
-    names = ("K_c", "B_c", "A_c", "Lambda", "c", "d", "model_error", "amp", "omega", "x0")
-    args = [float(p[n]) for n in names]
-    rms, diverged, at = kernel(*args, float(p["max_error"]))
-    diverged = bool(diverged)
-    return {
-        "rms_error": float(rms),
-        "diverged": 1.0 if diverged else 0.0,
-        "diverged_at": float(int(at) * dt) if diverged else math.nan,
-    }
+    args = [float(p[n]) for n in _LTI_ARGS]
+    out = _lti_metrics(dt, *kernel(*args, float(p["max_error"])))
+    return {k: float(v) for k, v in out.items()}
 
 
+def _rfpt_lti_tracking_batch(columns: Mapping[str, Any]) -> dict:
+    """:func:`rfpt_lti_tracking` for a batch: ``{name: array of n values}`` in (a missing name
+    takes its default), ``{metric: array of n floats}`` out; one batched kernel per distinct
+    (dt, duration)."""
+    import numpy as np
+
+    known = rfpt_lti_tracking.PARAMETERS
+    sizes = {k: np.shape(v) for k, v in columns.items()}
+    if not columns or len(set(sizes.values())) != 1 or len(next(iter(sizes.values()))) != 1:
+        raise ValueError(
+            f"rfpt_lti_tracking.batch: columns = {sizes!r}: must be a non-empty dict of "
+            "1-D arrays of one length (one entry per point)"
+        )
+    n = next(iter(sizes.values()))[0]
+    unknown = sorted(set(columns) - set(known) - {SEED_KEY})
+    if unknown:
+        raise ValueError(
+            f"rfpt_lti_tracking.batch: unknown parameter {unknown[0]!r} (it has {', '.join(known)})"
+        )
+
+    def col(name):
+        v = columns.get(name, np.full(n, known[name]))
+        try:
+            return np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"rfpt_lti_tracking.batch: {name} = {v!r}: must be numbers (one per point)"
+            ) from None
+
+    dt, duration = col("dt"), col("duration")
+    out = {m: np.full(n, np.nan) for m in rfpt_lti_tracking.METRICS}
+    for d_t, dur in sorted(set(zip(dt.tolist(), duration.tolist()))):
+        rows = np.flatnonzero((dt == d_t) & (duration == dur))
+        kernel = _rfpt_lti_kernel(_lti_steps(dur, d_t), d_t, batch=True)
+        args = [col(name)[rows] for name in (*_LTI_ARGS, "max_error")]
+        for m, v in _lti_metrics(d_t, *kernel(*args)).items():
+            out[m][rows] = v
+    return out
+
+
+rfpt_lti_tracking.batch = _rfpt_lti_tracking_batch  # type: ignore[attr-defined]
+rfpt_lti_tracking.METRICS = (  # type: ignore[attr-defined]
+    "rms_error",
+    "diverged",
+    "diverged_at",
+    "late_residual",
+    "late_error",
+)
 rfpt_lti_tracking.PARAMETERS = {  # type: ignore[attr-defined]
     "K_c": 1e4,
     "B_c": -1.0,
@@ -920,7 +1130,9 @@ rfpt_lti_tracking.UNITS = {  # type: ignore[attr-defined]
     "rms_error": "m",
     "diverged": "1",
     "diverged_at": "s",
-    "K_c": "m/s2",
+    "late_residual": "m/s",
+    "late_error": "m",
+    "K_c": "m/s",
     "B_c": "1",
-    "A_c": "s2/m",
+    "A_c": "s/m",
 }

@@ -65,6 +65,7 @@ BUILTIN: tuple[str, ...] = (
     "ik_8axis",
     "ik_compare",
     "ik_2dof_jacobian_free",
+    "rfpt_map",
 )
 """Module names under ``banach.experiments``, each defining ``EXPERIMENT``."""
 
