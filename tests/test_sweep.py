@@ -37,6 +37,8 @@ from banach.sweep import (
 TARGETS = """
 import math, os, signal
 
+import numpy as np
+
 def quad(p):
     log = os.environ.get("SWEEP_LOG")
     if log:
@@ -51,6 +53,36 @@ def quad(p):
     y = p.get("y", 0.0)
     return {"f": (p["x"] - 1.0) ** 2 + math.sqrt(abs(y)) + (p["seed"] % 97) * 1e-9,
             "g": math.sin(p["x"] * y) if y else math.nan}
+
+
+def cube(p):
+    log = os.environ.get("SWEEP_LOG")
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{p['x']!r} {p.get('y')!r}\\n")
+    if p["x"] == 13.0:
+        raise ValueError("no closed loop at x = 13")
+    return {"f": p["x"] ** 3 + p["y"] + (p["seed"] % 97) * 1e-9}
+
+
+def _cube_batch(cols):
+    log = os.environ.get("SWEEP_BATCH_LOG")
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{len(cols['x'])} {sorted(cols)}\\n")
+    x = np.asarray(cols["x"], dtype=np.float64)
+    if np.any(x == 13.0):
+        raise ValueError("a point of this batch has no closed loop")
+    if np.any(x == 21.0):
+        return {"f": np.zeros(len(x) + 1)}  # a buggy batch: one value too many
+    return {"f": x**3 + cols["y"] + (cols["seed"] % 97) * 1e-9}
+
+
+cube.batch = _cube_batch
+
+
+def cube_plain(p):
+    return cube(p)
 """
 
 
@@ -382,3 +414,156 @@ def test_dask_a_scheduler_that_does_not_answer_is_bad_input(targets, tmp_path):
     assert len(lines) == 1 and f"--scheduler {address}: no Dask scheduler answered" in lines[0]
     proc = banach("sweep", "s.toml", "--store", "st", "--scheduler", address, cwd=tmp_path)
     assert proc.returncode == 2 and "only with executor 'dask'" in proc.stderr
+
+
+# ------------------------------------------------------------------------------ batched targets
+def cube_sweep(**kw) -> Sweep:
+    defaults = dict(
+        target="sweeptargets:cube",
+        axes={"x": [0.0, 1.0, 2.0, 3.0, 4.0], "y": [0.5, 1.5, 2.5]},
+        seed=3,
+        points_per_task=4,
+    )
+    return Sweep(**{**defaults, **kw})
+
+
+@pytest.fixture
+def batch_log(targets, tmp_path, monkeypatch):
+    log = tmp_path / "batches.log"
+    monkeypatch.setenv("SWEEP_BATCH_LOG", str(log))
+    return log
+
+
+def test_a_batched_target_runs_once_per_task_padded_to_the_task_size(targets, batch_log, tmp_path):
+    r = run_sweep(cube_sweep(), tmp_path / "b", workers=1)
+    # 15 points in tasks of 4: four calls of 4 columns each (the last task padded from 3)
+    assert calls(batch_log) == ["4 ['seed', 'x', 'y']"] * 4
+    assert not calls(targets)  # the point-by-point function never ran
+    plain = run_sweep(cube_sweep(target="sweeptargets:cube_plain"), tmp_path / "p")
+    assert len(calls(targets)) == 15
+    assert bits(r.table) == bits(plain.table)  # NumPy and Python floats: the same arithmetic
+    assert r.table["point"].tolist() == list(range(15)) and r.failed == 0
+
+
+def test_a_failing_batch_is_retried_point_by_point(targets, batch_log, tmp_path):
+    sw = cube_sweep(axes={"x": [12.0, 13.0, 14.0, 15.0, 16.0], "y": [1.0]}, points_per_task=2)
+    r = run_sweep(sw, tmp_path / "s", workers=1)
+    assert len(calls(batch_log)) == 3  # every task tried as a batch once
+    assert sorted(calls(targets)) == ["12.0 1.0", "13.0 1.0"]  # only the failing task, by point
+    row = r.table.set_index("x")
+    assert row.loc[13.0, "error"] == "ValueError: no closed loop at x = 13"
+    assert (
+        r.failed == 1 and row.loc[12.0, "f"] == 12.0**3 + 1.0 + (row.loc[12.0, "seed"] % 97) * 1e-9
+    )
+
+
+def test_a_batch_of_the_wrong_shape_fails_its_points_naming_the_shape(targets, batch_log, tmp_path):
+    sw = cube_sweep(axes={"x": [20.0, 21.0, 22.0], "y": [1.0]}, points_per_task=2)
+    r = run_sweep(sw, tmp_path / "s", workers=1)
+    assert r.failed == 2 and not calls(targets)
+    err = r.table.set_index("x").loc[21.0, "error"]
+    assert err == (
+        "TypeError: the batch returned metric 'f' of shape (3,): must be (2,), one number per point"
+    )
+    assert not isinstance(r.table.set_index("x").loc[22.0, "error"], str)  # no error
+
+
+def lti_sweep(**kw) -> Sweep:
+    """The built-in batched JAX target: 12 loops of 60 steps, tasks of 5 (the last one padded)."""
+    defaults = dict(
+        target="banach.sweep:rfpt_lti_tracking",
+        axes={"model_error": [0.5, 0.8, 1.5], "A_c": Range(1e-5, 1e-2, 4, log=True)},
+        fixed={"duration": 0.06},
+        points_per_task=5,
+    )
+    return Sweep(**{**defaults, **kw})
+
+
+def test_builtin_batched_target_equals_its_point_by_point_form(tmp_path):
+    from banach.sweep import rfpt_lti_tracking
+
+    sw = lti_sweep()
+    r = run_sweep(sw, tmp_path / "s", workers=2)
+    assert r.failed == 0 and set(rfpt_lti_tracking.METRICS) <= set(r.table.columns)
+    for _, row in r.table.iterrows():
+        one = rfpt_lti_tracking({"duration": 0.06, "model_error": row.model_error, "A_c": row.A_c})
+        for m, v in one.items():
+            if math.isnan(v):
+                assert math.isnan(row[m]), (m, row)
+            else:  # vmap and the single loop may differ by round-off only
+                assert row[m] == pytest.approx(v, rel=1e-12, abs=1e-300), (m, row)
+    assert r.table["diverged"].sum() >= 1 and (r.table["diverged"] == 0).sum() >= 1
+
+
+def test_builtin_batched_target_is_bitwise_the_same_on_threads_processes_and_resumed(tmp_path):
+    a = run_sweep(lti_sweep(), tmp_path / "a", executor="threads", workers=2)
+    b = run_sweep(lti_sweep(), tmp_path / "b", executor="processes", workers=2)
+    assert bits(a.table) == bits(b.table)
+    store = tmp_path / "c"
+    run_sweep(lti_sweep(), store, workers=1)
+    for t in (0, 2):  # the first task and the padded last one lost
+        (store / "parts" / f"task-{t:06d}.parquet").unlink()
+    again = run_sweep(lti_sweep(), store, workers=2)
+    assert (again.ran, again.resumed) == (2, 1)
+    assert bits(again.table) == bits(a.table)
+
+
+def test_builtin_batch_refuses_bad_columns_naming_them():
+    from banach.sweep import rfpt_lti_tracking
+
+    batch = rfpt_lti_tracking.batch
+    with pytest.raises(ValueError, match="unknown parameter 'K'"):
+        batch({"K": np.ones(2)})
+    with pytest.raises(ValueError, match="one length"):
+        batch({"A_c": np.ones(2), "K_c": np.ones(3)})
+    with pytest.raises(ValueError, match=r"duration = 0.002: must be at least 4 steps"):
+        batch({"duration": np.array([0.002])})
+    with pytest.raises(ValueError, match=r"dt = -0.001: must be a finite time step > 0"):
+        batch({"dt": np.array([-1e-3])})
+    with pytest.raises(ValueError, match="A_c = .*must be numbers"):
+        batch({"A_c": np.array(["big"])})
+
+
+def test_process_workers_get_the_drivers_compilation_cache(tmp_path):
+    """A spawned worker compiles into the driver's persistent cache (JAX's config, handed on)."""
+    code = f"""
+import jax, pathlib
+import banach
+from banach.sweep import Range, Sweep, run_sweep
+jax.config.update("jax_compilation_cache_dir", {str(tmp_path / "cache")!r})
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+sw = Sweep(target="banach.sweep:rfpt_lti_tracking", axes={{"A_c": Range(1e-5, 1e-3, 3, log=True)}},
+           fixed={{"duration": 0.01}}, points_per_task=3)
+r = run_sweep(sw, {str(tmp_path / "s")!r}, executor="processes", workers=1)
+assert r.failed == 0
+print(len(list(pathlib.Path({str(tmp_path / "cache")!r}).iterdir())))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert int(proc.stdout.strip().splitlines()[-1]) >= 1
+
+
+LTI_TOML = """\
+target = "banach.sweep:rfpt_lti_tracking"
+points_per_task = 5
+[fixed]
+duration = 0.06
+[axes]
+model_error = [0.5, 0.8, 1.5]
+A_c = { range = [1e-5, 1e-2], count = 4, log = true }
+"""
+
+
+def test_dask_local_cluster_runs_the_batched_target_bitwise_as_threads(tmp_path):
+    pytest.importorskip("distributed")
+    assert load_sweep_text(tmp_path, LTI_TOML).fingerprint() == lti_sweep().fingerprint()
+    args = ["sweep", "s.toml", "--store", "st", "--executor", "dask", "--workers", "2"]
+    proc = banach(*args, cwd=tmp_path, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    threads = run_sweep(lti_sweep(), tmp_path / "t", workers=2)
+    assert bits(load_results(tmp_path / "st")) == bits(threads.table)
+
+
+def load_sweep_text(tmp_path, text: str) -> Sweep:
+    (tmp_path / "s.toml").write_text(text)
+    return load_sweep(tmp_path / "s.toml")

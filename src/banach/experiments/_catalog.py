@@ -2925,4 +2925,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                           'high_inclusive': True,
                           'choices': None,
                           'exclude': ()}),
-              'source_sha256': '0537866f2c7f899e7ddc1d3b4817e45123b04727ae83d8d979f8f12beb5878f9'}}
+              'source_sha256': 'e4eab9495b95cfce0d1a619a1352797fb1dcd4f32ebf4797df42d66c6a79fca9'}}

@@ -34,6 +34,7 @@ The claims count the loops where each prediction and the simulation agree
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 
@@ -86,7 +87,14 @@ def predict(p: dict, model_error: float, A_c, K_c) -> dict:
     A_c and K_c (broadcast together): ``G`` (the signed G' of largest modulus over the nominal),
     ``contraction`` (its modulus), ``lag`` and ``transient`` (m/s), ``predicted_residual``
     (m/s), ``predicted_contractive`` and ``predicted_converged`` (bool)."""
+    if not (
+        isinstance(model_error, (int, float)) and math.isfinite(model_error) and model_error > 0
+    ):
+        raise ValueError(f"predict: model_error={model_error!r}: must be a finite number > 0 (d̂/d)")
     A_c, K_c = np.broadcast_arrays(np.asarray(A_c, float), np.asarray(K_c, float))
+    for name, v in (("A_c", A_c), ("K_c", K_c)):
+        if not np.all(np.isfinite(v) & (v > 0)):
+            raise ValueError(f"predict: {name}={v!r}: must be finite numbers > 0")
     x, xd = nominal(p)
     c, me = p["c"], model_error
     steps = xd.shape[0]
