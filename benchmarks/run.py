@@ -29,6 +29,7 @@ BENCHMARKS = {
     "t1dm": "benchmarks.t1dm",
     "stepping": "benchmarks.stepping",
     "riccati-vdp": "benchmarks.riccati",
+    "rfpt-map-sweep": "benchmarks.sweep_map",
     "cli-startup": "benchmarks.startup",
 }
 
