@@ -21,9 +21,11 @@ References, in the same process:
   cache, which the driver hands to them, filled by an untimed run) are in its time. The same
   for a map 4× as large (160 × 40 gains), where the start costs less per loop.
 
-Equal accuracy: the batched map's metrics agree with the plain loop's and the per-point
-form's on the points both computed (rms_error to 1e-9 relative), and the Dask map is bitwise the
-threads' map.
+Equal accuracy: the batched map's rms_error agrees with the plain loop's and the per-point
+form's to 1e-9 relative on the loops that converged (on loops with a repulsive fixed point the
+oscillation is chaotic or diverges, and any round-off grows: there only the diverged flags must
+agree), and the Dask map is bitwise the threads' map. The x4 row also gives the marginal
+throughputs (the extra 33 600 loops' time, start-up left out).
 """
 
 from __future__ import annotations
@@ -134,10 +136,22 @@ def run(repeat: int) -> list[Result]:
     jit_rows = [rfpt_lti_tracking({**fixed, **p}) for p in points[:N_JIT]]
     per_jit = (time.perf_counter() - t0) / N_JIT
 
+    # accuracy on the loops that converged: a loop with a repulsive fixed point oscillates
+    # chaotically or diverges, and there any round-off (vmap vs one loop) grows to O(1)
+    tol_res = get("rfpt-map").resolve({})["residual_tol"]
+    converged = (table["diverged"].to_numpy() == 0) & (table["late_residual"].to_numpy() <= tol_res)
     rms = table["rms_error"].to_numpy()
-    diff_plain = float(np.max(np.abs(rms[:N_PLAIN] - plain) / np.abs(plain)))
+
+    def rel(n, other):
+        m = converged[:n]
+        return float(np.max(np.abs(rms[:n][m] - other[m]) / np.abs(other[m]))) if m.any() else 0.0
+
+    diff_plain = rel(N_PLAIN, np.asarray(plain))
     jit_rms = np.array([r["rms_error"] for r in jit_rows])
-    diff_jit = float(np.max(np.abs(rms[:N_JIT] - jit_rms) / np.abs(jit_rms)))
+    diff_jit = rel(N_JIT, jit_rms)
+    jit_div = np.array([r["diverged"] for r in jit_rows])
+    flags_differ = int(np.sum(jit_div != table["diverged"].to_numpy()[:N_JIT]))
+    all_jit = float(np.nanmax(np.abs(rms[:N_JIT] - jit_rms) / np.abs(jit_rms)))
 
     per_batch = t_threads / n
     common = {
@@ -148,7 +162,7 @@ def run(repeat: int) -> list[Result]:
         "batch_compile_s": compile_batch_s,
         "repeat": repeat,
     }
-    ok_plain, ok_jit = diff_plain <= TOL, diff_jit <= TOL
+    ok_plain, ok_jit = diff_plain <= TOL, diff_jit <= TOL and flags_differ == 0
     r_plain = per_plain / per_batch
     out = [
         Result(
@@ -165,6 +179,7 @@ def run(repeat: int) -> list[Result]:
                 "reference_ms": per_plain * 1e3,
                 "banach_ms_per_loop": per_batch * 1e3,
                 "max_rel_rms_diff": diff_plain,
+                "converged_loops_compared": int(converged[:N_PLAIN].sum()),
             },
         ),
         Result(
@@ -179,6 +194,9 @@ def run(repeat: int) -> list[Result]:
                 "reference_ms": per_jit * 1e3,
                 "banach_ms_per_loop": per_batch * 1e3,
                 "max_rel_rms_diff": diff_jit,
+                "converged_loops_compared": int(converged[:N_JIT].sum()),
+                "diverged_flags_differ": flags_differ,
+                "max_rel_rms_diff_every_loop": all_jit,
             },
         ),
     ]
@@ -189,8 +207,9 @@ def run(repeat: int) -> list[Result]:
             jax.config.jax_persistent_cache_min_compile_time_secs,
         )
         jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)  # as the CLI
         try:
+            walls = {}
             for scale in (1, 4):
                 big = the_map(scale)
                 if scale > 1:
@@ -204,6 +223,15 @@ def run(repeat: int) -> list[Result]:
                 t_th = float(np.median(t_thr))
                 same = scale > 1 or _bits(runs[0][1].table) == _bits(table)
                 ratio = t_th / t_dask
+                walls[scale] = (big.n_points(), t_th, t_dask)
+                marginal = {}
+                if scale > 1:  # the cost of the 3 x 11 200 extra loops: start-up left out
+                    (n1, th1, da1), (n4, th4, da4) = walls[1], walls[scale]
+                    marginal = {
+                        "threads_marginal_loops_per_s": (n4 - n1) / (th4 - th1),
+                        "dask_marginal_loops_per_s": (n4 - n1) / (da4 - da1),
+                        "marginal_ratio": (th4 - th1) / (da4 - da1),
+                    }
                 out.append(
                     Result(
                         NAME + ("/dask" if scale == 1 else f"/dask-x{scale}"),
@@ -220,7 +248,8 @@ def run(repeat: int) -> list[Result]:
                             "threads_wall_s": t_th,
                             "reference_ms": t_th * 1e3,
                             "bitwise_equal_to_threads": same if scale == 1 else None,
-                        },
+                        }
+                        | marginal,
                     )
                 )
         finally:

@@ -85,29 +85,29 @@ def test_claims_are_the_agreement_counted_from_the_written_maps(quick):
 
 
 def test_the_map_holds_the_sweep_targets_own_loops(quick):
-    """A few grid points rerun one by one through the target: the map's values (vmap) agree."""
+    """Grid points rerun one by one through the target: the map's values (vmap) agree to round-off
+    where the fixed point attracts; where it repels, the oscillation is chaotic or diverges and
+    round-off grows, so there only the diverged flag is compared."""
     exp, params, out, _, _ = quick
+    p = {k: params[k] for k in ("dt", "duration", "Lambda", "c", "d", "amp", "omega", "B_c")}
+    compared = 0
     for name, me in ((run_name(0.5), 0.5), (run_name(2.0), 2.0)):
         with xr.open_dataset(out / f"{name}.nc", engine="scipy") as ds:
-            for i, j in ((0, 0), (5, 7), (11, 11), (3, 10)):
+            for i, j in ((0, 0), (5, 7), (7, 5), (11, 11), (3, 10), (8, 2)):
                 K, A = float(ds["K_c"][i]), float(ds["A_c"][j])
-                p = {k: params[k] for k in ("dt", "duration", "Lambda", "c", "d", "amp", "omega")}
-                one = rfpt_lti_tracking(
-                    {
-                        **p,
-                        "B_c": params["B_c"],
-                        "K_c": K,
-                        "A_c": A,
-                        "model_error": me,
-                        "max_error": params["max_error"],
-                    }
-                )
-                for m in ("diverged", "late_residual", "rms_error"):
+                point = {"K_c": K, "A_c": A, "model_error": me, "max_error": params["max_error"]}
+                one = rfpt_lti_tracking({**p, **point})
+                assert float(ds["diverged"].values[i, j]) == one["diverged"], point
+                if ds["contraction"].values[i, j] >= 1:
+                    continue
+                compared += 1
+                for m in ("late_residual", "rms_error", "late_error"):
                     v = float(ds[m].values[i, j])
                     if math.isnan(one[m]):
                         assert math.isnan(v)
                     else:
-                        assert v == pytest.approx(one[m], rel=1e-10), (m, me, K, A)
+                        assert v == pytest.approx(one[m], rel=1e-10), (m, point)
+    assert compared >= 4
 
 
 def test_the_predicted_contraction_is_the_worst_rfpt_factor_along_the_nominal():
