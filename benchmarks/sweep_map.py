@@ -12,25 +12,26 @@ References, in the same process:
 
 - a plain Python loop of single :func:`banach.control.adaptive.simulate_tracking` calls, one per
   closed loop, as a user would write it (the issue's target: the batched sweep ≥ 50× as many
-  loops per second); timed on the first ``N_PLAIN`` points of the map;
+  loops per second); timed on ``N_PLAIN`` points spread over the map;
 - the per-point form of the same target (one jitted closed loop per call, the sweep's engine
-  before batched targets), on the first ``N_JIT`` points: ratio reported, no target;
-- ``executor="dask"`` (a new local cluster of one single-threaded worker process per core, as
-  ``banach sweep --executor dask`` starts it) against the threads (target ≥ 0.8×), end to end:
-  the cluster's start, the workers' imports and their kernels (from JAX's persistent compilation
-  cache, which the driver hands to them, filled by an untimed run) are in its time. The same
-  for a map 4× as large (160 × 40 gains), where the start costs less per loop.
+  before batched targets), on ``N_JIT`` points spread over the map: ratio reported, no target;
+- ``executor="dask"`` against the threads (target ≥ 0.8×), two ways: ``/dask`` on a running
+  local cluster of one single-threaded worker process per core (``scheduler=`` its address; its
+  workers built their kernels in an untimed sweep), ``/dask-new-cluster`` on a new local cluster
+  per sweep, as ``banach sweep --executor dask`` without an address starts it: the cluster's
+  start, the workers' imports and kernels (loaded from JAX's persistent compilation cache, which
+  the driver hands to them, filled by the untimed sweep) are in its time.
 
 Equal accuracy: the batched map's rms_error agrees with the plain loop's and the per-point
 form's to 1e-9 relative on the loops that converged (on loops with a repulsive fixed point the
 oscillation is chaotic or diverges, and any round-off grows: there only the diverged flags must
-agree), and the Dask map is bitwise the threads' map. The x4 row also gives the marginal
-throughputs (the extra 33 600 loops' time, start-up left out).
+agree), and the Dask map is bitwise the threads' map.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 import time
 
@@ -49,7 +50,7 @@ from banach.tracking import TrackingLaw
 from .common import Result, target_met
 
 NAME = "rfpt-map-sweep"
-N_PLAIN = 8
+N_PLAIN = 12
 N_JIT = 200
 TARGET_PLAIN = 50.0
 TARGET_DASK = 0.8
@@ -111,6 +112,63 @@ def _bits(df) -> list:
     ]
 
 
+def _sample(n: int, k: int) -> np.ndarray:
+    """``k`` point indices spread evenly over the map (every part of it, not one corner)."""
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int))
+
+
+def _dask_rows(sweep: Sweep, t_threads: float, table, repeat: int) -> list[Result]:
+    """The Dask rows: a running local cluster (warm workers) and a new one per sweep."""
+    import logging
+
+    from distributed import LocalCluster
+
+    n = sweep.n_points()
+    workers = os.cpu_count() or 1
+    rows = []
+    with LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    ) as cluster:
+        address = cluster.scheduler_address
+        _timed_sweep(sweep, executor="dask", scheduler=address)  # the workers build the kernel
+        runs = [_timed_sweep(sweep, executor="dask", scheduler=address) for _ in range(repeat)]
+    t_warm = float(np.median([t for t, _ in runs]))
+    same = _bits(runs[0][1].table) == _bits(table)
+    cold = _timed_sweep(sweep, executor="dask", workers=workers)[0]
+    for suffix, t, what in (
+        ("/dask", t_warm, f"a running local cluster of {workers} worker processes"),
+        ("/dask-new-cluster", cold, f"a new local cluster of {workers} worker processes"),
+    ):
+        ratio = t_threads / t
+        rows.append(
+            Result(
+                NAME + suffix,
+                n / t,
+                "loops/s",
+                f"threads executor ({n} loops; Dask: {what})",
+                ratio,
+                target=f">= {TARGET_DASK:g}",
+                target_met=target_met(ratio, TARGET_DASK, same),
+                note="" if same else "DASK MAP DIFFERS FROM THE THREADS' MAP",
+                extra={
+                    "loops": n,
+                    "dask_wall_s": t,
+                    "threads_wall_s": t_threads,
+                    "reference_ms": t_threads * 1e3,
+                    "bitwise_equal_to_threads": same,
+                    "dask_workers": workers,
+                    "dask_runs": repeat if suffix == "/dask" else 1,
+                },
+            )
+        )
+    return rows
+
+
 def run(repeat: int) -> list[Result]:
     sweep = the_map()
     n = sweep.n_points()
@@ -125,16 +183,16 @@ def run(repeat: int) -> list[Result]:
     t_threads = float(np.median([t for t, _ in threads]))
     table = threads[0][1].table
 
+    i_plain, i_jit = _sample(n, N_PLAIN), _sample(n, N_JIT)
     plain_loop(points[:1], fixed)  # first call: tracing and eager-op caches
     t0 = time.perf_counter()
-    plain = plain_loop(points[:N_PLAIN], fixed)
-    per_plain = (time.perf_counter() - t0) / N_PLAIN
+    plain = np.asarray(plain_loop([points[i] for i in i_plain], fixed))
+    per_plain = (time.perf_counter() - t0) / len(i_plain)
 
-    one = {**fixed, **points[0]}
-    rfpt_lti_tracking(one)
+    rfpt_lti_tracking({**fixed, **points[0]})
     t0 = time.perf_counter()
-    jit_rows = [rfpt_lti_tracking({**fixed, **p}) for p in points[:N_JIT]]
-    per_jit = (time.perf_counter() - t0) / N_JIT
+    jit_rows = [rfpt_lti_tracking({**fixed, **points[i]}) for i in i_jit]
+    per_jit = (time.perf_counter() - t0) / len(i_jit)
 
     # accuracy on the loops that converged: a loop with a repulsive fixed point oscillates
     # chaotically or diverges, and there any round-off (vmap vs one loop) grows to O(1)
@@ -142,16 +200,16 @@ def run(repeat: int) -> list[Result]:
     converged = (table["diverged"].to_numpy() == 0) & (table["late_residual"].to_numpy() <= tol_res)
     rms = table["rms_error"].to_numpy()
 
-    def rel(n, other):
-        m = converged[:n]
-        return float(np.max(np.abs(rms[:n][m] - other[m]) / np.abs(other[m]))) if m.any() else 0.0
+    def rel(idx, other):
+        m = converged[idx]
+        return float(np.max(np.abs(rms[idx][m] - other[m]) / np.abs(other[m]))) if m.any() else None
 
-    diff_plain = rel(N_PLAIN, np.asarray(plain))
+    diff_plain = rel(i_plain, plain)
     jit_rms = np.array([r["rms_error"] for r in jit_rows])
-    diff_jit = rel(N_JIT, jit_rms)
+    diff_jit = rel(i_jit, jit_rms)
     jit_div = np.array([r["diverged"] for r in jit_rows])
-    flags_differ = int(np.sum(jit_div != table["diverged"].to_numpy()[:N_JIT]))
-    all_jit = float(np.nanmax(np.abs(rms[:N_JIT] - jit_rms) / np.abs(jit_rms)))
+    flags_differ = int(np.sum(jit_div != table["diverged"].to_numpy()[i_jit]))
+    all_jit = float(np.nanmax(np.abs(rms[i_jit] - jit_rms) / np.abs(jit_rms)))
 
     per_batch = t_threads / n
     common = {
@@ -162,96 +220,68 @@ def run(repeat: int) -> list[Result]:
         "batch_compile_s": compile_batch_s,
         "repeat": repeat,
     }
-    ok_plain, ok_jit = diff_plain <= TOL, diff_jit <= TOL and flags_differ == 0
+    ok_plain = diff_plain is not None and diff_plain <= TOL
+    ok_jit = diff_jit is not None and diff_jit <= TOL and flags_differ == 0
     r_plain = per_plain / per_batch
     out = [
         Result(
             NAME,
             1 / per_batch,
             "loops/s",
-            f"plain Python loop of simulate_tracking calls ({N_PLAIN} loops)",
+            f"plain Python loop of simulate_tracking calls ({len(i_plain)} loops)",
             r_plain,
             target=f">= {TARGET_PLAIN:g}",
             target_met=target_met(r_plain, TARGET_PLAIN, ok_plain),
-            note="" if ok_plain else f"ACCURACY CHECK FAILED: rel {diff_plain:.3g} > {TOL:g}",
+            note="" if ok_plain else f"ACCURACY CHECK FAILED: rel {diff_plain} > {TOL:g}",
             extra=common
             | {
                 "reference_ms": per_plain * 1e3,
                 "banach_ms_per_loop": per_batch * 1e3,
                 "max_rel_rms_diff": diff_plain,
-                "converged_loops_compared": int(converged[:N_PLAIN].sum()),
+                "converged_loops_compared": int(converged[i_plain].sum()),
             },
         ),
         Result(
             NAME + "/jit-per-point",
             1 / per_batch,
             "loops/s",
-            f"one jitted closed loop per call ({N_JIT} loops)",
+            f"one jitted closed loop per call ({len(i_jit)} loops)",
             per_jit / per_batch,
-            note="" if ok_jit else f"ACCURACY CHECK FAILED: rel {diff_jit:.3g} > {TOL:g}",
+            note="" if ok_jit else f"ACCURACY CHECK FAILED: rel {diff_jit} > {TOL:g}",
             extra=common
             | {
                 "reference_ms": per_jit * 1e3,
                 "banach_ms_per_loop": per_batch * 1e3,
                 "max_rel_rms_diff": diff_jit,
-                "converged_loops_compared": int(converged[:N_JIT].sum()),
+                "converged_loops_compared": int(converged[i_jit].sum()),
                 "diverged_flags_differ": flags_differ,
                 "max_rel_rms_diff_every_loop": all_jit,
             },
         ),
     ]
-
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        out.append(
+            Result(
+                NAME + "/dask",
+                None,
+                "loops/s",
+                "threads executor",
+                None,
+                note="skipped: Dask is not installed (pip install 'banach[dask]')",
+            )
+        )
+        return out
     with tempfile.TemporaryDirectory(prefix="banach-bench-jax-cache-") as cache:
         before = (
             jax.config.jax_compilation_cache_dir,
             jax.config.jax_persistent_cache_min_compile_time_secs,
         )
-        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_compilation_cache_dir", cache)  # handed to the Dask workers
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)  # as the CLI
         try:
-            walls = {}
-            for scale in (1, 4):
-                big = the_map(scale)
-                if scale > 1:
-                    _timed_sweep(big)  # the threads' kernel is the same shape: no compilation
-                    t_thr = [_timed_sweep(big)[0] for _ in range(max(1, repeat // 2))]
-                else:
-                    t_thr = [t for t, _ in threads]
-                _timed_sweep(big, executor="dask")  # fills the workers' compilation cache
-                runs = [_timed_sweep(big, executor="dask") for _ in range(max(1, repeat // 2))]
-                t_dask = float(np.median([t for t, _ in runs]))
-                t_th = float(np.median(t_thr))
-                same = scale > 1 or _bits(runs[0][1].table) == _bits(table)
-                ratio = t_th / t_dask
-                walls[scale] = (big.n_points(), t_th, t_dask)
-                marginal = {}
-                if scale > 1:  # the cost of the 3 x 11 200 extra loops: start-up left out
-                    (n1, th1, da1), (n4, th4, da4) = walls[1], walls[scale]
-                    marginal = {
-                        "threads_marginal_loops_per_s": (n4 - n1) / (th4 - th1),
-                        "dask_marginal_loops_per_s": (n4 - n1) / (da4 - da1),
-                        "marginal_ratio": (th4 - th1) / (da4 - da1),
-                    }
-                out.append(
-                    Result(
-                        NAME + ("/dask" if scale == 1 else f"/dask-x{scale}"),
-                        big.n_points() / t_dask,
-                        "loops/s",
-                        f"threads executor ({big.n_points()} loops)",
-                        ratio,
-                        target=f">= {TARGET_DASK:g}",
-                        target_met=target_met(ratio, TARGET_DASK, same),
-                        note="" if same else "DASK MAP DIFFERS FROM THE THREADS' MAP",
-                        extra={
-                            "loops": big.n_points(),
-                            "dask_wall_s": t_dask,
-                            "threads_wall_s": t_th,
-                            "reference_ms": t_th * 1e3,
-                            "bitwise_equal_to_threads": same if scale == 1 else None,
-                        }
-                        | marginal,
-                    )
-                )
+            out += _dask_rows(sweep, t_threads, table, repeat)
         finally:
             jax.config.update("jax_compilation_cache_dir", before[0])
             jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
