@@ -130,7 +130,7 @@ def test_the_predicted_contraction_is_the_worst_rfpt_factor_along_the_nominal():
     # h_0 = 0 and no drift for a perfect model: the lag is |G'|·RMS(Δẋ_des)/(1 − G')
     got = predict(p, 1.0, np.array([1e-4]), np.array([1e4]))
     late = xd.shape[0] - xd.shape[0] // 4
-    step = np.sqrt(np.mean(np.diff(xd)[late - 1 :] ** 2))
+    step = np.sqrt(np.mean(np.diff(xd)[late:] ** 2))
     G = got["G"][0]
     assert got["transient"][0] == 0.0
     assert got["lag"][0] == pytest.approx(abs(G) * step / (1 - G), rel=1e-12)

@@ -2925,4 +2925,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                           'high_inclusive': True,
                           'choices': None,
                           'exclude': ()}),
-              'source_sha256': 'e4eab9495b95cfce0d1a619a1352797fb1dcd4f32ebf4797df42d66c6a79fca9'}}
+              'source_sha256': '554d3e41d70dce0097f60e2ea9b06b2a050af15f3015a1bcd783735afb2c4705'}}

@@ -107,9 +107,10 @@ def predict(p: dict, model_error: float, A_c, K_c) -> dict:
     ]
     G = np.where(np.abs(ends[0]) >= np.abs(ends[1]), ends[0], ends[1])
     contraction = np.abs(G)
-    # per step: the change of the desired derivative and the model error's drift term
-    step_des = np.diff(xd)[late - 1 :]
-    drift = ((1.0 / me - 1.0) * c * np.diff(x)[:-1])[late - 1 :]
+    # per step n of the late window: Δẋ_des,n = ẋ_N,n+1 − ẋ_N,n and the model error's drift
+    # b_n = (1/model_error − 1)·c·(x_N,n − x_N,n−1)
+    step_des = np.diff(xd)[late:]
+    drift = (1.0 / me - 1.0) * c * np.diff(x)[late - 1 : steps - 2]
     h0 = abs((1.0 / me - 1.0) * (xd[0] + c * x[0]))
     contractive = contraction < 1
     with np.errstate(divide="ignore", over="ignore", invalid="ignore", under="ignore"):
