@@ -567,3 +567,18 @@ def test_dask_local_cluster_runs_the_batched_target_bitwise_as_threads(tmp_path)
 def load_sweep_text(tmp_path, text: str) -> Sweep:
     (tmp_path / "s.toml").write_text(text)
     return load_sweep(tmp_path / "s.toml")
+
+
+@pytest.mark.parametrize(
+    "kw, culprit",
+    [
+        ({"pad_to": 0}, "pad_to=0"),
+        ({"pad_to": 2.5}, "pad_to=2.5"),
+        ({"jax_cache": "dir"}, "jax_cache='dir'"),
+    ],
+)
+def test_run_task_refuses_bad_arguments_naming_them(targets, kw, culprit):
+    from banach.sweep import run_task
+
+    with pytest.raises(SweepError, match=f"run_task: {culprit}"):
+        run_task("sweeptargets:cube", 0, [], (), **kw)

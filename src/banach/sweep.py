@@ -482,8 +482,20 @@ def run_task(
     set in a worker process before the target compiles (the driver's, for process and Dask
     workers).
     """
+    if pad_to is not None and (
+        isinstance(pad_to, bool) or not isinstance(pad_to, int) or pad_to < 1
+    ):
+        raise SweepError(f"run_task: pad_to={pad_to!r}: must be None or a positive integer")
     if jax_cache is not None:
-        _use_jax_cache(*jax_cache)
+        try:
+            where, min_s = jax_cache
+            where, min_s = str(where), float(min_s)
+        except (TypeError, ValueError):
+            raise SweepError(
+                f"run_task: jax_cache={jax_cache!r}: must be None or (directory, minimum compile "
+                "seconds)"
+            ) from None
+        _use_jax_cache(where, min_s)
     fn = _resolve_target(target)
     batch = getattr(fn, "batch", None)
     if callable(batch) and points:
