@@ -1,8 +1,10 @@
-"""banach.sweep and `banach sweep`: axes expansion, the resumable store, failures, the CLI.
+"""banach.sweep and `banach sweep`: axes expansion, the resumable store, failures, the CLI,
+batched targets.
 
-The targets are a small pure-Python module written to tmp_path (cheap, and they log every point
-they compute, so a resume can be checked to rerun only what was missing); one test runs the
-built-in JAX target. Every run writes real files under tmp_path.
+The targets are a small Python/NumPy module written to tmp_path (cheap, and they log every point
+and every batch they compute, so a resume can be checked to rerun only what was missing); the
+built-in JAX target, per point and batched, runs in short loops (60 steps). Every run writes
+real files under tmp_path.
 """
 
 from __future__ import annotations
