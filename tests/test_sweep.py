@@ -199,6 +199,12 @@ def test_a_toml_file_is_the_python_object(targets, tmp_path):
         ({"x": [1.0]}, {"target": "sweeptargets:nope"}, "has no function nope"),
         ({"x": [1.0]}, {"target": "nomodule_xyz:f"}, "cannot import module nomodule_xyz"),
         ({"seed": [1.0]}, {}, "axes.seed: not a usable parameter name"),
+        ({"x": {"range": [1, 2], "count": 10**30}}, {}, f"count = {10**30}: must be at most"),
+        (
+            {"x": {"range": [1, 2], "count": 10**4}, "y": {"range": [1, 2], "count": 10**4}},
+            {},
+            "the axes define 100000000 points: must be at most 10000000",
+        ),
     ],
 )
 def test_bad_definitions_are_refused_naming_the_culprit(targets, axes, extra, message):
@@ -324,6 +330,7 @@ def test_cli_a_killed_sweep_resumes_to_the_uninterrupted_result(targets, tmp_pat
         (TOML, ["--executor", "gpu"], "'gpu'"),
         (TOML, ["--store", "afile"], "store afile: exists and is not a directory"),
         (TOML, ["--store", "afile/sub"], "store afile/sub: cannot create it"),
+        ("target = 'sweeptargets:quad'\n", [], "error: s.toml: no [axes] table"),
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(targets, tmp_path, toml, args, culprit):
@@ -341,6 +348,21 @@ def test_cli_bad_input_exits_2_with_one_line(targets, tmp_path, toml, args, culp
 
 
 # ------------------------------------------------------------------------------- the built-in one
+@pytest.mark.parametrize(
+    "axes, extra, message",
+    [
+        ({"A_c": ["abc"]}, {}, "axes.A_c: value 'abc' must be a number (the default is 0.0001)"),
+        ({"A_c": [1e-4]}, {"fixed": {"duration": True}}, "fixed.duration: value True must be"),
+        ({"A_c": [1e-4]}, {"metrics": ["rms"]}, "has no metric 'rms' (it has rms_error"),
+    ],
+)
+def test_what_the_target_declares_is_checked_before_running(axes, extra, message):
+    """A target's PARAMETERS (with defaults) and METRICS make a wrong kind of value or an unknown
+    metric a definition error, not a sweep of failed tasks."""
+    with pytest.raises(SweepError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        Sweep(target="banach.sweep:rfpt_lti_tracking", axes=axes, **extra)
+
+
 def test_builtin_rfpt_lti_target(tmp_path):
     sw = Sweep(
         target="banach.sweep:rfpt_lti_tracking",

@@ -987,7 +987,8 @@ def sweep_command(
     try:
         sweep = load_sweep(file)
     except SweepError as e:
-        raise BadInput(str(e) if str(e).startswith("sweep file") else f"{file}: {e}") from None
+        named = str(e).startswith(("sweep file", f"{file}:"))
+        raise BadInput(str(e) if named else f"{file}: {e}") from None
     _persistent_compilation_cache()
     show = not no_progress and sys.stderr.isatty()
     start = [None]

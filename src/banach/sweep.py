@@ -76,6 +76,8 @@ EXECUTORS = ("threads", "processes", "dask")
 SEED_KEY = "seed"
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _RESERVED = {"task", "point", SEED_KEY, "error"}
+#: the most points a sweep may define: its points are listed in memory when it starts
+MAX_POINTS = 10**7
 
 
 class SweepError(ValueError):
@@ -148,6 +150,11 @@ class Range:
         c = self.count
         if isinstance(c, bool) or not isinstance(c, int) or c < 1:
             raise SweepError(f"{where}: count = {c!r}: must be a positive integer")
+        if c > MAX_POINTS:
+            raise SweepError(
+                f"{where}: count = {c}: must be at most {MAX_POINTS} (a sweep's points are "
+                "listed in memory; split a larger study into several sweeps)"
+            )
         if c == 1:
             _number(f"{where} low", self.low)
             return
@@ -200,6 +207,24 @@ class LHS(Random):
 
 Axis = Grid | Range | Random | LHS
 _KINDS = ("grid", "range", "random", "lhs")
+
+
+def _check_kind(where: str, value, default) -> None:
+    """A value of a target's parameter must be of its default's kind: a number (an int where
+    the default is an int), a string or a boolean."""
+    if isinstance(default, bool):
+        ok, kind = isinstance(value, bool), "a boolean"
+    elif isinstance(default, int):
+        ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        kind = "a number"
+    elif isinstance(default, str):
+        ok, kind = isinstance(value, str), "a string"
+    else:
+        return
+    if not ok:
+        raise SweepError(f"{where}: value {value!r} must be {kind} (the default is {default!r})")
 
 
 def _axis_from(name: str, raw: Any) -> Axis:
@@ -330,6 +355,16 @@ class Sweep:
                 )
         elif s is not None:
             raise SweepError(f"samples = {s!r}: no random or lhs axis to sample")
+        n_points = math.prod(
+            len(a.values) if isinstance(a, Grid) else a.count
+            for a in self.axes.values()
+            if not isinstance(a, Random)
+        ) * (s if sampled else 1)
+        if n_points > MAX_POINTS:
+            raise SweepError(
+                f"the axes define {n_points} points: must be at most {MAX_POINTS} (a sweep's "
+                "points are listed in memory; split a larger study into several sweeps)"
+            )
         fn = _resolve_target(self.target)
         known = getattr(fn, "PARAMETERS", None)
         if known is not None:
@@ -338,6 +373,20 @@ class Sweep:
                     raise SweepError(
                         f"axes/fixed {name}: target {self.target} has no parameter {name!r} "
                         f"(it has {', '.join(known)})"
+                    )
+            for name, axis in self.axes.items():
+                if isinstance(axis, Grid):
+                    for v in axis.values:
+                        _check_kind(f"axes.{name}", v, known[name])
+            for name, value in self.fixed.items():
+                _check_kind(f"fixed.{name}", value, known[name])
+        offered = getattr(fn, "METRICS", None)
+        if offered is not None:
+            for m in self.metrics:
+                if m not in offered:
+                    raise SweepError(
+                        f"metrics: target {self.target} has no metric {m!r} (it has "
+                        f"{', '.join(offered)})"
                     )
 
     # ---- the points
