@@ -9,8 +9,10 @@ only the library and :mod:`banach.experiments.base`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,7 +24,7 @@ from ..batch import batched
 from ..control.fpi import INITS, compare_with_reference
 from ..control.horizon import HorizonContext
 from ..control.rhc import RHCResult
-from ..control.solvers import STATUS_NAMES, ReferenceNLP
+from ..control.solvers import DIVERGED, STATUS_NAMES, ReferenceNLP
 from ..fpt import phi_atanh, phi_linear
 from ..integrate import simulate_open_loop
 from ..models.vanderpol import VanDerPol
@@ -249,6 +251,73 @@ def _compare_one(problem, fpi, reference, t0, x0, y_nom, z_start, z):
 
 
 _compare = batched(_compare_one, in_axes=(None, None, None, 0, 0, 0, 0, 0), chunk=1)
+
+
+def resolve_batch(problem, solver, A, t0, x0, y_nom, z0) -> tuple[dict, float]:
+    """Horizons solved again by ``solver`` from the given starts, one A_opt per item; numpy dict.
+
+    The paired comparison of two solver settings on the same recorded horizons from the same
+    starts (a closed loop run with each setting sees different horizons). ``solver`` is an FPI
+    solver whose ``A_opt`` is replaced by each item's ``A`` (shape (B,), finite, non-zero) and
+    whose ``start_from`` is ignored: every item starts at its own ``z0`` (B, dim z) exactly —
+    pass a recorded ``z_start`` to repeat the run's solve. ``t0``, ``x0``, ``y_nom``: the
+    horizons' contexts, leading axis B. Returns ``(out, seconds)``; ``out`` holds per item
+    ``grad_first`` (‖∇Φ(z0)‖), ``grad_last`` (at the returned point), ``status`` (the solver's:
+    3 = diverged), ``stability`` (|A|·φ'(ξ*)·λ_max(JᵀJ) at z0 — the linearised Jᵀ iteration is
+    stable below 2) and ``control_move`` (max |u − u(z0)| over the horizon's controls). One
+    compiled ``lax.map`` (:func:`banach.batch.batched` with ``chunk=1``: a dense ``eigh`` per
+    item) for every call of equal shapes; A and the problem's arrays are traced.
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.shape(z0)[0] if np.ndim(z0) == 2 else None
+    if B is None or A.shape != (B,):
+        raise ValueError(
+            f"resolve_batch: A has shape {A.shape} and z0 {np.shape(z0)}: need z0 of shape "
+            "(B, dim z) and one A per item, shape (B,)"
+        )
+    if not np.all(np.isfinite(A)) or np.any(A == 0):
+        raise ValueError(
+            f"resolve_batch: A={A[~np.isfinite(A) | (A == 0)][0]!r}: every A must be "
+            "finite and non-zero"
+        )
+    for name, a in (("t0", t0), ("x0", x0), ("y_nom", y_nom)):
+        if np.shape(a)[:1] != (B,):
+            raise ValueError(
+                f"resolve_batch: {name} has shape {np.shape(a)}: its leading axis must be the "
+                f"batch, {B} items (as z0)"
+            )
+    given = dataclasses.replace(solver, start_from="given")
+    args = tuple(jnp.asarray(a, dtype=jnp.float64) for a in (A, t0, x0, y_nom, z0))
+    t = time.perf_counter()
+    out = jax.tree_util.tree_map(np.asarray, _resolve(problem, given, *args))
+    return out, time.perf_counter() - t
+
+
+def _resolve_one(problem, solver, A, t0, x0, y_nom, z0):
+    ctx = HorizonContext(t0, x0, y_nom)
+    s = eqx.tree_at(lambda q: q.A_opt, solver, A)
+    z, rep = s.solve(problem, ctx, z0)
+    w = jnp.linalg.eigvalsh(problem.hessian(z0, ctx))
+    u0, u = (problem.control_map(problem.split(zz)[1]) for zz in (z0, z))
+    return {
+        "grad_first": rep.grad_norm_first,
+        "grad_last": rep.grad_norm,
+        "status": rep.status,
+        "stability": jnp.abs(A) * s.phi.slope * jnp.max(w * w),
+        "control_move": jnp.max(jnp.abs(u - u0)),
+    }
+
+
+_resolve = batched(_resolve_one, in_axes=(None, None, 0, 0, 0, 0, 0), chunk=1)
+
+
+def reduction(first, last, status) -> np.ndarray:
+    """Per item ‖∇Φ‖_first/‖∇Φ‖_last, 0 where the solve diverged (status 3: ∇Φ grew without
+    bound — no reduction)."""
+    first, last = np.asarray(first, dtype=float), np.asarray(last, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = first / last
+    return np.where(np.asarray(status) == DIVERGED, 0.0, r)
 
 
 def _rms(x) -> float:
@@ -706,45 +775,28 @@ def _mark_divergence(ax, r: RHCResult) -> None:
 
 def fig_derivatives(name: str, ds: xr.Dataset, path, title: str, thesis_fig: str | None) -> dict:
     """Desired, deformed and realised second derivatives: over the whole run as the envelope of
-    each horizon (min to max: a signal that repeats every horizon would fill the axes as a solid
-    block), and an excerpt of a few horizons in the middle of the run, sample by sample, as the
-    thesis shows them."""
+    each horizon (:func:`plot_envelope`), and an excerpt of a few horizons in the middle of the
+    run, sample by sample, as the thesis shows them (:func:`plot_excerpt`)."""
     fig, ax = plotting.grid(2, 1, title, size=(11.0, 7.0))
-    t = ds["t"].values
-    h = ds["horizon_index"].values if "horizon_index" in ds else np.zeros(len(t), dtype=int)
-    keys = (
-        ("xd2_des", "desired", "-"),
-        ("xd2_def", "deformed", ":"),
-        ("xd2_real", "realised", "--"),
+    series = [
+        (ds[key].values, label, style, plotting.COLORS[label])
+        for key, label, style in (
+            ("xd2_des", "desired", "-"),
+            ("xd2_def", "deformed", ":"),
+            ("xd2_real", "realised", "--"),
+        )
+    ]
+    t, h = ds["t"].values, _horizon_index(ds)
+    plot_envelope(ax[0, 0], t, h, series)
+    ax[0, 0].set(
+        xlabel="t [s]", ylabel="d2x/dt2 [m/s^2]", title="second time-derivatives: envelope"
     )
-    a = ax[0, 0]
-    starts = np.flatnonzero(np.r_[True, np.diff(h) != 0]) if len(t) else np.zeros(0, dtype=int)
-    for key, label, _ in keys:
-        v = ds[key].values
-        if len(t):
-            lo, hi = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
-            a.fill_between(
-                t[starts],
-                lo,
-                hi,
-                step="post",
-                color=plotting.COLORS[label],
-                alpha=0.3,
-                lw=0,
-                label=f"{label} (min-max per horizon)",
-            )
-    a.set(xlabel="t [s]", ylabel="d2x/dt2 [m/s^2]", title="second time-derivatives: envelope")
-    a.legend(fontsize=8)
-    a = ax[1, 0]
-    sl = _excerpt(h)
-    for key, label, style in keys:
-        a.plot(t[sl], ds[key].values[sl], style, color=plotting.COLORS[label], label=label, lw=1)
-    a.set(
+    n = plot_excerpt(ax[1, 0], t, h, series)
+    ax[1, 0].set(
         xlabel="t [s]",
         ylabel="d2x/dt2 [m/s^2]",
-        title="second time-derivatives: three horizons in the middle of the run",
+        title=f"second time-derivatives: {n} horizons in the middle of the run",
     )
-    a.legend(fontsize=8)
     plotting.save(fig, path)
     return {
         "file": path.name,
@@ -755,12 +807,61 @@ def fig_derivatives(name: str, ds: xr.Dataset, path, title: str, thesis_fig: str
     }
 
 
-def _excerpt(horizon_index, n: int = 3):
-    """The samples of ``n`` consecutive horizons in the middle of the run."""
+def _horizon_index(ds: xr.Dataset) -> np.ndarray:
+    n = ds.sizes.get("t", 0)
+    return ds["horizon_index"].values if "horizon_index" in ds else np.zeros(n, dtype=int)
+
+
+def plot_envelope(ax, t, horizon_index, series) -> None:
+    """Each signal's range within each horizon (min to max, a band) over the whole run.
+
+    A signal that repeats every horizon, drawn sample by sample over thousands of horizons,
+    fills the axes as a solid block; its envelope shows how its range evolves. ``series``:
+    ``(values, label, line style, colour)`` per signal, ``values`` aligned with ``t``.
+    """
+    t, h = np.asarray(t), np.asarray(horizon_index)
+    if not len(t):
+        return
+    starts = np.flatnonzero(np.r_[True, np.diff(h) != 0])
+    for values, label, _, colour in series:
+        v = np.asarray(values)
+        lo, hi = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
+        ax.fill_between(
+            t[starts],
+            lo,
+            hi,
+            step="post",
+            color=colour,
+            alpha=0.3,
+            lw=0,
+            label=f"{label} (min-max per horizon)",
+        )
+    ax.legend(fontsize=8)
+
+
+def plot_excerpt(ax, t, horizon_index, series, n: int = 3, at: str = "middle") -> int:
+    """The signals of ``n`` consecutive horizons, sample by sample (as the thesis draws them):
+    from the horizon in the middle of the run (``at="middle"``) or the first one (``"start"``);
+    returns the number of horizons drawn. ``series`` as for :func:`plot_envelope`."""
+    if at not in ("middle", "start"):
+        raise ValueError(f"plot_excerpt: at={at!r} must be 'middle' or 'start'")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"plot_excerpt: n={n!r} must be a positive integer (horizons)")
+    h = np.asarray(horizon_index)
+    sl = _excerpt(h, n, at)
+    for values, label, style, colour in series:
+        ax.plot(np.asarray(t)[sl], np.asarray(values)[sl], style, color=colour, label=label, lw=1)
+    if len(h):
+        ax.legend(fontsize=8)
+    return len(np.unique(h[sl])) if len(h) else 0
+
+
+def _excerpt(horizon_index, n: int = 3, at: str = "middle"):
+    """The samples of ``n`` consecutive horizons from the middle (or the start) of the run."""
     h = np.asarray(horizon_index)
     if len(h) == 0:
         return slice(None)
-    first = h[len(h) // 2]
+    first = h[len(h) // 2] if at == "middle" else h[0]
     idx = np.flatnonzero((h >= first) & (h < first + n))
     return slice(int(idx[0]), int(idx[-1]) + 1)
 

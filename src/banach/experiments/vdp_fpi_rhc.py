@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from .. import plotting
 from ..control.adaptive import AdaptiveController
@@ -36,7 +37,7 @@ from ..control.fpi import (
 )
 from ..control.horizon import HorizonProblem
 from ..control.rhc import RecedingHorizon
-from ..control.solvers import ReferenceNLP
+from ..control.solvers import DIVERGED, ReferenceNLP
 from ..costs import Power
 from ..fpt import Dineva
 from ..integrate import get_integrator
@@ -46,7 +47,7 @@ from .base import BadInput, Experiment, ExperimentResult, Param, claim
 from .common import (
     FPI_RHC_PARAMS,
     PHIS,
-    ratio,
+    _med,
     evaluate_run,
     f64,
     fig_derivatives,
@@ -54,9 +55,22 @@ from .common import (
     fig_tracking,
     generator_nominal,
     generator_params,
+    plot_envelope,
+    plot_excerpt,
+    ratio,
+    reduction,
+    resolve_batch,
+    valid_horizons,
 )
 
 THESIS = "§3.4"
+
+#: the runs whose recorded horizons are solved again with both A_opt (the paired comparison)
+PAIRED_RUNS = ("aopt-1e-5", "aopt-1e-2")
+#: displaced starts: every free grid point e above the nominal, e = 0, 0.01, ..., 0.6 m, on this
+#: many recorded horizons of run aopt-1e-2 spread over the run
+DISPLACEMENTS = np.round(np.arange(0.0, 0.6001, 0.01), 2)
+DISPLACED_HORIZONS = 20
 
 
 class VdpFpiRhc(Experiment):
@@ -215,12 +229,98 @@ class VdpFpiRhc(Experiment):
             run_s += r.run_s + cmp_s
             raw[name], cmps[name], datasets[name] = r, cmp, runs[name].data
             progress.advance(1)
+        paired, paired_s = self.paired(p, raw)
+        run_s += paired_s
+        for name, metrics in paired["metrics"].items():
+            runs[name].metrics |= metrics
         return ExperimentResult(
             runs=runs,
-            extra={"raw": raw, "cmp": cmps, "datasets": datasets, "plans": plans},
+            extra={"raw": raw, "cmp": cmps, "datasets": datasets, "plans": plans, "paired": paired},
             compile_s=compile_s,
             run_s=run_s,
         )
+
+    # ------------------------------------------------------------------------------------
+    def paired(self, p, raw):
+        """The recorded horizons of runs aopt-1e-5 and aopt-1e-2 solved again from their recorded
+        starts with both A_opt, and displaced starts solved with A_opt (one batched call).
+
+        The two closed loops see different horizons (the −1e-2 loop starts every horizon at the
+        stagnation floor), so their reduction factors are not a comparison of the two A_opt;
+        re-solving the same horizons from the same starts is. The displaced starts put every free
+        grid point ``e`` (:data:`DISPLACEMENTS`) above the nominal (controls as recorded, λ = 0)
+        on :data:`DISPLACED_HORIZONS` recorded horizons of aopt-1e-2: starts with the thesis's
+        ‖∇Φ‖₀ ≈ 15 among them. Returns ``({"metrics": run -> metrics, "items": per item arrays:
+        set, A name, offset e, and resolve_batch's fields}, seconds)``.
+        """
+        A = {"A_opt": p["A_opt"], "A_opt_small": p["A_opt_small"]}
+        solver = FPIJacobianTranspose(
+            f64(p["A_opt"]), phi=PHIS[p["phi"]], n_iter=p["n_iter"], tol=p["tol"]
+        )
+        problem = self.problem(p)
+        keys = ("t0", "x0", "y_nom", "z_start")
+        parts, which, a_name, offset = [], [], [], []
+        for name in PAIRED_RUNS:
+            vh = valid_horizons(raw[name])
+            rec = [np.asarray(raw[name].reports[k])[vh] for k in keys]
+            for a in A:
+                parts.append((*rec, np.full(int(vh.sum()), A[a])))
+                which += [name] * int(vh.sum())
+                a_name += [a] * int(vh.sum())
+                offset += [np.nan] * int(vh.sum())
+        vh = np.flatnonzero(valid_horizons(raw["aopt-1e-2"]))
+        spread = np.linspace(0, max(vh.size - 1, 0), DISPLACED_HORIZONS).round().astype(int)
+        pick = vh[np.unique(spread)] if vh.size else vh
+        t0, x0, y, z = (np.asarray(raw["aopt-1e-2"].reports[k])[pick] for k in keys)
+        a, b, _ = problem.sizes
+        for e in DISPLACEMENTS if pick.size else ():
+            zd = z.copy()
+            zd[:, :a] = y[:, problem.order :].reshape(pick.size, a) + e
+            zd[:, a + b :] = 0.0
+            parts.append((t0, x0, y, zd, np.full(pick.size, p["A_opt"])))
+            which += ["displaced"] * pick.size
+            a_name += ["A_opt"] * pick.size
+            offset += [float(e)] * pick.size
+        which, a_name, offset = np.array(which), np.array(a_name), np.array(offset)
+        fields = ("grad_first", "grad_last", "status", "stability", "control_move")
+        if parts:
+            cols = [np.concatenate([q[i] for q in parts]) for i in range(5)]
+            out, secs = resolve_batch(problem, solver, cols[4], *cols[:4])
+        else:  # no valid horizon in either run
+            out, secs = {f: np.zeros(0) for f in fields}, 0.0
+        red = reduction(out["grad_first"], out["grad_last"], out["status"])
+        div = out["status"] == DIVERGED
+        metrics = {}
+        for name in PAIRED_RUNS:
+            m = metrics.setdefault(name, {})
+            for a in A:
+                sel = (which == name) & (a_name == a)
+                m[f"paired_grad_reduction_{a}"] = _med(red[sel])
+                m[f"paired_diverged_fraction_{a}"] = (
+                    float(np.mean(div[sel])) if sel.any() else float("nan")
+                )
+        d = which == "displaced"
+        g0 = np.where(d, out["grad_first"], np.nan)
+
+        def at(values, mask, largest):
+            """``values`` at the displaced start of largest (smallest) ‖∇Φ‖₀ within ``mask``."""
+            mask = mask & d & np.isfinite(g0)
+            if not mask.any():
+                return float("nan")
+            i = np.flatnonzero(mask)
+            return float(values[i[np.argmax(g0[i]) if largest else np.argmin(g0[i])]])
+
+        metrics["aopt-1e-2"] |= {
+            "displaced_grad_first_max_finite": at(out["grad_first"], ~div, True),
+            "displaced_grad_last_at_max_finite": at(out["grad_last"], ~div, True),
+            "displaced_stability_at_max_finite": at(out["stability"], ~div, True),
+            "displaced_grad_first_min_diverged": at(out["grad_first"], div, False),
+            "displaced_stability_at_min_diverged": at(out["stability"], div, False),
+            "displaced_offset_min_diverged": at(offset, div, False),
+            "displaced_diverged_fraction": float(np.mean(div[d])) if d.any() else float("nan"),
+        }
+        items = {"set": which, "A": a_name, "offset": offset, **out, "reduction": red}
+        return {"metrics": metrics, "items": items}, secs
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
@@ -247,21 +347,83 @@ class VdpFpiRhc(Experiment):
                 f"floor {fl:.3g} (thesis: 15 -> 0.13)",
             )
         )
-        rr = ratio(fast["grad_reduction"], slow["grad_reduction"])
+        # the paired comparison: the same recorded horizons (run aopt-1e-5's), the same starts
+        pr = ratio(slow["paired_grad_reduction_A_opt"], slow["paired_grad_reduction_A_opt_small"])
+        own = ratio(fast["paired_grad_reduction_A_opt"], fast["paired_grad_reduction_A_opt_small"])
+        says = (
+            "the internal iteration did not result in good improvement of grad Psi (-1e-5) ... "
+            "went down from the value 15 to ≈0.13 (-1e-2)"
+        )
         out.append(
             claim(
                 "aopt-1e-2-reduces-5x-more-than-1e-5",
-                "the median reduction factor ||grad Phi||_first/||grad Phi||_last of A_opt = "
-                "-1e-2 is at least 5x that of "
-                "A_opt = -1e-5; measured: their ratio",
+                "on the same horizons from the same starts (every recorded horizon of run "
+                "aopt-1e-5, solved again with each A_opt), the median reduction factor "
+                "||grad Phi||_first/||grad Phi||_last of A_opt = -1e-2 is at least 5x that of "
+                "A_opt = -1e-5 (a diverged solve counts as no reduction); measured: their ratio",
                 "§3.4, Figs 3.1-3.2",
-                "the internal iteration did not result in good improvement of grad Psi (-1e-5) ... "
-                "went down from the value 15 to ≈0.13 (-1e-2)",
+                says,
+                pr,
+                ">=",
+                5.0,
+                note=f"paired medians on aopt-1e-5's horizons: "
+                f"{slow['paired_grad_reduction_A_opt']:.3g} (-1e-2, "
+                f"{slow['paired_diverged_fraction_A_opt']:.3g} of the solves diverged) against "
+                f"{slow['paired_grad_reduction_A_opt_small']:.3g} (-1e-5); on aopt-1e-2's own "
+                f"horizons, which start at the stagnation floor: "
+                f"{fast['paired_grad_reduction_A_opt']:.3g} against "
+                f"{fast['paired_grad_reduction_A_opt_small']:.3g} (ratio "
+                f"{own if own is not None else float('nan'):.3g}). The closed loops' own "
+                "medians (different horizons): claim "
+                "aopt-1e-2-reduces-5x-more-than-1e-5-closed-loop.",
+            )
+        )
+        rr = ratio(fast["grad_reduction"], slow["grad_reduction"])
+        out.append(
+            claim(
+                "aopt-1e-2-reduces-5x-more-than-1e-5-closed-loop",
+                "each closed loop over its own horizons: the median reduction factor "
+                "||grad Phi||_first/||grad Phi||_last of run aopt-1e-2 is at least 5x that of run "
+                "aopt-1e-5; measured: their ratio",
+                "§3.4, Figs 3.1-3.2",
+                says,
                 rr,
                 ">=",
                 5.0,
+                kind="measured",
                 note=f"median reduction factors: {fast['grad_reduction']:.3g} (-1e-2), "
-                f"{slow['grad_reduction']:.3g} (-1e-5)",
+                f"{slow['grad_reduction']:.3g} (-1e-5). The loops see different horizons: the "
+                "-1e-2 loop starts every horizon at the stagnation floor (median ||grad Phi||_0 "
+                f"{fast['grad_norm_first']:.3g}, floor {fast.get('stagnation_floor', np.nan):.3g}"
+                f"), the -1e-5 loop at {slow['grad_norm_first']:.3g}; the paired claim "
+                "aopt-1e-2-reduces-5x-more-than-1e-5 compares the two A_opt on the same horizons.",
+            )
+        )
+        g15 = fast["displaced_grad_first_max_finite"]
+        out.append(
+            claim(
+                "aopt-1e-2-from-15-to-0.13",
+                "A_opt = -1e-2 can start a horizon at ||grad Phi|| = 15 (and drive it towards "
+                "0.13): measured: the largest ||grad Phi||_0 of the displaced starts (every free "
+                "grid point e = 0 ... 0.6 m above the nominal, on 20 recorded horizons of run "
+                "aopt-1e-2) from which the iteration stays finite",
+                "§3.4, Fig 3.2",
+                "||grad Psi|| went down from the value 15 to ≈0.13",
+                g15,
+                ">=",
+                15.0,
+                note=f"the largest finite start ||grad Phi||_0 = {g15:.3g} ends at "
+                f"{fast['displaced_grad_last_at_max_finite']:.3g} (|A_opt| phi' "
+                f"lambda_max(J^T J) = {fast['displaced_stability_at_max_finite']:.3g} at the "
+                "start); the smallest diverging start has ||grad Phi||_0 = "
+                f"{fast['displaced_grad_first_min_diverged']:.3g} (e = "
+                f"{fast['displaced_offset_min_diverged']:.3g} m), |A_opt| phi' lambda_max(J^T J) "
+                f"= {fast['displaced_stability_at_min_diverged']:.3g} against the linear "
+                "stability limit 2; "
+                f"{fast['displaced_diverged_fraction']:.3g} of the displaced starts diverge. The "
+                "closed loop's horizons start at a median "
+                f"{fast['grad_norm_first']:.3g} and end at {fast['grad_norm_last']:.3g} (the "
+                "stagnation floor: the controls' gradient).",
             )
         )
         out.append(
@@ -397,7 +559,10 @@ class VdpFpiRhc(Experiment):
 
     def _fig_spectrum(self, ds, path):
         fig, ax = plotting.grid(
-            2, 2, "Eigenvalues of J^T J, multipliers and controls, A_opt = -1e-2 (thesis Fig 3.5)"
+            3,
+            2,
+            "Eigenvalues of J^T J, multipliers and controls, A_opt = -1e-2 (thesis Fig 3.5)",
+            size=(11.0, 10.0),
         )
         th = ds["horizon_t0"].values
         ax[0, 0].semilogy(th, ds["jtj_eig_max"], color="tab:red", label="max")
@@ -419,17 +584,31 @@ class VdpFpiRhc(Experiment):
             xlabel="t [s]", ylabel="lambda [1/m]", title="Lagrange multipliers (every node)"
         )
         t = ds["t"].values
-        ax[1, 1].plot(t, ds["u"], color=plotting.COLORS["realised"], lw=0.7, label="exerted u")
-        ax[1, 1].plot(t, ds["u_opt"], color=plotting.COLORS["optimised"], label="u_opt (FPI)")
-        ax[1, 1].set(xlabel="t [s]", ylabel="u [N]", title="control forces")
-        ax[1, 1].legend(fontsize=8)
+        h = ds["horizon_index"].values
+        forces = [
+            (ds["u"].values, "exerted u", "-", plotting.COLORS["realised"]),
+            (ds["u_opt"].values, "u_opt (FPI)", "--", plotting.COLORS["optimised"]),
+        ]
+        plot_envelope(ax[1, 1], t, h, forces)
+        ax[1, 1].set(xlabel="t [s]", ylabel="u [N]", title="control forces: envelope")
+        n = plot_excerpt(ax[2, 0], t, h, forces)
+        ax[2, 0].set(
+            xlabel="t [s]",
+            ylabel="u [N]",
+            title=f"control forces: {n} horizons in the middle of the run",
+        )
+        n0 = plot_excerpt(ax[2, 1], t, h, forces, at="start")
+        ax[2, 1].set(
+            xlabel="t [s]", ylabel="u [N]", title=f"control forces: the first {n0} horizons"
+        )
         plotting.save(fig, path)
         return {
             "file": path.name,
             "thesis_figure": "3.5",
             "caption": "Run aopt-1e-2: extreme eigenvalues of J^T J at each horizon's FPI point "
-            "and their ratio; "
-            "the Lagrange multipliers and the control forces (optimised and exerted).",
+            "and their ratio; the Lagrange multipliers; the control forces (optimised and "
+            "exerted) as their range within each horizon over the run, and sample by sample "
+            "over three horizons in the middle of the run and the first three.",
         }
 
 
