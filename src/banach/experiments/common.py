@@ -253,18 +253,23 @@ def _compare_one(problem, fpi, reference, t0, x0, y_nom, z_start, z):
 _compare = batched(_compare_one, in_axes=(None, None, None, 0, 0, 0, 0, 0), chunk=1)
 
 
-def resolve_batch(problem, solver, A, t0, x0, y_nom, z0) -> tuple[dict, float]:
+def resolve_batch(
+    problem, solver, A, t0, x0, y_nom, z0, start_from: str = "given"
+) -> tuple[dict, float]:
     """Horizons solved again by ``solver`` from the given starts, one A_opt per item; numpy dict.
 
     The paired comparison of two solver settings on the same recorded horizons from the same
     starts (a closed loop run with each setting sees different horizons). ``solver`` is an FPI
     solver whose ``A_opt`` is replaced by each item's ``A`` (shape (B,), finite, non-zero) and
-    whose ``start_from`` is ignored: every item starts at its own ``z0`` (B, dim z) exactly —
-    pass a recorded ``z_start`` to repeat the run's solve. ``t0``, ``x0``, ``y_nom``: the
+    whose ``start_from`` is replaced: by default every item starts at its own ``z0`` (B, dim z) —
+    pass a recorded ``z_start`` to repeat the run's solve — or, with ``start_from`` another of
+    the solvers' start rules (e.g. ``"shoot"``), at the initial iterate that rule builds from
+    ``z0`` (inside the compiled call). ``t0``, ``x0``, ``y_nom``: the
     horizons' contexts, leading axis B. Returns ``(out, seconds)``; ``out`` holds per item
     ``grad_first`` (‖∇Φ(z0)‖), ``grad_last`` (at the returned point), ``status`` (the solver's:
-    3 = diverged), ``stability`` (|A|·φ'(ξ*)·λ_max(JᵀJ) at z0 — the linearised Jᵀ iteration is
-    stable below 2) and ``control_move`` (max |u − u(z0)| over the horizon's controls). One
+    3 = diverged), ``stability`` (|A|·φ'(ξ*)·λ_max(JᵀJ) at the initial iterate — the linearised Jᵀ
+    iteration is stable below 2) and ``control_move`` (max |u − u₀| over the horizon's controls,
+    u₀ those of the initial iterate). One
     compiled ``lax.map`` (:func:`banach.batch.batched` with ``chunk=1``: a dense ``eigh`` per
     item) for every call of equal shapes; A and the problem's arrays are traced.
     """
@@ -286,7 +291,11 @@ def resolve_batch(problem, solver, A, t0, x0, y_nom, z0) -> tuple[dict, float]:
                 f"resolve_batch: {name} has shape {np.shape(a)}: its leading axis must be the "
                 f"batch, {B} items (as z0)"
             )
-    given = dataclasses.replace(solver, start_from="given")
+    if start_from not in INITS:
+        raise ValueError(
+            f"resolve_batch: start_from={start_from!r} must be one of {', '.join(INITS)}"
+        )
+    given = dataclasses.replace(solver, start_from=start_from)
     args = tuple(jnp.asarray(a, dtype=jnp.float64) for a in (A, t0, x0, y_nom, z0))
     t = time.perf_counter()
     out = jax.tree_util.tree_map(np.asarray, _resolve(problem, given, *args))
@@ -296,9 +305,10 @@ def resolve_batch(problem, solver, A, t0, x0, y_nom, z0) -> tuple[dict, float]:
 def _resolve_one(problem, solver, A, t0, x0, y_nom, z0):
     ctx = HorizonContext(t0, x0, y_nom)
     s = eqx.tree_at(lambda q: q.A_opt, solver, A)
+    start = s.start(problem, ctx, z0)
     z, rep = s.solve(problem, ctx, z0)
-    w = jnp.linalg.eigvalsh(problem.hessian(z0, ctx))
-    u0, u = (problem.control_map(problem.split(zz)[1]) for zz in (z0, z))
+    w = jnp.linalg.eigvalsh(problem.hessian(start, ctx))
+    u0, u = (problem.control_map(problem.split(zz)[1]) for zz in (start, z))
     return {
         "grad_first": rep.grad_norm_first,
         "grad_last": rep.grad_norm,
@@ -318,6 +328,25 @@ def reduction(first, last, status) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         r = first / last
     return np.where(np.asarray(status) == DIVERGED, 0.0, r)
+
+
+def monotone_decrease(history) -> np.ndarray:
+    """Per horizon (rows of ``history``: ‖∇Φ‖ at each inner iteration, NaN or −1 after the last):
+    True where ‖∇Φ‖ falls at every iteration — each value at most the previous one, exactly (no
+    tolerance) — and ends below its start."""
+    g = np.asarray(history, dtype=float)
+    if g.ndim != 2:
+        raise ValueError(
+            f"monotone_decrease: history has shape {g.shape}: must be (horizons, iterations)"
+        )
+    g = np.where(g < 0, np.nan, g)
+    with np.errstate(invalid="ignore"):
+        d = np.diff(g, axis=1)
+        rises = np.any(d > 0, axis=1)  # NaN comparisons are False: the unused tail never rises
+    first = g[:, 0] if g.shape[1] else np.full(g.shape[0], np.nan)
+    last = np.array([row[np.isfinite(row)][-1] if np.isfinite(row).any() else np.nan for row in g])
+    with np.errstate(invalid="ignore"):
+        return ~rises & (last < first)
 
 
 def _rms(x) -> float:

@@ -33,6 +33,7 @@ scale the thesis's A_x, A_u and u_ini imply), the plant starting there too; 10 s
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax.numpy as jnp
@@ -43,15 +44,27 @@ from ..control.adaptive import AdaptiveController
 from ..control.fpi import FPIJacobianTranspose, Recorded
 from ..control.horizon import HorizonProblem
 from ..control.rhc import RecedingHorizon
-from ..control.solvers import ReferenceNLP
+from ..control.solvers import DIVERGED, ReferenceNLP
 from ..costs import Tamed
 from ..fpt import Dineva
 from ..integrate import get_integrator, simulate_open_loop
 from ..models.duffing import DUFFING_APPROX, DUFFING_EXACT, Duffing
 from ..tracking import TrackingLaw
-from .base import BadInput, Experiment, ExperimentResult, Param, claim
+from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
 from .common import FPI_RHC_PARAMS as FPI_PARAMS
-from .common import PHIS, _max, _rms, evaluate_run, f64, fig_reference, fig_tracking
+from .common import (
+    PHIS,
+    _max,
+    _med,
+    _rms,
+    evaluate_run,
+    f64,
+    fig_reference,
+    fig_tracking,
+    monotone_decrease,
+    resolve_batch,
+    valid_horizons,
+)
 
 #: the three varied settings (§3.5.1): name part -> value
 SPEEDS = {"fast": "A_track_fast", "slow": "A_track_slow"}
@@ -64,6 +77,23 @@ FIGS = {name: f"3.{6 + i}" for i, name in enumerate(RUNS)}
 
 #: the approach claim's bound: the RMS error of the last half at most a fifth of the first tenth's
 APPROACH_BOUND = 0.2
+#: the gradient claim's bound: in every run at least half the horizons' ||grad Phi|| falls at every
+#: inner iteration
+MONOTONE_BOUND = 0.5
+
+#: the probes: whether any form, Δt or stable A_opt lets the iteration move the controls.
+#: constraint form of the horizon problem: (3.7)'s acceleration form, (3.5)'s position form
+PROBE_FORMS = {"acceleration": "derivative", "position": "position"}
+#: time steps, as multiples of the run's Δt (name part -> factor)
+PROBE_DT = {"dt": 1.0, "10dt": 10.0}
+#: A_opt as fractions of the stability bound 2/(phi' lambda_max(J^T J)) at the starts: the
+#: largest stable setting tried, and one beyond the bound
+PROBE_FRACTIONS = {"stable": 0.9, "beyond": 1.5}
+#: horizons per probe, spread over the simulated time, each from the nominal with u = u_ini
+PROBE_HORIZONS = 25
+#: the probes' cost settings (the run names' tracking parts): tolerance, sharpness
+PROBE_SETTINGS = tuple(f"{t}-{a}" for t, a in itertools.product(TOLERANCES, SHARPNESS))
+PROBES = tuple(f"probe-{f}-{d}" for f in PROBE_FORMS for d in PROBE_DT)
 
 
 def approach_ratios(r, n_dof: int = 1) -> dict:
@@ -85,6 +115,25 @@ def approach_ratios(r, n_dof: int = 1) -> dict:
         out[f"{key}_error_rms_last_half"] = last
         out[f"{key}_approach_ratio"] = last / first if T >= 2 and first > 0 else float("nan")
     return out
+
+
+def control_movement(r, problem, u_ini: float) -> dict:
+    """How far the iteration moved the controls, from a run's recorded horizons (valid only):
+    ``control_move_max`` = max |u_opt − u_ini| over every FPI point's controls [N],
+    ``control_step_max`` = the largest change of a control within one horizon, max |u_FPI −
+    u_start| [N] (each horizon starts from the previous one's controls), and
+    ``grad_monotone_fraction``: the fraction of horizons whose ‖∇Φ‖ falls at every inner
+    iteration (:func:`banach.experiments.common.monotone_decrease`)."""
+    vh = valid_horizons(r)
+    z, z0 = (np.asarray(r.reports[k])[vh] for k in ("z", "z_start"))
+    a, b, _ = problem.sizes
+    u, u0 = z[:, a : a + b], z0[:, a : a + b]  # the identity control map
+    mono = monotone_decrease(np.asarray(r.reports["grad_norm_history"])[vh])
+    return {
+        "control_move_max": _max(np.abs(u - u_ini)),
+        "control_step_max": _max(np.abs(u - u0)),
+        "grad_monotone_fraction": float(np.mean(mono)) if mono.size else float("nan"),
+    }
 
 
 class DuffingFpiRhc(Experiment):
@@ -339,7 +388,8 @@ class DuffingFpiRhc(Experiment):
             )
             r = loop.run(nominal[0], nominal[:, :1], n_h, u_init=p["u_ini"])
             runs[name], _, cmp_s = evaluate_run(r, problem, solver, reference)
-            runs[name].metrics |= approach_ratios(r) | {
+            runs[name].metrics |= approach_ratios(r) | control_movement(r, problem, p["u_ini"])
+            runs[name].metrics |= {
                 "A_track": A_track,
                 "A_x": A_x,
                 "alpha_x": alpha_x,
@@ -349,12 +399,76 @@ class DuffingFpiRhc(Experiment):
             run_s += r.run_s + cmp_s
             raw[name], datasets[name] = r, runs[name].data
             progress.advance(1)
+        probes, probe_s = self.probes(p, t_end)
+        runs |= probes
+        run_s += probe_s
         return ExperimentResult(
             runs=runs,
             extra={"raw": raw, "datasets": datasets, "plans": plans},
             compile_s=compile_s,
             run_s=run_s,
         )
+
+    # ------------------------------------------------------------------------------------
+    def probes(self, p, t_end):
+        """Can any form, Δt or stable A_opt make the Jᵀ iteration move the controls? Horizon
+        solves, not closed loops: :data:`PROBE_HORIZONS` horizons spread over ``t_end``, each
+        starting on the nominal (at that Δt) from u = u_ini with the positions shot and λ = 0 —
+        the runs' first horizon — for every form (:data:`PROBE_FORMS`), time step
+        (:data:`PROBE_DT`) and cost setting (:data:`PROBE_SETTINGS`), solved with the run's
+        A_opt and with A_opt at fractions of the stability bound (:data:`PROBE_FRACTIONS`).
+        Returns ``({probe: RunResult with metrics only}, seconds)``.
+        """
+        N, phi = p["horizon"], PHIS[p["phi"]]
+        solver = FPIJacobianTranspose(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=p["tol"])
+        out, secs = {}, 0.0
+        for (fname, form), (dname, factor) in itertools.product(
+            PROBE_FORMS.items(), PROBE_DT.items()
+        ):
+            q = dict(p, dt=p["dt"] * factor)
+            n_steps = max(round(t_end / q["dt"]), N)
+            nominal = self.nominal(q, n_steps + N + 2)
+            starts = np.unique(np.linspace(0, n_steps - N, PROBE_HORIZONS).round().astype(int))
+            t0 = starts * q["dt"]
+            x0 = nominal[starts]
+            y = np.stack([nominal[k : k + N + 2, :1] for k in starts])
+            m = {"dt": q["dt"], "horizons": float(starts.size)}
+            for setting in PROBE_SETTINGS:
+                tol, sharp = setting.split("-")
+                problem = dataclasses.replace(
+                    self.problem(q, p[TOLERANCES[tol]], p[SHARPNESS[sharp]]),
+                    constraint_form=form,
+                )
+                # the runs' first iterate: u = u_ini, positions shot from it, λ = 0
+                z0 = np.zeros((starts.size, sum(problem.sizes)))
+                z0[:, problem.sizes[0] : problem.sizes[0] + problem.sizes[1]] = p["u_ini"]
+                ones = np.ones(starts.size)
+                run, s1 = resolve_batch(
+                    problem, solver, p["A_opt"] * ones, t0, x0, y, z0, start_from="shoot"
+                )
+                lam = run["stability"] / (abs(p["A_opt"]) * phi.slope)  # lambda_max(J^T J) at z0
+                bound = 2.0 / (phi.slope * float(np.max(lam)))
+                m[f"{setting}_A_opt_bound"] = bound
+                m[f"{setting}_control_move_at_run_A_opt"] = _max(run["control_move"])
+                secs += s1
+                for fr, frac in PROBE_FRACTIONS.items():
+                    r, s2 = resolve_batch(
+                        problem, solver, -frac * bound * ones, t0, x0, y, z0, start_from="shoot"
+                    )
+                    secs += s2
+                    div = r["status"] == DIVERGED
+                    m[f"{setting}_diverged_fraction_{fr}"] = float(np.mean(div))
+                    if fr == "stable":
+                        ok = ~div
+                        m[f"{setting}_control_move_{fr}"] = _max(r["control_move"][ok])
+                        m[f"{setting}_grad_reduction_{fr}"] = _med(
+                            r["grad_first"][ok] / r["grad_last"][ok]
+                        )
+            m["control_move_max_stable"] = _max(
+                [m[f"{s}_control_move_stable"] for s in PROBE_SETTINGS]
+            )
+            out[f"probe-{fname}-{dname}"] = RunResult(status="ok", metrics=m)
+        return out, secs
 
     # ------------------------------------------------------------------------------------
     def claims(self, result, params):
@@ -371,29 +485,43 @@ class DuffingFpiRhc(Experiment):
         out = []
 
         def worst(key):
-            vals = [m[n][key] for n in m]
+            vals = [m[n][key] for n in RUNS]
             return None if not all(np.isfinite(vals)) else max(vals)
 
+        def worst_low(key):
+            vals = [m[n][key] for n in RUNS]
+            return None if not all(np.isfinite(vals)) else min(vals)
+
         listing = "; ".join(
-            f"{n.removeprefix('duffing-')}: {m[n]['grad_norm_first']:.4g} -> "
-            f"{m[n]['grad_norm_last']:.4g} "
-            f"(median last/first {m[n]['grad_last_over_first']:.6g}, floor "
-            f"{m[n].get('stagnation_floor', float('nan')):.4g})"
-            for n in m
+            f"{n.removeprefix('duffing-')}: {m[n]['grad_monotone_fraction']:.4g} "
+            f"({m[n]['grad_norm_first']:.4g} -> {m[n]['grad_norm_last']:.4g}, max |u_opt - "
+            f"u_ini| {m[n]['control_move_max']:.2g} N)"
+            for n in RUNS
+        )
+        probes = "; ".join(
+            f"{n.removeprefix('probe-')}: {m[n]['control_move_max_stable']:.2g} N" for n in PROBES
         )
         out.append(
             claim(
                 "grad-decreases-within-horizons",
-                "in every run ||grad Phi|| decreases visibly within the horizons: the largest "
-                "(over the 8 runs) median "
-                "||grad Phi||_last/||grad Phi||_first is at most 0.99 (a 1 % decrease)",
+                "in every run ||grad Phi|| decreases over the inner iteration: the smallest (over "
+                "the 8 runs) fraction of horizons whose ||grad Phi|| falls at every one of the "
+                f"{params['n_iter']} inner iterations is at least {MONOTONE_BOUND:g}",
                 "§3.5.1, Figs 3.6-3.13",
                 "The gradient trajectories are decreasing with a consistent form, whereas in some "
                 "cases such gradients decrease with an irregular and not consistent form",
-                worst("grad_last_over_first"),
-                "<=",
-                0.99,
-                note=why + "median ||grad Phi|| first -> last per run: " + listing,
+                worst_low("grad_monotone_fraction"),
+                ">=",
+                MONOTONE_BOUND,
+                note=why
+                + "fraction of monotone horizons per run (median ||grad Phi|| first -> last, "
+                "control movement): "
+                + listing
+                + ". What falls is the positions' and multipliers' part of grad Phi: the controls "
+                "stay at u_ini (the acceleration form's control directions move by "
+                "n_iter |A_opt| phi' mu ~ 1e-15 per horizon), so the FPI point is the feasible "
+                "point shot from u_ini. The largest control movement in a horizon at 0.9 x the "
+                "stability bound, per probe (form, time step): " + probes + ".",
             )
         )
         for key, what, says in (
@@ -413,7 +541,7 @@ class DuffingFpiRhc(Experiment):
             per = "; ".join(
                 f"{n.removeprefix('duffing-')}: {m[n][f'{key}_error_rms_first_tenth']:.3g} m -> "
                 f"{m[n][f'{key}_error_rms_last_half']:.3g} m"
-                for n in m
+                for n in RUNS
             )
             out.append(
                 claim(
@@ -431,8 +559,8 @@ class DuffingFpiRhc(Experiment):
                     note=why
                     + f"RMS error first tenth -> last half per run: {per}. The FPI point's "
                     "largest constraint residual: "
-                    + ", ".join(f"{m[n]['constraint_residual_max']:.3g} m" for n in m)
-                    + f"; nominal max |x_N| {m[next(iter(m))]['nominal_max_abs']:.3g} m.",
+                    + ", ".join(f"{m[n]['constraint_residual_max']:.3g} m" for n in RUNS)
+                    + f"; nominal max |x_N| {m[RUNS[0]]['nominal_max_abs']:.3g} m.",
                 )
             )
         return out
@@ -476,7 +604,7 @@ class DuffingFpiRhc(Experiment):
             size=(12.0, 5.0),
             margins={"bottom": 1.3},
         )  # the runs' names, rotated
-        names = list(m)
+        names = [n for n in RUNS if n in m]  # the closed-loop runs (no probe)
         xs = np.arange(len(names))
         for a, key, what in (
             (ax[0, 0], "opt", "nominal - optimised"),
