@@ -19,10 +19,12 @@ from click.testing import CliRunner
 
 import banach  # noqa: F401  (x64)
 from banach.experiments.base import NullProgress
-from banach.experiments.duffing_fpi_rhc import EXPERIMENT, RUNS
+from banach.experiments.duffing_fpi_rhc import EXPERIMENT, PROBE_SETTINGS, PROBES, RUNS
 from banach.results import write_experiment
 
 CLAIMS = ("grad-decreases-within-horizons", "opt-approaches-nominal", "real-approaches-nominal")
+#: the claim that holds (quick and full mode): ||grad Phi|| falls at every inner iteration
+EXPECTED_TO_HOLD = ("grad-decreases-within-horizons",)
 
 
 def _run(tmp_path_factory, quick):
@@ -49,15 +51,19 @@ def _ratio_from_file(ds, est):
 
 def _check(out, summary, result, params):
     runs = summary["runs"]
-    assert tuple(runs) == RUNS
+    assert tuple(runs) == RUNS + PROBES
     for name in RUNS:
         assert runs[name]["status"] == "ok", (name, runs[name])
         assert (out / f"{name}.nc").exists()
+    for name in PROBES:  # horizon probes: metrics only
+        assert runs[name]["status"] == "ok" and not (out / f"{name}.nc").exists()
     assert [c["id"] for c in summary["claims"]] == list(CLAIMS)
     for c in summary["claims"]:
         assert c["measured"] is not None and math.isfinite(c["measured"]), c
         assert c["holds"] is not None, c
     c = {c["id"]: c for c in summary["claims"]}
+    for cid in EXPECTED_TO_HOLD:
+        assert c[cid]["holds"], c[cid]
     m = {k: r.metrics for k, r in result.runs.items()}
     # every metric of issue 4, for every run, and the run's own settings
     for name in RUNS:
@@ -72,6 +78,9 @@ def _check(out, summary, result, params):
             "cost_gap_vs_reference",
             "opt_approach_ratio",
             "real_approach_ratio",
+            "control_move_max",
+            "control_step_max",
+            "grad_monotone_fraction",
         ):
             assert runs[name]["metrics"][key] is not None and math.isfinite(
                 runs[name]["metrics"][key]
@@ -88,9 +97,14 @@ def _check(out, summary, result, params):
         )
     per_run = []
     for n in RUNS:
-        g = xr.open_dataset(out / f"{n}.nc")["grad_norm"].values
-        per_run.append(np.median(g[:, -1] / g[:, 0]))
-    assert c["grad-decreases-within-horizons"]["measured"] == pytest.approx(max(per_run), rel=1e-9)
+        ds = xr.open_dataset(out / f"{n}.nc")
+        g = ds["grad_norm"].values  # every iteration was used (tol = 0): no -1 entries
+        assert (g > 0).all()
+        per_run.append(np.mean(np.all(np.diff(g, axis=1) <= 0, axis=1) & (g[:, -1] < g[:, 0])))
+        # the control movement, from the file
+        move = np.max(np.abs(ds["u_opt_horizon"].values - params["u_ini"]))
+        assert m[n]["control_move_max"] == pytest.approx(move, rel=1e-12, abs=1e-300)
+    assert c["grad-decreases-within-horizons"]["measured"] == pytest.approx(min(per_run), rel=1e-12)
     # the reference solver reached the feasible optimum of every horizon
     for name in RUNS:
         assert m[name]["reference_optimal_fraction"] == 1.0
@@ -131,6 +145,40 @@ def test_acceleration_form_stability_and_stagnation(quick):
         np.testing.assert_allclose(ds["u_opt_horizon"].values, params["u_ini"], rtol=0, atol=1e-6)
         # ... and the FPI point is feasible to 1e-6 m: the (q, lambda) block converged
         assert float(ds["constraint_residual"].max()) < 1e-6
+
+
+def test_probes_say_which_form_lets_the_controls_move(quick):
+    """The probes (horizons from the nominal with u = u_ini): in the acceleration form (3.7) no
+    stable A_opt moves a control by more than 1e-6 N at dt or at 10 dt, and A_opt at 1.5 x the
+    bound diverges; in the position form (3.5) the sharp (alpha_x = 6) settings allow A_opt ~ 0.3
+    and move the controls by more than 0.01 N per horizon."""
+    _, summary, result, params = quick
+    m = {n: result.runs[n].metrics for n in PROBES}
+    for n in PROBES:
+        assert m[n]["horizons"] == 25
+        assert m[n]["dt"] == pytest.approx(params["dt"] * (10.0 if n.endswith("10dt") else 1.0))
+        for s in PROBE_SETTINGS:
+            assert m[n][f"{s}_diverged_fraction_stable"] == 0.0, (n, s)
+            # the run's A_opt: the controls do not move (the closed loops' finding)
+            assert m[n][f"{s}_control_move_at_run_A_opt"] < 1e-9, (n, s)
+        assert m[n]["control_move_max_stable"] == max(
+            m[n][f"{s}_control_move_stable"] for s in PROBE_SETTINGS
+        )
+    for n in ("probe-acceleration-dt", "probe-acceleration-10dt"):
+        assert m[n]["control_move_max_stable"] < 1e-6, n
+        for s in PROBE_SETTINGS:
+            assert m[n][f"{s}_diverged_fraction_beyond"] == 1.0, (n, s)
+    # the acceleration form's bound at dt is the one A_opt was chosen inside (decisions)
+    bound = m["probe-acceleration-dt"]["loose-sharp_A_opt_bound"]
+    assert bound > abs(params["A_opt"]) and bound == pytest.approx(3.3e-13, rel=0.05)
+    # and scales with dt^4
+    ratio = m["probe-acceleration-10dt"]["loose-sharp_A_opt_bound"] / bound
+    assert ratio == pytest.approx(1e4, rel=0.05)
+    for n in ("probe-position-dt", "probe-position-10dt"):
+        assert m[n]["loose-sharp_A_opt_bound"] > 0.1
+        assert m[n]["control_move_max_stable"] > 1e-2, n
+    note = next(c for c in summary["claims"] if c["id"] == "grad-decreases-within-horizons")["note"]
+    assert "position-dt" in note and "acceleration-10dt" in note
 
 
 def test_netcdf_contract(quick):
@@ -205,12 +253,11 @@ def test_full_run_claims(tmp_path_factory):
     out, summary, result, params = _run(tmp_path_factory, False)
     assert summary["quick"] is False
     _check(out, summary, result, params)
-    # the issue's literal claim, "||grad Phi|| decreases within the horizons": in every run the
-    # median horizon ends lower than it started (the claim's own criterion, a 1 % fall, is measured
-    # only: the loose-sharp runs' gradient is almost all the controls' unreachable part, see
-    # decisions)
+    # ||grad Phi|| falls at every inner iteration of every horizon, while the controls stay at
+    # u_ini (the acceleration form's control directions do not move in the budget)
     for name in RUNS:
-        assert result.runs[name].metrics["grad_last_over_first"] < 1.0, name
+        assert result.runs[name].metrics["grad_monotone_fraction"] == 1.0, name
+        assert result.runs[name].metrics["control_move_max"] < 1e-9, name
     print(json.dumps([(c["id"], c["measured"], c["holds"]) for c in summary["claims"]], indent=1))
 
 

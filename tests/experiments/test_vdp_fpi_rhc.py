@@ -24,14 +24,15 @@ RUNS = ("aopt-1e-5", "aopt-1e-2", "aopt-1e-2-nonadaptive", "aopt-1e-2-model-deri
 #: reached with the thesis's parameters (quick and full mode)
 EXPECTED_TO_HOLD = (
     "aopt-1e-2-reaches-stagnation-floor",
+    "aopt-1e-2-reduces-5x-more-than-1e-5",
     "aopt-1e-5-barely-moves",
     "jtj-ill-conditioned",
     "adaptive-beats-nonadaptive",
     "aopt-1e-2-x-opt-within-A_x",
 )
-#: computed, but not reached (the thesis's 15 -> 0.13 needs errors the A_opt = -1e-2 iteration
-#: diverges on)
-MEASURED_ONLY = ("aopt-1e-2-reduces-5x-more-than-1e-5",)
+#: computed, but not reached: the closed loops compare different horizons; the thesis's 15 -> 0.13
+#: needs errors the A_opt = -1e-2 iteration diverges on
+MEASURED_ONLY = ("aopt-1e-2-reduces-5x-more-than-1e-5-closed-loop", "aopt-1e-2-from-15-to-0.13")
 
 
 def _run(tmp_path_factory, quick):
@@ -74,9 +75,11 @@ def _check(out, summary, result):
         m["aopt-1e-2-nonadaptive"]["opt_tracking_rms"] / m["aopt-1e-2"]["opt_tracking_rms"],
         rel=1e-12,
     )
-    assert c["aopt-1e-2-reduces-5x-more-than-1e-5"]["measured"] == pytest.approx(
+    assert c["aopt-1e-2-reduces-5x-more-than-1e-5-closed-loop"]["measured"] == pytest.approx(
         m["aopt-1e-2"]["grad_reduction"] / m["aopt-1e-5"]["grad_reduction"], rel=1e-12
     )
+    assert c["aopt-1e-2-reduces-5x-more-than-1e-5-closed-loop"]["kind"] == "measured"
+    _check_paired(result, c)
     # x_opt's distance from the nominal is reported with the residual and the optimum's distance
     note = c["aopt-1e-2-x-opt-within-A_x"]["note"]
     assert "constraint residual" in note and "infeasible" in note and "reference optimum" in note
@@ -101,6 +104,49 @@ def _check(out, summary, result):
     for fig in summary["figures"]:
         assert (out / fig["file"]).stat().st_size > 10_000
     assert {f["thesis_figure"] for f in summary["figures"]} >= {"3.1", "3.2", "3.3", "3.4", "3.5"}
+
+
+def _check_paired(result, c):
+    """The paired claim from the re-solved horizons themselves; a re-solve with a run's own A_opt
+    from its recorded start repeats the run's solve; the displaced starts' numbers."""
+    items = result.extra["paired"]["items"]
+    raw = result.extra["raw"]
+    p = EXPERIMENT.resolve({})
+    med = {}
+    for run in ("aopt-1e-5", "aopt-1e-2"):
+        rep = raw[run].reports
+        for a in ("A_opt", "A_opt_small"):
+            sel = (items["set"] == run) & (items["A"] == a)
+            assert sel.sum() == len(rep["grad_norm"])  # every horizon (none diverged)
+            first, last = items["grad_first"][sel], items["grad_last"][sel]
+            np.testing.assert_allclose(first, rep["grad_norm_first"], rtol=1e-12)
+            med[run, a] = np.median(first / last)
+            own = (run == "aopt-1e-2") == (a == "A_opt")
+            if own:  # the same solve again: the run's final ||grad Phi||
+                np.testing.assert_allclose(last, rep["grad_norm"], rtol=1e-9)
+    assert c["aopt-1e-2-reduces-5x-more-than-1e-5"]["measured"] == pytest.approx(
+        med["aopt-1e-5", "A_opt"] / med["aopt-1e-5", "A_opt_small"], rel=1e-12
+    )
+    assert c["aopt-1e-2-reduces-5x-more-than-1e-5"]["kind"] == "thesis"
+    # displaced starts: ||grad Phi||_0 grows with the offset at every horizon; the finite ones and
+    # the diverged ones are what the metrics say, and every diverged start is beyond the linear
+    # stability limit |A| phi' lambda_max(J^T J) < 2
+    d = items["set"] == "displaced"
+    e, g0, st = items["offset"][d], items["grad_first"][d], items["status"][d]
+    offsets = np.unique(e)
+    np.testing.assert_allclose(offsets, np.arange(61) * 0.01, atol=1e-12)
+    per_e = g0.reshape(offsets.size, -1)  # (offset, horizon), offsets in increasing order
+    assert np.all(e.reshape(offsets.size, -1) == offsets[:, None])
+    assert np.all(np.diff(per_e[30:], axis=0) > 0)  # from e = 0.3 m on, the tracking term rules
+    div = st == 3
+    fast = result.runs["aopt-1e-2"].metrics
+    assert div.any() and (~div).any()
+    assert fast["displaced_grad_first_max_finite"] == pytest.approx(g0[~div].max(), rel=1e-12)
+    assert fast["displaced_grad_first_min_diverged"] == pytest.approx(g0[div].min(), rel=1e-12)
+    assert np.all(items["stability"][d][div] > 2.0)
+    assert fast["displaced_diverged_fraction"] == pytest.approx(div.mean())
+    assert p["A_opt"] == -1e-2  # the claim's threshold 15 is the thesis's number for this A_opt
+    assert c["aopt-1e-2-from-15-to-0.13"]["measured"] == fast["displaced_grad_first_max_finite"]
 
 
 def test_quick_run_computes_every_claim(quick):

@@ -280,10 +280,11 @@ def resolve_batch(
             f"resolve_batch: A has shape {A.shape} and z0 {np.shape(z0)}: need z0 of shape "
             "(B, dim z) and one A per item, shape (B,)"
         )
-    if not np.all(np.isfinite(A)) or np.any(A == 0):
+    bad = ~np.isfinite(A) | (A == 0)
+    if bad.any():
         raise ValueError(
-            f"resolve_batch: A={A[~np.isfinite(A) | (A == 0)][0]!r}: every A must be "
-            "finite and non-zero"
+            f"resolve_batch: A={float(A[bad][0])!r} (item {int(np.flatnonzero(bad)[0])}): every A "
+            "must be finite and non-zero"
         )
     for name, a in (("t0", t0), ("x0", x0), ("y_nom", y_nom)):
         if np.shape(a)[:1] != (B,):
