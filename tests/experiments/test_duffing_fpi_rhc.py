@@ -228,6 +228,7 @@ def test_netcdf_contract(quick):
         ("alpha_T=0.5", "alpha_T=0.5"),
         ("t_end=0.001", "t_end=0.001"),
         ("A_track_fast=abc", "A_track_fast='abc'"),
+        ("constraint_form=derivative", "constraint_form='derivative'"),
     ],
 )
 def test_bad_input_exit_2(setting, words, tmp_path):

@@ -196,6 +196,15 @@ class DuffingFpiRhc(Experiment):
         ),
         FPI_PARAMS["phi"],
         Param(
+            "constraint_form",
+            "acceleration",
+            "",
+            "the horizon problem's constraints: (3.7)'s acceleration form (§3.5) or (3.5)'s "
+            "position form (not in §3.5; its stability bound on A_opt depends on the cost "
+            "setting, see the probe runs)",
+            choices=tuple(PROBE_FORMS),
+        ),
+        Param(
             "A_track_fast",
             -3.0,
             "",
@@ -346,7 +355,7 @@ class DuffingFpiRhc(Experiment):
             control=tamed(p["A_u"], p["alpha_u"]),
             control_weight=p["B_u"],
             terminal=tamed(p["A_T_ratio"] * A_x, p["alpha_T"] or alpha_x),
-            constraint_form="derivative",
+            constraint_form=PROBE_FORMS[p["constraint_form"]],
             difference_tracking=p["opt_derivative"] == "differences",
             running_cost_scale=p["cost_scale"],
         )
@@ -498,6 +507,8 @@ class DuffingFpiRhc(Experiment):
             f"u_ini| {m[n]['control_move_max']:.2g} N)"
             for n in RUNS
         )
+        moves = [m[n]["control_move_max"] for n in RUNS]
+        frozen = params["constraint_form"] == "acceleration" and _max(moves) < 1e-6
         probes = "; ".join(
             f"{n.removeprefix('probe-')}: {m[n]['control_move_max_stable']:.2g} N" for n in PROBES
         )
@@ -517,10 +528,16 @@ class DuffingFpiRhc(Experiment):
                 + "fraction of monotone horizons per run (median ||grad Phi|| first -> last, "
                 "control movement): "
                 + listing
-                + ". What falls is the positions' and multipliers' part of grad Phi: the controls "
-                "stay at u_ini (the acceleration form's control directions move by "
-                "n_iter |A_opt| phi' mu ~ 1e-15 per horizon), so the FPI point is the feasible "
-                "point shot from u_ini. The largest control movement in a horizon at 0.9 x the "
+                + ". "
+                + (
+                    "What falls is the positions' and multipliers' part of grad Phi: the controls "
+                    "stay at u_ini (the acceleration form's control directions move by "
+                    "n_iter |A_opt| phi' mu ~ 5e-15 per horizon), so the FPI point is the "
+                    "feasible point shot from u_ini. "
+                    if frozen
+                    else ""
+                )
+                + "The largest control movement in a horizon at 0.9 x the "
                 "stability bound, per probe (form, time step): " + probes + ".",
             )
         )
