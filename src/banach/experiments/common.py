@@ -749,7 +749,8 @@ def fig_tracking(
         ylabel="||grad Phi||",
         title="reduction of ||grad Phi|| (every horizon)",
     )
-    a.legend(fontsize=8)
+    if H:  # a run without a valid horizon has no labelled curve
+        a.legend(fontsize=8)
     a = ax[1, 1]
     th = ds["horizon_t0"].values
     if jtj:
