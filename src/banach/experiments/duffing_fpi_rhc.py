@@ -429,7 +429,13 @@ class DuffingFpiRhc(Experiment):
         Returns ``({probe: RunResult with metrics only}, seconds)``.
         """
         N, phi = p["horizon"], PHIS[p["phi"]]
-        solver = FPIJacobianTranspose(f64(p["A_opt"]), phi=phi, n_iter=p["n_iter"], tol=p["tol"])
+        solver = FPIJacobianTranspose(  # the runs' solver, as in run()
+            f64(p["A_opt"]),
+            phi=phi,
+            n_iter=p["n_iter"],
+            tol=p["tol"],
+            loop="while" if p["tol"] > 0 else "scan",
+        )
         out, secs = {}, 0.0
         for (fname, form), (dname, factor) in itertools.product(
             PROBE_FORMS.items(), PROBE_DT.items()

@@ -254,8 +254,12 @@ class VdpFpiRhc(Experiment):
         set, A name, offset e, and resolve_batch's fields}, seconds)``.
         """
         A = {"A_opt": p["A_opt"], "A_opt_small": p["A_opt_small"]}
-        solver = FPIJacobianTranspose(
-            f64(p["A_opt"]), phi=PHIS[p["phi"]], n_iter=p["n_iter"], tol=p["tol"]
+        solver = FPIJacobianTranspose(  # the runs' solver, as in run()
+            f64(p["A_opt"]),
+            phi=PHIS[p["phi"]],
+            n_iter=p["n_iter"],
+            tol=p["tol"],
+            loop="while" if p["tol"] > 0 else "scan",
         )
         problem = self.problem(p)
         keys = ("t0", "x0", "y_nom", "z_start")
