@@ -33,6 +33,8 @@ RUNS = (
     "scenario2-long-unannounced",
     "scenario1-literal",
     "scenario1-literal-dL",
+    "scenario2-literal",
+    "scenario2-literal-dL",
 )
 #: the issue's asserted claims (long prediction, announced meals); pre-meal 90 ± 10 of scenario 2
 #: does not hold (measured 11.6: the announced controller lowers G to ≈ 78 before each meal)
@@ -98,6 +100,29 @@ def _check(out, summary, result, params):
     m = {k: r.metrics for k, r in result.runs.items()}
     assert claims["scenario1-long-no-hypoglycaemia"]["measured"] == m["scenario1-long"]["min_G"]
     assert claims["literal-map-hypoglycaemia"]["measured"] == m["scenario1-literal"]["min_G"]
+    assert (
+        claims["literal-map-hypoglycaemia-scenario2"]["measured"] == m["scenario2-literal"]["min_G"]
+    )
+    assert (
+        claims["literal-map-dL-in-range-scenario2"]["measured"]
+        == m["scenario2-literal-dL"]["time_in_range_pct"]
+    )
+    # the pre-meal profile recomputed from the files: G at the starts of meals 3-8 and the mean
+    # insulin over the hour before each
+    for name in ("scenario1-long", "scenario2-long"):
+        ds = xr.open_dataset(out / f"{name}.nc")
+        G, u, t = ds["G"].values, ds["u"].values, ds["t"].values
+        starts = np.arange(params["meal_first"], t[-1], params["meal_period"])[2:8]
+        if not len(starts):
+            assert math.isnan(m[name]["premeal_G_min"]), name
+            continue
+        at = np.isin(t, starts)
+        assert m[name]["premeal_G_min"] == pytest.approx(G[at].min(), rel=1e-12)
+        assert m[name]["premeal_G_max"] == pytest.approx(G[at].max(), rel=1e-12)
+        hour = np.any([(t > s - 60) & (t <= s) for s in starts], axis=0)
+        assert m[name]["premeal_u_mean"] == pytest.approx(u[hour].mean(), rel=1e-12)
+        assert m[name]["u_mean"] == pytest.approx(u.mean(), rel=1e-12)
+        ds.close()
 
 
 def test_quick_run(quick):
@@ -139,16 +164,26 @@ def test_quick_literal_map_and_dl_hypothesis(quick):
     glucose is below 70 (57.98 mg/dL at u = 10); with V_I in dL (×10) the scenarios' u_bias = 10 and
     50 mU/min rest at 100.9 and 75.9 mg/dL (the issue's numbers)."""
     _, summary, result, params = quick
-    lit = result.runs["scenario1-literal"].metrics
-    dl = result.runs["scenario1-literal-dL"].metrics
-    assert (lit["u_min"], lit["u_max"]) == (9.0, 11.0)
-    assert lit["resting_G_at_lower"] < 70 and lit["resting_G_at_upper"] < lit["resting_G_at_lower"]
     dl_patient = T1DM(V_I_per_kg=0.12 * params["V_I_factor"])
     assert float(dl_patient.resting_glucose(10.0)) == pytest.approx(100.9, abs=0.05)
     assert float(dl_patient.resting_glucose(50.0)) == pytest.approx(75.9, abs=0.05)
-    assert dl["resting_G_at_lower"] == pytest.approx(
-        float(dl_patient.resting_glucose(9.0)), rel=1e-12
-    )
+    for k, ub in ((1, 10.0), (2, 50.0)):
+        lit = result.runs[f"scenario{k}-literal"].metrics
+        dl = result.runs[f"scenario{k}-literal-dL"].metrics
+        assert (lit["u_min"], lit["u_max"]) == (dl["u_min"], dl["u_max"]) == (ub - 1, ub + 1)
+        assert lit["resting_G_at_lower"] < 70
+        assert lit["resting_G_at_upper"] < lit["resting_G_at_lower"]
+        assert dl["resting_G_at_lower"] == pytest.approx(
+            float(dl_patient.resting_glucose(ub - 1)), rel=1e-12
+        )
+    # scenario 2, V_I in dL: the loop is inert — insulin held at u_bias - 1 the whole run (the
+    # claim's note says what that means for Figs 2.6-2.10)
+    dl2 = result.runs["scenario2-literal-dL"]
+    np.testing.assert_array_equal(dl2.data["u"].values, 49.0)
+    assert dl2.metrics["at_insulin_bound_pct"] == 100.0
+    c = {c["id"]: c for c in summary["claims"]}
+    assert "inert" in c["literal-map-dL-in-range-scenario2"]["note"]
+    assert c["literal-map-hypoglycaemia-scenario2"]["kind"] == "measured"
 
 
 def test_quick_cohort(quick):
@@ -254,3 +289,4 @@ def test_full_run_claims(tmp_path_factory):
     for cid in ASSERTED:
         assert holds[cid], [c for c in summary["claims"] if c["id"] == cid]
     assert holds["literal-map-hypoglycaemia"]
+    assert holds["literal-map-hypoglycaemia-scenario2"]

@@ -12,10 +12,11 @@ Runs (docs/output.md, "t1dm-rhc"; choices in docs/decisions.md, "t1dm-rhc: …")
   (180 min) predicted with inputs blocked in ``block`` -minute pieces, the first 10 min applied;
   the clinical claims are asserted on these;
 - each of the four also ``-unannounced``: the controller's model sees no meals;
-- ``scenario1-literal`` — the thesis's literal map u = u_bias + tanh v (u within u_bias ± 1);
-- ``scenario1-literal-dL`` — the same with V_I in dL (×10) in patient and model, the hypothesis
-  under which the literal map would match what the thesis reports (docs/decisions.md, "t1dm-rhc: the
-  literal map and the V_I-in-dL hypothesis").
+- ``scenario1-literal``, ``scenario2-literal`` — the thesis's literal map u = u_bias + tanh v
+  (u within u_bias ± 1);
+- ``scenario1-literal-dL``, ``scenario2-literal-dL`` — the same with V_I in dL (×10) in patient and
+  model, the hypothesis under which the literal map would match what the thesis reports
+  (docs/decisions.md, "t1dm-rhc: the literal map and the V_I-in-dL hypothesis").
 
 Insulin is bounded to [0, 2·u_bias] (literal: [u_bias − 1, u_bias + 1]): by default as box
 constraints solved by the reference solver's projected Newton (``control_map=box``), optionally
@@ -215,7 +216,7 @@ class T1dmRhc(Experiment):
             "V_I_factor",
             10.0,
             "",
-            "scenario1-literal-dL: factor on V_I (10: V_I read in dL)",
+            "the literal-dL runs: factor on V_I (10: V_I read in dL)",
             low=0,
             low_inclusive=False,
         ),
@@ -354,8 +355,9 @@ class T1dmRhc(Experiment):
                         f"scenario{k}{'-long' if long else ''}{'' if announced else '-unannounced'}"
                     )
                     plans[name] = (k, long, announced, False, 1.0)
-        plans["scenario1-literal"] = (1, False, True, True, 1.0)
-        plans["scenario1-literal-dL"] = (1, False, True, True, p["V_I_factor"])
+        for k in (1, 2):
+            plans[f"scenario{k}-literal"] = (k, False, True, True, 1.0)
+            plans[f"scenario{k}-literal-dL"] = (k, False, True, True, p["V_I_factor"])
         return plans
 
     def run(self, params, quick, progress):
@@ -513,6 +515,9 @@ class T1dmRhc(Experiment):
                 )
             )
             premeal = m[run]["premeal_max_dev"]
+            premeal_note = note
+            if run == "scenario2-long":
+                premeal_note = _premeal_dip_note(m[run], params)
             out.append(
                 claim(
                     f"{run}-premeal-90",
@@ -524,46 +529,15 @@ class T1dmRhc(Experiment):
                     "<=",
                     10.0,
                     kind=kind,
-                    note=note
+                    note=premeal_note
                     if premeal is not None and np.isfinite(premeal)
                     else "no meal 3-8 inside the simulated time",
                 )
             )
-        out.append(
-            claim(
-                "literal-map-hypoglycaemia",
-                "scenario1-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = 9-11 "
-                "mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
-                "§2.2.1, (2.9); docs/decisions.md, t1dm-rhc: the literal map",
-                "the controller is able to administer the insulin in accordance to (2.9)-(2.11) "
-                "where u_i = u_bias + tanh(v_i)",
-                m["scenario1-literal"]["min_G"],
-                "<",
-                70.0,
-                kind="measured",
-                note="resting G under the literal bounds: "
-                f"{m['scenario1-literal']['resting_G_at_upper']:.1f} - "
-                f"{m['scenario1-literal']['resting_G_at_lower']:.1f} mg/dL",
+        for k in (1, 2):
+            out += _literal_claims(
+                k, m[f"scenario{k}-literal"], m[f"scenario{k}-literal-dL"], params
             )
-        )
-        out.append(
-            claim(
-                "literal-map-dL-in-range",
-                f"scenario1-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G "
-                "stays within 70-180 mg/dL; measured: time in range [%]",
-                "§2.2.1, Fig 2.4; docs/decisions.md, t1dm-rhc: the literal map",
-                says,
-                m["scenario1-literal-dL"]["time_in_range_pct"],
-                ">=",
-                100.0,
-                kind="check",
-                note="a check: the insulin is pinned at its bounds and the solver takes no "
-                "iteration, so G "
-                "stays at its resting value; resting G under the literal bounds: "
-                f"{m['scenario1-literal-dL']['resting_G_at_upper']:.1f} - "
-                f"{m['scenario1-literal-dL']['resting_G_at_lower']:.1f} mg/dL",
-            )
-        )
         return out
 
     # ------------------------------------------------------------------------------------
@@ -592,6 +566,107 @@ class T1dmRhc(Experiment):
                 )
             )
         return figs
+
+
+def _range(x: dict) -> str:
+    return f"{x['min_G']:.1f}-{x['max_G']:.1f} mg/dL"
+
+
+def _literal_claims(k: int, lit: dict, dl: dict, params) -> list[dict]:
+    """Scenario k under the thesis's literal map u = u_bias + tanh v (insulin in u_bias ± 1), with
+    V_I in L (Table 2.1) and in dL (the hypothesis): one claim each (ids of scenario 1 unsuffixed,
+    as before scenario 2 ran)."""
+    ub = params[f"s{k}_u_bias"]
+    suffix = "" if k == 1 else f"-scenario{k}"
+    fig = "Fig 2.4" if k == 1 else "Figs 2.6, 2.9-2.10"
+    says = (
+        "the controller is able to administer the insulin in accordance to (2.9)-(2.11) where "
+        "u_i = u_bias + tanh(v_i)"
+        if k == 1
+        else "the controller was able to deal with the situation and realized appropriate "
+        "control action - without domain violation from the determined u_bias point of view; "
+        "the BG level oscillated around the reference"
+    )
+
+    def pinned(x):
+        return (
+            f"insulin at a bound {x['at_insulin_bound_pct']:.1f} % of the run (mean "
+            f"{x['u_mean']:.2f} mU/min, bounds {x['u_min']:g}-{x['u_max']:g}), solver iterations "
+            f"per horizon at most {x['solver_iterations_max']:.0f}"
+        )
+
+    def resting(x):
+        return (
+            f"resting G under the literal bounds: {x['resting_G_at_upper']:.1f} - "
+            f"{x['resting_G_at_lower']:.1f} mg/dL"
+        )
+
+    hypo_note = (
+        f"{resting(lit)}; G {_range(lit)}, time in range {lit['time_in_range_pct']:.3g} %; "
+        + pinned(lit)
+        + f" (u_bias - 1 = {ub - 1:g} is the lower bound)"
+    )
+    dl_note = (
+        "a check: the insulin is pinned at its bounds and the solver takes (almost) no "
+        f"iteration, so G stays near its resting value and follows the meals; {resting(dl)}; "
+        f"G {_range(dl)}; " + pinned(dl)
+    )
+    if k == 2:
+        dl_note += (
+            f". What it means for the thesis's scenario-2 figures: in dL the literal map rests "
+            f"the patient in range at u_bias - 1 = {ub - 1:g} mU/min, so Fig 2.9's in-range G "
+            "needs no control action at all — but the controller is then inert (a constant "
+            "insulin at its lower bound, no iteration), which is not Fig 2.6's insulin ('the "
+            "dynamics of it is significantly different', 'the higher frequency of the control "
+            "signal') nor G 'oscillating around the reference' through insulin (Fig 2.10); in L "
+            "(the other claim) it is hypoglycaemia. Neither reading of (2.9) reproduces the "
+            "scenario-2 figures; the box-bounded runs (insulin in [0, 2 u_bias]) are the ones "
+            "that control"
+        )
+    return [
+        claim(
+            f"literal-map-hypoglycaemia{suffix}",
+            f"scenario{k}-literal: with u = u_bias + tanh v (insulin within u_bias ± 1 = "
+            f"{ub - 1:g}-{ub + 1:g} mU/min) G falls below 70 mg/dL; measured: min G [mg/dL]",
+            "§2.2.1, (2.9); docs/decisions.md, t1dm-rhc: the literal map",
+            says,
+            lit["min_G"],
+            "<",
+            70.0,
+            kind="measured",
+            note=hypo_note,
+        ),
+        claim(
+            f"literal-map-dL-in-range{suffix}",
+            f"scenario{k}-literal-dL (V_I × {params['V_I_factor']:g}, the dL hypothesis): G "
+            "stays within 70-180 mg/dL; measured: time in range [%]",
+            f"§2.2.1, {fig}; docs/decisions.md, t1dm-rhc: the literal map",
+            "the BG level is inside the predefined range - no hypo- and hyper-glycemia occurred",
+            dl["time_in_range_pct"],
+            ">=",
+            100.0,
+            kind="check",
+            note=dl_note,
+        ),
+    ]
+
+
+def _premeal_dip_note(x: dict, params) -> str:
+    """scenario2-long's pre-meal deviation, explained: the periodic pre-meal dip of the optimum."""
+    return (
+        f"G at the starts of meals 3-8: {x['premeal_G_min']:.2f}-{x['premeal_G_max']:.2f} mg/dL, "
+        "the same at every meal (a periodic dip, repeating every "
+        f"{params['meal_period']:g} min); with the meals announced and "
+        f"{params['long_horizon']:g} min predicted, the controller raises insulin ahead of each "
+        f"meal (mean {x['premeal_u_mean']:.1f} mU/min over the hour before a meal start, against "
+        f"{x['u_mean']:.1f} mU/min over the run and {x['u_rest_at_G_N']:.1f} mU/min that holds "
+        f"G_N at rest), a pre-bolus that lowers G before the meal to cut its peak (max G "
+        f"{x['max_G']:.1f} mg/dL) under the steep tracking term (A_1 = {params['s2_A1']:g} mg/dL, "
+        f"alpha_1 = {params['s2_alpha1']:g}); the solver reports an optimum (converged, or "
+        f"stalled at round-off) in {100 * x['solver_optimal_fraction']:.0f} % of the horizons, "
+        "so the dip is what the cost (2.10) asks for over this prediction, not a solver "
+        "failure; the thesis's 90 ± 10 before meals is not a term of that cost"
+    )
 
 
 def _parse_meals(text: str) -> list[dict] | None:
@@ -654,9 +729,26 @@ def _premeal_dev(G, p, t_end, dt):
     return float(out) if np.ndim(out) == 0 else out
 
 
+def _premeal_profile(G, u, p, t_end, dt) -> dict:
+    """G at the starts of meals 3–8 inside the run (min, max) and the mean insulin over the hour
+    before each of those starts (NaN where no such meal lies inside the run)."""
+    starts = _meal_starts(p, t_end)[2:8]
+    idx = [round(s / dt) - 1 for s in starts if 0 <= round(s / dt) - 1 < len(G)]
+    hour = max(round(60.0 / dt), 1)
+    if not idx:
+        return dict.fromkeys(("premeal_G_min", "premeal_G_max", "premeal_u_mean"), float("nan"))
+    before = np.concatenate([u[max(i + 1 - hour, 0) : i + 1] for i in idx])
+    return {
+        "premeal_G_min": float(np.min(G[idx])),
+        "premeal_G_max": float(np.max(G[idx])),
+        "premeal_u_mean": float(np.mean(before)),
+    }
+
+
 def clinical_metrics(r: RHCResult, plant: T1DM, bounds, p) -> dict:
     """A run's metrics (summary.json): the clinical ones of its valid steps (NaN when there is
-    none or G <= 0), the pre-meal deviation, resting G at the insulin bounds and the solver's."""
+    none or G <= 0), the pre-meal deviation and profile, resting G at the insulin bounds, the
+    resting insulin that holds G_N and the solver's."""
     v = r.valid
     G = r.x[v, 4]
     t_end = r.t[-1]
@@ -674,8 +766,11 @@ def clinical_metrics(r: RHCResult, plant: T1DM, bounds, p) -> dict:
                 float("nan"),
             )
     ok = np.isin(r.reports["status"], (CONVERGED, STALLED))
+    out |= _premeal_profile(G, r.u[v, 0], p, t_end, p["dt"])
     out |= {
         "premeal_max_dev": _premeal_dev(G, p, t_end, p["dt"]) if G.size else float("nan"),
+        "u_mean": float(np.mean(r.u[v, 0])) if G.size else float("nan"),
+        "u_rest_at_G_N": float(plant.steady_state(jnp.asarray(p["G_N"]))[1]),
         "final_G": float(G[-1]) if G.size else float("nan"),
         "resting_G_at_lower": float(plant.resting_glucose(max(bounds[0], 0.0))),
         "resting_G_at_upper": float(plant.resting_glucose(bounds[1])),
