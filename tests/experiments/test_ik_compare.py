@@ -26,6 +26,7 @@ from banach.experiments.ik_compare import (
     EXPERIMENT,
     FPT_SOLVERS,
     LOOPS,
+    REACH_FRACTION,
     SOLVERS,
     SWEEP_SOLVERS,
     chain_mismatch,
@@ -151,12 +152,63 @@ def _check(out, summary, result, params, arms):
         rows = list(csv.DictReader(fh))
     assert len(rows) == len(arms) * len(SOLVERS) * len(LOOPS) + 1
     assert rows[-1]["arm"] == "sigma" and "not applicable" in rows[-1]["status"]
-    # the sweep: every (arm, solver, scale) is a run with its failure flag
+    # the sweep: every (arm, solver, scale) is a run with its failure flag, judged against the
+    # exact-Jacobian optimum (LM with the exact arm's Jacobian), itself a run
+    sweep = result.extra["sweep"]
     for a in arms:
-        for sv in SWEEP_SOLVERS:
-            for k in result.extra["sweep"]:
-                r = summary["runs"][f"sweep-{a}-{sv}-k{k:g}"]
-                assert r["metrics"]["failed"] in (0.0, 1.0)
+        for k in sweep:
+            opt = summary["runs"][f"sweep-{a}-lm-exact-k{k:g}"]["metrics"]
+            assert opt["pos_err_excess_median_second_half"] == 0.0 and opt["failed"] == 0.0
+            assert opt["exact_optimum_err_median_second_half"] == opt["pos_err_median_second_half"]
+            reached = (
+                opt["pos_err_median_second_half"]
+                <= REACH_FRACTION * (opt["model_err_median_second_half"])
+            )
+            assert opt["exact_reaches_path"] == float(reached)
+            for sv in SWEEP_SOLVERS:
+                r = summary["runs"][f"sweep-{a}-{sv}-k{k:g}"]["metrics"]
+                assert r["failed"] in (0.0, 1.0)
+                assert r["failure_limit"] == pytest.approx(
+                    params["fail_fraction"] * r["model_err_median_second_half"], rel=1e-12
+                )
+                assert r["failed"] == float(
+                    r["pos_err_excess_median_second_half"] > r["failure_limit"]
+                    or summary["runs"][f"sweep-{a}-{sv}-k{k:g}"]["status"] == "diverged"
+                )
+                for key in ("exact_reaches_path", "min_re_eig_JtJ_reached"):
+                    assert r[key] == opt[key], (a, sv, k, key)
+            # the sign diagnostic at the optimum's joints, recomputed with numpy
+            model, exact = result.extra["paths"][a]["model"], result.extra["paths"][a]["exact"](k)
+            q = result.extra["optimum_q"][a, k]
+            lam = [
+                np.linalg.eigvals(np.asarray(model.jacobian(qi)).T @ np.asarray(exact.jacobian(qi)))
+                for qi in q
+            ]
+            ref = min(np.min(v.real) / np.max(np.abs(v)) for v in lam)
+            assert opt["min_re_eig_JtJ_reached"] == pytest.approx(ref, rel=1e-6, abs=1e-12)
+        # at the thesis's mismatch the exact arm follows the whole path (the optimum is exact)
+        assert summary["runs"][f"sweep-{a}-lm-exact-k1"]["metrics"]["pos_err_max"] < 1e-6
+        # the adaptive claim's test point: the smallest scale where the exact arm reaches the
+        # path and plain FPT-Jᵀ fails
+        m = {name: r["metrics"] for name, r in summary["runs"].items()}
+        test = [
+            k
+            for k in sweep
+            if m[f"sweep-{a}-lm-exact-k{k:g}"]["exact_reaches_path"]
+            and m[f"sweep-{a}-fpt-jt-k{k:g}"]["failed"]
+        ]
+        c = claims[f"adaptive-at-failure-mismatch-{a}"]
+        if not test:
+            assert c["measured"] is None and "fails at no sweep scale" in c["note"]
+        else:
+            kt = test[0]
+            best = min(
+                m[f"sweep-{a}-{sv}-k{kt:g}"]["pos_err_excess_median_second_half"]
+                for sv in ("adaptive", "adaptive-R3")
+            )
+            limit = m[f"sweep-{a}-fpt-jt-k{kt:g}"]["failure_limit"]
+            assert c["measured"] == pytest.approx(best / limit, rel=1e-12)
+            assert f"test point k={kt:g}" in c["note"]
     for fig in summary["figures"]:
         assert (out / fig["file"]).stat().st_size > 0
 

@@ -38,9 +38,15 @@ thesis schedule), stopping early at ‖f(q) − x_N‖ ≤ ``tol``. FPT solvers:
 A = suggest_A(J̌(q_a), φ_atanh, ``A_fraction``).
 
 Mismatch sweep (the probe of issue 5): closed-loop FPT-Jᵀ and the adaptive solver (thesis values
-R_a = 100, λ_a = 5e-4, and R_a = 3, λ_a = 1, docs/decisions.md) for each scale in ``sweep``. A run
-*fails* when it diverges or its median position error over the second half of the path exceeds
-``fail_fraction`` × the median model error there (it did not remove the model error).
+R_a = 100, λ_a = 5e-4, and R_a = 3, λ_a = 1, docs/decisions.md) for each scale in ``sweep``,
+beside the *exact-Jacobian optimum*: closed-loop LM with the exact arm's own Jacobian, the best a
+solver can do on that arm (where it leaves an error, the exact arm cannot follow the path: a
+pose beyond its reach). A run *fails* when it diverges or its median, over the second half of the
+path, of the position error in excess of the exact-Jacobian optimum's exceeds ``fail_fraction`` ×
+the median model error there (it did not remove the model error it could have removed). The
+exact arm *reaches the path* when the optimum's median error there is at most REACH_FRACTION ×
+the model error; the adaptive solver is judged at a scale where it does, and the sign diagnostic
+min Re λ(J̌ᵀJ) is evaluated at the joints the closed loop must reach (the optimum's).
 """
 
 from __future__ import annotations
@@ -93,6 +99,10 @@ LENGTH_PATTERN = np.array([0.2, 0.2, 0.1])
 TOOL_PATTERN = np.array([2.6, 2.4, 2.3]) / 2.5 - 1.0
 #: a path "ends at a singular configuration" when σ_min(J̌(q_b)) < this × σ_min(J̌(q_a))
 SINGULAR_DEPTH = 1e-3
+#: the exact arm "reaches the path" at a mismatch when the exact-Jacobian optimum (closed-loop LM
+#: with the exact arm's own Jacobian) leaves a median position error over the second half of at
+#: most this × the median model error there
+REACH_FRACTION = 1e-3
 NOT_APPLICABLE = (
     "sigma (Jacobian-free, (3.12)): not applicable — it needs a square task "
     "(dim q = dim x); the 12-row pose tasks here are 12 x 8 and 12 x n"
@@ -548,10 +558,10 @@ class IkCompare(Experiment):
         sweep = (1.0, 5.0, 20.0) if quick else _sweep(p["sweep"])
         s = np.linspace(0.0, 1.0, points)
         arms = build_arms(p, quick)
-        runs, raw, paths = {}, {}, {}
+        runs, raw, paths, optimum_q = {}, {}, {}, {}
         compile_s = run_s = 0.0
         seen = set()
-        n_runs = len(arms) * (len(SOLVERS) * len(LOOPS) + len(sweep) * len(SWEEP_SOLVERS))
+        n_runs = len(arms) * (len(SOLVERS) * len(LOOPS) + len(sweep) * (len(SWEEP_SOLVERS) + 1))
         progress.start(n_runs, "ik-compare runs")
         for arm, a in arms.items():
             model = a["model"]
@@ -576,6 +586,8 @@ class IkCompare(Experiment):
             q_ref = reps["lm", "open"]["q"]
             model_err = _model_err(model, exact, q_ref)
             paths[arm] = {
+                "model": model,
+                "exact": a["exact"],
                 "x_nom": x_nom,
                 "q_ref": q_ref,
                 "model_err": model_err,
@@ -603,29 +615,49 @@ class IkCompare(Experiment):
             for k in sweep:
                 ex = a["exact"](k)
                 me = _model_err(model, ex, q_ref)
-                mre = _min_re_eig(model, ex, q_ref)
-                for solver_name in SWEEP_SOLVERS:
-                    solver = make_solver(solver_name, A, p, model.n_joints)
-                    t0 = time.perf_counter()
-                    rep = track(solver, model, ex, "closed", a["q_a"], x_nom, p)
-                    run_s += time.perf_counter() - t0
+                limit = p["fail_fraction"] * _median_second_half(me)
+                # the exact-Jacobian optimum: LM in closed loop with the exact arm's Jacobian
+                t0 = time.perf_counter()
+                opt = track(
+                    make_solver("lm", A, p, model.n_joints), ex, ex, "closed", a["q_a"], x_nom, p
+                )
+                run_s += time.perf_counter() - t0
+                floor = _median_second_half(opt["pos_err"])
+                reached = floor <= REACH_FRACTION * _median_second_half(me)
+                mre = _min_re_eig(model, ex, opt["q"])  # at the joints the loop must reach
+                optimum_q[arm, k] = opt["q"]
+                common = {
+                    "mismatch": k,
+                    "exact_reaches_path": float(reached),
+                    "exact_optimum_err_median_second_half": floor,
+                    "failure_limit": limit,
+                    "min_re_eig_JtJ_reached": mre,
+                }
+                for solver_name in (*SWEEP_SOLVERS, "lm-exact"):
+                    if solver_name == "lm-exact":
+                        rep = opt
+                    else:
+                        solver = make_solver(solver_name, A, p, model.n_joints)
+                        t0 = time.perf_counter()
+                        rep = track(solver, model, ex, "closed", a["q_a"], x_nom, p)
+                        run_s += time.perf_counter() - t0
                     rep["sigma_min"] = sigma_min(model, rep["q"])
                     rep["own_model_err"] = _model_err(model, ex, rep["q"])
                     m = run_metrics(rep, me)
-                    failed = bool(rep["diverged"][-1]) or (
-                        m["pos_err_median_second_half"]
-                        > p["fail_fraction"] * _median_second_half(me)
-                    )
+                    excess = _median_second_half(rep["pos_err"] - opt["pos_err"])
+                    failed = bool(rep["diverged"][-1]) or excess > limit
                     name = f"sweep-{arm}-{solver_name}-k{k:g}"
                     runs[name] = RunResult(
                         status="diverged" if rep["diverged"][-1] else "ok",
                         diverged_at=_diverged_at(rep, s),
-                        metrics=m | {"mismatch": k, "failed": float(failed), "min_re_eig_JtJ": mre},
+                        metrics=m
+                        | common
+                        | {"pos_err_excess_median_second_half": excess, "failed": float(failed)},
                     )
                     progress.advance(1)
         return ExperimentResult(
             runs=runs,
-            extra={"raw": raw, "s": s, "paths": paths, "sweep": sweep},
+            extra={"raw": raw, "s": s, "paths": paths, "sweep": sweep, "optimum_q": optimum_q},
             compile_s=compile_s,
             run_s=run_s,
         )
@@ -761,68 +793,7 @@ class IkCompare(Experiment):
         )
         # 5./6. the mismatch at which plain FPT-Jᵀ with J̌ fails; does the adaptive one help there?
         for arm in arms:
-            fail_k = [k for k in sweep if m[f"sweep-{arm}-fpt-jt-k{k:g}"]["failed"]]
-            k0 = fail_k[0] if fail_k else None
-            rows = "; ".join(
-                f"k={k:g}: "
-                + ", ".join(
-                    f"{sv} {m[f'sweep-{arm}-{sv}-k{k:g}']['pos_err_median_second_half']:.3g} m"
-                    + (" (fails)" if m[f"sweep-{arm}-{sv}-k{k:g}"]["failed"] else "")
-                    for sv in SWEEP_SOLVERS
-                )
-                + f", min Re λ(J̌ᵀJ)/λ_max {m[f'sweep-{arm}-fpt-jt-k{k:g}']['min_re_eig_JtJ']:.2g}"
-                for k in sweep
-            )
-            out.append(
-                claim(
-                    f"fpt-jt-failure-mismatch-{arm}",
-                    f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's "
-                    "mismatch; "
-                    "measured: the smallest sweep scale at which it fails (median error over the "
-                    "second half > fail_fraction x model error, or diverged)",
-                    "§4.2 (issue 5 probe)",
-                    "at the thesis's mismatch plain FPT-Jᵀ already converges",
-                    k0,
-                    ">",
-                    1.0,
-                    note=("no scale in the sweep fails" if k0 is None else "") + "; " + rows,
-                )
-            )
-            if k0 is None:
-                measured, note = None, f"plain FPT-Jᵀ fails at no sweep scale on {arm}"
-            else:
-                run = f"sweep-{arm}-fpt-jt-k{k0:g}"
-                pl = m[run]["pos_err_median_second_half"]
-                limit = params["fail_fraction"] * m[run]["model_err_median_second_half"]
-                ad = {
-                    sv: m[f"sweep-{arm}-{sv}-k{k0:g}"]["pos_err_median_second_half"]
-                    for sv in ("adaptive", "adaptive-R3")
-                }
-                best = min(ad, key=ad.get)
-                measured = ad[best] / limit
-                note = (
-                    f"at k={k0:g} (failure limit {limit:.3g} m): plain {pl:.3g} m, adaptive "
-                    f"(R_a={params['R_a']:g}, λ_a={params['lam_a']:g}) {ad['adaptive']:.3g} m, "
-                    f"adaptive (R_a=3, λ_a=1) {ad['adaptive-R3']:.3g} m; better adaptive / "
-                    f"plain = {ad[best] / pl:.3g} ({best})"
-                )
-            out.append(
-                claim(
-                    f"adaptive-at-failure-mismatch-{arm}",
-                    f"{arm}: at the smallest mismatch where plain FPT-Jᵀ fails, the better of the "
-                    "two "
-                    "adaptive settings does not fail; measured: its median error (second half) / "
-                    "the "
-                    "failure limit fail_fraction x model error",
-                    "§4.2, (4.3), (4.11)",
-                    "the adaptive solver with abstract rotations helps where the "
-                    "approximate Jacobian fails",
-                    measured,
-                    "<=",
-                    1.0,
-                    note=note,
-                )
-            )
+            out += _failure_claims(arm, m, sweep, params)
         return out
 
     # ------------------------------------------------------------------------------------
@@ -899,17 +870,50 @@ class IkCompare(Experiment):
         fig, ax = plotting.grid(
             1,
             len(paths),
-            "Mismatch sweep, closed loop: median position error over the second half of the path",
+            "Mismatch sweep, closed loop: median position error over the second half of the "
+            "path, in excess of the exact-Jacobian optimum",
             size=(12, 4.5),
         )
         for c, arm in enumerate(paths):
-            for sv, col in zip(SWEEP_SOLVERS, ("tab:blue", "tab:purple", "tab:pink")):
-                y = [m[f"sweep-{arm}-{sv}-k{k:g}"]["pos_err_median_second_half"] for k in sweep]
-                ax[0, c].loglog(sweep, np.maximum(y, 1e-16), "o-", color=col, label=sv)
-            me = [m[f"sweep-{arm}-fpt-jt-k{k:g}"]["model_err_median"] for k in sweep]
-            ax[0, c].loglog(sweep, me, "k:", label="model error (median)")
-            ax[0, c].set(xlabel="mismatch scale k (x Table 4.1) [1]", ylabel="error [m]", title=arm)
-            ax[0, c].legend(fontsize=7)
+            a = ax[0, c]
+
+            def col(key, sv="fpt-jt", arm=arm):
+                return np.array([m[f"sweep-{arm}-{sv}-k{k:g}"][key] for k in sweep], dtype=float)
+
+            limit = col("failure_limit")
+            shown = [limit]
+            for sv, colour in zip(SWEEP_SOLVERS, ("tab:blue", "tab:purple", "tab:pink")):
+                y = col("pos_err_excess_median_second_half", sv)
+                shown.append(y)
+                a.loglog(sweep, np.maximum(y, 1e-16), "o-", color=colour, label=sv)
+            a.loglog(sweep, limit, "k:", label="failure limit (fail_fraction x model error)")
+            # the optimum's own error spans round-off to decimetres: values below the axis are
+            # drawn on its bottom edge (the label says so)
+            finite = np.concatenate(shown)
+            finite = finite[np.isfinite(finite) & (finite > 0)]
+            low = 0.1 * finite.min() if finite.size else 1e-16
+            a.loglog(
+                sweep,
+                np.maximum(col("exact_optimum_err_median_second_half"), low),
+                "s--",
+                color="0.5",
+                ms=4,
+                label="exact-Jacobian optimum's own error (below the axis: on its edge)",
+            )
+            off = col("exact_reaches_path") == 0
+            if off.any():
+                a.plot(
+                    np.asarray(sweep)[off],
+                    limit[off],
+                    "x",
+                    color="tab:red",
+                    ms=10,
+                    mew=2,
+                    label="exact arm does not reach the path",
+                )
+            a.set_ylim(bottom=low / 1.5)
+            a.set(xlabel="mismatch scale k (x Table 4.1) [1]", ylabel="error [m]", title=arm)
+            a.legend(fontsize=6, loc="lower right")
         fpath = outdir / "mismatch_sweep.png"
         plotting.save(fig, fpath)
         figs.append(
@@ -917,11 +921,112 @@ class IkCompare(Experiment):
                 "file": fpath.name,
                 "thesis_figure": None,
                 "caption": "Closed-loop FPT-Jᵀ and the adaptive solver (thesis values and "
-                "R_a = 3, λ_a = 1) against the scale of Table 4.1's mismatch.",
+                "R_a = 3, λ_a = 1) against the scale of Table 4.1's mismatch: the median error "
+                "over the second half of the path in excess of the exact-Jacobian optimum's "
+                "(closed-loop LM with the exact arm's Jacobian), the failure limit, the "
+                "optimum's own error, and the scales where the exact arm cannot follow the path.",
             }
         )
         _write_table(outdir / "comparison.csv", result)
         return figs
+
+
+def _failure_claims(arm: str, m: dict, sweep, params) -> list[dict]:
+    """Claims 5 and 6 of ``arm``: the smallest sweep scale at which plain closed-loop FPT-Jᵀ
+    fails, and the adaptive solver at the smallest scale where the exact arm reaches the path and
+    plain FPT-Jᵀ fails (the test point)."""
+
+    def run(sv, k):
+        return m[f"sweep-{arm}-{sv}-k{k:g}"]
+
+    fails = {k: bool(run("fpt-jt", k)["failed"]) for k in sweep}
+    reached = {k: bool(run("fpt-jt", k)["exact_reaches_path"]) for k in sweep}
+    fail_k = [k for k in sweep if fails[k]]
+    k0 = fail_k[0] if fail_k else None
+    rows = "; ".join(
+        f"k={k:g}: exact-Jacobian optimum "
+        f"{run('fpt-jt', k)['exact_optimum_err_median_second_half']:.3g} m "
+        f"({'reaches' if reached[k] else 'does not reach'} the path), limit "
+        f"{run('fpt-jt', k)['failure_limit']:.3g} m, excess "
+        + ", ".join(
+            f"{sv} {run(sv, k)['pos_err_excess_median_second_half']:.3g} m"
+            + (" (fails)" if run(sv, k)["failed"] else "")
+            for sv in SWEEP_SOLVERS
+        )
+        + ", min Re λ(J̌ᵀJ)/λ_max at the reached joints "
+        + f"{run('fpt-jt', k)['min_re_eig_JtJ_reached']:.2g}"
+        for k in sweep
+    )
+    out = [
+        claim(
+            f"fpt-jt-failure-mismatch-{arm}",
+            f"{arm}: plain closed-loop FPT-Jᵀ with J̌ does not fail at the thesis's mismatch; "
+            "measured: the smallest sweep scale at which it fails (median error over the second "
+            "half in excess of the exact-Jacobian optimum's > fail_fraction x model error, or "
+            "diverged)",
+            "§4.2 (issue 5 probe)",
+            "at the thesis's mismatch plain FPT-Jᵀ already converges",
+            k0,
+            ">",
+            1.0,
+            note=("no scale in the sweep fails; " if k0 is None else "") + rows,
+        )
+    ]
+    # the test point: the exact arm reaches the path there, and plain FPT-Jᵀ fails
+    test = [k for k in sweep if reached[k] and fails[k]]
+    kt = test[0] if test else None
+    # where plain passes on a reachable path but an adaptive setting fails (reported beside it)
+    worse = [
+        f"k={k:g} ({', '.join(sv for sv in SWEEP_SOLVERS[1:] if run(sv, k)['failed'])})"
+        for k in sweep
+        if reached[k] and not fails[k] and any(run(sv, k)["failed"] for sv in SWEEP_SOLVERS[1:])
+    ]
+    unreached = [f"{k:g}" for k in sweep if not reached[k]]
+    context = (
+        f"the exact arm does not reach the path at k = {', '.join(unreached) or 'none'}; plain "
+        "passes where an adaptive setting fails (reachable paths only): "
+        + (", ".join(worse) or "nowhere")
+    )
+    if kt is None:
+        measured = None
+        note = (
+            f"plain FPT-Jᵀ fails at no sweep scale where the exact arm reaches the path on {arm} "
+            f"(it fails at k = {', '.join(f'{k:g}' for k in fail_k) or 'none'}); " + context
+        )
+    else:
+        limit = run("fpt-jt", kt)["failure_limit"]
+        pl = run("fpt-jt", kt)["pos_err_excess_median_second_half"]
+        ad = {
+            sv: run(sv, kt)["pos_err_excess_median_second_half"]
+            for sv in ("adaptive", "adaptive-R3")
+        }
+        best = min(ad, key=ad.get)
+        measured = ad[best] / limit
+        note = (
+            f"test point k={kt:g} (the exact arm reaches the path: optimum "
+            f"{run('fpt-jt', kt)['exact_optimum_err_median_second_half']:.3g} m; failure limit "
+            f"{limit:.3g} m); excess error over the optimum: plain {pl:.3g} m, adaptive "
+            f"(R_a={params['R_a']:g}, λ_a={params['lam_a']:g}) {ad['adaptive']:.3g} m, adaptive "
+            f"(R_a=3, λ_a=1) {ad['adaptive-R3']:.3g} m; better adaptive / plain = "
+            f"{ad[best] / pl:.3g} ({best}); " + context
+        )
+    out.append(
+        claim(
+            f"adaptive-at-failure-mismatch-{arm}",
+            f"{arm}: at the smallest mismatch where the exact arm reaches the path and plain "
+            "FPT-Jᵀ fails, the better of the two adaptive settings does not fail; measured: its "
+            "median error (second half) in excess of the exact-Jacobian optimum's / the failure "
+            "limit fail_fraction x model error",
+            "§4.2, (4.3), (4.11)",
+            "the adaptive solver with abstract rotations helps where the "
+            "approximate Jacobian fails",
+            measured,
+            "<=",
+            1.0,
+            note=note,
+        )
+    )
+    return out
 
 
 def _sweep(text: str) -> tuple[float, ...]:
