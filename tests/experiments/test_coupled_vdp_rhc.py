@@ -21,13 +21,19 @@ from click.testing import CliRunner
 import banach  # noqa: F401  (x64)
 from banach.control.horizon import HorizonContext
 from banach.experiments.base import NullProgress
-from banach.experiments.coupled_vdp_rhc import EXPERIMENT, RUNS, coupled_plant
+from banach.experiments.coupled_vdp_rhc import (
+    COUPLING_SCALES,
+    EXPERIMENT,
+    RUNS,
+    coupled_plant,
+)
 from banach.models.vanderpol import VDP_APPROX
 from banach.results import write_experiment
 
 CLAIMS = (
     "coupled-sigma-less-successful",
     "coupled-spectrum-richer",
+    "coupling-negligible-in-hessian",
     "coupled-sigma-x-opt-within-A_x",
 )
 
@@ -73,9 +79,8 @@ def _check(out, summary, result, params):
             ), (name, key)
     # the horizon of the coupled plant has twice the variables: 3 x N x 2 against 3 x N
     N = params["horizon"]
-    assert (
-        m["coupled-sigma"]["spectrum_dim"] == 6 * N and m["single-sigma"]["spectrum_dim"] == 3 * N
-    )
+    assert m["coupled-sigma"]["spectrum_dim"] == m["uncoupled-sigma"]["spectrum_dim"] == 6 * N
+    assert m["single-sigma"]["spectrum_dim"] == 3 * N
     c = {c["id"]: c for c in summary["claims"]}
     assert c["coupled-sigma-less-successful"]["measured"] == pytest.approx(
         m["coupled-sigma"]["grad_last_over_first"] / m["single-sigma"]["grad_last_over_first"],
@@ -89,8 +94,60 @@ def _check(out, summary, result, params):
     assert c["coupled-spectrum-richer"]["measured"] == pytest.approx(
         spread["coupled-sigma"] - spread["single-sigma"], rel=1e-9, abs=1e-12
     )
+    # the coupling sweep: its metrics recomputed from the probe's eigenvalues
+    sweep = result.extra["spectra"]["coupling-sweep"]
+    assert tuple(sweep) == COUPLING_SCALES
+    cs = m["coupled-sigma"]
+    zero = np.median(np.log10(np.abs(sweep[0.0][0]).max(1) / np.abs(sweep[0.0][0]).min(1)))
+    for scale, (w, share, cross) in sweep.items():
+        key = f"x{scale:g}"
+        spread = np.median(np.log10(np.abs(w).max(1) / np.abs(w).min(1)))
+        assert cs[f"coupling_{key}_spread_log10"] == pytest.approx(spread, rel=1e-12)
+        assert cs[f"coupling_{key}_spread_gain"] == pytest.approx(spread - zero, abs=1e-12)
+        assert cs[f"coupling_{key}_hessian_share"] == pytest.approx(np.median(share), rel=1e-12)
+    assert c["coupling-negligible-in-hessian"]["measured"] == pytest.approx(
+        abs(cs["coupling_x1_spread_gain"]), rel=1e-12
+    )
     for fig in summary["figures"]:
         assert (out / fig["file"]).stat().st_size > 10_000
+
+
+def test_coupling_probe_against_a_dense_hessian(quick):
+    """The coupling sweep's probe at one sampled horizon, against the horizon problem's dense
+    Hessian at the FPI's initial iterate built independently (controls kept, positions shot with
+    each model): eigenvalues by numpy; with the coupling off the two oscillators' variables do
+    not meet (the cross entries vanish); at small scales the coupling's share grows linearly
+    (it enters through kappa, the cubic term is of higher order)."""
+    out, _, result, params = quick
+    ds = xr.open_dataset(out / "coupled-sigma.nc")
+    rep = result.extra["raw"]["coupled-sigma"].reports
+    sweep = result.extra["spectra"]["coupling-sweep"]
+    row = ds.sizes["spectrum_horizon"] // 2
+    h = int(ds["spectrum_horizon"].values[row])
+    ctx = HorizonContext(
+        jnp.asarray(rep["t0"][h]), jnp.asarray(rep["x0"][h]), jnp.asarray(rep["y_nom"][h])
+    )
+    off = EXPERIMENT.problem(params, coupled_plant(params, "approx", 0.0))
+    N = params["horizon"]
+    # variables: N x 2 positions, N x 2 controls, N x 2 multipliers, each row (oscillator 1, 2)
+    osc = np.tile([0, 1], 3 * N)
+    for scale in (0.0, 100.0):
+        problem = EXPERIMENT.problem(params, coupled_plant(params, "approx", scale))
+        _, v, _ = problem.split(jnp.asarray(rep["z_start"][h]))
+        z = problem.join(problem.shoot(v, ctx), v, jnp.zeros((N, 2)))
+        H = np.asarray(eqx.filter_jit(type(problem).hessian)(problem, z, ctx))
+        H0 = np.asarray(eqx.filter_jit(type(off).hessian)(off, z, ctx))
+        w, share, _ = (a[row] for a in sweep[scale])
+        np.testing.assert_allclose(w, np.linalg.eigvalsh(H), rtol=1e-9, atol=1e-9 * np.abs(w).max())
+        assert share == pytest.approx(np.linalg.norm(H - H0) / np.linalg.norm(H0), rel=1e-9)
+        cross = H[osc[:, None] != osc[None, :]]
+        if scale == 0.0:
+            assert np.all(cross == 0.0) and share == 0.0
+        else:
+            assert np.abs(cross).max() > 0
+    s1, s10 = (np.median(sweep[sc][1]) for sc in (1.0, 10.0))
+    assert s10 / s1 == pytest.approx(10.0, rel=0.1)
+    ds.close()
 
 
 def test_quick_run_computes_every_claim(quick):
@@ -104,6 +161,7 @@ def test_stored_spectrum_is_the_hessians(quick):
     out, _, result, params = quick
     for name, model in (
         ("coupled-sigma", coupled_plant(params, "approx")),
+        ("uncoupled-sigma", coupled_plant(params, "approx", 0.0)),
         ("single-sigma", VDP_APPROX),
     ):
         ds = xr.open_dataset(out / f"{name}.nc")

@@ -136,3 +136,45 @@ def test_full_run_claims(tmp_path_factory):
     assert summary["quick"] is False
     assert len(result.extra["s"]) == 10001
     _check(out, summary, result, EXPERIMENT.resolve({}))
+
+
+def test_fill_envelope_draws_each_blocks_range():
+    """The envelope helper of the end-point (and the vdP derivative) figures shades, per block of
+    consecutive points, exactly its min to max, from the block's first point to the next block's
+    (independent: numpy per block, on what it hands to matplotlib)."""
+    from banach.experiments.common import _excerpt, fill_envelope
+    from banach.experiments.ik_2dof_jacobian_free import _blocks, _excerpt_window
+
+    class Axes:  # records the call instead of drawing
+        def fill_between(self, x, y1, y2, **kw):
+            self.args = (np.asarray(x), np.asarray(y1), np.asarray(y2), kw)
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 1.0, 1001)
+    v = np.sin(7 * t) + rng.normal(0, 0.3, t.size)  # a signal that chatters point to point
+    g = _blocks(t.size)
+    assert g[-1] == 200 and np.all(np.diff(g) >= 0)  # 200 blocks of 5 points, then the last one
+    ax = Axes()
+    fill_envelope(ax, t, v, g, "tab:red", "x")
+    x, lo, hi, kw = ax.args
+    assert kw["step"] == "post" and kw["label"] == "x"
+    blocks = np.unique(g)
+    assert x.size == lo.size == hi.size == blocks.size + 1
+    for i, b in enumerate(blocks):
+        idx = np.flatnonzero(g == b)
+        assert x[i] == t[idx[0]]
+        assert lo[i] == v[idx].min() and hi[i] == v[idx].max()
+    assert (
+        x[-1] == t[-1] and lo[-1] == lo[-2] and hi[-1] == hi[-2]
+    )  # the last block reaches the end
+    ax = Axes()
+    fill_envelope(ax, [], [], [], "k", None)  # nothing to draw
+    assert not hasattr(ax, "args")
+    # the excerpt: 40 consecutive points around the largest joint step, kept inside the run
+    js = np.zeros(500)
+    js[3] = 1.0
+    assert _excerpt_window(js) == slice(0, 40)
+    js[:] = 0.0
+    js[250] = 1.0
+    assert _excerpt_window(js) == slice(230, 270)
+    assert _excerpt(np.repeat(np.arange(10), 4), 3) == slice(20, 32)  # 3 horizons mid-run

@@ -718,21 +718,15 @@ def fig_derivatives(name: str, ds: xr.Dataset, path, title: str, thesis_fig: str
         ("xd2_real", "realised", "--"),
     )
     a = ax[0, 0]
-    starts = np.flatnonzero(np.r_[True, np.diff(h) != 0]) if len(t) else np.zeros(0, dtype=int)
     for key, label, _ in keys:
-        v = ds[key].values
-        if len(t):
-            lo, hi = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
-            a.fill_between(
-                t[starts],
-                lo,
-                hi,
-                step="post",
-                color=plotting.COLORS[label],
-                alpha=0.3,
-                lw=0,
-                label=f"{label} (min-max per horizon)",
-            )
+        fill_envelope(
+            a,
+            t,
+            ds[key].values,
+            h,
+            color=plotting.COLORS[label],
+            label=f"{label} (min-max per horizon)",
+        )
     a.set(xlabel="t [s]", ylabel="d2x/dt2 [m/s^2]", title="second time-derivatives: envelope")
     a.legend(fontsize=8)
     a = ax[1, 0]
@@ -755,12 +749,37 @@ def fig_derivatives(name: str, ds: xr.Dataset, path, title: str, thesis_fig: str
     }
 
 
-def _excerpt(horizon_index, n: int = 3):
-    """The samples of ``n`` consecutive horizons in the middle of the run."""
+def fill_envelope(ax, t, v, groups, color, label, alpha: float = 0.3) -> None:
+    """Shade the range (min to max) of ``v`` within each run of equal consecutive ``groups``
+    values (a horizon, a block of points) over ``t``: a signal that changes faster than the axes
+    can show — one that repeats every horizon, or chatters from point to point — would otherwise
+    fill them as a solid block. Nothing is drawn for empty ``t``."""
+    t, v, g = np.asarray(t), np.asarray(v), np.asarray(groups)
+    if not len(t):
+        return
+    starts = np.flatnonzero(np.r_[True, np.diff(g) != 0])
+    lo, hi = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
+    # each group's range is drawn from its first sample to the next group's (the last to the end)
+    edges = np.r_[t[starts], t[-1]]
+    ax.fill_between(
+        edges,
+        np.r_[lo, lo[-1]],
+        np.r_[hi, hi[-1]],
+        step="post",
+        color=color,
+        alpha=alpha,
+        lw=0,
+        label=label,
+    )
+
+
+def _excerpt(horizon_index, n: int = 3, centre: int | None = None):
+    """The samples of ``n`` consecutive horizons (groups of ``horizon_index``) from the one at
+    sample ``centre`` (default: the middle of the run) on."""
     h = np.asarray(horizon_index)
     if len(h) == 0:
         return slice(None)
-    first = h[len(h) // 2]
+    first = h[len(h) // 2 if centre is None else centre]
     idx = np.flatnonzero((h >= first) & (h < first + n))
     return slice(int(idx[0]), int(idx[-1]) + 1)
 

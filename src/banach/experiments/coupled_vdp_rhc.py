@@ -16,13 +16,17 @@ B_u·|u/A_u|^α_u (A_u = 100 N, α_u = 8, B_u = 100), u_ini = 50 N, φ(ξ) = ξ/
 the 2nd horizon on.
 
 Runs: ``coupled-sigma`` (FPI-σ (3.12), the Jacobian-free form §3.6 extended to the coupled
-oscillators) and ``single-sigma`` (the single van der Pol oscillator of §3.7 with the same
-settings: vdp-sigma-rhc's ``sigma-ax6``) as the comparison. The nominal comes from the generator
-parameter set under constant forces (F1_gen, F2_gen) = (300, 150) N from rest (the single
-oscillator: F1_gen, as §3.4). After each run every horizon is solved by the reference NLP solver
-from the FPI's start, and the full spectrum of ∇∇Φ (hence of JᵀJ = (∇∇Φ)²) is taken at the
-initial iterates of a sample of horizons: its spread, its signs and the share of directions the
-σ and the Jᵀ steps cannot contract in their budget — the thesis's explanation, measured.
+oscillators), ``uncoupled-sigma`` (the control: the same two oscillators and forces with the
+coupling off, κ = γ = 0 in all three plants) and ``single-sigma`` (the single van der Pol oscillator
+of §3.7 with the same settings: vdp-sigma-rhc's ``sigma-ax6``) as the comparison. The nominal comes
+from the generator parameter set under constant forces (F1_gen, F2_gen) = (300, 150) N from rest
+(the single oscillator: F1_gen, as §3.4). After each run every horizon is solved by the reference
+NLP solver from the FPI's start, and the full spectrum of ∇∇Φ (hence of JᵀJ = (∇∇Φ)²) is taken at
+the initial iterates of a sample of horizons: its spread, its signs and the share of directions the
+σ and the Jᵀ steps cannot contract in their budget — the thesis's explanation, measured. At Δt =
+1e-3 the coupling enters ∇∇Φ only through Δt²·f of the constraints, so the coupled Hessian is nearly
+two single-oscillator blocks; a coupling sweep (the approximate model's κ, γ × 0 … 10⁴ at
+coupled-sigma's sampled horizons) shows from which strength it changes the spectrum.
 """
 
 from __future__ import annotations
@@ -47,13 +51,19 @@ from .base import BadInput, Experiment, ExperimentResult, Param, claim
 from .common import SIGMA_RHC_PARAMS as SIGMA_PARAMS
 from .common import PHIS, _med, evaluate_run, f64, fig_reference, fig_tracking, ratio
 
-RUNS = ("coupled-sigma", "single-sigma")
+RUNS = ("coupled-sigma", "uncoupled-sigma", "single-sigma")
+#: factors on the approximate model's coupling (κ, γ) of the Hessian probe at coupled-sigma's
+#: sampled horizons (0: coupling off; docs/output.md, "coupled-vdp-rhc")
+COUPLING_SCALES = (0.0, 1.0, 10.0, 100.0, 1e3, 1e4)
+#: the coupling "matters" in the spectrum from this widening of its spread on (decades)
+SPREAD_MATTERS = 0.1
 #: Table 3.1's oscillator parameters (exact, approximate, generator)
 OSCILLATORS = {"exact": VDP_EXACT, "approx": VDP_APPROX, "gen": VDP_GENERATOR}
 
 
-def coupled_plant(p: dict, which: str) -> CoupledVanDerPol:
-    """Two Table 3.1 oscillators of parameter set ``which`` with the coupling of the parameters."""
+def coupled_plant(p: dict, which: str, scale: float = 1.0) -> CoupledVanDerPol:
+    """Two Table 3.1 oscillators of parameter set ``which`` with the coupling of the parameters,
+    κ and γ × ``scale`` (0: two independent oscillators)."""
     o = OSCILLATORS[which]
     return CoupledVanDerPol(
         m=o.m,
@@ -62,8 +72,8 @@ def coupled_plant(p: dict, which: str) -> CoupledVanDerPol:
         d=o.d,
         c=o.c,
         e=o.e,
-        kappa=p[f"kappa_{which}"],
-        gamma=p[f"gamma_{which}"],
+        kappa=jnp.asarray(p[f"kappa_{which}"] * scale, dtype=jnp.float64),
+        gamma=jnp.asarray(p[f"gamma_{which}"] * scale, dtype=jnp.float64),
     )
 
 
@@ -102,6 +112,59 @@ def _hessian_eigenvalues(problem, t0, x0, y_nom, z):
 #: the eigenvalues over many horizons, in chunks that keep jaxlib's batched eigh inline
 #: (banach.batch)
 _eigenvalues = batched(_hessian_eigenvalues, in_axes=(None, 0, 0, 0, 0))
+
+
+def _coupling_probe(problem, uncoupled, solver, labels, t0, x0, y_nom, z_start):
+    """At the initial iterate that ``solver`` builds for ``problem`` from ``z_start`` (positions
+    shot with the problem's model): the eigenvalues of ∇∇Φ, the coupling's share of it
+    ‖∇∇Φ − ∇∇Φ_uncoupled‖_F/‖∇∇Φ_uncoupled‖_F (the same point, the model's coupling off) and the
+    share of its cross-oscillator entries ‖H_cross‖_F/‖H‖_F (``labels``: each variable's
+    oscillator)."""
+    ctx = HorizonContext(t0, x0, y_nom)
+    z = solver.start(problem, ctx, z_start)
+    H = problem.hessian(z, ctx)
+    H0 = uncoupled.hessian(z, ctx)
+    cross = labels[:, None] != labels[None, :]
+    return (
+        jnp.linalg.eigvalsh(H),
+        jnp.linalg.norm(H - H0) / jnp.linalg.norm(H0),
+        jnp.linalg.norm(jnp.where(cross, H, 0.0)) / jnp.linalg.norm(H),
+    )
+
+
+#: over the sampled horizons, in chunks that keep the batched eigh inline (banach.batch)
+_coupling_probes = batched(_coupling_probe, in_axes=(None, None, None, None, 0, 0, 0, 0))
+
+
+def coupling_sweep(p: dict, solver, rep: dict, idx: np.ndarray, scales=COUPLING_SCALES) -> dict:
+    """The Hessian probe at the horizons ``idx`` of a coupled run's reports ``rep``, for the
+    approximate model's coupling × each of ``scales``: {scale: (eigenvalues (H, dim), coupling
+    share (H,), cross share (H,))} (:func:`_coupling_probe`)."""
+    args = tuple(jnp.asarray(np.asarray(rep[k])[idx]) for k in ("t0", "x0", "y_nom", "z_start"))
+    base = CoupledVdpRhc().problem(p, coupled_plant(p, "approx", 0.0))
+    N, n = base.horizon, 2
+    dof = jnp.tile(jnp.arange(n, dtype=jnp.float64), (N, 1))
+    labels = base.join(dof, jnp.tile(jnp.arange(n, dtype=jnp.float64), (base.n_controls, 1)), dof)
+    out = {}
+    for scale in scales:
+        problem = CoupledVdpRhc().problem(p, coupled_plant(p, "approx", scale))
+        w, share, cross = _coupling_probes(problem, base, solver, labels, *args)
+        out[scale] = (np.asarray(w), np.asarray(share), np.asarray(cross))
+    return out
+
+
+def _spread(w: np.ndarray) -> float:
+    aw = np.abs(w)
+    return _med(np.log10(aw.max(axis=1) / np.maximum(aw.min(axis=1), 1e-300)))
+
+
+def _fmt(x) -> str:
+    """A ratio for a note: 4 significant digits, or 'n/a' where it could not be computed."""
+    return "n/a" if x is None else f"{x:.4g}"
+
+
+def _scale_key(scale: float) -> str:
+    return f"x{scale:g}".replace("+", "")
 
 
 def sample_spectrum(
@@ -218,16 +281,18 @@ class CoupledVdpRhc(Experiment):
             )
 
     # ------------------------------------------------------------------------------------
-    def plants(self, p, coupled: bool):
-        """(exact, approximate, generator, generator forces)."""
-        if coupled:
-            return (
-                coupled_plant(p, "exact"),
-                coupled_plant(p, "approx"),
-                coupled_plant(p, "gen"),
-                (p["F1_gen"], p["F2_gen"]),
-            )
-        return VDP_EXACT, VDP_APPROX, VDP_GENERATOR, (p["F1_gen"],)
+    def plants(self, p, run: str):
+        """(exact, approximate, generator, generator forces) of ``run``: the coupled oscillators,
+        the same two with the coupling off (κ = γ = 0 in all three) or the single one."""
+        if run == "single-sigma":
+            return VDP_EXACT, VDP_APPROX, VDP_GENERATOR, (p["F1_gen"],)
+        scale = 0.0 if run == "uncoupled-sigma" else 1.0
+        return (
+            coupled_plant(p, "exact", scale),
+            coupled_plant(p, "approx", scale),
+            coupled_plant(p, "gen", scale),
+            (p["F1_gen"], p["F2_gen"]),
+        )
 
     def problem(self, p, model):
         tracking = Tamed(f64(p["A_x"]), f64(p["alpha_x"]), f64(p["M"]), f64(p["W"]))
@@ -254,7 +319,7 @@ class CoupledVdpRhc(Experiment):
         compile_s = run_s = 0.0
         progress.start(len(RUNS), "coupled-vdp-rhc runs")
         for name in RUNS:
-            exact, approx, gen, forces = self.plants(p, name.startswith("coupled"))
+            exact, approx, gen, forces = self.plants(p, name)
             n = exact.n_dof
             u_gen = jnp.tile(jnp.asarray(forces, dtype=jnp.float64), (n_h * N + N + 4, 1))
             nominal = np.asarray(simulate_open_loop(gen, jnp.zeros(2 * n), u_gen, p["dt"]))
@@ -286,6 +351,25 @@ class CoupledVdpRhc(Experiment):
             res.metrics |= spectrum_metrics(w, p["A_opt"], phi.slope, p["n_iter"]) | {
                 "dof": float(n)
             }
+            if name == "coupled-sigma":
+                sweep = coupling_sweep(p, solver, r.reports, idx) if idx.size else {}
+                zero = _spread(sweep[0.0][0]) if sweep else float("nan")
+                for scale in COUPLING_SCALES:
+                    key = _scale_key(scale)
+                    if scale not in sweep:  # no valid horizon to sample (diverged at once)
+                        res.metrics |= {
+                            f"coupling_{key}_{m}": float("nan")
+                            for m in ("spread_log10", "spread_gain", "hessian_share", "cross_share")
+                        }
+                        continue
+                    ws, share, cross = sweep[scale]
+                    res.metrics |= {
+                        f"coupling_{key}_spread_log10": _spread(ws),
+                        f"coupling_{key}_spread_gain": _spread(ws) - zero,
+                        f"coupling_{key}_hessian_share": _med(share),
+                        f"coupling_{key}_cross_share": _med(cross),
+                    }
+                spectra["coupling-sweep"] = sweep
             res.data = res.data.assign(
                 spectrum_horizon=(
                     "spectrum_horizon",
@@ -321,7 +405,7 @@ class CoupledVdpRhc(Experiment):
     def claims(self, result, params):
         m = {k: r.metrics for k, r in result.runs.items()}
         st = {k: r.status for k, r in result.runs.items()}
-        cs, ss = m["coupled-sigma"], m["single-sigma"]
+        cs, us, ss = m["coupled-sigma"], m["uncoupled-sigma"], m["single-sigma"]
         out = []
 
         def red(x):
@@ -344,13 +428,31 @@ class CoupledVdpRhc(Experiment):
                 ratio(cs["grad_last_over_first"], ss["grad_last_over_first"]),
                 ">",
                 1.0,
-                note=f"median ||grad Phi|| first -> last: coupled {red(cs)}, single {red(ss)}; "
-                "sigma changes: coupled "
-                f"{cs['sigma_changes_total']:g}, single {ss['sigma_changes_total']:g}. Run status: "
+                note=f"median ||grad Phi|| first -> last: coupled {red(cs)}, single {red(ss)}, "
+                f"coupling off (uncoupled-sigma, the control) {red(us)}; coupled over coupling "
+                f"off: {_fmt(ratio(cs['grad_last_over_first'], us['grad_last_over_first']))}; "
+                f"sigma changes: coupled {cs['sigma_changes_total']:g}, single "
+                f"{ss['sigma_changes_total']:g}. Run status: "
                 + ", ".join(f"{n} {st[n]}" for n in RUNS),
             )
         )
         sp = "spectrum_spread_log10"
+        gains = {sc: cs[f"coupling_{_scale_key(sc)}_spread_gain"] for sc in COUPLING_SCALES[1:]}
+        matters = [sc for sc, g in gains.items() if np.isfinite(g) and g >= SPREAD_MATTERS]
+        sweep_note = (
+            "coupling sweep at coupled-sigma's sampled horizons (the approximate model's kappa, "
+            "gamma x scale, positions shot with it): "
+            + ", ".join(
+                f"x{sc:g}: spread 10^{cs[f'coupling_{_scale_key(sc)}_spread_log10']:.4g} "
+                f"(+{gains[sc]:.3g} decades over coupling off), coupling's share of the Hessian "
+                f"{cs[f'coupling_{_scale_key(sc)}_hessian_share']:.2g}"
+                for sc in COUPLING_SCALES[1:]
+            )
+            + f"; coupling off (x0): spread 10^{cs['coupling_x0_spread_log10']:.4g}; the coupling "
+            f"widens the spread by >= {SPREAD_MATTERS:g} decade from x"
+            + (f"{matters[0]:g}" if matters else " (no swept scale)")
+            + " on"
+        )
         out.append(
             claim(
                 "coupled-spectrum-richer",
@@ -364,8 +466,12 @@ class CoupledVdpRhc(Experiment):
                 cs[sp] - ss[sp] if np.isfinite(cs[sp]) and np.isfinite(ss[sp]) else None,
                 ">",
                 0.0,
-                note="; ".join(
-                    f"{n}: dim {m[n]['spectrum_dim']:.0f}, spread 10^{m[n][sp]:.3g}, |eig| "
+                note=f"coupled minus coupling off (uncoupled-sigma's own run): "
+                f"{cs[sp] - us[sp]:.3g} decades; "
+                + sweep_note
+                + "; "
+                + "; ".join(
+                    f"{n}: dim {m[n]['spectrum_dim']:.0f}, spread 10^{m[n][sp]:.4g}, |eig| "
                     f"{m[n]['spectrum_eig_abs_min']:.3g}"
                     f"..{m[n]['spectrum_eig_abs_max']:.3g}, negative "
                     f"{m[n]['spectrum_negative_fraction']:.3g}, expanding under "
@@ -376,6 +482,30 @@ class CoupledVdpRhc(Experiment):
                     f"J^T-unstable {m[n]['spectrum_jt_unstable_fraction']:.3g}"
                     for n in RUNS
                 ),
+            )
+        )
+        g1 = gains[1.0]
+        out.append(
+            claim(
+                "coupling-negligible-in-hessian",
+                "at the model's coupling (x1) and dt the coupling hardly enters the Hessian of "
+                "Phi: it widens the spread of the spectrum by less than "
+                f"{SPREAD_MATTERS:g} decade over the coupling-off Hessian at the same initial "
+                "iterates (the coupled Hessian is two single-oscillator blocks); measured: "
+                "|spread(x1) - spread(x0)| [decades]",
+                "§3.6",
+                "the very rich spectrum of the matrix ... for satisfactorily long horizon very "
+                "big matrices are obtained",
+                abs(g1) if np.isfinite(g1) else None,
+                "<",
+                SPREAD_MATTERS,
+                kind="check",
+                note=f"the coupling's share ||H - H_off||_F/||H_off||_F at x1 "
+                f"{cs['coupling_x1_hessian_share']:.2g}, cross-oscillator entries "
+                f"{cs['coupling_x1_cross_share']:.2g} of ||H||_F: the model's response enters "
+                "the position-form constraints as dt^2 f, so the coupling weighs about "
+                f"kappa dt^2/m = {params['kappa_approx'] * params['dt'] ** 2 / VDP_APPROX.m:.2g} "
+                "against the unit second difference; " + sweep_note,
             )
         )
         out.append(
@@ -429,22 +559,83 @@ class CoupledVdpRhc(Experiment):
             )
         )
         figs.append(self._fig_spectrum(result, params, outdir / "spectrum.png"))
+        figs.append(self._fig_coupling(result, outdir / "coupling_sweep.png"))
         figs.append(
             fig_reference(
                 result,
-                ("coupled-sigma", "single-sigma"),
+                RUNS,
                 outdir / "reference_comparison.png",
                 "FPI points against the reference optimum (beyond the thesis)",
             )
         )
         return figs
 
+    def _fig_coupling(self, result, path):
+        m = {k: r.metrics for k, r in result.runs.items()}
+        cs = m["coupled-sigma"]
+        scales = np.array(COUPLING_SCALES[1:])
+
+        def col(what):
+            return np.array([cs[f"coupling_{_scale_key(sc)}_{what}"] for sc in scales])
+
+        fig, ax = plotting.grid(
+            1,
+            2,
+            "Where the coupling enters the Hessian of Phi: the approximate model's coupling "
+            "x scale, at coupled-sigma's sampled horizons",
+            size=(12.0, 4.5),
+        )
+        a = ax[0, 0]
+        a.semilogx(scales, col("spread_log10"), "o-", color="tab:red", label="coupled, x scale")
+        for name, colour, label in (
+            ("uncoupled-sigma", "tab:orange", "coupling off (its own run)"),
+            ("single-sigma", "tab:blue", "single oscillator (its own run)"),
+        ):
+            a.axhline(m[name]["spectrum_spread_log10"], color=colour, ls="--", lw=1, label=label)
+        a.axhline(cs["coupling_x0_spread_log10"], color="k", ls=":", lw=1, label="x0 (same points)")
+        a.set(
+            xlabel="coupling scale (x kappa, gamma of the model) [1]",
+            ylabel="median log10 max|eig|/min|eig|",
+            title="spread of the spectrum",
+        )
+        a.legend(fontsize=7)
+        a = ax[0, 1]
+        a.loglog(
+            scales, col("hessian_share"), "o-", color="tab:red", label="||H - H_off|| / ||H_off||"
+        )
+        a.loglog(
+            scales,
+            col("cross_share"),
+            "s--",
+            color="tab:purple",
+            label="cross-oscillator ||H_12|| / ||H||",
+        )
+        a.set(
+            xlabel="coupling scale (x kappa, gamma of the model) [1]",
+            ylabel="Frobenius-norm share [1]",
+            title="the coupling's share of the Hessian (medians)",
+        )
+        a.legend(fontsize=7)
+        plotting.save(fig, path)
+        return {
+            "file": path.name,
+            "thesis_figure": None,
+            "caption": "The coupling strength swept at the coupled run's sampled horizons (the "
+            "FPI's initial iterates, positions shot with each model): the spread of the "
+            "Hessian's spectrum against the coupling-off and single-oscillator runs, and the "
+            "coupling's share of the Hessian.",
+        }
+
     def _fig_spectrum(self, result, params, path):
         sp, ds = result.extra["spectra"], result.extra["datasets"]
         fig, ax = plotting.grid(
             2, 2, "Spectrum of the Hessian of Phi: coupled vs single van der Pol (thesis §3.6)"
         )
-        colors = {"coupled-sigma": "tab:red", "single-sigma": "tab:blue"}
+        colors = {
+            "coupled-sigma": "tab:red",
+            "uncoupled-sigma": "tab:orange",
+            "single-sigma": "tab:blue",
+        }
         A, slope, n_it = params["A_opt"], PHIS[params["phi"]].slope, params["n_iter"]
         a = ax[0, 0]
         for name in (
@@ -529,9 +720,8 @@ class CoupledVdpRhc(Experiment):
             "file": path.name,
             "thesis_figure": None,
             "caption": "Eigenvalues of the Hessian of Phi at the FPI's initial iterates, coupled "
-            "(60 variables) vs "
-            "single (30) van der Pol: sorted at a middle horizon, histograms by sign over the "
-            "sampled "
+            "(60 variables), the same two oscillators with the coupling off (60) and the single "
+            "van der Pol (30): sorted at a middle horizon, histograms by sign over the sampled "
             "horizons, the spread per horizon, and the median fall of ||grad Phi|| in the inner "
             "iterations.",
         }

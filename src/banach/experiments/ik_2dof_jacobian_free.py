@@ -41,7 +41,7 @@ from ..kinematics.ik import (
 )
 from ..solve import report_fields
 from .base import Experiment, ExperimentResult, Param, RunResult, claim
-from .common import ratio
+from .common import _excerpt, fill_envelope, ratio
 
 RUNS = ("L1.0-raw", "L1.0-smooth", "L1.5-smooth", "L0.5-smooth", "L0.5-smooth-200", "L1.0-jacobian")
 
@@ -302,15 +302,16 @@ class Ik2DofJacobianFree(Experiment):
                     lw=1,
                     label="nominal" if c == 0 else None,
                 )
-                ax[0, 1].plot(
+                fill_envelope(
+                    ax[0, 1],
                     s,
                     r["x"][:, c],
-                    "--",
-                    color=plotting.COLORS["realised"],
-                    lw=1,
-                    label="realised" if c == 0 else None,
+                    _blocks(len(s)),
+                    plotting.COLORS["realised"],
+                    "realised (min-max per block)" if c == 0 else None,
+                    0.5,
                 )
-            ax[0, 1].set(xlabel="s [1]", ylabel="x1, x2 [m]", title="end point")
+            ax[0, 1].set(xlabel="s [1]", ylabel="x1, x2 [m]", title="end point (envelope)")
             ax[0, 1].legend(fontsize=7)
             ax[1, 0].semilogy(
                 s,
@@ -345,8 +346,9 @@ class Ik2DofJacobianFree(Experiment):
                 {
                     "file": path.name,
                     "thesis_figure": fig_no[name],
-                    "caption": f"Run {name}: joints, end point, error against the distance to "
-                    "the nearest critical point, σ changes and joint step per point.",
+                    "caption": f"Run {name}: joints, end point (the realised range within "
+                    f"each block of {_block_length(len(s))} points), error against the distance "
+                    "to the nearest critical point, σ changes and joint step per point.",
                 }
             )
         return figs
@@ -390,37 +392,43 @@ def _comparison_figures(raw, s, q_nom, params, outdir):
     )
     path = outdir / "cartesian_L1.0.png"
     fig, ax = plotting.grid(
-        1,
+        2,
         3,
         "End point x1, x2, L1 = L2 = 1 m: nominal and realised (thesis Fig 4.12)",
-        size=(14, 4.5),
+        size=(14, 8.0),
     )
+    blocks = _blocks(len(s))
+    sl = _excerpt_window(raw["L1.0-raw"]["joint_step"])
     for c, (name, label) in enumerate(trio):
-        for k in range(2):
-            ax[0, c].plot(
-                s,
-                raw[name]["x_nom"][:, k],
-                color=plotting.COLORS["nominal"],
-                lw=1,
-                label="nominal" if k == 0 else None,
+        for k, colour in enumerate((plotting.COLORS["realised"], plotting.COLORS["optimised"])):
+            x = raw[name]["x"][:, k]
+            ax[0, c].plot(s, raw[name]["x_nom"][:, k], color=plotting.COLORS["nominal"], lw=1)
+            fill_envelope(
+                ax[0, c], s, x, blocks, colour, f"x{k + 1} realised (min-max per block)", 0.5
             )
-            ax[0, c].plot(
-                s,
-                raw[name]["x"][:, k],
-                "--",
-                color=plotting.COLORS["realised"],
-                lw=1,
-                label="realised" if k == 0 else None,
+            ax[1, c].plot(s[sl], raw[name]["x_nom"][sl, k], color=plotting.COLORS["nominal"], lw=1)
+            ax[1, c].plot(
+                s[sl], x[sl], ".--", color=colour, ms=4, lw=0.8, label=f"x{k + 1} realised"
             )
-        ax[0, c].set(xlabel="s [1]", ylabel="x [m]", title=label)
+        ax[0, c].set(xlabel="s [1]", ylabel="x [m]", title=f"{label}: envelope")
+        ax[1, c].set(
+            xlabel="s [1]",
+            ylabel="x [m]",
+            title=f"{label}: {sl.stop - sl.start} points, one by one",
+        )
+    ax[0, 0].plot([], [], color=plotting.COLORS["nominal"], lw=1, label="nominal")
     ax[0, 0].legend(fontsize=7)
+    ax[1, 0].legend(fontsize=7)
     plotting.save(fig, path)
     figs.append(
         {
             "file": path.name,
             "thesis_figure": "4.12",
             "caption": "Nominal and realised end-point coordinates of the three L1 = L2 = 1 m "
-            "runs.",
+            f"runs — top: the realised range within each block of {_block_length(len(s))} "
+            "points over the run (the unsmoothed σ solution jumps from point to point: drawn "
+            "point by point it fills the axes); bottom: the points around the unsmoothed run's "
+            "largest per-point joint step, one by one.",
         }
     )
     path = outdir / "errors_L1.0.png"
@@ -477,6 +485,28 @@ def _comparison_figures(raw, s, q_nom, params, outdir):
         }
     )
     return figs
+
+
+#: envelopes over the run show about this many blocks of consecutive points
+ENVELOPE_BLOCKS = 200
+#: points in the figures' excerpt
+EXCERPT_POINTS = 40
+
+
+def _block_length(n: int) -> int:
+    return max(1, n // ENVELOPE_BLOCKS)
+
+
+def _blocks(n: int) -> np.ndarray:
+    """Block index of each of n points: blocks of :func:`_block_length` consecutive points."""
+    return np.arange(n) // _block_length(n)
+
+
+def _excerpt_window(joint_step) -> slice:
+    """EXCERPT_POINTS consecutive points centred on the largest per-point joint step."""
+    js = np.asarray(joint_step)
+    start = min(max(int(np.argmax(js)) - EXCERPT_POINTS // 2, 0), max(len(js) - EXCERPT_POINTS, 0))
+    return _excerpt(np.arange(len(js)), EXCERPT_POINTS, start)
 
 
 def _metrics(rep, crit, p) -> dict:
