@@ -79,7 +79,8 @@ def _check(out, summary, result, params):
             ), (name, key)
     # the horizon of the coupled plant has twice the variables: 3 x N x 2 against 3 x N
     N = params["horizon"]
-    assert m["coupled-sigma"]["spectrum_dim"] == m["uncoupled-sigma"]["spectrum_dim"] == 6 * N
+    for name in ("coupled-sigma", "uncoupled-sigma", "strong-coupled-sigma"):
+        assert m[name]["spectrum_dim"] == 6 * N, name
     assert m["single-sigma"]["spectrum_dim"] == 3 * N
     c = {c["id"]: c for c in summary["claims"]}
     assert c["coupled-sigma-less-successful"]["measured"] == pytest.approx(
@@ -162,6 +163,7 @@ def test_stored_spectrum_is_the_hessians(quick):
     for name, model in (
         ("coupled-sigma", coupled_plant(params, "approx")),
         ("uncoupled-sigma", coupled_plant(params, "approx", 0.0)),
+        ("strong-coupled-sigma", coupled_plant(params, "approx", params["strong_coupling"])),
         ("single-sigma", VDP_APPROX),
     ):
         ds = xr.open_dataset(out / f"{name}.nc")
@@ -232,6 +234,7 @@ def test_netcdf_contract(quick):
         ("A_opt=inf", "A_opt=inf"),
         ("kappa_exact=nan", "kappa_exact=nan"),
         ("spectrum_horizons=0", "spectrum_horizons=0"),
+        ("strong_coupling=-1", "strong_coupling=-1"),
     ],
 )
 def test_bad_input_exit_2(setting, words, tmp_path):

@@ -51,7 +51,7 @@ from .base import BadInput, Experiment, ExperimentResult, Param, claim
 from .common import SIGMA_RHC_PARAMS as SIGMA_PARAMS
 from .common import PHIS, _med, evaluate_run, f64, fig_reference, fig_tracking, ratio
 
-RUNS = ("coupled-sigma", "uncoupled-sigma", "single-sigma")
+RUNS = ("coupled-sigma", "uncoupled-sigma", "single-sigma", "strong-coupled-sigma")
 #: factors on the approximate model's coupling (κ, γ) of the Hessian probe at coupled-sigma's
 #: sampled horizons (0: coupling off; docs/output.md, "coupled-vdp-rhc")
 COUPLING_SCALES = (0.0, 1.0, 10.0, 100.0, 1e3, 1e4)
@@ -158,6 +158,19 @@ def _spread(w: np.ndarray) -> float:
     return _med(np.log10(aw.max(axis=1) / np.maximum(aw.min(axis=1), 1e-300)))
 
 
+def _status(run, params) -> str:
+    """'completed every horizon', or where a diverged run stopped (horizon, time, what)."""
+    d = run.diverged_at
+    if run.status != "diverged" or not d:
+        return "completed every horizon"
+    h = d.get("horizon")
+    when = f" (t = {h * params['horizon'] * params['dt']:.3g} s)" if h is not None else ""
+    return (
+        f"diverged at horizon {h}{when}, inner iteration {d.get('iteration')} (solver status: "
+        f"{d.get('solver_status', 'n/a')})"
+    )
+
+
 def _fmt(x) -> str:
     """A ratio for a note: 4 significant digits, or 'n/a' where it could not be computed."""
     return "n/a" if x is None else f"{x:.4g}"
@@ -258,6 +271,14 @@ class CoupledVdpRhc(Experiment):
         Param("F2_gen", 150.0, "N", "constant force on oscillator 2 of the generator (our choice)"),
         *(SIGMA_PARAMS[k] for k in ("adaptive_from", "integrator", "reference_max_iter")),
         Param(
+            "strong_coupling",
+            100.0,
+            "1",
+            "run strong-coupled-sigma: factor on every coupling stiffness (where it enters the "
+            "Hessian)",
+            low=0,
+        ),
+        Param(
             "spectrum_horizons",
             40,
             "",
@@ -283,10 +304,11 @@ class CoupledVdpRhc(Experiment):
     # ------------------------------------------------------------------------------------
     def plants(self, p, run: str):
         """(exact, approximate, generator, generator forces) of ``run``: the coupled oscillators,
-        the same two with the coupling off (κ = γ = 0 in all three) or the single one."""
+        the same two with the coupling off (κ = γ = 0 in all three) or × ``strong_coupling`` (in
+        all three), or the single one."""
         if run == "single-sigma":
             return VDP_EXACT, VDP_APPROX, VDP_GENERATOR, (p["F1_gen"],)
-        scale = 0.0 if run == "uncoupled-sigma" else 1.0
+        scale = {"uncoupled-sigma": 0.0, "strong-coupled-sigma": p["strong_coupling"]}.get(run, 1.0)
         return (
             coupled_plant(p, "exact", scale),
             coupled_plant(p, "approx", scale),
@@ -406,6 +428,7 @@ class CoupledVdpRhc(Experiment):
         m = {k: r.metrics for k, r in result.runs.items()}
         st = {k: r.status for k, r in result.runs.items()}
         cs, us, ss = m["coupled-sigma"], m["uncoupled-sigma"], m["single-sigma"]
+        xs = m["strong-coupled-sigma"]
         out = []
 
         def red(x):
@@ -432,7 +455,11 @@ class CoupledVdpRhc(Experiment):
                 f"coupling off (uncoupled-sigma, the control) {red(us)}; coupled over coupling "
                 f"off: {_fmt(ratio(cs['grad_last_over_first'], us['grad_last_over_first']))}; "
                 f"sigma changes: coupled {cs['sigma_changes_total']:g}, single "
-                f"{ss['sigma_changes_total']:g}. Run status: "
+                f"{ss['sigma_changes_total']:g}. With every coupling "
+                f"x{params['strong_coupling']:g} (strong-coupled-sigma, where the coupling enters "
+                f"the Hessian): {red(xs)}, max |x_N - x_opt| {xs['nominal_opt_max']:.3g} m, "
+                + _status(result.runs["strong-coupled-sigma"], params)
+                + ". Run status: "
                 + ", ".join(f"{n} {st[n]}" for n in RUNS),
             )
         )
@@ -629,12 +656,16 @@ class CoupledVdpRhc(Experiment):
     def _fig_spectrum(self, result, params, path):
         sp, ds = result.extra["spectra"], result.extra["datasets"]
         fig, ax = plotting.grid(
-            2, 2, "Spectrum of the Hessian of Phi: coupled vs single van der Pol (thesis §3.6)"
+            2,
+            2,
+            "Spectrum of the Hessian of Phi: coupled van der Pol (coupling x1, off, "
+            f"x{params['strong_coupling']:g}) vs single (thesis §3.6)",
         )
         colors = {
             "coupled-sigma": "tab:red",
             "uncoupled-sigma": "tab:orange",
             "single-sigma": "tab:blue",
+            "strong-coupled-sigma": "tab:purple",
         }
         A, slope, n_it = params["A_opt"], PHIS[params["phi"]].slope, params["n_iter"]
         a = ax[0, 0]
