@@ -31,6 +31,8 @@ coupled-sigma's sampled horizons) shows from which strength it changes the spect
 
 from __future__ import annotations
 
+import time
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -374,7 +376,9 @@ class CoupledVdpRhc(Experiment):
                 "dof": float(n)
             }
             if name == "coupled-sigma":
+                t_sweep = time.perf_counter()
                 sweep = coupling_sweep(p, solver, r.reports, idx) if idx.size else {}
+                run_s += time.perf_counter() - t_sweep  # its compilation included
                 zero = _spread(sweep[0.0][0]) if sweep else float("nan")
                 for scale in COUPLING_SCALES:
                     key = _scale_key(scale)

@@ -962,17 +962,20 @@ def _glucose_axes(ax, p):
 
 
 def _fig_overview(raw, p, path):
-    fig, ax = plotting.grid(1, 1, "Blood glucose of every run", size=(11.0, 5.0))
+    fig, ax = plotting.grid(
+        1, 1, "Blood glucose of every run", size=(13.0, 5.0), margins={"right": 2.6}
+    )
     _glucose_axes(ax[0, 0], p)
-    for name, (r, _, _) in raw.items():
-        ax[0, 0].plot(r.t[r.valid], r.x[r.valid, 4], lw=1, label=name)
-    ax[0, 0].legend(fontsize=7, ncol=2)
+    for name, (r, _, _) in raw.items():  # the literal-map runs dashed (colours repeat after 10)
+        ls = "--" if "literal" in name else "-"
+        ax[0, 0].plot(r.t[r.valid], r.x[r.valid, 4], ls, lw=1, label=name)
+    ax[0, 0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     plotting.save(fig, path)
     return {
         "file": path.name,
         "thesis_figure": None,
         "caption": "Blood glucose of all runs (thesis horizon, long prediction, unannounced "
-        "meals, literal map, V_I in dL).",
+        "meals; dashed: the literal map, with V_I in L and in dL, both scenarios).",
     }
 
 
