@@ -843,30 +843,38 @@ def _horizon_index(ds: xr.Dataset) -> np.ndarray:
     return ds["horizon_index"].values if "horizon_index" in ds else np.zeros(n, dtype=int)
 
 
-def plot_envelope(ax, t, horizon_index, series) -> None:
-    """Each signal's range within each horizon (min to max, a band) over the whole run.
-
-    A signal that repeats every horizon, drawn sample by sample over thousands of horizons,
-    fills the axes as a solid block; its envelope shows how its range evolves. ``series``:
-    ``(values, label, line style, colour)`` per signal, ``values`` aligned with ``t``.
-    """
-    t, h = np.asarray(t), np.asarray(horizon_index)
+def fill_envelope(ax, t, v, groups, color, label, alpha: float = 0.3) -> None:
+    """Shade the range (min to max) of ``v`` within each run of equal consecutive ``groups``
+    values (a horizon, a block of points) over ``t``: a signal that changes faster than the axes
+    can show — one that repeats every horizon, or chatters from point to point — would otherwise
+    fill them as a solid block. Nothing is drawn for empty ``t``."""
+    t, v, g = np.asarray(t), np.asarray(v), np.asarray(groups)
     if not len(t):
         return
-    starts = np.flatnonzero(np.r_[True, np.diff(h) != 0])
+    starts = np.flatnonzero(np.r_[True, np.diff(g) != 0])
+    lo, hi = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
+    # each group's range is drawn from its first sample to the next group's (the last to the end)
+    edges = np.r_[t[starts], t[-1]]
+    ax.fill_between(
+        edges,
+        np.r_[lo, lo[-1]],
+        np.r_[hi, hi[-1]],
+        step="post",
+        color=color,
+        alpha=alpha,
+        lw=0,
+        label=label,
+    )
+
+
+def plot_envelope(ax, t, horizon_index, series) -> None:
+    """Each signal's range within each horizon (:func:`fill_envelope`, a band) over the whole
+    run, with a legend. ``series``: ``(values, label, line style, colour)`` per signal, ``values``
+    aligned with ``t``."""
+    if not len(np.asarray(t)):
+        return
     for values, label, _, colour in series:
-        v = np.asarray(values)
-        lo, hi = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
-        ax.fill_between(
-            t[starts],
-            lo,
-            hi,
-            step="post",
-            color=colour,
-            alpha=0.3,
-            lw=0,
-            label=f"{label} (min-max per horizon)",
-        )
+        fill_envelope(ax, t, values, horizon_index, colour, f"{label} (min-max per horizon)")
     ax.legend(fontsize=8)
 
 
@@ -887,12 +895,14 @@ def plot_excerpt(ax, t, horizon_index, series, n: int = 3, at: str = "middle") -
     return len(np.unique(h[sl])) if len(h) else 0
 
 
-def _excerpt(horizon_index, n: int = 3, at: str = "middle"):
-    """The samples of ``n`` consecutive horizons from the middle (or the start) of the run."""
+def _excerpt(horizon_index, n: int = 3, at="middle"):
+    """The samples of ``n`` consecutive horizons (groups of ``horizon_index``) from the one in
+    the middle of the run (``at="middle"``), the first one (``"start"``) or the one at sample
+    index ``at`` (an int)."""
     h = np.asarray(horizon_index)
     if len(h) == 0:
         return slice(None)
-    first = h[len(h) // 2] if at == "middle" else h[0]
+    first = h[len(h) // 2] if at == "middle" else h[0] if at == "start" else h[at]
     idx = np.flatnonzero((h >= first) & (h < first + n))
     return slice(int(idx[0]), int(idx[-1]) + 1)
 
