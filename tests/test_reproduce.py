@@ -749,7 +749,11 @@ def test_every_experiment_has_a_dt_check():
         )
 
 
-DT_CHECK_PENDING: dict[str, str] = {}
+DT_CHECK_PENDING: dict[str, str] = {
+    # not pending but not applicable: its step is the Dexcom CGM's fixed 3-min sample and the
+    # plant is simglucose's ODE under its own error-controlled solver (halve_dt says so)
+    "t1dm-simglucose": "not applicable: the CGM's 3-min sample, simglucose's own ODE solver",
+}
 
 
 # ------------------------------------------------------------------------------ every run diverged

@@ -170,3 +170,36 @@ def test_a_day_bb_and_banach_on_two_patients():
         assert c.fallbacks == []
         assert m["time_below_54_pct"] == 0.0
         assert np.median(c.record["seconds"][1:]) < 0.05
+
+
+def test_virtual_patient_is_withNames_patient_bit_for_bit():
+    """The patient whose parameters sit in a namespace (fast attribute access) follows the same
+    trajectory as simglucose's own ``T1DPatient.withName`` to the last bit, meal and bolus
+    included; the name is checked."""
+    from datetime import timedelta
+
+    from simglucose.actuator.pump import InsulinPump
+    from simglucose.controller.basal_bolus_ctrller import BBController
+    from simglucose.patient.t1dpatient import T1DPatient
+    from simglucose.sensor.cgm import CGMSensor
+    from simglucose.simulation.env import T1DSimEnv
+    from simglucose.simulation.sim_engine import SimObj
+
+    name = "adolescent#007"
+    out = []
+    for patient in (T1DPatient.withName(name), bs.virtual_patient(name)):
+        env = T1DSimEnv(
+            patient,
+            CGMSensor.withName("Dexcom", seed=1),
+            InsulinPump.withName("Insulet"),
+            bs.standard_day([(0.5, 40)]),
+        )
+        sim = SimObj(env, BBController(), timedelta(hours=2), animate=False, path=None)
+        sim.simulate()
+        out.append(sim.results())
+        assert patient.name == name
+    for col in ("BG", "CGM", "CHO", "insulin"):
+        assert np.array_equal(out[0][col].values, out[1][col].values, equal_nan=True), col
+    assert out[0].CHO.sum() * 3.0 == pytest.approx(40.0) and out[0].BG.max() > 150
+    with pytest.raises(ValueError, match=r"patient='adult#0'"):
+        bs.virtual_patient("adult#0")

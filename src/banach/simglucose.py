@@ -20,7 +20,9 @@ module connects the two:
   CGM threshold, and the safety net: a failure or a non-finite input of the banach step never
   reaches the pump — the basal rate does, and the step is recorded in ``fallbacks``;
 - :func:`run_patient` — one patient, one scenario, one controller (BB or banach), as a
-  simglucose ``SimObj`` loop, returning the traces.
+  simglucose ``SimObj`` loop, returning the traces;
+- :func:`virtual_patient` — simglucose's ``T1DPatient`` with its parameters in a plain namespace
+  (the same model and numbers, the same trajectory to the last bit, several times faster).
 
 simglucose is imported only when needed; without it these functions raise ``ImportError`` naming
 the extra (``pip install -c constraints.txt ".[t1dm]"``).
@@ -33,6 +35,7 @@ import math
 import time
 from typing import NamedTuple
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -58,6 +61,7 @@ __all__ = [
     "run_patient",
     "simglucose_rhc",
     "standard_day",
+    "virtual_patient",
 ]
 
 EXTRA = (
@@ -105,6 +109,26 @@ def _tables():
     with (root / "vpatient_params.csv").open() as f:
         params = pd.read_csv(f)
     return quest, params
+
+
+def virtual_patient(patient: str):
+    """simglucose's ``T1DPatient`` for ``patient`` (``ValueError`` naming an unknown name), its
+    UVa/Padova model and parameters unchanged, the parameters held in a plain namespace instead of
+    the pandas ``Series`` of ``T1DPatient.withName``: the model function reads some 40 parameters
+    by attribute at each of its ≈ 20 evaluations per simulated minute, and a ``Series`` attribute
+    costs microseconds (most of a simulated day went there). The same numbers, the same
+    arithmetic: the traces are identical to ``withName``'s (tested bit for bit)."""
+    import types
+
+    name = _name("virtual_patient", patient)
+    _simglucose()
+    from simglucose.patient.t1dpatient import T1DPatient
+
+    _, params = _tables()
+    row = params[params.Name == name].iloc[0]
+    fast = types.SimpleNamespace(**row.to_dict())
+    fast.iloc = row.iloc  # T1DPatient.reset reads the initial state as params.iloc[2:15]
+    return T1DPatient(fast)
 
 
 def _name(where: str, name) -> str:
@@ -263,7 +287,8 @@ def _classes():
         below ``suspend_below``. If the banach step raises or returns a non-finite insulin, the
         pump gets the basal rate, the controller's state is kept (its estimate advanced under the
         basal) and ``fallbacks`` records (step, time, reason). ``record`` holds per step: t (min),
-        CGM, meal (g/min), u_ctrl and u_pump (U/min), the step's seconds.
+        CGM, meal (g/min), u_ctrl and u_pump (U/min), the step's seconds, the horizon solver's
+        iterations and status (a :class:`banach.solve.Result` code; −1 where no step ran).
         """
 
         def __init__(self, patient, controller=None, *, suspend_below=SUSPEND_BELOW, target=TARGET):
@@ -293,7 +318,7 @@ def _classes():
             self.state = None
             self.k = 0
             self.fallbacks: list[tuple] = []
-            self.record = {k: [] for k in ("t", "CGM", "meal", "u_ctrl", "u_pump", "seconds")}
+            self.record = {k: [] for k in _RECORD}
 
         def policy(self, observation, reward, done, **info):
             sample = float(info.get("sample_time", self.dt))
@@ -310,14 +335,14 @@ def _classes():
                 )
             cgm = float(observation.CGM)
             t = self.k * self.dt
+            tic = time.perf_counter()  # the first step's time includes the compilations
             if self.state is None:
                 x0 = jnp.zeros(7).at[4].set(cgm if math.isfinite(cgm) else self.target)
                 x0 = x0.at[6].set(self.controller.problem.model.I_B)
-                self.state = self.controller.init(x0)
+                self.state = _init(self.controller, x0)
             forecast = np.zeros((self.N, 1))
             forecast[0, 0] = meal
-            tic = time.perf_counter()
-            u_dev, reason, new = math.nan, None, None
+            u_dev, reason, new, iterations, status = math.nan, None, None, -1, -1
             if not math.isfinite(cgm):
                 reason = f"non-finite CGM={cgm!r}: the step was not run"
             else:
@@ -326,6 +351,8 @@ def _classes():
                         self.state, t, np.array([cgm]), self.reference, forecast, commit=False
                     )
                     u_dev = float(np.asarray(u).reshape(-1)[0])
+                    iterations = int(step_info.report.iterations)
+                    status = int(step_info.report.status)
                     if not math.isfinite(u_dev):
                         reason = f"non-finite insulin {u_dev!r} from the controller"
                 except Exception as exc:  # noqa: BLE001 - nothing of the controller reaches the pump
@@ -350,6 +377,8 @@ def _classes():
                 ("u_ctrl", (self.basal_mU + u_dev) / 1000.0),
                 ("u_pump", rate / 1000.0),
                 ("seconds", seconds),
+                ("iterations", iterations),
+                ("solver_status", status),
             ):
                 self.record[key].append(value)
             self.k += 1
@@ -360,6 +389,15 @@ def _classes():
 
 
 _CLASSES: dict = {}
+#: what :class:`BanachController` records per step
+_RECORD = ("t", "CGM", "meal", "u_ctrl", "u_pump", "seconds", "iterations", "solver_status")
+
+
+@eqx.filter_jit
+def _init(controller: RecedingHorizon, x0):
+    """``controller.init(x0)`` compiled: run eagerly it traces the horizon solver (its report's
+    shape) anew for every patient; compiled, once per process (the patient's numbers are data)."""
+    return controller.init(x0)
 
 
 def __getattr__(name):
@@ -402,14 +440,13 @@ def run_patient(patient: str, controller="bb", *, hours=24.0, meals=STANDARD_MEA
 
     from simglucose.actuator.pump import InsulinPump
     from simglucose.controller.basal_bolus_ctrller import BBController
-    from simglucose.patient.t1dpatient import T1DPatient
     from simglucose.sensor.cgm import CGMSensor
     from simglucose.simulation.env import T1DSimEnv
     from simglucose.simulation.sim_engine import SimObj
 
     scenario = standard_day(meals)
     env = T1DSimEnv(
-        T1DPatient.withName(name),
+        virtual_patient(name),
         CGMSensor.withName("Dexcom", seed=seed),
         InsulinPump.withName("Insulet"),
         scenario,
