@@ -2813,4 +2813,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                                  'high_inclusive': True,
                                  'choices': None,
                                  'exclude': ()}),
-                     'source_sha256': 'ba76c53a21cfdf97971cd918f8783d894f28fe94e7cf2437c3bef42e458fd63e'}}
+                     'source_sha256': '14435299c2142934e7e3f91b59c6003de1051bb0bd106ed8fc2b4eea37bf0c2c'}}

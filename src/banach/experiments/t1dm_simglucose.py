@@ -27,7 +27,9 @@ all its patients (docs/decisions.md, "simglucose: The controller (`simglucose_rh
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import time
 
 import numpy as np
@@ -160,14 +162,10 @@ class _TimedPolicy:
         return action
 
 
-def _worker_init(cache_dir, min_compile_s, drop_flags=()) -> None:
-    """A worker starts as its parent (float64, the parent's persistent compilation cache),
-    compiled for run speed: ``drop_flags`` (``--quick``'s compile-speed flags, which the worker
-    inherits in ``XLA_FLAGS``) are removed before its JAX backend exists — a patient's day is
-    480 calls of the same step, so compiling it faster does not pay (docs/pending). The
+def _worker_init(cache_dir, min_compile_s) -> None:
+    """A worker starts as its parent: float64, the parent's persistent compilation cache. The
     least-squares inverse of the adaptive tracker (one insulin input, seven states) is the
     design, not news: its warning is silenced (it would be one line on stderr per worker)."""
-    import os
     import warnings
 
     import jax
@@ -175,14 +173,27 @@ def _worker_init(cache_dir, min_compile_s, drop_flags=()) -> None:
     import banach  # noqa: F401  (float64)
     from banach.models.base import LeastSquaresInverseWarning
 
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    kept = [f for f in flags if f not in drop_flags]
-    if kept != flags:
-        os.environ["XLA_FLAGS"] = " ".join(kept)
     warnings.filterwarnings("ignore", category=LeastSquaresInverseWarning)
     if cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
+
+
+@contextlib.contextmanager
+def _run_speed_flags(drop):
+    """``XLA_FLAGS`` without ``drop`` (``--quick``'s compile-speed flags) while the workers are
+    started: they inherit the environment at their start, and XLA reads the flags when JAX is
+    first imported there. A patient's day is 480 calls of the same step, so compiling it for
+    speed does not pay (docs/pending). This process's own JAX has read its flags already."""
+    old = os.environ.get("XLA_FLAGS")
+    kept = [f for f in (old or "").split() if f not in drop]
+    try:
+        if old is not None:
+            os.environ["XLA_FLAGS"] = " ".join(kept)
+        yield
+    finally:
+        if old is not None:
+            os.environ["XLA_FLAGS"] = old
 
 
 def simulate(task) -> dict:
@@ -438,7 +449,6 @@ class T1dmSimglucose(Experiment):
         init = (
             jax.config.jax_compilation_cache_dir,
             jax.config.jax_persistent_cache_min_compile_time_secs,
-            QUICK_XLA_FLAGS,
         )
         sims = {}
         tic = time.perf_counter()
@@ -446,7 +456,9 @@ class T1dmSimglucose(Experiment):
         # leave this process's JAX, warnings and environment as they were
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(workers, _worker_init, init) as pool:
+        with _run_speed_flags(QUICK_XLA_FLAGS):
+            pool = mp.get_context("spawn").Pool(workers, _worker_init, init)
+        with pool:
             for sim in pool.imap_unordered(simulate, tasks, chunksize=1):
                 sims[run_name(sim["controller"], sim["patient"])] = sim
                 progress.advance(1)
@@ -637,6 +649,15 @@ def _band(ax) -> None:
     ax.axhline(clinical.LEVEL2_LOW, color="tab:red", lw=0.8, ls=":", label="54 mg/dL")
 
 
+def _same_y(ax) -> None:
+    """One glucose scale along each row (a cohort): the controllers compare at a glance."""
+    for row in ax:
+        lo = min(a.get_ylim()[0] for a in row)
+        hi = max(a.get_ylim()[1] for a in row)
+        for a in row:
+            a.set_ylim(lo, hi)
+
+
 def _hours(ds) -> np.ndarray:
     return ds["t"].values / 60.0
 
@@ -678,6 +699,7 @@ def _fig_traces(runs, patients, cohorts, params, path) -> dict:
                 )
             if i == 0 and j == 0:
                 a.legend(fontsize=7, loc="upper left")
+    _same_y(ax)
     plotting.save(fig, path)
     return {
         "file": path.name,
@@ -729,6 +751,7 @@ def _fig_agp(runs, patients, cohorts, params, path) -> dict:
             )
             if ok and i == 0:
                 a.legend(fontsize=7, loc="upper left")
+    _same_y(ax)
     plotting.save(fig, path)
     return {
         "file": path.name,
