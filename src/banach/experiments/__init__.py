@@ -66,6 +66,7 @@ BUILTIN: tuple[str, ...] = (
     "ik_compare",
     "ik_2dof_jacobian_free",
     "rfpt_map",
+    "t1dm_simglucose",
 )
 """Module names under ``banach.experiments``, each defining ``EXPERIMENT``."""
 
