@@ -2966,7 +2966,14 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                                    '(`personalised_model`)',
                                    'simglucose: The controller (`simglucose_rhc`)',
                                    'simglucose: The adapter (`BanachController`)',
-                                   'simglucose: Measured on the standard day'),
+                                   'simglucose: Measured on the standard day',
+                                   'simglucose: The experiment `t1dm-simglucose`',
+                                   'simglucose: Worker processes and nested parallelism',
+                                   "simglucose: The patient's parameters in a namespace "
+                                   '(`virtual_patient`)',
+                                   "simglucose: The adolescents' hypoglycaemia — a harder "
+                                   'predicted-glucose bound and a predictive suspend change '
+                                   'nothing'),
                      'typical_seconds': 250,
                      'params': ({'name': 'adults',
                                  'default': 10,
@@ -3031,4 +3038,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                                  'high_inclusive': True,
                                  'choices': None,
                                  'exclude': ()}),
-                     'source_sha256': '3a7dad8d1ce7ba5b3e1056e30b8cc862da1e9c072dfc873f21c2e668a67ed4b2'}}
+                     'source_sha256': 'c5081a08f1a0873925ebbc7a1f3fe60410533003a45cc5f7644be7c37097a3f1'}}

@@ -358,7 +358,7 @@ class T1dmSimglucose(Experiment):
         "three adults and three adolescents instead of ten each (the first three of each); "
         "the same day and every other parameter unchanged"
     )
-    typical_seconds = 250  # full mode, 60 runs on two worker processes (measured 253 s, loaded)
+    typical_seconds = 250  # full mode, 60 runs on two worker processes (docs/performance-log.md)
     key_metrics = ()
     dt_param = None  # the step is the CGM's sample (3 min): see halve_dt
     decisions = (
@@ -368,6 +368,11 @@ class T1dmSimglucose(Experiment):
         "simglucose: The controller (`simglucose_rhc`)",
         "simglucose: The adapter (`BanachController`)",
         "simglucose: Measured on the standard day",
+        "simglucose: The experiment `t1dm-simglucose`",
+        "simglucose: Worker processes and nested parallelism",
+        "simglucose: The patient's parameters in a namespace (`virtual_patient`)",
+        "simglucose: The adolescents' hypoglycaemia — a harder predicted-glucose bound and a "
+        "predictive suspend change nothing",
     )
     params = (
         Param("adults", 10, "patients", "adults adult#001 … (quick: at most 3)", low=0, high=10),
