@@ -17,7 +17,7 @@ import sys
 import pytest
 
 from banach.cli import QUICK_XLA_FLAGS
-from golden.golden import GOLDEN, TIMING_METRICS, differences, extract
+from golden.golden import GOLDEN, SLOW_EXPERIMENTS, TIMING_METRICS, differences, extract
 
 #: a full reproduction takes 1.5–2.5 min in the suite here; the limit only stops a hang
 TIMEOUT_S = 1500
@@ -32,10 +32,9 @@ def _full_mode_env() -> dict:
     return env
 
 
-def test_full_mode_matches_the_golden_file(tmp_path):
-    out = tmp_path / "results"
+def _reproduce_and_compare(out, args, names) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "banach", "reproduce", "--out", str(out), "--no-progress"],
+        [sys.executable, "-m", "banach", *args, "--out", str(out), "--no-progress"],
         env=_full_mode_env(),
         capture_output=True,
         text=True,
@@ -45,8 +44,25 @@ def test_full_mode_matches_the_golden_file(tmp_path):
     for summary in out.glob("*/summary.json"):
         flags = json.loads(summary.read_text())["provenance"]["xla_flags"] or ""
         assert not any(f in flags for f in QUICK_XLA_FLAGS), (summary, flags)
-    diffs = differences(extract(out), json.loads(GOLDEN.read_text()))
+    golden = {k: v for k, v in json.loads(GOLDEN.read_text()).items() if k in names}
+    diffs = differences(extract(out), golden)
     assert not diffs, f"{len(diffs)} difference(s) from {GOLDEN.name}:\n" + "\n".join(diffs[:60])
+
+
+def test_full_mode_matches_the_golden_file(tmp_path):
+    """Every experiment but :data:`SLOW_EXPERIMENTS`, as ``banach reproduce`` runs them."""
+    from banach.experiments import BUILTIN, get
+
+    names = [get(m.replace("_", "-")).name for m in BUILTIN]
+    names = [n for n in names if n not in SLOW_EXPERIMENTS]
+    args = ["reproduce", "--only", ",".join(names)]
+    _reproduce_and_compare(tmp_path / "results", args, names)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SLOW_EXPERIMENTS)
+def test_slow_experiment_full_mode_matches_the_golden_file(tmp_path, name):
+    _reproduce_and_compare(tmp_path / "results" / name, ["run", name], [name])
 
 
 # ---- the comparison itself -------------------------------------------------------------------

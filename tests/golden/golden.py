@@ -23,7 +23,15 @@ from pathlib import Path
 GOLDEN = Path(__file__).with_name("full_mode.json")
 
 #: metrics that are wall-clock times of the run, not results
-TIMING_METRICS = frozenset({"compile_s", "run_s", "reference_s"})
+TIMING_METRICS = frozenset(
+    {"compile_s", "run_s", "reference_s", "wall_s", "cpu_s", "step_ms_median", "step_ms_max"}
+)
+
+#: experiments whose full mode is held by ``make test-full`` only (the slow golden test), not
+#: by ``make test``: t1dm-simglucose's 60 patient-days of pure-Python simulation would double
+#: the full reproduction the suite runs (docs/decisions.md, "The golden file: t1dm-simglucose's
+#: full mode in make test-full")
+SLOW_EXPERIMENTS = ("t1dm-simglucose",)
 
 #: |a − b| ≤ ATOL + RTOL·|b| for every measured value and metric. Today's runs are deterministic
 #: (bitwise equal from run to run on one machine); the tolerances admit round-off from a change
