@@ -34,15 +34,25 @@ Supported: any plant order, the identity map (with or without ``control_bounds``
 forms; not ``control_block`` > 1 (one v shared by several stages), which raises. Not carried
 over from ReferenceNLP: ``derivatives`` (custom exact derivatives), ``multipliers=False``,
 ``stall_rtol`` / ``halving_rtol`` (the round-off stopping rules) and the choice of ``repair``.
+
+Speed (XLA:CPU, small N): the backward recursion is a ``scan`` whose body is tiny algebra, so
+what costs is the number of kernels per stage, not the arithmetic. The stage's inputs are packed
+into one row, its carry (μ, P, p) and its outputs into one vector each, and the stage products
+are written as slices, products and sums (:func:`_mm`), which XLA fuses, instead of ``dot``
+calls of a few elements each. The direction's forward pass and the rollout of the full step run
+in one scan (:func:`rollout_along`); the costates of the last backward pass give the
+multipliers, so the report needs no extra pass. docs/performance.md has the measurements.
 """
 
 from __future__ import annotations
 
+import math
 from math import comb
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._checks import as_f64, checker
 from ..solve import AbstractIterativeSolver, iterate
@@ -61,15 +71,28 @@ class RiccatiReport(SolverReport):
     repaired: jax.Array
 
 
+class Backward(eqx.Module):
+    """What the backward pass leaves for a forward pass: the reduced gradient ``g`` (N, n_u),
+    the feedback gains ``K`` (N, n_u, m) and feedforward steps ``kff`` (N, n_u) of the LQ
+    problem, the active bounds ``act`` (N, n_u), the costates μ_1 … μ_N ``mus`` (N, m) and
+    whether a stage's Q_uu was ``repaired``."""
+
+    g: jax.Array
+    K: jax.Array
+    kff: jax.Array
+    act: jax.Array
+    mus: jax.Array
+    repaired: jax.Array
+
+
 class _RiccatiState(eqx.Module):
     v: jax.Array  # (N, n_u)
     S: jax.Array  # the windows s_0 … s_N (N + 1, k·n)
     f: jax.Array
-    g: jax.Array  # (N, n_u)
-    d: jax.Array  # (N, n_u)
+    back: Backward  # the backward pass at v (gradient, gains, active set, costates)
+    JF: jax.Array  # ∂F_j/∂(s, v) at (S, v), for the next forward pass
     gn: jax.Array
     stalled: jax.Array
-    repaired: jax.Array
 
 
 # ---- the stage-wise view of the horizon problem ----------------------------------------------
@@ -166,6 +189,41 @@ def rollout(problem: HorizonProblem, ctx: HorizonContext, v):
     return cost, jnp.concatenate([S, sN[None]])
 
 
+def rollout_along(problem: HorizonProblem, ctx: HorizonContext, v, back: Backward, JF, ds0=None):
+    """The forward pass of the direction d and the rollout of the full step P(v + d) from
+    ``ctx.x0`` in one scan: (d (N, n_u), Ĵ(P(v + d)), its windows (N + 1, k·n)) — the same
+    numbers as :func:`forward_pass` (from ``ds0``) followed by :func:`rollout`, one sequential
+    pass instead of two."""
+    js, ts, ys, dist = _stage_data(problem, ctx)
+    s0 = problem.fixed_points(ctx.x0).ravel()
+    lo, hi = _bounds(problem)
+    m = s0.shape[0]
+    ds0 = jnp.zeros(m) if ds0 is None else ds0
+
+    def body(carry, xs):
+        ds, s, cost = carry
+        j, t, y, vj, dj, K_j, k_j, act_j, g_j, J_j, lo_j, hi_j = xs
+        du = K_j @ ds + k_j
+        step = jnp.where(act_j, -g_j, du)
+        vt = jnp.clip(vj + step, lo_j, hi_j)
+        cost = cost + _stage_cost(problem, j, s, vt, y)
+        ds = J_j[:, :m] @ ds + J_j[:, m:] @ du
+        return (ds, _dynamics(problem, t, s, vt, dj), cost), (step, s)
+
+    xs = (js, ts, ys, v, dist, back.K, back.kff, back.act, back.g, JF, lo, hi)
+    (_, sN, cost), (d, S) = jax.lax.scan(body, (ds0, s0, jnp.zeros(())), xs)
+    cost = cost + _terminal_cost(problem, sN, ctx.y_nom[-1])
+    return d, cost, jnp.concatenate([S, sN[None]])
+
+
+def _bounds(problem):
+    """The box of v broadcast to (N, n_u): the problem's ``control_bounds``, ∓∞ without them."""
+    shape = (problem.horizon, problem.n_u)
+    box = problem.control_bounds
+    lo, hi = (-jnp.inf, jnp.inf) if box is None else box
+    return jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape)
+
+
 def stage_derivatives(problem: HorizonProblem, ctx: HorizonContext, S, v):
     """The stage derivatives at windows S (N + 1, k·n) and controls v (N, n_u), vectorised over
     the stages (no scan): ∂F_j/∂(s, v) (N, m, m + n_u), ∇²F_j (N, m, m + n_u, m + n_u), ∇ℓ_j,
@@ -194,6 +252,39 @@ def stage_derivatives(problem: HorizonProblem, ctx: HorizonContext, S, v):
     return JF, HF, gl, HL, jax.grad(term)(S[-1]), jax.hessian(term)(S[-1])
 
 
+def _mm(a, b):
+    """a @ b for the tiny stage matrices as slices, products and sums — no ``dot`` and no
+    reduction, so XLA:CPU fuses the whole stage's algebra into a few kernels (module
+    docstring)."""
+    out = a[:, 0:1] * b[0:1, :]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k : k + 1] * b[k : k + 1, :]
+    return out
+
+
+def _mv(a, x):
+    """a @ x as slices, products and sums (see :func:`_mm`)."""
+    out = a[:, 0] * x[0]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k] * x[k]
+    return out
+
+
+def _pack(arrays):
+    """Stage-wise arrays (N, …) as one (N, L) array and the shapes to unpack a row."""
+    N = arrays[0].shape[0]
+    return jnp.concatenate([a.reshape(N, -1) for a in arrays], 1), [a.shape[1:] for a in arrays]
+
+
+def _unpack(row, shapes):
+    out, i = [], 0
+    for shape in shapes:
+        size = math.prod(shape)
+        out.append(row[i : i + size].reshape(shape))
+        i += size
+    return out
+
+
 def _solve_uu(Quu, rhs, rel_floor):
     """(Q̃_uu⁻¹ rhs, whether Q_uu was repaired): Q̃_uu = Q_uu where it is positive definite,
     else its eigenvalues' absolute values floored at ``rel_floor``·max|eig| (as ReferenceNLP's
@@ -209,49 +300,82 @@ def _solve_uu(Quu, rhs, rel_floor):
     return V @ ((V.T @ rhs) / (a[:, None] if rhs.ndim == 2 else a)), bad
 
 
-def newton_pass(derivs, v, lo, hi, rel_floor):
-    """One backward pass (adjoint costates, reduced gradient, active set, Riccati recursion) and
-    one forward pass (the direction). Returns (∇Ĵ (N, n_u), direction (N, n_u), costates
-    μ_1 … μ_N (N, m), whether a stage's Q_uu was repaired). On an active bound δv = 0 in the
-    LQ problem and the direction is −g (projected Newton)."""
+def backward_pass(derivs, v, lo, hi, rel_floor) -> Backward:
+    """The adjoint costates, the reduced gradient, the active set and the Riccati recursion of
+    the stage-wise LQ problem, in one backward scan (module docstring)."""
     JF, HF, gl, HL, gN, HN = derivs
     m = gN.shape[0]
-    nu = v.shape[1]
+    N, nu = v.shape
     eye = jnp.eye(nu)
+    # one input row, one carry and one output row per stage: the scan body then touches few
+    # buffers and its algebra fuses into few kernels (module docstring, "Speed")
+    # J and Jᵀ both (no transpose in the body); stages in reverse order (no index arithmetic)
+    X, shapes = _pack([JF, jnp.swapaxes(JF, 1, 2), HF, gl, HL, v, lo, hi])
+    X = X[::-1]
+    carry_shapes = [(m,), (m, m), (m,), (1,)]
 
-    def back(carry, xs):
-        mu, P, p, rep = carry  # μ_{j+1}, P_{j+1}, p_{j+1}
-        J_j, HF_j, gl_j, HL_j, v_j, lo_j, hi_j = xs
-        A, B = J_j[:, :m], J_j[:, m:]
-        g_j = gl_j[m:] + B.T @ mu
+    def back(c, row):
+        mu, P, p, rep = _unpack(c, carry_shapes)  # μ_{j+1}, P_{j+1}, p_{j+1}
+        J_j, JT, HF_j, gl_j, HL_j, v_j, lo_j, hi_j = _unpack(row, shapes)
+        # with J = [A B]: [∇_s; ∇_v](ℓ_j + μᵀF_j), Jᵀp and the stage Hessian Q + JᵀPJ, each in
+        # one product instead of one per block
+        r = gl_j + _mv(JT, mu)
+        w = _mv(JT, p)
+        Q = HL_j + _mm(JT, _mm(P, J_j))
+        for i in range(m):
+            Q = Q + mu[i] * HF_j[i]
+        g_j = r[m:]
         act = ((v_j <= lo_j) & (g_j > 0)) | ((v_j >= hi_j) & (g_j < 0))
-        Q = HL_j + jnp.tensordot(mu, HF_j, axes=1)
-        PA, PB = P @ A, P @ B
-        Qss = Q[:m, :m] + A.T @ PA
-        Qus = Q[m:, :m] + B.T @ PA
-        Quu = Q[m:, m:] + B.T @ PB
-        qu = g_j + B.T @ p
+        Qss, Qus, Quu = Q[:m, :m], Q[m:, :m], Q[m:, m:]
+        qu = g_j + w[m:]
         Quu = jnp.where(act[:, None] | act[None, :], eye, Quu)
         Qus = jnp.where(act[:, None], 0.0, Qus)
         qu = jnp.where(act, 0.0, qu)
         sol, bad = _solve_uu(Quu, jnp.concatenate([Qus, qu[:, None]], 1), rel_floor)
         K, kff = -sol[:, :m], -sol[:, m]
-        P_new = Qss + Qus.T @ K
-        p_new = A.T @ p + Qus.T @ kff
-        mu_new = gl_j[:m] + A.T @ mu
-        return (mu_new, (P_new + P_new.T) / 2, p_new, rep | bad), (K, kff, g_j, act, mu)
+        P_new = Qss + _mm(Qus.T, K)
+        p_new = w[:m] + _mv(Qus.T, kff)
+        rep = jnp.maximum(rep, bad.astype(rep.dtype))
+        c_new = jnp.concatenate([r[:m], ((P_new + P_new.T) / 2).ravel(), p_new, rep])
+        out = jnp.concatenate([K.ravel(), kff, g_j, act.astype(kff.dtype), mu])
+        return c_new, out
 
-    init = (gN, HN, jnp.zeros(m), jnp.zeros((), bool))
-    xs = (JF, HF, gl, HL, v, lo, hi)
-    (_, _, _, repaired), (K, kff, g, act, mus) = jax.lax.scan(back, init, xs, reverse=True)
+    c0 = jnp.concatenate([gN, HN.ravel(), jnp.zeros(m + 1)])
+    c, out = jax.lax.scan(back, c0, X)
+    out = out[::-1]
+    K, kff, g, act, mus = (
+        a.reshape((N,) + s)
+        for a, s in zip(
+            jnp.split(out, np.cumsum([nu * m, nu, nu, nu])[:4].tolist(), axis=1),
+            [(nu, m), (nu,), (nu,), (nu,), (m,)],
+        )
+    )
+    return Backward(g, K, kff, act > 0.5, mus, c[-1] > 0.5)
+
+
+def forward_pass(back: Backward, JF, ds0=None):
+    """The direction of the LQ problem from the initial window deviation ``ds0`` (m,) (None: 0,
+    the Newton step of the reduced problem): δv_j = K_j δs_j + k_j, δs_{j+1} = A_j δs_j +
+    B_j δv_j; on an active bound −g (projected Newton)."""
+    m = JF.shape[1]
 
     def fwd(ds, xs):
         K_j, k_j, J_j = xs
         du = K_j @ ds + k_j
         return J_j[:, :m] @ ds + J_j[:, m:] @ du, du
 
-    _, du = jax.lax.scan(fwd, jnp.zeros(m), (K, kff, JF))
-    return g, jnp.where(act, -g, du), mus, repaired
+    ds0 = jnp.zeros(m) if ds0 is None else ds0
+    _, du = jax.lax.scan(fwd, ds0, (back.K, back.kff, JF))
+    return jnp.where(back.act, -back.g, du)
+
+
+def newton_pass(derivs, v, lo, hi, rel_floor):
+    """One backward pass (adjoint costates, reduced gradient, active set, Riccati recursion) and
+    one forward pass (the direction). Returns (∇Ĵ (N, n_u), direction (N, n_u), costates
+    μ_1 … μ_N (N, m), whether a stage's Q_uu was repaired). On an active bound δv = 0 in the
+    LQ problem and the direction is −g (projected Newton)."""
+    back = backward_pass(derivs, v, lo, hi, rel_floor)
+    return back.g, forward_pass(back, derivs[0]), back.mus, back.repaired
 
 
 class RiccatiNewton(AbstractIterativeSolver):
@@ -283,10 +407,7 @@ class RiccatiNewton(AbstractIterativeSolver):
     # ---- pieces ---------------------------------------------------------------------------
     @staticmethod
     def _bounds(problem):
-        shape = (problem.horizon, problem.n_u)
-        box = problem.control_bounds
-        lo, hi = (-jnp.inf, jnp.inf) if box is None else box
-        return jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape)
+        return _bounds(problem)
 
     def _project(self, problem, v):
         lo, hi = self._bounds(problem)
@@ -297,18 +418,19 @@ class RiccatiNewton(AbstractIterativeSolver):
         return ((v <= lo) & (g > 0)) | ((v >= hi) & (g < 0))
 
     def _point(self, problem, ctx, v, S):
-        """(∇Ĵ, direction, projected gradient norm, costates, repaired) at v (windows S)."""
+        """(backward pass, ∂F/∂(s, v), projected gradient norm) at v (windows S)."""
         lo, hi = self._bounds(problem)
         derivs = stage_derivatives(problem, ctx, S, v)
-        g, d, mus, repaired = newton_pass(derivs, v, lo, hi, self.rel_floor)
-        gn = jnp.linalg.norm(self._project(problem, v - g) - v)
-        return g, d, gn, mus, repaired
+        back = backward_pass(derivs, v, lo, hi, self.rel_floor)
+        gn = jnp.linalg.norm(self._project(problem, v - back.g) - v)
+        return back, derivs[0], gn
 
     def direction(self, problem: HorizonProblem, ctx: HorizonContext, v):
         """The projected Newton direction at controls v (N, n_u) (diagnostics and tests)."""
         check_problem(problem)
         v = jnp.asarray(v).reshape(problem.horizon, problem.n_u)
-        return self._point(problem, ctx, v, rollout(problem, ctx, v)[1])[1]
+        back, JF, _ = self._point(problem, ctx, v, rollout(problem, ctx, v)[1])
+        return forward_pass(back, JF)
 
     # ---- the protocol -----------------------------------------------------------------------
     def init(self, problem: HorizonProblem, ctx: HorizonContext, z0) -> _RiccatiState:
@@ -316,11 +438,13 @@ class RiccatiNewton(AbstractIterativeSolver):
         _, v0, _ = problem.split(z0)
         v = self._project(problem, v0)
         f, S = rollout(problem, ctx, v)
-        g, d, gn, _, rep = self._point(problem, ctx, v, S)
-        return _RiccatiState(v, S, f, g, d, gn, jnp.zeros((), bool), rep)
+        back, JF, gn = self._point(problem, ctx, v, S)
+        return _RiccatiState(v, S, f, back, JF, gn, jnp.zeros((), bool))
 
     def step(self, problem, ctx, state: _RiccatiState) -> _RiccatiState:
-        v, f, g, d = state.v, state.f, state.g, state.d
+        v, f, g = state.v, state.f, state.back.g
+        # the direction's forward pass and the full step's rollout together
+        d, f_full, S_full = rollout_along(problem, ctx, v, state.back, state.JF)
         trial = lambda s: self._project(problem, v + s * d)  # noqa: E731
 
         def armijo(s, f_new):
@@ -334,16 +458,14 @@ class RiccatiNewton(AbstractIterativeSolver):
             s, _, _, k = c
             return (s / 2, *rollout(problem, ctx, trial(s / 2)), k + 1)
 
-        s, f_new, S_new, _ = jax.lax.while_loop(
-            cond, body, (1.0, *rollout(problem, ctx, trial(1.0)), 0)
-        )
+        s, f_new, S_new, _ = jax.lax.while_loop(cond, body, (1.0, f_full, S_full, 0))
         ok = armijo(s, f_new)
         v_new = jnp.where(ok, trial(s), v)
         S = jnp.where(ok, S_new, state.S)
         f2 = jnp.where(ok, f_new, f)
-        g2, d2, gn2, _, rep = self._point(problem, ctx, v_new, S)
+        back, JF, gn2 = self._point(problem, ctx, v_new, S)
         stalled = ~ok | ~(f2 < f)
-        return _RiccatiState(v_new, S, f2, g2, d2, gn2, stalled, rep)
+        return _RiccatiState(v_new, S, f2, back, JF, gn2, stalled)
 
     def terminate(self, problem, ctx, state: _RiccatiState):
         return newton_termination(state.f, state.gn, state.stalled, self.gtol)
@@ -352,8 +474,7 @@ class RiccatiNewton(AbstractIterativeSolver):
         return state.gn
 
     def postprocess(self, problem, ctx, state: _RiccatiState, iterations, result, history):
-        v, S = state.v, state.S
-        mus = self._point(problem, ctx, v, S)[3]
+        v, S, mus = state.v, state.S, state.back.mus
         k, n = problem.order, problem.n
         q_free = S[1:].reshape(problem.horizon, k, n)[:, -1]
         # c_pos,j = q_{j+k} − F_j,last: λ_pos,j = −μ_{j+1},last; derivative form c = −c_pos/Δt^k
@@ -370,5 +491,5 @@ class RiccatiNewton(AbstractIterativeSolver):
             objective=obj,
             constraint_residual=res,
             status=result,
-            repaired=state.repaired,
+            repaired=state.back.repaired,
         )
