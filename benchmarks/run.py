@@ -29,6 +29,7 @@ BENCHMARKS = {
     "t1dm": "benchmarks.t1dm",
     "stepping": "benchmarks.stepping",
     "riccati-vdp": "benchmarks.riccati",
+    "rti-vdp": "benchmarks.rti",
     "cli-startup": "benchmarks.startup",
 }
 

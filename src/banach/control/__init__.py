@@ -1,8 +1,8 @@
 """Control: the adaptive tracker, the horizon problem and its solvers, the receding-horizon loops.
 
 The public names of the submodules (``banach.control.adaptive``, ``.horizon``, ``.solvers``,
-``.fpi``, ``.rhc``, ``.t1dm``), importable from here as well; docs/architecture.md says how
-they fit.
+``.fpi``, ``.rhc``, ``.t1dm``, ``.riccati``, ``.rti``), importable from here as well;
+docs/architecture.md says how they fit.
 """
 
 from .adaptive import AdaptiveController as AdaptiveController
@@ -32,6 +32,7 @@ from .rhc import RHCResult as RHCResult
 from .rhc import RHCState as RHCState
 from .rhc import StepInfo as StepInfo
 from .rhc import compiled_commit as compiled_commit
+from .rhc import compiled_prepare as compiled_prepare
 from .rhc import compiled_step as compiled_step
 from .rhc import scan_horizons as scan_horizons
 from .solvers import ReferenceNLP as ReferenceNLP
@@ -45,3 +46,5 @@ from .t1dm import insulin_bounds as insulin_bounds
 from .t1dm import t1dm_controller as t1dm_controller
 from .riccati import RiccatiNewton as RiccatiNewton
 from .riccati import RiccatiReport as RiccatiReport
+from .rti import RealTimeIteration as RealTimeIteration
+from .rti import RTIPreparation as RTIPreparation

@@ -40,6 +40,7 @@ from ..models.base import Plant
 from ..solve import report_fields
 from .adaptive import AdaptiveController
 from .horizon import HorizonContext, HorizonProblem
+from .rti import RealTimeIteration
 from .solvers import DIVERGED
 
 
@@ -76,7 +77,12 @@ class RHCState(NamedTuple):
     optimised control variables (the next warm start), ``v_init`` the cold start; ``plan`` the
     current horizon's :class:`Plan`, ``report`` its solver report and ``solved`` whether that
     solve succeeded (not diverged, finite); ``adaptive`` the tracker's
-    :class:`~banach.control.AdaptiveState` (``()`` without a tracker).
+    :class:`~banach.control.AdaptiveState` (``()`` without a tracker). With a
+    :class:`~banach.control.RealTimeIteration` solver: ``x_pred`` the state predicted for the
+    next sample (by the observer, else by the model under the input committed) and
+    ``prepared`` the :class:`~banach.control.rti.RTIPreparation` of :meth:`RecedingHorizon.prepare`
+    (its ``ready`` False until one is made); other solvers leave ``x_pred`` at the first state
+    and ``prepared`` empty.
     """
 
     k: jax.Array
@@ -88,6 +94,8 @@ class RHCState(NamedTuple):
     report: eqx.Module
     solved: jax.Array
     adaptive: tuple
+    x_pred: jax.Array = None
+    prepared: object = ()
 
 
 class StepInfo(NamedTuple):
@@ -210,6 +218,15 @@ class RecedingHorizon(eqx.Module):
     starts every horizon from a constant (T1DM: mostly insulin 0, where the quartic control cost
     has no curvature: 3.6× the Newton iterations of `scenario1`); the rotation starts it from the
     previous horizon's optimal profile (the cells Excel's Solver would start from).
+
+    **Real-time iteration** (``solver`` a :class:`~banach.control.RealTimeIteration`): each
+    solve is one Newton step (or a fixed few) from the shifted previous solution, and it splits
+    into a preparation before the measurement and a feedback after it (:mod:`banach.control.rti`):
+    :meth:`prepare` linearises and factorises the next horizon at the predicted state — call it
+    between committing an input and the next measurement; the next :meth:`step` (or
+    :meth:`plan`) then only feeds the measured state back through the prepared Riccati gains.
+    Without a preparation (``run``, or a loop that never calls :meth:`prepare`) a solve prepares
+    at the measured state itself.
     """
 
     plant: Plant | None  # the exact (simulated) system; only run() uses it
@@ -307,6 +324,10 @@ class RecedingHorizon(eqx.Module):
         zeros = lambda tree: jax.tree_util.tree_map(  # noqa: E731
             lambda a: jnp.zeros(a.shape, a.dtype), tree
         )
+        prepared = ()
+        if self.real_time:
+            ctx = self._rti_context(jnp.zeros(()), x0, ctx.y_nom, None)
+            prepared = zeros(jax.eval_shape(self.solver.prepare, P, ctx, z0))  # ready: False
         return RHCState(
             jnp.array(0, dtype=jnp.int64),
             estimate,
@@ -317,7 +338,73 @@ class RecedingHorizon(eqx.Module):
             zeros(report_shape),
             jnp.array(True),
             ad,
+            x0,
+            prepared,
         )
+
+    @property
+    def real_time(self) -> bool:
+        """Whether the solver is a :class:`~banach.control.RealTimeIteration` (static)."""
+        return isinstance(self.solver, RealTimeIteration)
+
+    def _rti_context(self, t, x, reference, disturbance):
+        """The horizon context of a real-time iteration: a model with disturbance inputs gets a
+        forecast of zeros when none is given, so that every preparation has one structure."""
+        P = self.problem
+        if disturbance is None and P.model.n_d > 0:
+            disturbance = jnp.zeros((P.horizon, P.model.n_d))
+        return HorizonContext(t, x, reference, disturbance)
+
+    def _guess(self, state: RHCState):
+        """The next horizon's starting controls: the previous ones shifted by apply_steps (the
+        vacated ones filled, see ``warm_roll``), or the cold start without ``warm_start``."""
+        P = self.problem
+        Mb = self.M // P.control_block  # whole control blocks applied
+        fill = jnp.where(
+            self.warm_roll, state.v_prev[:Mb], jnp.repeat(state.v_prev[-1:], Mb, axis=0)
+        )
+        v_guess = jnp.where(
+            self.warm_start, jnp.concatenate([state.v_prev[Mb:], fill]), state.v_init
+        )
+        return P.join(jnp.zeros((P.horizon, P.n)), v_guess, jnp.zeros((P.horizon, P.n)))
+
+    def prepare(self, state: RHCState, t, reference, disturbance=None) -> RHCState:
+        """The preparation phase of a real-time iteration for the sample at ``t`` (after
+        :meth:`commit` of the previous one, before its measurement): when that sample solves a
+        horizon, linearise and factorise it at ``state.x_pred`` from the shifted controls
+        (:meth:`RealTimeIteration.prepare`); ``reference`` (N + k, n_y) and ``disturbance``
+        (N, n_d) as :meth:`step` takes them — the coming solve uses these, not the ones given to
+        it. Other samples leave the state as it is. Only with a RealTimeIteration solver."""
+        if not self.real_time:
+            raise TypeError(
+                f"RecedingHorizon.prepare: solver={type(self.solver).__name__}: the preparation "
+                "phase needs solver=RealTimeIteration(...); other solvers solve at the "
+                "measurement in step()/plan()"
+            )
+        where = "RecedingHorizon.prepare"
+        P = self.problem
+        reference = _checked(
+            where,
+            "reference",
+            reference,
+            (P.horizon + P.order, _n_y(P)),
+            "the nominal output on the horizon's grid, (N + k, n_y)",
+        )
+        if disturbance is not None:
+            disturbance = _checked(
+                where,
+                "disturbance",
+                disturbance,
+                (P.horizon, P.model.n_d),
+                "the disturbance forecast over the horizon, (N, n_d)",
+            )
+        t = jnp.asarray(t, dtype=jnp.float64)
+        ctx = self._rti_context(t, state.x_pred, reference, disturbance)
+
+        def prepared(s):
+            return s._replace(prepared=self.solver.prepare(P, ctx, self._guess(s)))
+
+        return jax.lax.cond(state.k % self.M == 0, prepared, lambda s: s, state)
 
     def step(
         self, state: RHCState, t, y, reference, disturbance=None, response=None, *, commit=True
@@ -398,18 +485,35 @@ class RecedingHorizon(eqx.Module):
         return state._replace(estimate=estimate, x_hat=x_hat, adaptive=ad)
 
     def plan(self, state: RHCState, t, reference, disturbance=None) -> RHCState:
-        """Solve the horizon that starts at ``t`` from the state estimate (see :meth:`step`)."""
-        P, M = self.problem, self.M
-        ctx = HorizonContext(t, state.x_hat, reference, disturbance)
-        Mb = M // P.control_block  # whole control blocks applied
-        fill = jnp.where(
-            self.warm_roll, state.v_prev[:Mb], jnp.repeat(state.v_prev[-1:], Mb, axis=0)
-        )
-        v_guess = jnp.where(
-            self.warm_start, jnp.concatenate([state.v_prev[Mb:], fill]), state.v_init
-        )
-        z0 = P.join(jnp.zeros((P.horizon, P.n)), v_guess, jnp.zeros((P.horizon, P.n)))
-        z, rep = self.solver.solve(P, ctx, z0)
+        """Solve the horizon that starts at ``t`` from the state estimate (see :meth:`step`).
+        A real-time iteration feeds the estimate back through the ready preparation (whose
+        reference and forecast it uses), or prepares at the estimate when none is ready."""
+        P = self.problem
+        if self.real_time:
+            ctx = self._rti_context(t, state.x_hat, reference, disturbance)
+
+            def rti():
+                prep = jax.lax.cond(
+                    state.prepared.ready,
+                    lambda: state.prepared,
+                    lambda: self.solver.prepare(P, ctx, self._guess(state)),
+                )
+                z, rep = self.solver.feedback(P, prep, state.x_hat)
+                return z, rep, prep.ctx._replace(x0=state.x_hat), prep
+
+            if self.solver.first is None:
+                z, rep, ctx, prep = rti()
+            else:  # the loop's first horizon is solved to convergence
+
+                def first():
+                    z, rep = self.solver.solve_first(P, ctx, self._guess(state))
+                    return z, rep, ctx, state.prepared
+
+                z, rep, ctx, prep = jax.lax.cond(state.k == 0, first, rti)
+            state = state._replace(prepared=eqx.tree_at(lambda p: p.ready, prep, jnp.array(False)))
+        else:
+            ctx = HorizonContext(t, state.x_hat, reference, disturbance)
+            z, rep = self.solver.solve(P, ctx, self._guess(state))
         plan = Plan(*P.trajectory(z, ctx))
         solved = (rep.status != DIVERGED) & jnp.all(jnp.isfinite(z))
         _, v_opt, _ = P.split(z)
@@ -456,10 +560,14 @@ class RecedingHorizon(eqx.Module):
         sample under it, and ``k`` advances. Also for a sample at which the controller did not
         decide (a missing measurement: the estimate goes on under the input applied)."""
         P = self.problem
-        estimate = state.estimate
+        estimate, x_pred = state.estimate, state.x_pred
         if self.observer is not None:
             estimate = self.observer.predict(P.model, estimate, t, u, P.dt, self.step_fn, d)
-        return state._replace(k=state.k + 1, estimate=estimate)
+            if self.real_time:
+                x_pred = estimate.x
+        elif self.real_time:  # the model's one-step prediction, for the next preparation
+            x_pred = self.step_fn(P.model, t, state.x_hat, u, P.dt, d)
+        return state._replace(k=state.k + 1, estimate=estimate, x_pred=x_pred)
 
     # ---- the simulated loop ---------------------------------------------------------------
     def measure(self, x):
@@ -511,6 +619,14 @@ class RecedingHorizon(eqx.Module):
             )
 
         (x_end, ctrl_end), out = jax.lax.scan(inner, (carry.x, ctrl), jnp.arange(M))
+        if self.real_time:  # the next horizon's preparation, at the predicted state
+            i1 = i0 + M
+            ctrl_end = self.prepare(
+                ctrl_end,
+                i1 * dt,
+                window(y_nom_full, i1, P.horizon + k),
+                None if forecast is None else window(forecast, i1, P.horizon),
+            )
         finite_steps = jnp.all(jnp.isfinite(out.x), axis=1) & jnp.all(jnp.isfinite(out.u), axis=1)
         solver_ok = ctrl.solved
         dead = carry.dead | ~(solver_ok & jnp.all(finite_steps))
@@ -671,6 +787,28 @@ def compiled_commit(controller: RecedingHorizon):
         return _commit(controller, state, _f64(t), _f64(u), _f64(d))
 
     return commit
+
+
+def compiled_prepare(controller: RecedingHorizon):
+    """:meth:`RecedingHorizon.prepare` compiled once: ``prepare(state, t, reference,
+    disturbance=None) -> state`` (numbers as float64 arrays, as :func:`compiled_step`)."""
+    if not isinstance(controller, RecedingHorizon):
+        raise TypeError(f"compiled_prepare: controller={controller!r}: must be a RecedingHorizon")
+    if not controller.real_time:
+        raise TypeError(
+            f"compiled_prepare: solver={type(controller.solver).__name__}: the preparation "
+            "phase needs solver=RealTimeIteration(...)"
+        )
+
+    def prepare(state, t, reference, disturbance=None):
+        return _prepare(controller, state, _f64(t), _f64(reference), _f64(disturbance))
+
+    return prepare
+
+
+@eqx.filter_jit
+def _prepare(controller, state, t, reference, disturbance):
+    return controller.prepare(state, t, reference, disturbance)
 
 
 def _f64(a):
