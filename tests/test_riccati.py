@@ -15,7 +15,7 @@ import banach  # noqa: F401  (float64)
 from banach.control import BoundedMap, RiccatiNewton, RiccatiReport
 from banach.control.horizon import HorizonContext, HorizonProblem
 from banach.control.riccati import newton_pass, rollout
-from banach.control.solvers import CONVERGED, ReferenceNLP, SolverReport
+from banach.control.solvers import CONVERGED, STALLED, ReferenceNLP, SolverReport
 from banach.costs import Power
 from banach.models import LTI_APPROX_UNDER, VDP_APPROX
 
@@ -217,3 +217,21 @@ def test_indefinite_stage_is_repaired_to_a_descent_direction():
                 S[j + 1, j] += B[j]
             H = S[:N].T @ S[:N] + uu * np.eye(N) + S[N:].T @ S[N:]  # ℓ_ss = 1, ℓ_N = ½s²
             np.testing.assert_allclose(d[:, 0], -np.linalg.solve(H, g[:, 0]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("solver", ["riccati", "reference"])
+def test_a_stalled_end_above_tolerance_is_reported_as_stalled(solver):
+    """gtol = 0 cannot be met in floating point: the iteration goes on until the Armijo search
+    finds no decrease at Ĵ's round-off floor, and ends STALLED — not CONVERGED, not MAX_ITER —
+    before its budget, reporting the (projected) gradient norm it stopped at (> 0 = gtol, above
+    the tolerance) and that norm's history up to there."""
+    p, ctx = vdp(10), vdp_ctx(10)
+    s = (RiccatiNewton if solver == "riccati" else ReferenceNLP)(gtol=0.0, max_iter=200)
+    _, rep = eqx.filter_jit(lambda s, p, c, z: s.solve(p, c, z))(s, p, ctx, start(p, 50.0))
+    it = int(rep.iterations)
+    assert int(rep.status) == STALLED and it < 200
+    history = np.asarray(rep.grad_norm_history)
+    assert np.all(np.isfinite(history[: it + 1])) and np.all(np.isnan(history[it + 1 :]))
+    assert history[it] > 0.0 and float(rep.grad_norm) > 0.0
+    # where it stalled, a reachable tolerance (1e-8) would have stopped: the round-off floor
+    assert history[it] <= 1e-8
