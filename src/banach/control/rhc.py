@@ -487,29 +487,25 @@ class RecedingHorizon(eqx.Module):
     def plan(self, state: RHCState, t, reference, disturbance=None) -> RHCState:
         """Solve the horizon that starts at ``t`` from the state estimate (see :meth:`step`).
         A real-time iteration feeds the estimate back through the ready preparation (whose
-        reference and forecast it uses), or prepares at the estimate when none is ready."""
+        reference and forecast it uses); without one (the loop's first sample, or a loop that
+        never prepares) its ``first`` solver solves the horizon, or, without ``first``, it
+        prepares at the estimate itself."""
         P = self.problem
         if self.real_time:
             ctx = self._rti_context(t, state.x_hat, reference, disturbance)
 
-            def rti():
-                prep = jax.lax.cond(
-                    state.prepared.ready,
-                    lambda: state.prepared,
-                    lambda: self.solver.prepare(P, ctx, self._guess(state)),
-                )
-                z, rep = self.solver.feedback(P, prep, state.x_hat)
-                return z, rep, prep.ctx._replace(x0=state.x_hat), prep
+            def fed():
+                z, rep = self.solver.feedback(P, state.prepared, state.x_hat)
+                return z, rep, state.prepared.ctx._replace(x0=state.x_hat), state.prepared
 
-            if self.solver.first is None:
-                z, rep, ctx, prep = rti()
-            else:  # the loop's first horizon is solved to convergence
-
-                def first():
+            def unprepared():  # first's solve, or a preparation at the measured state
+                if self.solver.first is not None:
                     z, rep = self.solver.solve_first(P, ctx, self._guess(state))
                     return z, rep, ctx, state.prepared
+                prep = self.solver.prepare(P, ctx, self._guess(state))
+                return (*self.solver.feedback(P, prep, state.x_hat), ctx, prep)
 
-                z, rep, ctx, prep = jax.lax.cond(state.k == 0, first, rti)
+            z, rep, ctx, prep = jax.lax.cond(state.prepared.ready, fed, unprepared)
             state = state._replace(prepared=eqx.tree_at(lambda p: p.ready, prep, jnp.array(False)))
         else:
             ctx = HorizonContext(t, state.x_hat, reference, disturbance)

@@ -22,15 +22,15 @@ distance to the moving optimum quadratically. The step is split in two:
 
 With ``iterations`` > 1 the feedback phase takes further full Newton steps at the measured
 state (each a whole derivative pass, backward recursion and rollout). No line search: the full
-step is taken, as in acados's RTI, so RTI is for a closed loop started near a solution (the
-first sample of :class:`~banach.control.RecedingHorizon` can be solved to convergence by a
-preparation with a converged guess, or the loop settles over its first samples).
+step is taken, as in acados's RTI, so RTI is for a closed loop started near a solution
+(``first``: a converging solver for the samples without a preparation, the first one of a
+loop among them).
 
 :class:`~banach.control.RecedingHorizon` drives it: ``step``/``plan`` use a preparation when one
-is ready and prepare at the measured state otherwise (then δs_0 = 0: one Newton step at the
-measurement); :meth:`RecedingHorizon.prepare` prepares the next sample from the observer's (or
-the model's) one-step prediction. docs/guide/external-loop.md shows a loop that calls the two
-phases separately.
+is ready, and otherwise solve by ``first`` or, without it, prepare at the measured state (then
+δs_0 = 0: one Newton step at the measurement); :meth:`RecedingHorizon.prepare` prepares the
+next sample from the observer's (or the model's) one-step prediction.
+docs/guide/external-loop.md shows a loop that calls the two phases separately.
 """
 
 from __future__ import annotations
@@ -89,10 +89,11 @@ class RealTimeIteration(eqx.Module):
     - ``solve(problem, ctx, z0)``: both at ``ctx.x0`` (the solver interface of the horizon
       solvers: a receding-horizon loop without a separate preparation).
 
-    ``first`` (optional): a converging solver (e.g. :class:`~banach.control.RiccatiNewton`) for
-    the first horizon of a :class:`~banach.control.RecedingHorizon` loop
-    (:meth:`solve_first`), where no previous solution exists to start from — a cold start far
-    from the optimum, where full Newton steps without a line search need not converge.
+    ``first`` (optional): a converging solver (e.g. :class:`~banach.control.RiccatiNewton`)
+    for a :class:`~banach.control.RecedingHorizon` sample without a ready preparation
+    (:meth:`solve_first`) — the first sample of a loop, where no previous solution exists to
+    start from and full Newton steps without a line search need not converge (and every sample
+    of a loop that never calls :meth:`RecedingHorizon.prepare`).
 
     The report: ``grad_norm_first`` is the projected reduced gradient norm ‖P(v − ∇Ĵ) − v‖ at
     the preparation's point; ``grad_norm`` and the history's last entry the same at the *last
@@ -123,7 +124,7 @@ class RealTimeIteration(eqx.Module):
             )
 
     def solve_first(self, problem: HorizonProblem, ctx: HorizonContext, z0):
-        """The first horizon of a loop: solved by ``first`` (to convergence) when given, else
+        """A horizon without a preparation: solved by ``first`` (to convergence) when given, else
         :meth:`solve`; the report in this solver's report structure (``grad_norm_history``:
         ``first``'s ‖∇Φ‖ at its start and end, then NaN; ``iterations`` ``first``'s count)."""
         if self.first is None:
