@@ -225,8 +225,10 @@ class RecedingHorizon(eqx.Module):
     :meth:`prepare` linearises and factorises the next horizon at the predicted state — call it
     between committing an input and the next measurement; the next :meth:`step` (or
     :meth:`plan`) then only feeds the measured state back through the prepared Riccati gains.
-    Without a preparation (``run``, or a loop that never calls :meth:`prepare`) a solve prepares
-    at the measured state itself.
+    :meth:`run` prepares every next horizon at the predicted state the same way. A sample
+    without a preparation (the first of a loop, or every one of a loop that never calls
+    :meth:`prepare`) is solved by the solver's ``first`` (e.g. RiccatiNewton, to convergence)
+    or, without it, by one Newton step prepared at the measured state itself.
     """
 
     plant: Plant | None  # the exact (simulated) system; only run() uses it
