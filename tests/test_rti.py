@@ -237,3 +237,32 @@ def test_vmap_over_contexts():
     zb, _ = eqx.filter_jit(jax.vmap(lambda c: RealTimeIteration().solve(p, c, z0)))(batch)
     for i, ctx in enumerate(ctxs):
         np.testing.assert_allclose(zb[i], _rti(RealTimeIteration(), p, ctx, z0)[0], rtol=1e-12)
+
+
+def test_with_an_observer_the_preparation_uses_its_prediction():
+    """Only q measured (output injection): RTI prepares at the observer's predicted estimate.
+    Measured: within 3.7e-4 m of the converged loop over 300 samples (N = 10); bound 1e-3."""
+    from banach.estimation import OutputInjection
+
+    N, n = 10, 300
+    runs = {}
+    for name, s in (
+        ("conv", RiccatiNewton(max_iter=50)),
+        ("rti", RealTimeIteration(first=RiccatiNewton(max_iter=50))),
+    ):
+        loop = RecedingHorizon(
+            VDP_EXACT, problem(N), s, apply_steps=1, observer=OutputInjection((0,))
+        )
+        runs[name] = loop.run(X0, nominal(n, N), n, chunk=n)
+        assert runs[name].valid.all()
+    assert np.max(np.abs(runs["rti"].x[:, 0] - runs["conv"].x[:, 0])) <= 1e-3
+    # the controller state after a commit holds the observer's prediction as x_pred
+    ctrl = RecedingHorizon(
+        None, problem(N), RealTimeIteration(), apply_steps=1, observer=OutputInjection((0,))
+    )
+    state = ctrl.begin(ctrl.init(X0), 0.0, X0[:1])
+    state = ctrl.commit(state, 0.0, jnp.array([2.0]))
+    np.testing.assert_array_equal(state.x_pred, state.estimate.x)
+    np.testing.assert_allclose(
+        state.x_pred, euler_step(VDP_APPROX, 0.0, jnp.asarray(X0), jnp.array([2.0]), DT), rtol=1e-15
+    )
