@@ -30,6 +30,7 @@ BENCHMARKS = {
     "stepping": "benchmarks.stepping",
     "riccati-vdp": "benchmarks.riccati",
     "rfpt-map-sweep": "benchmarks.sweep_map",
+    "rti-vdp": "benchmarks.rti",
     "cli-startup": "benchmarks.startup",
 }
 
