@@ -202,7 +202,7 @@ class CoupledVdpRhc(Experiment):
         "oscillators vs one"
     )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 28  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 28  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("grad_norm_last", "nominal_opt_max", "opt_tracking_rms")
     dt_steps = ("horizon",)
     #: headings of docs/decisions.md

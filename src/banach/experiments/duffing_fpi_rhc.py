@@ -145,7 +145,7 @@ class DuffingFpiRhc(Experiment):
         "iteration on grad Phi (J^T form)"
     )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 47  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 47  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("grad_norm_last", "opt_tracking_rms", "tracking_rms", "nominal_opt_max")
     dt_steps = ("horizon",)
     #: headings of docs/decisions.md

@@ -77,7 +77,7 @@ class Ik2DofJacobianFree(Experiment):
         "s in [0, 0.1] on the full grid step 1e-4 (1001 instead of 10001 points); every "
         "other parameter unchanged"
     )
-    typical_seconds = 13  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 13  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("pos_err_median", "frac_err_gt_1cm")
     params = (
         Param(

@@ -57,7 +57,7 @@ class Ik8Axis(Experiment):
         "s in [0, 0.25] instead of [0, 1] (251 instead of 1001 points, same step); "
         "every other parameter unchanged"
     )
-    typical_seconds = 7  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 7  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("pos_err_median", "ori_err_median")
     params = (
         Param(

@@ -397,7 +397,7 @@ class IkCompare(Experiment):
         "the same path, mismatch sweep 1, 5, 20 instead of 1, 2, 3, 5, 10, 20; every "
         "other parameter unchanged (the 8-axis arm adds five compilations)"
     )
-    typical_seconds = 88  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 88  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("pos_err_median", "ori_err_median")
     decisions = (
         "ik-compare: the two arms and the size of the calibration error",

@@ -52,7 +52,7 @@ class LtiRhc(Experiment):
     thesis_figures = ("2.11", "2.12", "2.13", "2.14", "2.15")
     summary = "Classic vs adaptive (RFPT) receding-horizon control of a first-order LTI plant"
     quick_note = "simulated time 0.5 s instead of 2 s (x 1/4); every other parameter unchanged"
-    typical_seconds = 36  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 36  # a default (docs/performance.md, "Experiment times")
     key_metrics = (
         "rms_opt_classic_under",
         "rms_opt_adaptive_under",

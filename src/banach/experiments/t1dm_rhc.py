@@ -115,7 +115,7 @@ class T1dmRhc(Experiment):
         "simulated time 600 min instead of 2000 (60 horizons instead of 200: meals 1-3); every "
         "other parameter unchanged"
     )
-    typical_seconds = 62  # full mode, compile + run (measured 2026-12-17, 2 cores)
+    typical_seconds = 62  # a default (docs/performance.md, "Experiment times")
     key_metrics = (
         "mean_G_scenario1_long",
         "mean_G_scenario2_long",

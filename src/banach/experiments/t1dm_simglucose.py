@@ -358,7 +358,7 @@ class T1dmSimglucose(Experiment):
         "three adults and three adolescents instead of ten each (the first three of each); "
         "the same day and every other parameter unchanged"
     )
-    typical_seconds = 250  # full mode, 60 runs on two worker processes (docs/performance-log.md)
+    typical_seconds = 250  # a default (docs/performance.md, "Experiment times")
     key_metrics = ()
     dt_param = None  # the step is the CGM's sample (3 min): see halve_dt
     decisions = (

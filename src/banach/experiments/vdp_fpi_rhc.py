@@ -82,7 +82,7 @@ class VdpFpiRhc(Experiment):
         "grad Phi (J^T form)"
     )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 23  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 23  # a default (docs/performance.md, "Experiment times")
     key_metrics = (
         "grad_norm_last",
         "opt_tracking_rms",

@@ -77,7 +77,7 @@ class VdpSigmaRhc(Experiment):
         "(tamed costs)"
     )
     quick_note = "simulated time 1 s instead of 10 s (x 1/10); every other parameter unchanged"
-    typical_seconds = 46  # a default (docs/performance.md, \"Experiment times\")
+    typical_seconds = 46  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("nominal_opt_max", "grad_norm_last", "opt_tracking_rms")
     params = (
         SIGMA_RHC_PARAMS["dt"],
