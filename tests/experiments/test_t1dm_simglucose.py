@@ -182,6 +182,26 @@ def test_cohort_table_statistics():
     assert table[("adolescent", "bb")]["time_in_range_pct"]["n"] == 0
 
 
+def test_hypoglycaemia_notes_name_the_patients_and_the_pump():
+    """The notes of the time-below claims say who was low, how long, how low, and whether the
+    pump was still on then, from the runs' traces."""
+    t = np.arange(6.0)
+    bg = np.array([120.0, 60.0, 50.0, 52.0, 80.0, 100.0])
+    pump = np.array([0.02, 0.0, 0.0, 0.01, 0.0, 0.02])
+    ds = xr.Dataset({"BG": ("t", bg), "insulin": ("t", pump)}, coords={"t": t})
+    flat = ds.assign(BG=("t", np.full(6, 120.0)))
+    runs = {
+        ts.run_name("banach", "adolescent#007"): RunResult(data=ds),
+        ts.run_name("banach", "adolescent#001"): RunResult(data=flat),
+    }
+    note = ts._lows(runs, ["adolescent#001", "adolescent#007"], ("banach",), 54.0)
+    assert note == (
+        "; banach RHC adolescent#007: 33.3 % below 54 (min 50 mg/dL, pump on in 50 % of those "
+        "samples)"
+    )
+    assert ts._lows(runs, ["adolescent#001"], ("banach",), 54.0) == "; no patient below 54 mg/dL"
+
+
 # ------------------------------------------------------------------------------ a real run
 def test_small_run_files_and_metrics(small):
     out, summary, result, params = small

@@ -3038,4 +3038,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                                  'high_inclusive': True,
                                  'choices': None,
                                  'exclude': ()}),
-                     'source_sha256': '7dfe8ed76cdd3b82f85ded5f273f69d51c0c39de8bd77561d87af84eb5dda92e'}}
+                     'source_sha256': '233e7b74b187b723902e2aa3e4424acfc5b193f23d899cf8d699c73dc169c818'}}

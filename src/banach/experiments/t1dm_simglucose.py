@@ -536,7 +536,12 @@ class T1dmSimglucose(Experiment):
             if dead:
                 return f"could not be evaluated: run(s) {', '.join(dead)} diverged"
             vals = ", ".join(f"{LABELS[c]} {mean(cohort, c, metric):.2f}" for c in controllers)
-            return f"cohort means of {n} patients: {vals}"
+            lows = {"time_below_70_pct": 70.0, "time_below_54_pct": 54.0}
+            if metric not in lows:
+                return f"cohort means of {n} patients: {vals}"
+            return f"cohort means of {n} patients: {vals}" + _lows(
+                runs, [p for p in patients if cohort_of(p) == cohort], controllers, lows[metric]
+            )
 
         ref = "§2.2 (beyond the thesis: simglucose's UVa/Padova patients)"
         says = "the RHC keeps blood glucose in range with no hypoglycaemia (§2.2.1)"
@@ -635,6 +640,30 @@ class T1dmSimglucose(Experiment):
             _fig_agp(result.runs, patients, cohorts, params, outdir / "glucose_percentiles.png"),
             _fig_tir(result.runs, patients, cohorts, outdir / "time_in_range.png"),
         ]
+
+
+def _lows(runs: dict, patients, controllers, level: float) -> str:
+    """Who is below ``level`` mg/dL, for how long, how low, and whether the pump still gave
+    insulin then (the share of those samples with a pump rate > 0): where the pump was already
+    off, the insulin that caused the low was given before it."""
+    parts = []
+    for c in controllers:
+        for p in patients:
+            ds = runs[run_name(c, p)].data
+            if ds is None:
+                continue
+            bg, pump = ds["BG"].values, ds["insulin"].values
+            low = np.isfinite(bg) & (bg < level)
+            if not low.any():
+                continue
+            parts.append(
+                f"{LABELS[c]} {p}: {100 * low.mean():.1f} % below {level:g} (min "
+                f"{np.nanmin(bg):.0f} mg/dL, pump on in {100 * np.mean(pump[low] > 0):.0f} % of "
+                "those samples)"
+            )
+    if not parts:
+        return f"; no patient below {level:g} mg/dL"
+    return "; " + "; ".join(parts)
 
 
 def _cohort_order(cohort: str) -> int:
