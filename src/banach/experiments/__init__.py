@@ -65,6 +65,7 @@ BUILTIN: tuple[str, ...] = (
     "ik_8axis",
     "ik_compare",
     "ik_2dof_jacobian_free",
+    "ik_map",
     "rfpt_map",
     "t1dm_simglucose",
 )
