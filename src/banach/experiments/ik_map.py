@@ -215,7 +215,10 @@ def _batch(columns) -> dict:
     arms, solvers = col("arm").astype(str), col("solver").astype(str)
     for a in set(arms.tolist()):
         _arm_name(a)
-    rows = [solver_constants(s, R, lam) for s, R, lam in zip(solvers, col("R_a"), col("lam_a"))]
+    rows = [
+        solver_constants(s, R, lam)
+        for s, R, lam in zip(solvers.tolist(), col("R_a").tolist(), col("lam_a").tolist())
+    ]
     R_a = np.array([r[0] for r in rows])
     lam_a = np.array([r[1] for r in rows])
     factor = col("A_factor").astype(float)
@@ -546,11 +549,32 @@ class IkMap(Experiment):
             def share(count, of):
                 return count / of if of > 0 else None
 
-            arms = ", ".join(m[: -len(solver) - 1] for m in mine)
             note = (
-                f"{n:.0f} solves of {solver} on {arms}; success: ‖f(q) − x*‖ <= "
-                f"{params['tol']:g} within {params['n_iter']} iterations"
+                f"{n:.0f} solves of {solver}; success: ‖f(q) − x*‖ <= {params['tol']:g} "
+                f"within {params['n_iter']} iterations"
             )
+
+            def per_arm(key, runs=runs, mine=mine, solver=solver):
+                parts = []
+                for name, r in zip(mine, runs):
+                    m = r.metrics
+                    parts.append(
+                        f"{name[: -len(solver) - 1]}: {m[key]:.1%} (success rate "
+                        f"{m['success_rate']:.1%}, predicted {m['predicted_success_rate']:.1%})"
+                    )
+                return "; ".join(parts)
+
+            def miss(runs=runs):
+                return (
+                    f"; disagreeing: {total('contractive_not_decreased'):.0f} contractive "
+                    f"without decrease, {total('expanding_decreased'):.0f} rho >= 1 with "
+                    "decrease (per arm the median rho of the disagreeing solves: "
+                    + ", ".join(
+                        f"{r.metrics['median_rho_contraction_disagrees']:.4g}" for r in runs
+                    )
+                    + ")"
+                )
+
             out.append(
                 claim(
                     f"{solver}-linear-prediction-predicts-success",
@@ -563,7 +587,7 @@ class IkMap(Experiment):
                     share(total("agree_linear"), n),
                     ">=",
                     AGREEMENT,
-                    note=note,
+                    note=note + "; per arm: " + per_arm("agreement_linear"),
                     kind="measured",
                 )
             )
@@ -579,7 +603,7 @@ class IkMap(Experiment):
                     share(total("agree_contraction"), n),
                     ">=",
                     AGREEMENT,
-                    note=note,
+                    note=note + miss(),
                     kind="measured",
                 )
             )
@@ -596,8 +620,9 @@ class IkMap(Experiment):
                         share(total("expanding_success"), expanding),
                         "<=",
                         EXPANDING_CONVERGED,
-                        note=f"{expanding:.0f} solves with rho >= 1",
-                        kind="check",
+                        note=f"{expanding:.0f} solves with rho >= 1, "
+                        f"{total('expanding_success'):.0f} succeeded",
+                        kind="measured",
                     )
                 )
         return out
@@ -688,6 +713,12 @@ def _run(p, ds: xr.Dataset, arm_name: str, solver: str, pred: dict) -> RunResult
         "agree_contraction": float(np.sum(contractive == decreased)),
         "expanding": float(expanding.sum()),
         "expanding_success": float(np.sum(expanding & success)),
+        "contractive_not_decreased": float(np.sum(contractive & ~decreased)),
+        "expanding_decreased": float(np.sum(expanding & decreased)),
+        "median_rho_contraction_disagrees": float(np.median(stack["rho"][contractive != decreased]))
+        if np.any(contractive != decreased)
+        else math.nan,
+        "slow_over_fast_at_q0": _conditioning(arm_name),
         "median_iterations": float(np.nanmedian(its)) if success.any() else math.nan,
         "iterations_over_predicted_median": float(ratio),
         "diverged_fraction": float(np.mean(ds["diverged"].values == 1)),
@@ -724,6 +755,16 @@ def _run(p, ds: xr.Dataset, arm_name: str, solver: str, pred: dict) -> RunResult
         attrs={"arm": arm_name, "solver": solver, "A_base": A0},
     )
     return RunResult(status="ok", metrics=metrics, data=data)
+
+
+def _conditioning(name: str) -> float:
+    """(σ_6/σ_1)² of J̌(q0): the slowest pose-moving mode's share of the fastest one (at
+    A_factor = 1 the start's own map contracts it by 1 − this per iteration)."""
+    import jax.numpy as jnp
+
+    a = arm(name)
+    sv = np.linalg.svd(np.asarray(a["model"].jacobian(jnp.asarray(a["q0"]))), compute_uv=False)
+    return float((sv[min(TASK_RANK, sv.size) - 1] / sv[0]) ** 2)
 
 
 def _fig_map(data, params, path):
