@@ -765,6 +765,8 @@ DT_CHECK_PENDING: dict[str, str] = {
     # not pending but not applicable: its step is the Dexcom CGM's fixed 3-min sample and the
     # plant is simglucose's ODE under its own error-controlled solver (halve_dt says so)
     "t1dm-simglucose": "not applicable: the CGM's 3-min sample, simglucose's own ODE solver",
+    # not applicable either: single-pose IK solves, no time or path step (halve_dt says so)
+    "ik-map": "not applicable: single-pose IK solves, no time or path step",
 }
 
 

@@ -405,6 +405,7 @@ class IkMap(Experiment):
     typical_seconds = 25  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("success_rate", "agreement_linear", "agreement_contraction")
     decisions = ("ik-map: the grid, the targets, the prediction and the claims",)
+    dt_param = None  # single-pose solves: no time or path step (see halve_dt)
     params = (
         Param("arms", "8axis,panda", "", "arms, comma-separated (8axis, panda)"),
         Param("solvers", "fpt-jt,adaptive,adaptive-R3", "", "solvers, comma-separated"),
@@ -457,6 +458,15 @@ class IkMap(Experiment):
             raise BadInput(
                 f"parameter A_factor_high={hi!r}: must exceed A_factor_low={lo!r} (a range)"
             )
+
+    def halve_dt(self, params):
+        """No Δt/2 check: every solve is one static pose, iterated to its fixed point; there is
+        no time step and no path step to halve (the iteration budget and A are the map's own
+        axes and parameters)."""
+        raise BadInput(
+            f"experiment {self.name!r} has no Δt/2 check: its solves are single poses, with no "
+            "time or path step to halve"
+        )
 
     def axes(self, params: dict, quick: bool) -> dict:
         """The grid: arms, solvers, mismatches, A factors, target indices."""
@@ -812,7 +822,7 @@ def _fig_map(data, params, path):
     if mesh is not None:
         fig.colorbar(mesh, ax=ax.ravel().tolist(), label="success rate", shrink=0.8)
     handles = [
-        Line2D([], [], color="w", lw=1.4, label="rho < 1 for half the targets"),
+        Line2D([], [], color="c", lw=1.4, label="rho < 1 for half the targets"),
         Line2D([], [], color="r", lw=1.2, ls="--", label="linear prediction: half succeed"),
         Line2D([], [], color="0.6", lw=0.8, ls=":", label="A = 2 suggest_A (bound at q0, k=0)"),
     ]
@@ -824,7 +834,7 @@ def _fig_map(data, params, path):
         "caption": "Fraction of the targets each solver reached to ‖f(q) − x*‖ <= "
         f"{params['tol']:g} within {params['n_iter']} iterations, over A (in units of "
         "suggest_A(J̌(q0))) and the calibration-error scale k, per arm (rows) and solver "
-        "(columns); white: where the linearised map I + A·φ'·J̌ᵀJ at the target joints "
+        "(columns); cyan: where the linearised map I + A·φ'·J̌ᵀJ at the target joints "
         "contracts for half the targets; red dashed: where the linear prediction with the "
         "budget says half succeed (beyond the thesis).",
     }
