@@ -157,7 +157,7 @@ def _kernel(name: str):
             from ..fpt import phi_atanh
             from ..kinematics.ik import AdaptiveAbstractRotation, Functions
 
-            def one(model, exact, q0, A, R_a, lam_a, x, n_iter, tol):
+            def one(model, exact, q0, A, R_a, lam_a, x, q_star, n_iter, tol):
                 s = AdaptiveAbstractRotation(A=A, phi=phi_atanh, R_a=R_a, lam_a=lam_a, tol=tol)
                 q, rep = s.solve(Functions(exact.output, model.jacobian), q0, x, n_iter)
                 r0 = jax.numpy.linalg.norm(exact.output(q0) - x)
@@ -169,10 +169,11 @@ def _kernel(name: str):
                     "ori_err": rep.ori_err,
                     "rotation": rep.rotation,
                     "initial_residual": r0,
+                    "joint_distance": jax.numpy.linalg.norm(q - q_star),
                 }
 
             _KERNELS[name] = (
-                batched(one, in_axes=(None, None, None, 0, 0, 0, 0, None, None)),
+                batched(one, in_axes=(None, None, None, 0, 0, 0, 0, 0, None, None)),
                 eqx.filter_jit(jax.vmap(lambda c, q: c.output(q), in_axes=(None, 0))),
             )
     return _KERNELS[name]
@@ -185,8 +186,9 @@ def ik_map_solve(params: dict) -> dict:
     Parameters (:data:`ik_map_solve.PARAMETERS` gives the defaults); ``seed`` is ignored. Metrics
     (:data:`ik_map_solve.METRICS`): ``residual`` (final ‖f(q) − x*‖ on the exact arm),
     ``initial_residual`` (at q0), ``iterations``, ``diverged`` (1.0/0.0), ``pos_err`` (m),
-    ``ori_err`` (rad), ``rotation`` (the adaptive solvers' learned angle, rad). The ``batch``
-    attribute runs many at once, one kernel call per (arm, mismatch, targets, budget).
+    ``ori_err`` (rad), ``rotation`` (the adaptive solvers' learned angle, rad),
+    ``joint_distance`` (‖q − q*‖, rad: how far the solve ended from the target's joints). The
+    ``batch`` attribute runs many at once, one kernel call per (arm, mismatch, targets, budget).
     """
     out = _batch({k: np.asarray([v]) for k, v in params.items()})
     return {k: float(v[0]) for k, v in out.items()}
@@ -246,6 +248,7 @@ def _batch(columns) -> dict:
             jnp.asarray(R_a[sel]),
             jnp.asarray(lam_a[sel]),
             xs,
+            jnp.asarray(qs),
             int(n_iter),
             float(tol),
         )
@@ -263,6 +266,7 @@ ik_map_solve.METRICS = (  # type: ignore[attr-defined]
     "pos_err",
     "ori_err",
     "rotation",
+    "joint_distance",
 )
 ik_map_solve.PARAMETERS = {  # type: ignore[attr-defined]
     "arm": "panda",
@@ -285,6 +289,7 @@ ik_map_solve.UNITS = {  # type: ignore[attr-defined]
     "pos_err": "m",
     "ori_err": "rad",
     "rotation": "rad",
+    "joint_distance": "rad",
 }
 
 
