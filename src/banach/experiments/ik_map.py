@@ -407,7 +407,7 @@ class IkMap(Experiment):
         "the Panda only, mismatches 0, 1, 3, 5 values of A and 8 targets instead of 9 and 16; "
         "every other parameter unchanged"
     )
-    typical_seconds = 25  # a default (docs/performance.md, "Experiment times")
+    typical_seconds = 15  # a default (docs/performance.md, "Experiment times")
     key_metrics = ("success_rate", "agreement_linear", "agreement_contraction")
     decisions = ("ik-map: the grid, the targets, the prediction and the claims",)
     dt_param = None  # single-pose solves: no time or path step (see halve_dt)
@@ -849,15 +849,17 @@ def _fig_iterations(data, params, path):
     fig, ax = plotting.grid(1, 1, "Iterations: measured vs linear prediction", size=(7.0, 5.5))
     a = ax[0, 0]
     cmap = plotting.plt.get_cmap("tab10")
-    top = 1.0
+    lo, top = np.inf, 1.0
     for i, (name, ds) in enumerate(data):
         both = (ds["success"].values == 1) & (ds["predicted_success"].values == 1)
         m = ds["iterations"].values[both]
         pr = ds["predicted_iterations"].values[both]
         if m.size:
             top = max(top, float(m.max()), float(pr.max()))
+            lo = min(lo, float(m.min()), float(pr.min()))
         a.plot(pr, m, ".", ms=3, color=cmap(i % 10), label=name)
-    a.plot([1, top], [1, top], color="0.3", lw=1, label="measured = predicted")
+    lo = max(1.0, lo) if np.isfinite(lo) else 1.0
+    a.plot([lo, top], [lo, top], color="0.3", lw=1, label="measured = predicted")
     a.set_xscale("log")
     a.set_yscale("log")
     a.set(
