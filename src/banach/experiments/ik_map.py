@@ -804,7 +804,7 @@ def _fig_map(data, params, path):
         )
         if ds["mismatch"].size > 1:
             a.contour(
-                la, km, ds["contractive_fraction"].values, levels=[0.5], colors="w", linewidths=1.4
+                la, km, ds["contractive_fraction"].values, levels=[0.5], colors="c", linewidths=1.4
             )
             a.contour(
                 la,
