@@ -128,6 +128,8 @@ def _check_not_run(code: str) -> None:
         while words and re.fullmatch(r"[A-Z_][A-Z0-9_]*=.*", words[0]):
             extra = extra or words[0].startswith("BANACH_EXTRA_EXPERIMENTS=")
             words.pop(0)
+        if not words:  # an assignment only
+            continue
         prog = os.path.basename(words[0])
         if prog == "make":
             for t in words[1:]:

@@ -440,6 +440,42 @@ def test_dask_a_scheduler_that_does_not_answer_is_bad_input(targets, tmp_path):
     assert proc.returncode == 2 and "only with executor 'dask'" in proc.stderr
 
 
+def test_dask_a_bad_scheduler_file_is_bad_input(targets, tmp_path):
+    """`--scheduler-file F`: missing, naming a scheduler that does not answer, not JSON, or given
+    with --scheduler: exit 2 with one line naming it; nothing is stored."""
+    pytest.importorskip("distributed")
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    (tmp_path / "dead.json").write_text(json.dumps({"address": f"tcp://127.0.0.1:{port}"}))
+    (tmp_path / "junk.json").write_text("not json")
+    (tmp_path / "s.toml").write_text(TOML)
+    dask = ["sweep", "s.toml", "--store", "st", "--executor", "dask"]
+    cases = [
+        (dask + ["--scheduler-file", "none.json"], "--scheduler-file none.json: no such file"),
+        (dask + ["--scheduler-file", "dead.json"], "--scheduler-file dead.json: no Dask scheduler"),
+        (
+            dask + ["--scheduler-file", "junk.json"],
+            "--scheduler-file junk.json: not a Dask scheduler file",
+        ),
+        (
+            dask + ["--scheduler-file", "dead.json", "--scheduler", f"tcp://127.0.0.1:{port}"],
+            "--scheduler-file dead.json: give either it or --scheduler",
+        ),
+        (
+            ["sweep", "s.toml", "--store", "st", "--scheduler-file", "dead.json"],
+            "--scheduler-file dead.json: only with executor 'dask'",
+        ),
+    ]
+    for args, culprit in cases:
+        proc = banach(*args, cwd=tmp_path, env={"BANACH_SCHEDULER_TIMEOUT": "1"}, timeout=60)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and culprit in lines[0], (args, lines)
+        assert not list(tmp_path.glob("st/parts/*.parquet"))
+
+
 # ------------------------------------------------------------------------------ batched targets
 def cube_sweep(**kw) -> Sweep:
     defaults = dict(

@@ -958,6 +958,13 @@ def _watch_parent(parent: int, poll_s: float = 0.5) -> None:
     "default: $DASK_SCHEDULER_ADDRESS, else a local cluster).",
 )
 @click.option(
+    "--scheduler-file",
+    "scheduler_file",
+    metavar="FILE",
+    help="With --executor dask: the file `dask scheduler --scheduler-file FILE` wrote (as batch "
+    "jobs on SLURM or PBS start a cluster; instead of --scheduler).",
+)
+@click.option(
     "--workers",
     type=click.IntRange(min=1),
     metavar="N",
@@ -970,6 +977,7 @@ def sweep_command(
     store: str,
     executor: str,
     scheduler: str | None,
+    scheduler_file: str | None,
     workers: int | None,
     restart: bool,
     no_progress: bool,
@@ -1015,6 +1023,7 @@ def sweep_command(
             restart=restart,
             progress=progress if show else None,
             scheduler=scheduler,
+            scheduler_file=scheduler_file,
         )
     except SweepError as e:
         raise BadInput(str(e)) from None

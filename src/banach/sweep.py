@@ -795,13 +795,16 @@ def run_sweep(
     restart: bool = False,
     progress: Callable[[int, int, int, int], None] | None = None,
     scheduler: str | None = None,
+    scheduler_file: os.PathLike | str | None = None,
 ) -> SweepResult:
     """Run the tasks of ``sweep`` that ``store`` does not hold yet; consolidate when all are.
 
     ``executor``: ``"threads"`` (in-process, the default: one compiled kernel shared),
     ``"processes"`` (spawned worker processes, each compiling once) or ``"dask"`` (the
     ``banach[dask]`` extra: the Dask scheduler at ``scheduler`` — ``tcp://HOST:PORT``, default
-    ``DASK_SCHEDULER_ADDRESS`` — or else a new local cluster of ``workers`` processes).
+    ``DASK_SCHEDULER_ADDRESS`` — or the one that wrote ``scheduler_file`` (``dask scheduler
+    --scheduler-file F``, as batch jobs on a cluster start it), or else a new local cluster of
+    ``workers`` processes).
     ``workers`` defaults to the number of cores (at most the number of tasks to run).
     ``progress(done, total, running, failed)`` is called as tasks end (counts of tasks; failed:
     tasks with a failed point).
@@ -813,6 +816,19 @@ def run_sweep(
         raise SweepError(f"executor = {executor!r}: expected one of {', '.join(EXECUTORS)}")
     if scheduler is not None and executor != "dask":
         raise SweepError(f"--scheduler {scheduler}: only with executor 'dask'")
+    if scheduler_file is not None:
+        if executor != "dask":
+            raise SweepError(f"--scheduler-file {scheduler_file}: only with executor 'dask'")
+        if scheduler is not None:
+            raise SweepError(
+                f"--scheduler-file {scheduler_file}: give either it or --scheduler {scheduler}"
+            )
+        if not pathlib.Path(scheduler_file).is_file():
+            raise SweepError(
+                f"--scheduler-file {scheduler_file}: no such file (the file that "
+                "`dask scheduler --scheduler-file` writes)"
+            )
+        scheduler_file = str(scheduler_file)
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)):
         raise SweepError(f"workers = {workers!r}: must be a positive integer")
     if workers is not None and workers < 1:
@@ -820,7 +836,7 @@ def run_sweep(
     from .results import disk_full_named
 
     with disk_full_named(f"store {store}"):
-        return _run(sweep, store, executor, workers, restart, progress, scheduler)
+        return _run(sweep, store, executor, workers, restart, progress, (scheduler, scheduler_file))
 
 
 #: how long a Dask scheduler given by address may take to answer (s; the environment variable
@@ -829,18 +845,20 @@ SCHEDULER_TIMEOUT = 10.0
 
 
 @contextlib.contextmanager
-def _executor(kind: str, n_workers: int, scheduler: str | None):
-    """``(a concurrent.futures.Executor, how many tasks to keep in flight)``; shut down after."""
+def _executor(kind: str, n_workers: int, scheduler: tuple[str | None, str | None]):
+    """``(a concurrent.futures.Executor, slots)``, shut down after: ``slots()`` is how many tasks
+    to keep in flight now (on Dask, twice the worker threads connected: workers that batch jobs
+    start join during the sweep)."""
     if kind == "threads":
         pool: cf.Executor = cf.ThreadPoolExecutor(n_workers, thread_name_prefix="banach-sweep")
-        slots, close = n_workers, []
+        slots, close = (lambda: n_workers), []
     elif kind == "processes":  # spawn: forking a process that has initialised JAX can deadlock
         pool = cf.ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"))
-        slots, close = 2 * n_workers, []
+        slots, close = (lambda: 2 * n_workers), []
     else:
         client, close = _dask_client(n_workers, scheduler)
         pool = client.get_executor(pure=False)
-        slots = 2 * max(1, sum(client.nthreads().values()))
+        slots = lambda: 2 * max(1, sum(client.nthreads().values()))
     try:
         yield pool, slots
     except BaseException:
@@ -854,9 +872,10 @@ def _executor(kind: str, n_workers: int, scheduler: str | None):
         c()
 
 
-def _dask_client(n_workers: int, scheduler: str | None):
-    """A Dask client: of the scheduler at ``scheduler`` (or ``DASK_SCHEDULER_ADDRESS``), else of a
-    new local cluster of ``n_workers`` single-threaded worker processes on loopback."""
+def _dask_client(n_workers: int, scheduler: tuple[str | None, str | None]):
+    """A Dask client: of the scheduler at ``scheduler = (address, file)`` — an address (or
+    ``DASK_SCHEDULER_ADDRESS``) or a scheduler file — else of a new local cluster of
+    ``n_workers`` single-threaded worker processes on loopback."""
     try:
         import logging
 
@@ -865,15 +884,18 @@ def _dask_client(n_workers: int, scheduler: str | None):
         raise SweepError(
             "executor = 'dask': Dask is not installed (pip install 'banach[dask]')"
         ) from None
-    address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS") or None
-    if address is not None:
+    address, scheduler_file = scheduler
+    address = address or (None if scheduler_file else os.environ.get("DASK_SCHEDULER_ADDRESS"))
+    if address or scheduler_file:
         timeout = float(os.environ.get("BANACH_SCHEDULER_TIMEOUT", SCHEDULER_TIMEOUT))
+        named = f"--scheduler {address}" if address else f"--scheduler-file {scheduler_file}"
+        if not address:
+            address = _scheduler_file_address(scheduler_file)
         try:
             client = Client(address, timeout=timeout)
         except (OSError, TimeoutError, ValueError) as e:
             raise SweepError(
-                f"--scheduler {address}: no Dask scheduler answered within {timeout:g} s "
-                f"({type(e).__name__})"
+                f"{named}: no Dask scheduler answered within {timeout:g} s ({type(e).__name__})"
             ) from None
         return client, [client.close]
     cluster = LocalCluster(
@@ -886,6 +908,23 @@ def _dask_client(n_workers: int, scheduler: str | None):
     )
     client = Client(cluster)
     return client, [client.close, cluster.close]
+
+
+def _scheduler_file_address(path: str) -> str:
+    """The address in the JSON file that ``dask scheduler --scheduler-file`` writes."""
+    try:
+        info = json.loads(pathlib.Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise SweepError(
+            f"--scheduler-file {path}: not a Dask scheduler file ({type(e).__name__})"
+        ) from None
+    address = info.get("address") if isinstance(info, dict) else None
+    if not isinstance(address, str) or "://" not in address:
+        raise SweepError(
+            f"--scheduler-file {path}: not a Dask scheduler file (no 'address' such as "
+            "tcp://HOST:PORT)"
+        )
+    return address
 
 
 def _run(sweep, store, executor, workers, restart, progress, scheduler) -> SweepResult:
@@ -902,13 +941,14 @@ def _run(sweep, store, executor, workers, restart, progress, scheduler) -> Sweep
     cache = None if executor == "threads" else _driver_jax_cache()  # threads: this process's
     finished, failed_tasks = resumed, 0
     if todo:
-        with _executor(executor, n_workers, scheduler) as (pool, max_in_flight):
-            # at most max_in_flight tasks submitted at once: a task's part is written before
-            # the tasks far behind it start, so a killed driver loses only the tasks in flight
+        with _executor(executor, n_workers, scheduler) as (pool, slots):
+            # at most slots() tasks submitted at once: a task's part is written before the
+            # tasks far behind it start, so a killed driver loses only the tasks in flight
             queue = iter(todo)
             futures: dict = {}
 
             def refill() -> None:
+                max_in_flight = slots()
                 while len(futures) < max_in_flight and (t := next(queue, None)) is not None:
                     chunk = _task_points(sweep, points, t)
                     job = (sweep.target, t, chunk, sweep.metrics, sweep.points_per_task, cache)
