@@ -67,6 +67,7 @@ BUILTIN: tuple[str, ...] = (
     "ik_2dof_jacobian_free",
     "ik_map",
     "rfpt_map",
+    "rfpt_tune",
     "t1dm_simglucose",
 )
 """Module names under ``banach.experiments``, each defining ``EXPERIMENT``."""
