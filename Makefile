@@ -13,7 +13,7 @@ SOURCES := pyproject.toml constraints.txt $(shell find src -name '*.py' 2>/dev/n
 $(STAMP): $(SOURCES)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c constraints.txt ".[test,t1dm,dask]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt ".[test,t1dm,dask,tune]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -33,7 +33,7 @@ test-full: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 bench: $(STAMP)
-	$(BIN)/python -m pip install --quiet -c constraints.txt ".[test,t1dm,dask,bench]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt ".[test,t1dm,dask,tune,bench]"
 	$(BIN)/python -m benchmarks
 
 clean:

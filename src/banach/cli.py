@@ -1025,6 +1025,45 @@ def sweep_command(
     )
 
 
+# ------------------------------------------------------------------------------- banach tune
+@cli.command("tune", short_help="Tune the RFPT loop by gradient through the closed loop.")
+@click.argument("file", metavar="FILE")
+@click.option(
+    "--out", "out", metavar="JSON", help="Also write the results (every evaluation) to JSON."
+)
+def tune_command(file: str, out: str | None) -> None:
+    """Tune the controller parameters of the tune FILE (TOML: [problem], [bounds], [train],
+    optionally [heldout], [gradient], [blackbox]) by jax.grad through the closed loop, and by
+    optuna when FILE has a [blackbox] table. See docs/guide/tuning.md.
+    """
+    if out is not None and not out.strip():
+        raise BadInput(f"--out {out!r}: must be a file path")
+    from .tune import TuneError, load_tune, run_tune  # lazily: `banach --help` stays light
+
+    try:
+        spec = load_tune(file)
+    except TuneError as e:
+        named = str(e).startswith(("tune file", f"{file}:"))
+        raise BadInput(str(e) if named else f"{file}: {e}") from None
+    if out is not None and pathlib.Path(out).is_dir():
+        raise BadInput(f"--out {out}: is a directory, expected a file path")
+    _persistent_compilation_cache()
+    report = run_tune(spec)
+    for name, entry in report.items():
+        params = ", ".join(f"{k} = {v:.6g}" for k, v in entry["params"].items())
+        line = f"{name}: {params}; training loss {entry['train_loss']:.6g} m"
+        if "heldout_loss" in entry:
+            line += f", held-out {entry['heldout_loss']:.6g} m"
+        if "evaluations" in entry:
+            line += f" ({entry['evaluations']} evaluations, {entry['wall_s']:.1f} s)"
+        click.echo(line)
+    if out is not None:
+        try:
+            pathlib.Path(out).write_text(json.dumps(report, indent=1) + "\n")
+        except OSError as e:
+            raise BadInput(f"--out {out}: cannot write it ({e.strerror})") from None
+
+
 def _persistent_compilation_cache() -> None:
     """Keep compiled executables between runs (JAX's persistent cache; docs/decisions.md).
 
