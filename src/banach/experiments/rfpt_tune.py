@@ -392,8 +392,8 @@ def _figure(result, params, path):
         1,
         3,
         "RFPT tuning: gradient through the closed loop vs black box",
-        size=(15.0, 4.8),
-        margins={"wspace": 0.35},
+        size=(16.5, 5.0),
+        margins={"wspace": 0.75},
     )
     grad, box = result.runs["gradient"].data, result.runs["blackbox"].data
     thesis_m = result.runs["thesis"].metrics
@@ -411,8 +411,12 @@ def _figure(result, params, path):
 
     a = ax[0, 1]
     la, ll, land = result.extra["landscape"]
-    img = a.pcolormesh(np.exp(la), np.exp(ll), np.log10(land), shading="nearest", cmap="viridis")
-    fig.colorbar(img, ax=a, label="log10 training loss [m]")
+    a.pcolormesh(np.exp(la), np.exp(ll), np.log10(land), shading="nearest", cmap="viridis")
+    levels = np.arange(np.floor(np.log10(land).min()), np.ceil(np.log10(land).max()) + 0.5, 0.5)
+    lines = a.contour(
+        np.exp(la), np.exp(ll), np.log10(land), levels=levels, colors="w", linewidths=0.5
+    )
+    a.clabel(lines, fontsize=6, fmt="%.1f")
     a.set_xscale("log")
     a.set_yscale("log")
     a.plot(
@@ -426,7 +430,7 @@ def _figure(result, params, path):
     )
     a.plot(box["A_c_tried"], box["Lambda_tried"], "x", color="C1", ms=4, label=f"{sampler} trials")
     a.plot([thesis_m["A_c"]], [thesis_m["Lambda"]], "o", color="r", ms=6, label="thesis")
-    a.set(xlabel="A_c [s/m]", ylabel="Λ [1/s]", title="training loss over the box")
+    a.set(xlabel="A_c [s/m]", ylabel="Λ [1/s]", title="log10 training loss over the box")
     a.legend(fontsize=7, loc="lower left")
 
     a = ax[0, 2]
@@ -445,7 +449,8 @@ def _figure(result, params, path):
         "caption": "Left: the best training loss after each closed-loop evaluation, projected "
         f"Adam on jax.grad (blue) and optuna's {sampler} (orange), both from the thesis's "
         "(A_c, Λ) (dotted: its loss); the dashed vertical line is a fifth of the budget. Middle: "
-        "the training loss over the tuned box with both optimisers' points. Right: the loss of "
+        "the training loss over the tuned box (colour and labelled contours: its log10, m) with "
+        "both optimisers' points. Right: the loss of "
         "each held-out scenario for the three parameter sets (beyond the thesis).",
     }
 
