@@ -1,4 +1,4 @@
-"""Tuning a controller by gradient through its closed loop (issue 17, part 3).
+"""Tuning a controller by gradient through its closed loop.
 
 A closed loop run by ``lax.scan`` is a differentiable function of the controller's parameters,
 so ``jax.grad`` of a closed-loop metric gives the direction in which to change them. This module
