@@ -35,8 +35,9 @@ nominal as parameters, so a warm solve reuses the built solver.
 
 Batch: 1000 cold horizons at N = 20 (start times t₀ spread over one period of the nominal, states
 on and off it), solved by ``banach.batch.batched`` over RiccatiNewton (the helper that cannot
-hang), against the fastest sequential peer (of sqpmethod+qrqp and fatrop, on the first horizons)
-looped over the same 1000 in this process at its tolerance that passes the accuracy check.
+hang; chunks of ``BATCH_CHUNK`` on ``BATCH_WORKERS`` threads), against the fastest sequential
+peer (of sqpmethod+qrqp and fatrop, timed on the first horizons) looped over the same 1000 in this
+process at its tolerance that passes the accuracy check.
 """
 
 from __future__ import annotations
@@ -69,6 +70,9 @@ OBJ_TOL = 1e-7  # same optimum: |ΔĴ| ≤ OBJ_TOL·max(1, |Ĵ|)
 PEER_TOLS = (1e-8, 1e-9, 1e-10, 1e-11, 1e-12, 1e-13)
 MEASUREMENT_OFFSET = 1e-4  # m, the warm start's next measured position off the prediction
 BATCH, BATCH_N = 1000, 20
+# the batch in chunks of 50 on two threads: the fastest of the configurations of ``batched`` tried
+# (docs/pending/casadi.md)
+BATCH_CHUNK, BATCH_WORKERS = 50, 2
 TARGET_RATIO, TARGET_BATCH = 2.0, 10.0
 
 
@@ -469,7 +473,9 @@ def batch_rows(repeat: int, size: int = BATCH, N: int = BATCH_N, probe: int = 20
         ctxs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ctx_list)
         z0s = jax.vmap(lambda c: cold_start(problem, c))(ctxs)
         ric = RiccatiNewton(max_iter=200, gtol=GTOL)
-        solve = batched(lambda c, z: ric.solve(problem, c, z))
+        solve = batched(
+            lambda c, z: ric.solve(problem, c, z), chunk=BATCH_CHUNK, workers=BATCH_WORKERS
+        )
         z, rep = jax.block_until_ready(solve(ctxs, z0s))  # compiles
         J, pg = jax.vmap(acc)(ctxs, jax.vmap(lambda zz: problem.split(zz)[1])(z))
         J, pg = np.asarray(J), np.asarray(pg)
@@ -483,6 +489,8 @@ def batch_rows(repeat: int, size: int = BATCH, N: int = BATCH_N, probe: int = 20
             "N": N,
             "variant": variant,
             "batch": size,
+            "chunk": BATCH_CHUNK,
+            "workers": BATCH_WORKERS,
             "banach_batch_s": tb["median_s"],
             "banach_spread_s": [tb["min_s"], tb["max_s"]],
             "banach_converged": converged,
