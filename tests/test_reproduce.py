@@ -767,6 +767,8 @@ DT_CHECK_PENDING: dict[str, str] = {
     "t1dm-simglucose": "not applicable: the CGM's 3-min sample, simglucose's own ODE solver",
     # not applicable either: single-pose IK solves, no time or path step (halve_dt says so)
     "ik-map": "not applicable: single-pose IK solves, no time or path step",
+    # as t1dm-simglucose: the CGM's fixed 3-min sample, simglucose's own solver (halve_dt says so)
+    "t1dm-map": "not applicable: the CGM's 3-min sample, simglucose's own ODE solver",
 }
 
 

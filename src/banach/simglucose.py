@@ -30,8 +30,10 @@ the extra (``pip install -c constraints.txt ".[t1dm]"``).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import numbers
 import time
 from typing import NamedTuple
 
@@ -60,6 +62,7 @@ __all__ = [
     "personalised_model",
     "run_patient",
     "simglucose_rhc",
+    "patient_day",
     "standard_day",
     "virtual_patient",
 ]
@@ -206,6 +209,7 @@ def simglucose_rhc(
     dt=SAMPLE_TIME,
     target=TARGET,
     glucose_scale=30.0,
+    insulin_scale=None,
     control_weight=1.0,
     u_max=U_MAX,
     max_iter: int = 30,
@@ -216,11 +220,17 @@ def simglucose_rhc(
     ``horizon`` steps of ``dt`` min (default 80 × 3 min = 4 h, about the duration of insulin
     action), a new solve at every CGM sample (standard MPC), the cost
 
-        Σ_j |(G_j − target)/glucose_scale|² + control_weight·Σ_j |dose_j / glucose_scale|²
+        Σ_j |(G_j − target)/glucose_scale|² + control_weight·Σ_j |dose_j / insulin_scale|²
 
     where dose_j = Δt·CF·u_j/1000 is the glucose fall the step's insulin deviation u_j (mU/min)
     buys (CF per U): insulin is priced in the glucose it moves, the same for every patient.
-    A terminal term as the running one. Insulin deviation bounds [−basal, u_max − basal]
+    A terminal term as the running one. In the thesis's notation (2.10)–(2.11) ``glucose_scale``
+    is A_1 (= A_3), α_1 = α_2 = α_3 = 2, ``control_weight`` is B, and the insulin term's scale
+    A_2 is ``insulin_scale`` (mg/dL of glucose fall; default None: ``glucose_scale``, so that the
+    dose is measured in the tracking term's unit) converted to mU/min by 1000/(Δt·CF). With
+    ``insulin_scale`` fixed, ``glucose_scale`` alone moves the balance of tracking against
+    insulin (experiment ``t1dm-map``); with the default, A_1 cancels from that balance (it then
+    weighs only the soft glucose bound's penalty). Insulin deviation bounds [−basal, u_max − basal]
     (pump rate 0 … ``u_max`` U/min; ``control_bounds``, kept by projected Newton), the soft lower
     bound :data:`G_LOW` on predicted glucose (``state_bounds``, weight :data:`G_LOW_PENALTY`).
     ``observer`` default :class:`~banach.estimation.OutputInjection` of G. Every number that
@@ -235,7 +245,13 @@ def simglucose_rhc(
     model = personalised_model(clinical, target=target)
     basal = 1000.0 * clinical.basal  # mU/min
     f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)  # noqa: E731
-    u_scale = 1000.0 * glucose_scale / (float(dt) * clinical.CF)  # mU/min whose dose is the scale
+    if insulin_scale is None:
+        insulin_scale = glucose_scale
+    for name, v in (("glucose_scale", glucose_scale), ("insulin_scale", insulin_scale)):
+        ok = isinstance(v, numbers.Real) and not isinstance(v, bool)
+        if not (ok and math.isfinite(v) and v > 0):
+            raise ValueError(f"simglucose_rhc: {name}={v!r}: must be a finite number > 0 (mg/dL)")
+    u_scale = 1000.0 * insulin_scale / (float(dt) * clinical.CF)  # mU/min whose dose is A_2
     lo_x = jnp.full(7, -jnp.inf).at[4].set(G_LOW)
     problem = HorizonProblem(
         model=model,
@@ -424,12 +440,16 @@ def standard_day(meals=STANDARD_MEALS, start=None):
     return CustomScenario(start_time=start, scenario=[(h, g) for h, g in meals])
 
 
-def run_patient(patient: str, controller="bb", *, hours=24.0, meals=STANDARD_MEALS, seed=1):
+def run_patient(
+    patient: str, controller="bb", *, hours=24.0, meals=STANDARD_MEALS, seed=1, rhc_options=None
+):
     """One simulated patient: simglucose's ``T1DSimEnv`` (``patient``, the Dexcom CGM seeded with
     ``seed``, the Insulet pump, :func:`standard_day` with ``meals``) run for ``hours`` by
     ``controller`` — ``"bb"`` (simglucose's ``BBController``), ``"banach"`` (a
     :class:`BanachController` with :func:`simglucose_rhc`), ``"banach-adaptive"`` (the same with
-    ``adaptive=True``) or a simglucose ``Controller``.
+    ``adaptive=True``) or a simglucose ``Controller``. ``rhc_options`` (a dict, e.g.
+    ``{"horizon": 40, "glucose_scale": 15.0}``) are more keyword arguments of
+    :func:`simglucose_rhc` for ``"banach"`` and ``"banach-adaptive"``.
     Returns ``(history, controller)``: the environment's history (a pandas frame: BG, CGM, CHO,
     insulin per sample) and the controller used."""
     name = _name("run_patient", patient)
@@ -454,8 +474,138 @@ def run_patient(patient: str, controller="bb", *, hours=24.0, meals=STANDARD_MEA
     if controller == "bb":
         controller = BBController()
     elif controller in ("banach", "banach-adaptive"):
-        rhc = simglucose_rhc(clinical_data(name), adaptive=controller == "banach-adaptive")
+        rhc = simglucose_rhc(
+            clinical_data(name),
+            adaptive=controller == "banach-adaptive",
+            **dict(rhc_options or {}),
+        )
         controller = _classes()["BanachController"](name, rhc)
     sim = SimObj(env, controller, timedelta(hours=hours), animate=False, path=None)
     sim.simulate()
     return sim.results(), controller
+
+
+def patient_day(params: dict) -> dict:
+    """One virtual patient's day under banach's receding-horizon controller, with the clinical
+    numbers of the day — a :mod:`banach.sweep` target (``banach.simglucose:patient_day``).
+
+    Parameters (:data:`patient_day.PARAMETERS` gives the defaults): ``patient`` (a virtual
+    patient's name), ``adaptive`` (false: the classic RHC, true: the adaptive one), ``horizon``
+    (steps of the 3-min CGM sample), ``A_1`` (mg/dL, the tracking-cost scale ``glucose_scale``
+    of :func:`simglucose_rhc`), ``A_2`` (mg/dL, the insulin term's scale ``insulin_scale``),
+    ``B`` (``control_weight``), ``hours`` (the simulated time from midnight of
+    :func:`standard_day`), ``cgm_seed`` (the Dexcom CGM's noise); the sweep's ``seed`` is ignored
+    (the CGM's seed is a parameter of its own, the same for every point unless it is an axis).
+    Metrics: the blood glucose's ``time_in_range_pct``, ``time_below_70_pct``,
+    ``time_below_54_pct``, ``time_above_180_pct`` (% of the samples), ``mean_G``, ``min_G``,
+    ``max_G`` (mg/dL), ``insulin_U_per_day`` (U/day), ``fallbacks`` (steps where the pump got
+    the basal rate instead: :class:`BanachController`), ``step_ms_median`` (the controller's
+    median step, the first one, which compiles, left out) and ``wall_s`` (the day's wall time).
+    A day whose blood glucose is not finite and positive raises ``RuntimeError``; a bad
+    parameter ``ValueError`` naming it.
+    """
+    from . import clinical
+
+    p = {**patient_day.PARAMETERS, **params}
+    p.pop("seed", None)
+    unknown = sorted(set(p) - set(patient_day.PARAMETERS))
+    if unknown:
+        raise ValueError(
+            f"patient_day: unknown parameter {unknown[0]!r} (it has "
+            f"{', '.join(patient_day.PARAMETERS)})"
+        )
+    horizon = p["horizon"]
+    if isinstance(horizon, float) and horizon.is_integer():
+        horizon = int(horizon)
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"patient_day: horizon={p['horizon']!r}: must be an integer >= 1 (steps)")
+    adaptive = p["adaptive"]
+    if not isinstance(adaptive, bool):
+        raise ValueError(f"patient_day: adaptive={adaptive!r}: must be true or false")
+    options = {
+        "horizon": horizon,
+        "glucose_scale": float(p["A_1"]),
+        "insulin_scale": float(p["A_2"]),
+        "control_weight": float(p["B"]),
+    }
+    tic = time.perf_counter()
+    with _quiet_inverse(adaptive):
+        history, ctrl = run_patient(
+            p["patient"],
+            "banach-adaptive" if adaptive else "banach",
+            hours=float(p["hours"]),
+            seed=int(p["cgm_seed"]),
+            rhc_options=options,
+        )
+    wall = time.perf_counter() - tic
+    bg = history.BG.to_numpy(dtype=float)
+    if not np.all(np.isfinite(bg) & (bg > 0)):
+        raise RuntimeError(f"patient_day: {p['patient']}: non-finite or non-positive BG")
+    m = clinical.glucose_metrics(bg)
+    out = {k: float(m[k]) for k in patient_day.METRICS if k in m}
+    t = (history.index - history.index[0]).total_seconds().to_numpy() / 60.0
+    insulin = history.insulin.to_numpy(dtype=float)  # U/min over each sample; the last row NaN
+    days = (t[-1] - t[0]) / 1440.0
+    out["insulin_U_per_day"] = float(np.nansum(insulin) * SAMPLE_TIME / days) if days else math.nan
+    out["fallbacks"] = float(len(ctrl.fallbacks))
+    seconds = np.asarray(ctrl.record["seconds"][1:])
+    out["step_ms_median"] = 1e3 * float(np.median(seconds)) if seconds.size else math.nan
+    out["wall_s"] = wall
+    return out
+
+
+@contextlib.contextmanager
+def _quiet_inverse(adaptive: bool):
+    """The adaptive tracker's least-squares inverse (one insulin input, seven states) is the
+    design, not news: its warning is silenced while an adaptive day runs."""
+    import warnings
+
+    with warnings.catch_warnings():
+        if adaptive:
+            from .models.base import LeastSquaresInverseWarning
+
+            warnings.filterwarnings("ignore", category=LeastSquaresInverseWarning)
+        yield
+
+
+patient_day.PARAMETERS = {  # type: ignore[attr-defined]
+    "patient": "adult#001",
+    "adaptive": False,
+    "horizon": 80,
+    "A_1": 30.0,
+    "A_2": 30.0,
+    "B": 1.0,
+    "hours": 24.0,
+    "cgm_seed": 1,
+}
+patient_day.METRICS = (  # type: ignore[attr-defined]
+    "time_in_range_pct",
+    "time_below_70_pct",
+    "time_below_54_pct",
+    "time_above_180_pct",
+    "mean_G",
+    "min_G",
+    "max_G",
+    "insulin_U_per_day",
+    "fallbacks",
+    "step_ms_median",
+    "wall_s",
+)
+patient_day.UNITS = {  # type: ignore[attr-defined]
+    "horizon": "1",
+    "A_1": "mg/dL",
+    "A_2": "mg/dL",
+    "B": "1",
+    "hours": "h",
+    "time_in_range_pct": "%",
+    "time_below_70_pct": "%",
+    "time_below_54_pct": "%",
+    "time_above_180_pct": "%",
+    "mean_G": "mg/dL",
+    "min_G": "mg/dL",
+    "max_G": "mg/dL",
+    "insulin_U_per_day": "U/day",
+    "fallbacks": "1",
+    "step_ms_median": "ms",
+    "wall_s": "s",
+}

@@ -30,8 +30,8 @@ TIMING_METRICS = frozenset(
 #: experiments whose full mode is held by ``make test-full`` only (the slow golden test), not
 #: by ``make test``: t1dm-simglucose's 60 patient-days of pure-Python simulation would double
 #: the full reproduction the suite runs (docs/decisions.md, "The golden file: t1dm-simglucose's
-#: full mode in make test-full")
-SLOW_EXPERIMENTS = ("t1dm-simglucose",)
+#: full mode in make test-full"); t1dm-map's 90 patient-days likewise
+SLOW_EXPERIMENTS = ("t1dm-simglucose", "t1dm-map")
 
 #: |a − b| ≤ ATOL + RTOL·|b| for every measured value and metric. Today's runs are deterministic
 #: (bitwise equal from run to run on one machine); the tolerances admit round-off from a change

@@ -68,6 +68,7 @@ BUILTIN: tuple[str, ...] = (
     "ik_map",
     "rfpt_map",
     "t1dm_simglucose",
+    "t1dm_map",
 )
 """Module names under ``banach.experiments``, each defining ``EXPERIMENT``."""
 
