@@ -541,7 +541,8 @@ def patient_day(params: dict) -> dict:
     bg = history.BG.to_numpy(dtype=float)
     if not np.all(np.isfinite(bg) & (bg > 0)):
         raise RuntimeError(f"patient_day: {p['patient']}: non-finite or non-positive BG")
-    m = clinical.glucose_metrics(bg)
+    with np.errstate(invalid="ignore"):  # Kovatchev's risk of a BG below 1 mg/dL: not kept
+        m = clinical.glucose_metrics(bg)
     out = {k: float(m[k]) for k in patient_day.METRICS if k in m}
     t = (history.index - history.index[0]).total_seconds().to_numpy() / 60.0
     insulin = history.insulin.to_numpy(dtype=float)  # U/min over each sample; the last row NaN
