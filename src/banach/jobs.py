@@ -34,7 +34,15 @@ from .experiments.base import Progress
 #: the child's environment names its parent (banach.cli: the child dies with it, even on kill -9)
 PARENT_ENV = "BANACH_PARENT_PID"
 
-__all__ = ["Job", "Finished", "PipeProgress", "cpu_count", "memory_gib", "run_jobs"]
+__all__ = [
+    "Job",
+    "Finished",
+    "PipeProgress",
+    "cpu_count",
+    "memory_gib",
+    "run_jobs",
+    "run_speed_flags",
+]
 
 _POLL_S = 0.1
 
@@ -223,3 +231,22 @@ def _deferred_signals(received: list[int]):
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def run_speed_flags(drop: Sequence[str]):
+    """``XLA_FLAGS`` without the flags ``drop`` (``--quick``'s compile-speed flags,
+    ``banach.cli.QUICK_XLA_FLAGS``) while worker processes are started: they inherit the
+    environment at their start, and XLA reads the flags when JAX is first imported there. For
+    workers that call one compiled step hundreds of times (a simglucose patient's day: 480 CGM
+    samples) compiling for speed does not pay: the step runs ≈ 3× slower (t1dm-simglucose,
+    t1dm-map). This process's own JAX has read its flags already."""
+    old = os.environ.get("XLA_FLAGS")
+    kept = [f for f in (old or "").split() if f not in drop]
+    try:
+        if old is not None:
+            os.environ["XLA_FLAGS"] = " ".join(kept)
+        yield
+    finally:
+        if old is not None:
+            os.environ["XLA_FLAGS"] = old

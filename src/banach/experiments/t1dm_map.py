@@ -222,11 +222,19 @@ class T1dmMap(Experiment):
         fastest: a task is one patient's day)."""
         from ..sweep import Sweep
 
+        from ..jobs import cpu_count
+
         h, a = axes(params, quick)
         hours = min(params["hours"], QUICK_HOURS) if quick else params["hours"]
+        who = list(patients(params, quick))
+        # a worker compiles the controller once per horizon it meets: with no more horizons than
+        # workers, a task is a whole horizon's row (one compilation per worker); else one
+        # patient-day per task (the days at the longest horizon cost most: balance first)
+        row = len(a) * len(who)
+        per_task = row if len(h) <= cpu_count() else 1
         return Sweep(
             target=TARGET,
-            axes={"horizon": h, "A_1": a, "patient": list(patients(params, quick))},
+            axes={"horizon": h, "A_1": a, "patient": who},
             fixed={
                 "A_2": float(params["A_2"]),
                 "hours": float(hours),
@@ -234,7 +242,7 @@ class T1dmMap(Experiment):
                 "adaptive": False,
             },
             metrics=DAY_METRICS,
-            points_per_task=1,
+            points_per_task=per_task,
         )
 
     # ------------------------------------------------------------------------------------
@@ -245,7 +253,8 @@ class T1dmMap(Experiment):
         sweep = self.sweep(params, quick)
         n = sweep.n_tasks()
         workers = max(1, min(cpu_count(), n))
-        progress.start(n, f"t1dm-map: {n} patient-days ({workers} processes)")
+        days = sweep.n_points()
+        progress.start(n, f"t1dm-map: {days} patient-days in {n} tasks ({workers} processes)")
         seen = [0]
 
         def advance(done, total, running, failed):
@@ -253,8 +262,16 @@ class T1dmMap(Experiment):
                 progress.advance(done - seen[0])
                 seen[0] = done
 
+        from ..cli import QUICK_XLA_FLAGS
+        from ..jobs import run_speed_flags
+
         tic = time.perf_counter()
-        with tempfile.TemporaryDirectory(prefix="banach-t1dm-map-") as store:
+        # the workers compile for run speed (a day is hundreds of calls of one step; the quick
+        # flags make it ≈ 3× slower); they start at the first tasks, inside run_sweep
+        with (
+            run_speed_flags(QUICK_XLA_FLAGS),
+            tempfile.TemporaryDirectory(prefix="banach-t1dm-map-") as store,
+        ):
             result = run_sweep(
                 sweep, store, executor="processes", workers=workers, progress=advance
             )
@@ -277,7 +294,7 @@ class T1dmMap(Experiment):
             extra={
                 "wall_s": wall,
                 "workers": workers,
-                "days": n,
+                "days": days,
                 "failed": int(np.sum(errors != "")),
                 "cpu_s": float(np.nansum(grid["wall_s"].values)),
             },

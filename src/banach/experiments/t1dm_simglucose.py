@@ -27,14 +27,13 @@ all its patients (docs/decisions.md, "simglucose: The controller (`simglucose_rh
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 import time
 
 import numpy as np
 
 from .. import clinical, plotting
+from ..jobs import run_speed_flags
 from .base import BadInput, Experiment, ExperimentResult, Param, RunResult, claim
 
 #: the three controllers, in the order of the tables
@@ -177,23 +176,6 @@ def _worker_init(cache_dir, min_compile_s) -> None:
     if cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
-
-
-@contextlib.contextmanager
-def _run_speed_flags(drop):
-    """``XLA_FLAGS`` without ``drop`` (``--quick``'s compile-speed flags) while the workers are
-    started: they inherit the environment at their start, and XLA reads the flags when JAX is
-    first imported there. A patient's day is 480 calls of the same step, so compiling it for
-    speed does not pay (docs/pending). This process's own JAX has read its flags already."""
-    old = os.environ.get("XLA_FLAGS")
-    kept = [f for f in (old or "").split() if f not in drop]
-    try:
-        if old is not None:
-            os.environ["XLA_FLAGS"] = " ".join(kept)
-        yield
-    finally:
-        if old is not None:
-            os.environ["XLA_FLAGS"] = old
 
 
 def simulate(task) -> dict:
@@ -461,7 +443,7 @@ class T1dmSimglucose(Experiment):
         # leave this process's JAX, warnings and environment as they were
         import multiprocessing as mp
 
-        with _run_speed_flags(QUICK_XLA_FLAGS):
+        with run_speed_flags(QUICK_XLA_FLAGS):
             pool = mp.get_context("spawn").Pool(workers, _worker_init, init)
         with pool:
             for sim in pool.imap_unordered(simulate, tasks, chunksize=1):
