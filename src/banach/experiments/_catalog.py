@@ -3267,4 +3267,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                           'high_inclusive': True,
                           'choices': None,
                           'exclude': ()}),
-              'source_sha256': 'a880de48781b074af06989d9210584d3588487948507e7ec849cb1d47ebfe426'}}
+              'source_sha256': '070bf273c17470ca95ff6ba561afc27d7e8f4414e959e60e166879bfc9ed3961'}}

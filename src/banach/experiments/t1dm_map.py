@@ -17,11 +17,12 @@ length, the patients' numbers are data).
 
 The cohort is the ten adolescents by default: at the default controller they are the cohort
 with hypoglycaemia and time above range (the adults are at 98–100 % in range, a flat map);
-``adults`` adds adults. Sizes (measured on this 2-core machine, docs/pending/t1dm-map-
-performance.md): full mode 3 horizons (40, 80, 120 steps = 2, 4, 6 h) × 3 values of A_1 (15,
-30, 60 mg/dL) × 10 adolescents = 90 patient-days, ≈ 4 min; quick mode the default and its lower
-neighbour on each axis (40, 80 steps × 15, 30 mg/dL) × the first two adolescents × 12 h = 8
-patient-half-days, ≈ 40 s, most of it the workers' start and compilations.
+``adults`` adds adults. Sizes (docs/pending/t1dm-map-performance.md): full mode 3 horizons
+(40, 80, 120 steps = 2, 4, 6 h) × 3 values of A_1 (15, 30, 60 mg/dL) × 10 adolescents = 90
+patient-days, ≈ 4 min on this 2-core machine idle (461 s of CPU; 791 s wall measured under two
+other engineers' load); quick mode the default and its lower neighbour on each axis (40, 80
+steps × 15, 30 mg/dL) × the first two adolescents × 12 h = 8 patient-half-days, ≈ 30 s idle
+(46 s of CPU; 105 s wall loaded), most of it the workers' start and compilations.
 
 Runs: ``map`` — the whole grid as one netCDF (per patient: dims horizon, A_1, patient; the
 cohort's mean: dims horizon, A_1), its metrics the default and the best cell; and one run per
