@@ -3,7 +3,8 @@
 thesis: simglucose's UVa/Padova patients, issue 17).
 
 The controller is the classic receding-horizon insulin controller of ``t1dm-simglucose``
-(:func:`banach.simglucose.simglucose_rhc`); its cost, in the thesis's notation (2.10)–(2.11),
+(:func:`banach.simglucose.simglucose_rhc`; ``adaptive=true``: the adaptive one, at about the same
+cost per day again — not part of the default map); its cost, in the thesis's notation (2.10)–(2.11),
 is Σ|(G_N − G)/A_1|² + B·Σ|dose/A_2|² + |(G_N − G)_F/A_1|² with the dose the glucose fall the
 step's insulin buys (CF per U). A_2 is held at its default (``A_2`` = 30 mg/dL), so A_1 alone
 sets how much glucose error is worth how much insulin: a small A_1 doses hard for every mg/dL
@@ -176,6 +177,13 @@ class T1dmMap(Experiment):
         ),
         Param("adolescents", 10, "patients", "adolescent#001 … (quick: at most 2)", low=0, high=10),
         Param("adults", 0, "patients", "adult#001 … (quick: at most 2)", low=0, high=10),
+        Param(
+            "adaptive",
+            False,
+            "",
+            "the adaptive RHC (the thesis's FPT tracker on the optimised trajectory) instead of "
+            "the classic one, the same cost",
+        ),
         Param("hours", 24.0, "h", "simulated time (quick: at most 12)", low=0, low_inclusive=False),
         Param("seed", 1, "", "seed of the Dexcom CGM's noise (fixed)", low=0, high=2**31 - 1),
     )
@@ -240,7 +248,7 @@ class T1dmMap(Experiment):
                 "A_2": float(params["A_2"]),
                 "hours": float(hours),
                 "cgm_seed": int(params["seed"]),
-                "adaptive": False,
+                "adaptive": bool(params["adaptive"]),
             },
             metrics=DAY_METRICS,
             points_per_task=per_task,
