@@ -151,3 +151,19 @@ def test_a_failed_day_is_a_diverged_cell_and_no_verdict():
     assert math.isnan(float(grid["cohort_time_in_range_pct"].sel(horizon=80, A_1=60.0)))
     assert float(grid["cohort_time_in_range_pct"].sel(horizon=80, A_1=30.0)) == 50.0
     assert tm.map_metrics(grid)["failed_days"] == 1.0
+
+
+def test_insulin_scale_holds_A_2_while_A_1_moves():
+    """``simglucose_rhc(insulin_scale=None)`` is the controller as it was (A_2 = A_1); a given
+    ``insulin_scale`` keeps the insulin term's scale while ``glucose_scale`` (A_1) moves."""
+    from banach.simglucose import clinical_data, simglucose_rhc
+
+    c = clinical_data("adolescent#001")
+    scale = lambda rhc: float(rhc.problem.control.A)  # noqa: E731
+    base = simglucose_rhc(c)
+    assert scale(simglucose_rhc(c, insulin_scale=30.0)) == scale(base)
+    assert scale(simglucose_rhc(c, glucose_scale=15.0)) == 0.5 * scale(base)
+    steep = simglucose_rhc(c, glucose_scale=15.0, insulin_scale=30.0)
+    assert scale(steep) == scale(base) and float(steep.problem.tracking.A) == 15.0
+    with pytest.raises(ValueError, match="insulin_scale=0.0"):
+        simglucose_rhc(c, insulin_scale=0.0)
