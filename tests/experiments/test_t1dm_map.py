@@ -151,6 +151,21 @@ def test_a_failed_day_is_a_diverged_cell_and_no_verdict():
     assert math.isnan(float(grid["cohort_time_in_range_pct"].sel(horizon=80, A_1=60.0)))
     assert float(grid["cohort_time_in_range_pct"].sel(horizon=80, A_1=30.0)) == 50.0
     assert tm.map_metrics(grid)["failed_days"] == 1.0
+    runs = tm.cell_runs(grid)
+    assert runs["horizon-80_A_1-30"].status == "ok"
+    assert runs["horizon-80_A_1-60"].status == "diverged"
+    assert runs["horizon-80_A_1-60"].diverged_at == {
+        "patients": ["adolescent#001"],
+        "reason": "RuntimeError: non-finite BG",
+    }
+    from banach.experiments import ExperimentResult
+
+    claims = {c["id"]: c for c in EXP.claims(ExperimentResult(runs=runs), p)}
+    assert claims["default-within-1-of-best-tir"]["holds"] is None
+    assert (
+        "horizon-80_A_1-60 had a failed patient-day" in claims["best-tir-cell-no-more-hypo"]["note"]
+    )
+    assert claims["default-tbr70-below-consensus"]["measured"] == 50.0  # its cell ran
 
 
 def test_insulin_scale_holds_A_2_while_A_1_moves():

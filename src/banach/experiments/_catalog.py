@@ -3278,4 +3278,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                           'high_inclusive': True,
                           'choices': None,
                           'exclude': ()}),
-              'source_sha256': '0338a45279036df9ac831f42ff2a99fb0452930a791784a8298ff84303137827'}}
+              'source_sha256': '4db844f1fc5f34e406831fd9a8516c429b7f8e5e0c4977ccf32253650fd8c4e7'}}

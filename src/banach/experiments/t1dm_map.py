@@ -286,18 +286,8 @@ class T1dmMap(Experiment):
             )
         wall = time.perf_counter() - tic
         grid = map_dataset(result.table, sweep)
-        runs = {"map": RunResult(metrics=map_metrics(grid), data=grid)}
+        runs = {"map": RunResult(metrics=map_metrics(grid), data=grid)} | cell_runs(grid)
         errors = grid["error"].values
-        for h in grid["horizon"].values.tolist():
-            for a in grid["A_1"].values.tolist():
-                cell = grid.sel(horizon=h, A_1=a)
-                failed = [str(p) for p, e in zip(cell["patient"].values, cell["error"].values) if e]
-                metrics = _cell_metrics(cell)
-                runs[cell_name(h, a)] = RunResult(
-                    status="diverged" if failed else "ok",
-                    diverged_at={"patients": failed} if failed else None,
-                    metrics=metrics,
-                )
         return ExperimentResult(
             runs=runs,
             extra={
@@ -305,7 +295,7 @@ class T1dmMap(Experiment):
                 "workers": workers,
                 "days": days,
                 "failed": int(np.sum(errors != "")),
-                "cpu_s": float(np.nansum(grid["wall_s"].values)),
+                "days_wall_s": float(np.nansum(grid["wall_s"].values)),
             },
             run_s=wall,
         )
@@ -515,6 +505,22 @@ def map_dataset(table, sweep):
         },
         attrs={"sweep_target": TARGET},
     )
+
+
+def cell_runs(grid) -> dict:
+    """One run per cell of the map: the cohort means as metrics; a cell with a failed
+    patient-day is diverged, ``diverged_at`` naming the patients and the first one's error."""
+    runs = {}
+    for h in grid["horizon"].values.tolist():
+        for a in grid["A_1"].values.tolist():
+            cell = grid.sel(horizon=h, A_1=a)
+            bad = [(str(p), str(e)) for p, e in zip(cell["patient"].values, cell["error"].values)]
+            bad = [(p, e) for p, e in bad if e]
+            where = {"patients": [p for p, _ in bad], "reason": bad[0][1]} if bad else None
+            runs[cell_name(h, a)] = RunResult(
+                status="diverged" if bad else "ok", diverged_at=where, metrics=_cell_metrics(cell)
+            )
+    return runs
 
 
 def _cell_metrics(cell) -> dict:
