@@ -20,10 +20,11 @@ The cohort is the ten adolescents by default: at the default controller they are
 with hypoglycaemia and time above range (the adults are at 98–100 % in range, a flat map);
 ``adults`` adds adults. Sizes (docs/pending/t1dm-map-performance.md): full mode 3 horizons
 (40, 80, 120 steps = 2, 4, 6 h) × 3 values of A_1 (15, 30, 60 mg/dL) × 10 adolescents = 90
-patient-days, ≈ 4 min on this 2-core machine idle (461 s of CPU; 791 s wall measured under two
-other engineers' load); quick mode the default and its lower neighbour on each axis (40, 80
-steps × 15, 30 mg/dL) × the first two adolescents × 12 h = 8 patient-half-days, ≈ 30 s idle
-(46 s of CPU; 105 s wall loaded), most of it the workers' start and compilations.
+patient-days, ≈ 4 min on this 2-core machine idle (426–511 s of CPU; 380 s wall measured at
+load 1–5, 771–791 s at load 6–9 from other engineers' jobs); quick mode the default and its
+lower neighbour on each axis (40, 80 steps × 15, 30 mg/dL) × the first two adolescents × 12 h
+= 8 patient-half-days, 27.9 s measured nearly idle (105 s at load 5–8), most of it the
+workers' start and compilations.
 
 Runs: ``map`` — the whole grid as one netCDF (per patient: dims horizon, A_1, patient; the
 cohort's mean: dims horizon, A_1), its metrics the default and the best cell; and one run per
@@ -147,7 +148,7 @@ class T1dmMap(Experiment):
         "a 2 × 2 map (the default and its lower neighbour on each axis: horizons 40, 80 steps, "
         "A_1 15, 30 mg/dL) on the first two adolescents (and adults), 12 h instead of 24"
     )
-    typical_seconds = 240  # a default (docs/pending/t1dm-map-performance.md)
+    typical_seconds = 380  # measured at load 1-5 (docs/pending/t1dm-map-performance.md)
     key_metrics = ()
     dt_param = None  # the step is the CGM's sample (3 min): see halve_dt
     decisions = (
