@@ -139,7 +139,7 @@ def _run(N, solver, steps=1000):
 
 def test_closed_loop_stays_close_to_the_converged_one():
     """vdP, N = 20, 1000 samples, exact plant against the approximate model. Measured
-    (docs/pending/rti-performance.md): RTI's position within 1.5e-4 m of the converged loop's
+    (docs/performance-log.md): RTI's position within 1.5e-4 m of the converged loop's
     (1.4e-5 m after the first 0.1 s), its tracking RMS 0.09 % above; two Newton steps per
     sample within 1.5e-6 m. The bounds are about twice those."""
     conv = _run(20, RiccatiNewton(max_iter=50))

@@ -4,7 +4,7 @@ written netCDF files, the cohort block, the claims, diverged runs, bad input.
 The test run is one adult for three hours with one meal (``patients``, ``hours``, ``meals``):
 the three controllers in two worker processes, about half a minute of which most is the workers'
 start and their compilations. The full cohorts (10 + 10 patients, the standard day) are
-``python -m banach run t1dm-simglucose`` (docs/pending: its time).
+``python -m banach run t1dm-simglucose`` (docs/performance.md, "Experiment times": its time).
 """
 
 from __future__ import annotations

@@ -38,8 +38,9 @@ approximate model follow the nominal (:func:`nominal_controls`) and shoots from 
 
 Bounds: the problem's soft ``state_bounds`` are part of Φ, so the FPI solvers see them through
 ∇Φ like any cost term. Its hard ``control_bounds`` they refuse (``ValueError``): the iteration
-drives ∇Φ → 0, and at an optimum with an active bound ∇Φ ≠ 0 (docs/pending/bounds.md); bound
-the inputs by the tanh map (``BoundedMap``) instead, or use :class:`ReferenceNLP`.
+drives ∇Φ → 0, and at an optimum with an active bound ∇Φ ≠ 0 (docs/decisions.md, "State
+bounds: a soft penalty"); bound the inputs by the tanh map (``BoundedMap``) instead, or use
+:class:`ReferenceNLP`.
 
 **An FPI point is an approximate stationary point and generally not feasible**: every
 report carries the largest constraint residual beside the objective; compare objectives only

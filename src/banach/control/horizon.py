@@ -113,7 +113,8 @@ class HorizonProblem(eqx.Module):
     ``control_block`` consecutive steps, so a long prediction horizon has N/``control_block``
     control variables (the standard MPC device for long horizons; h_u still sums every step).
 
-    Bounds (docs/guide/solvers.md, "Bounds"; docs/pending/bounds.md). ``control_bounds``
+    Bounds (docs/guide/solvers.md, "Bounds"; docs/decisions.md, "Control bounds: one place, the
+    problem"). ``control_bounds``
     (default None: unbounded) is the one place for box bounds on the inputs, a pair ``(lo, hi)``
     broadcastable to (n_u,) (±inf: no bound on that side): hard bounds, which
     :class:`~banach.control.solvers.ReferenceNLP` keeps by projected Newton on v (so they need the

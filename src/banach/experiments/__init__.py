@@ -69,6 +69,7 @@ BUILTIN: tuple[str, ...] = (
     "rfpt_map",
     "rfpt_tune",
     "t1dm_simglucose",
+    "t1dm_map",
 )
 """Module names under ``banach.experiments``, each defining ``EXPERIMENT``."""
 
