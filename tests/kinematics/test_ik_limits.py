@@ -276,6 +276,34 @@ def test_batch_with_restarts_is_the_single_solve_per_target(chain):
         assert int(infof.index[i]) == int(np.argmin(res))
 
 
+@pytest.mark.parametrize("q0", [None, PANDA_READY])
+def test_batch_with_restarts_on_lanes_is_the_single_solve_per_target(chain, monkeypatch, q0):
+    # few lanes and a small round, so that the lanes take targets from the queue, are compacted
+    # and hand the last targets to the rounds of several starts each
+    from banach.kinematics.ik import restarts
+
+    monkeypatch.setattr(restarts, "LANES", 8)
+    monkeypatch.setattr(restarts, "MIN_ROUND", 4)
+    kin = ik.ChainKinematics(chain)
+    lo, up = np.asarray(chain.lower), np.asarray(chain.upper)
+    solver = ik.LevenbergMarquardt(tol=1e-9, limits="clip")
+    xs = _random_targets(chain, 24, seed=5).at[:2, 9:].set(5.0)  # two out of reach
+    key = jax.random.key(3)
+    q, rep, info = ik.solve_batch_with_restarts(solver, kin, xs, key, 12, 20, q0=q0)
+    assert _inside(q, lo, up) and not np.any(np.asarray(info.success[:2]))
+    assert np.mean(np.asarray(info.success[2:])) > 0.5
+    for i in range(24):
+        qi, ri, ii = ik.solve_with_restarts(
+            solver, kin, xs[i], jax.random.fold_in(key, i), 12, 20, q0=q0
+        )
+        assert int(ii.index) == int(info.index[i]) and int(ii.restarts) == int(info.restarts[i])
+        assert bool(ii.success) == bool(info.success[i])
+        assert int(ri.iterations) == int(rep.iterations[i])
+        assert int(ri.status) == int(rep.status[i])
+        np.testing.assert_allclose(qi, q[i], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(ri.residual, rep.residual[i], rtol=1e-6, atol=1e-12)
+
+
 def test_restart_arguments_are_checked(chain):
     kin = ik.ChainKinematics(chain)
     solver = ik.LevenbergMarquardt(limits="clip")

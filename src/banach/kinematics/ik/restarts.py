@@ -1,6 +1,6 @@
 """Random restarts for global IK solves: :func:`solve_with_restarts` (one target, the restarts
 in one batched call) and :func:`solve_batch_with_restarts` (many targets, each restarted only
-while it is unsolved).
+while it is unsolved, on lanes that run one start after the other).
 
 A local solver (Levenberg–Marquardt, ...) from one start converges to the solution of that
 start's basin, or stalls (at a joint limit with ``limits="clip"``, at a singularity, at a local
@@ -26,10 +26,11 @@ import numpy as np
 
 from ..._checks import show
 from ...batch import batched
-from ...solve import Result
-from .base import AbstractIKSolver, _check_kinematics, as_count
+from ...solve import RUNNING, Result, _status
+from .base import AbstractIKSolver, _check_kinematics, _errors, as_count
 from .kinematics import ChainKinematics
 from .limits import within_limits
+from .problem import IKProblem, IKState
 
 __all__ = ["RestartInfo", "random_starts", "solve_batch_with_restarts", "solve_with_restarts"]
 
@@ -167,6 +168,204 @@ def solve_with_restarts(
     return report.q, report, RestartInfo(ok, i, jnp.where(ok, i + 1, starts.shape[0]))
 
 
+class _Lanes(eqx.Module):
+    """The state of :func:`_lane_loop`. Per lane (leading axis W): its target ``t``, the current
+    start ``k`` of that target (the next one to begin where ``waiting``), its start point
+    ``ctx``, solver state and iterations, ``live`` (the lane holds an unfinished target) and the
+    target's chosen solve so far (``best`` = ``(state, ctx, iterations, status)``, ``best_k``,
+    ``best_res``, ``best_inside``, ``solved``). Per target (leading axis B): the chosen solve of
+    the finished targets (``done_best``, ``done_k``, ``done_solved``); ``head``: the first target
+    no lane has taken yet."""
+
+    t: jax.Array
+    k: jax.Array
+    ctx: jax.Array
+    state: IKState
+    it: jax.Array
+    live: jax.Array
+    waiting: jax.Array
+    best: tuple
+    best_k: jax.Array
+    best_res: jax.Array
+    best_inside: jax.Array
+    solved: jax.Array
+    done_best: tuple
+    done_k: jax.Array
+    done_solved: jax.Array
+    head: jax.Array
+
+
+def _where(mask, a, b):
+    """``a`` where ``mask`` (W,) else ``b``, lane by lane (pytrees with leading axis W)."""
+    return jax.tree.map(
+        lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b
+    )
+
+
+def _first_starts(keys, k, lo, up, q0):
+    qs = jax.vmap(lambda key, k: _start(key, k, lo, up))(keys, k)
+    return qs if q0 is None else jnp.where((k == 0)[:, None], q0[None], qs)
+
+
+@eqx.filter_jit
+def _new_lanes(solver, kinematics, errors, x_targets, keys, lo, up, q0, W):
+    """W lanes on the targets 0, …, W − 1 (those below B), at their start 0."""
+    B = x_targets.shape[0]
+    t = jnp.minimum(jnp.arange(W), B - 1)
+    k = jnp.zeros(W, t.dtype)
+    qs = _first_starts(keys[t], k, lo, up, q0)
+    solver.check(IKProblem(kinematics, x_targets[0], errors), qs[0])
+    state = jax.vmap(lambda x, q: solver.init(IKProblem(kinematics, x, errors), q, q))(
+        x_targets[t], qs
+    )
+    none = jnp.zeros(W, bool)
+    best = (state, qs, k, jnp.full(W, Result.MAX_ITER, jnp.asarray(Result.MAX_ITER).dtype))
+    done_best = jax.tree.map(lambda a: jnp.zeros((B,) + a.shape[1:], a.dtype), best)
+    return _Lanes(
+        t,
+        k,
+        qs,
+        state,
+        k,
+        jnp.arange(W) < B,
+        none,
+        best,
+        k,
+        jnp.full(W, jnp.inf),
+        none,
+        none,
+        done_best,
+        jnp.zeros(B, t.dtype),
+        jnp.zeros(B, bool),
+        jnp.asarray(min(W, B), t.dtype),
+    )
+
+
+@eqx.filter_jit
+def _lane_loop(
+    solver, kinematics, errors, x_targets, keys, lo, up, q0, n_iter, n_restarts, lanes, stop
+):
+    """Run the lanes until every target has been taken and at most ``stop`` lanes are live.
+
+    Every iteration first gives the waiting lanes their next start (only once at least 1/16 of
+    the lanes wait, or none runs: one batched start-up for many), then ends the starts whose
+    solver terminated or whose budget ``n_iter`` is spent (the rule of :func:`_choose`, start by
+    start in order: a success ends the target, else a start within the limits beats one
+    outside, then the smaller residual), hands each lane whose target ended the next target not
+    yet taken (``head``), and takes one solver step on the lanes still running."""
+    W = lanes.k.shape[0]
+    B = x_targets.shape[0]
+
+    def problems(t):
+        return jax.vmap(lambda x: IKProblem(kinematics, x, errors))(x_targets[t])
+
+    def begin(c):
+        qs = _first_starts(keys[c.t], c.k, lo, up, q0)
+        fresh = jax.vmap(lambda p, q: solver.init(p, q, q))(problems(c.t), qs)
+        w = c.waiting
+        return eqx.tree_at(
+            lambda c: (c.ctx, c.state, c.it, c.waiting),
+            c,
+            (
+                _where(w, qs, c.ctx),
+                _where(w, fresh, c.state),
+                jnp.where(w, 0, c.it),
+                jnp.zeros_like(w),
+            ),
+        )
+
+    def body(c):
+        n_wait = jnp.sum(c.live & c.waiting)
+        n_run = jnp.sum(c.live & ~c.waiting)
+        c = jax.lax.cond(
+            (n_wait >= max(1, W // 16)) | ((n_run == 0) & (n_wait > 0)), begin, lambda c: c, c
+        )
+        ps = problems(c.t)
+        running = c.live & ~c.waiting
+        status = jax.vmap(lambda p, x, s, i: _status(solver, p, x, s, i, n_iter))(
+            ps, c.ctx, c.state, c.it
+        )
+        fin = running & (status != RUNNING)
+        inside = within_limits(kinematics, c.state.q)
+        ok = fin & (status == Result.CONVERGED) & inside
+        res = jnp.where(jnp.isfinite(c.state.residual), c.state.residual, jnp.inf)
+        better = fin & (
+            ok | (inside & ~c.best_inside) | ((inside == c.best_inside) & (res < c.best_res))
+        )
+        best = _where(better, (c.state, c.ctx, c.it, status), c.best)
+        best_k = jnp.where(better, c.k, c.best_k)
+        solved = c.solved | ok
+        nxt = c.k + 1
+        ended = fin & (ok | (nxt >= n_restarts))
+        # the finished targets' chosen solves, then their lanes take the next targets
+        dst = jnp.where(ended, c.t, B)
+        done_best = jax.tree.map(lambda d, s: d.at[dst].set(s, mode="drop"), c.done_best, best)
+        done_k = c.done_k.at[dst].set(best_k, mode="drop")
+        done_solved = c.done_solved.at[dst].set(solved, mode="drop")
+        new_t = c.head + jnp.cumsum(ended) - 1
+        take = ended & (new_t < B)
+        idle = ended & ~take
+        step = running & ~fin
+        new = jax.vmap(lambda p, x, s: solver.step(p, x, s))(ps, c.ctx, c.state)
+        return _Lanes(
+            t=jnp.where(take, new_t, c.t),
+            k=jnp.where(take, 0, jnp.where(fin, nxt, c.k)),
+            ctx=c.ctx,
+            state=_where(step, new, c.state),
+            it=c.it + step,
+            live=(c.live & ~ended) | take,
+            waiting=c.waiting | (fin & ~idle),
+            best=best,
+            best_k=best_k,
+            best_res=jnp.where(take, jnp.inf, jnp.where(better, res, c.best_res)),
+            best_inside=jnp.where(take, False, jnp.where(better, inside, c.best_inside)),
+            solved=jnp.where(take, False, solved),
+            done_best=done_best,
+            done_k=done_k,
+            done_solved=done_solved,
+            head=jnp.minimum(c.head + jnp.sum(ended), B),
+        )
+
+    return jax.lax.while_loop(lambda c: (c.head < B) | (jnp.sum(c.live) > stop), body, lanes)
+
+
+_PER_LANE = lambda c: (  # noqa: E731
+    c.t,
+    c.k,
+    c.ctx,
+    c.state,
+    c.it,
+    c.live,
+    c.waiting,
+    c.best,
+    c.best_k,
+    c.best_res,
+    c.best_inside,
+    c.solved,
+)
+
+
+@jax.jit
+def _compact(lanes, idx, n):
+    """The lanes ``idx`` (the first ``n`` of them live, the others padding)."""
+    lanes = eqx.tree_at(_PER_LANE, lanes, jax.tree.map(lambda a: a[idx], _PER_LANE(lanes)))
+    return eqx.tree_at(lambda c: c.live, lanes, lanes.live & (jnp.arange(idx.shape[0]) < n))
+
+
+@eqx.filter_jit
+def _lane_reports(solver, kinematics, errors, x_t, best):
+    state, ctx, it, status = best
+    return jax.vmap(
+        lambda x, s, q, i, r: solver.postprocess(
+            IKProblem(kinematics, x, errors), q, s, i, r, None
+        )[1]
+    )(x_t, state, ctx, it, status)
+
+
+#: the most lanes of :func:`solve_batch_with_restarts` on the device (fewer lanes: a shorter tail
+#: once every target is taken; more: wider batched steps)
+LANES = 128
+
 #: the smallest batch of a round of :func:`solve_batch_with_restarts`: when fewer targets are left,
 #: each gets several consecutive starts in the round (fewer rounds, same result)
 MIN_ROUND = 64
@@ -191,12 +390,18 @@ def solve_batch_with_restarts(
 
     Target i is solved with the key ``jax.random.fold_in(key, i)``: its result is the one of
     :func:`solve_with_restarts` ``(solver, kinematics, x_targets[i], fold_in(key, i), n_restarts,
-    n_iter, q0=q0)`` (to the round-off of a different batch). Each round solves the unsolved
-    targets from their next starts, in order, in one batched call (:func:`banach.batch.batched`,
-    padded to a power of two): one start each while there are at least :data:`MIN_ROUND` of
-    them, else ⌊MIN_ROUND / left⌋ consecutive starts each; a target is done at its first start
-    that succeeds, or after ``n_restarts`` starts. Returns ``(q (B, n), report, info)``: the
-    chosen solves' joint values, their :class:`IKReport` (arrays (B,)) and a
+    n_iter, q0=q0)`` (to the round-off of a different batch); a target is done at its first
+    start that succeeds, or after ``n_restarts`` starts.
+
+    The schedule (it changes the time, not the result): while at least :data:`MIN_ROUND`
+    targets are left, the solves run on at most :data:`LANES` lanes inside one compiled loop:
+    each lane takes one solver step per iteration, begins its target's
+    next start when one fails and the next target not yet taken when its target is done, so a
+    start never waits for the slowest start of a batch; once every target is taken, the lanes
+    still running are compacted (to a power of two) each time half of them are done. The last
+    targets are solved in rounds, each in one batched call (:func:`banach.batch.batched`, padded
+    to a power of two), of ⌊MIN_ROUND / left⌋ consecutive starts each. Returns ``(q (B, n),
+    report, info)``: the chosen solves' joint values, their :class:`IKReport` (arrays (B,)) and a
     :class:`RestartInfo` of arrays (B,).
     """
     where = "solve_batch_with_restarts"
@@ -222,12 +427,61 @@ def solve_batch_with_restarts(
     lo_j, up_j = jnp.asarray(lo), jnp.asarray(up)
 
     chosen = None  # IKReport of NumPy arrays (B,): the chosen solve so far
-    done = np.zeros(B, bool)  # solved, or out of starts
     solved = np.zeros(B, bool)
     next_k = np.zeros(B, np.int64)  # the next start of each target
     index = np.zeros(B, np.int64)
     best_res = np.full(B, np.inf)
     best_inside = np.zeros(B, bool)
+    if B >= MIN_ROUND:
+        # while many targets are left: lanes on the device, each running one target's starts
+        # one after the other and then taking the next target not yet taken, so that no start
+        # waits for the slowest of a round; once every target is taken, the lanes are compacted
+        # each time half of them are finished
+        errs = _errors(where, errors)
+        W = min(_bucket(B), LANES)
+        lanes = _new_lanes(solver, kinematics, errs, x_targets, keys, lo_j, up_j, q0, W)
+        while True:
+            lanes = _lane_loop(
+                solver,
+                kinematics,
+                errs,
+                x_targets,
+                keys,
+                lo_j,
+                up_j,
+                q0,
+                n_iter,
+                np.int64(n_restarts),
+                lanes,
+                np.int64(W // 2),
+            )
+            left = np.nonzero(np.asarray(lanes.live))[0]
+            if left.size < MIN_ROUND:
+                break
+            W = _bucket(left.size)
+            lanes = _compact(
+                lanes, np.concatenate([left, np.full(W - left.size, left[0])]), left.size
+            )
+        rep = jax.tree.map(
+            np.asarray, _lane_reports(solver, kinematics, errs, x_targets, lanes.done_best)
+        )
+        chosen = jax.tree.map(np.array, rep)
+        solved[:] = np.asarray(lanes.done_solved)
+        index[:] = np.asarray(lanes.done_k)
+        next_k[:] = n_restarts
+        # the targets left resume at their current start (begun anew in the rounds below)
+        t = np.asarray(lanes.t)[left]
+        rep = _lane_reports(
+            solver, kinematics, errs, x_targets[t], jax.tree.map(lambda a: a[left], lanes.best)
+        )
+        for dst, src in zip(jax.tree.leaves(chosen), jax.tree.leaves(rep)):
+            dst[t] = np.asarray(src)
+        solved[t] = False
+        index[t] = np.asarray(lanes.best_k)[left]
+        best_res[t] = np.asarray(lanes.best_res)[left]
+        best_inside[t] = np.asarray(lanes.best_inside)[left]
+        next_k[t] = np.asarray(lanes.k)[left]
+    done = solved | (next_k >= n_restarts)  # solved, or out of starts
     while not done.all():
         todo = np.nonzero(~done)[0]
         per = max(1, MIN_ROUND // todo.size)
