@@ -259,18 +259,28 @@ def _lane_loop(
     def problems(t):
         return jax.vmap(lambda x: IKProblem(kinematics, x, errors))(x_targets[t])
 
+    K = max(1, W // BEGIN)  # the most lanes begun at once
+
     def begin(c):
-        qs = _first_starts(keys[c.t], c.k, lo, up, q0)
-        fresh = jax.vmap(lambda p, q: solver.init(p, q, q))(problems(c.t), qs)
-        w = c.waiting
+        # the first K waiting lanes (live lanes only wait), gathered: their starts and
+        # ``solver.init`` cost K lanes, not W
+        i = jnp.nonzero(c.waiting & c.live, size=K, fill_value=W)[0]
+        j = jnp.minimum(i, W - 1)
+        t, k = c.t[j], c.k[j]
+        qs = _first_starts(keys[t], k, lo, up, q0)
+        fresh = jax.vmap(lambda p, q: solver.init(p, q, q))(problems(t), qs)
+
+        def put(a, b):
+            return a.at[i].set(b, mode="drop")
+
         return eqx.tree_at(
             lambda c: (c.ctx, c.state, c.it, c.waiting),
             c,
             (
-                _where(w, qs, c.ctx),
-                _where(w, fresh, c.state),
-                jnp.where(w, 0, c.it),
-                jnp.zeros_like(w),
+                put(c.ctx, qs),
+                jax.tree.map(put, c.state, fresh),
+                put(c.it, jnp.zeros_like(k)),
+                put(c.waiting, jnp.zeros(K, bool)),
             ),
         )
 
@@ -278,7 +288,7 @@ def _lane_loop(
         n_wait = jnp.sum(c.live & c.waiting)
         n_run = jnp.sum(c.live & ~c.waiting)
         c = jax.lax.cond(
-            (n_wait >= max(1, W // 16)) | ((n_run == 0) & (n_wait > 0)), begin, lambda c: c, c
+            (n_wait >= max(1, K // 2)) | ((n_run == 0) & (n_wait > 0)), begin, lambda c: c, c
         )
         ps = problems(c.t)
         running = c.live & ~c.waiting
@@ -365,6 +375,10 @@ def _lane_reports(solver, kinematics, errors, x_t, best):
 #: the most lanes of :func:`solve_batch_with_restarts` on the device (fewer lanes: a shorter tail
 #: once every target is taken; more: wider batched steps)
 LANES = 128
+
+#: the lanes of :func:`solve_batch_with_restarts` that begin a start together are at most a
+#: 1/BEGIN of them (the start-up, a pose and Jacobian per lane, is computed for those only)
+BEGIN = 16
 
 #: the smallest batch of a round of :func:`solve_batch_with_restarts`: when fewer targets are left,
 #: each gets several consecutive starts in the round (fewer rounds, same result)
