@@ -339,26 +339,28 @@ def _lane_loop(
     return jax.lax.while_loop(lambda c: (c.head < B) | (jnp.sum(c.live) > stop), body, lanes)
 
 
-_PER_LANE = lambda c: (  # noqa: E731
-    c.t,
-    c.k,
-    c.ctx,
-    c.state,
-    c.it,
-    c.live,
-    c.waiting,
-    c.best,
-    c.best_k,
-    c.best_res,
-    c.best_inside,
-    c.solved,
-)
+def _per_lane(c):
+    """The per-lane fields of :class:`_Lanes`."""
+    return (
+        c.t,
+        c.k,
+        c.ctx,
+        c.state,
+        c.it,
+        c.live,
+        c.waiting,
+        c.best,
+        c.best_k,
+        c.best_res,
+        c.best_inside,
+        c.solved,
+    )
 
 
 @jax.jit
 def _compact(lanes, idx, n):
     """The lanes ``idx`` (the first ``n`` of them live, the others padding)."""
-    lanes = eqx.tree_at(_PER_LANE, lanes, jax.tree.map(lambda a: a[idx], _PER_LANE(lanes)))
+    lanes = eqx.tree_at(_per_lane, lanes, jax.tree.map(lambda a: a[idx], _per_lane(lanes)))
     return eqx.tree_at(lambda c: c.live, lanes, lanes.live & (jnp.arange(idx.shape[0]) < n))
 
 
@@ -483,13 +485,19 @@ def solve_batch_with_restarts(
         solved[:] = np.asarray(lanes.done_solved)
         index[:] = np.asarray(lanes.done_k)
         next_k[:] = n_restarts
-        # the targets left resume at their current start (begun anew in the rounds below)
+        # the targets left resume at their current start (begun anew in the rounds below); their
+        # best so far reported on a padded batch (one compiled size)
         t = np.asarray(lanes.t)[left]
+        pad = np.concatenate([left, np.full(MIN_ROUND - left.size, left[0] if left.size else 0)])
         rep = _lane_reports(
-            solver, kinematics, errs, x_targets[t], jax.tree.map(lambda a: a[left], lanes.best)
+            solver,
+            kinematics,
+            errs,
+            x_targets[np.asarray(lanes.t)[pad]],
+            jax.tree.map(lambda a: a[pad], lanes.best),
         )
         for dst, src in zip(jax.tree.leaves(chosen), jax.tree.leaves(rep)):
-            dst[t] = np.asarray(src)
+            dst[t] = np.asarray(src)[: left.size]
         solved[t] = False
         index[t] = np.asarray(lanes.best_k)[left]
         best_res[t] = np.asarray(lanes.best_res)[left]
