@@ -32,7 +32,9 @@ def _full_mode_env() -> dict:
     return env
 
 
-def _reproduce_and_compare(out, args, names) -> None:
+def _reproduce_and_compare(out, args, names, results=None) -> None:
+    """Run ``banach ARGS --out OUT``; compare the experiments under ``results`` (default OUT: a
+    ``reproduce`` directory; for ``run NAME`` its parent) with the golden file."""
     proc = subprocess.run(
         [sys.executable, "-m", "banach", *args, "--out", str(out), "--no-progress"],
         env=_full_mode_env(),
@@ -41,11 +43,12 @@ def _reproduce_and_compare(out, args, names) -> None:
         timeout=TIMEOUT_S,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
-    for summary in out.glob("*/summary.json"):
+    results = out if results is None else results
+    for summary in results.glob("*/summary.json"):
         flags = json.loads(summary.read_text())["provenance"]["xla_flags"] or ""
         assert not any(f in flags for f in QUICK_XLA_FLAGS), (summary, flags)
     golden = {k: v for k, v in json.loads(GOLDEN.read_text()).items() if k in names}
-    diffs = differences(extract(out), golden)
+    diffs = differences(extract(results), golden)
     assert not diffs, f"{len(diffs)} difference(s) from {GOLDEN.name}:\n" + "\n".join(diffs[:60])
 
 
@@ -62,7 +65,8 @@ def test_full_mode_matches_the_golden_file(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SLOW_EXPERIMENTS)
 def test_slow_experiment_full_mode_matches_the_golden_file(tmp_path, name):
-    _reproduce_and_compare(tmp_path / "results" / name, ["run", name], [name])
+    out = tmp_path / "results" / name
+    _reproduce_and_compare(out, ["run", name], [name], results=out.parent)
 
 
 # ---- the comparison itself -------------------------------------------------------------------
