@@ -44,9 +44,10 @@ import re
 import shutil
 import sys
 import threading
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
+
+from ._toml import read_toml
 
 __all__ = [
     "SweepError",
@@ -463,19 +464,7 @@ def load_sweep(source: os.PathLike | str | Mapping) -> Sweep:
         data = dict(source)
     else:
         where = os.fspath(source)
-        try:
-            with open(source, "rb") as f:
-                raw = f.read()
-        except FileNotFoundError:
-            raise SweepError(f"sweep file {where}: no such file") from None
-        except IsADirectoryError:
-            raise SweepError(f"sweep file {where}: is a directory, expected a TOML file") from None
-        except OSError as e:
-            raise SweepError(f"sweep file {where}: cannot read it ({e.strerror})") from None
-        try:
-            data = tomllib.loads(raw.decode("utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise SweepError(f"sweep file {where}: not valid TOML ({e})") from None
+        data = read_toml(source, "sweep", SweepError)
     for key in data:
         if key not in _TOP:
             raise SweepError(f"{where}: unknown key {key!r} (expected {', '.join(sorted(_TOP))})")

@@ -38,7 +38,6 @@ import functools
 import math
 import os
 import time
-import tomllib
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -46,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._toml import read_toml
 from .control.adaptive import AdaptiveController, simulate_tracking
 from .fpt import RFPT
 from .models.lti import FirstOrderLTI
@@ -652,19 +652,7 @@ def load_tune(source: os.PathLike | str | Mapping) -> TuneSpec:
         data = dict(source)
     else:
         where = os.fspath(source)
-        try:
-            with open(source, "rb") as f:
-                raw = f.read()
-        except FileNotFoundError:
-            raise TuneError(f"tune file {where}: no such file") from None
-        except IsADirectoryError:
-            raise TuneError(f"tune file {where}: is a directory, expected a TOML file") from None
-        except OSError as e:
-            raise TuneError(f"tune file {where}: cannot read it ({e.strerror})") from None
-        try:
-            data = tomllib.loads(raw.decode("utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise TuneError(f"tune file {where}: not valid TOML ({e})") from None
+        data = read_toml(source, "tune", TuneError)
     for key, value in data.items():
         if key not in _TOP:
             raise TuneError(f"{where}: unknown table [{key}] (expected {', '.join(_TOP)})")
