@@ -3460,4 +3460,4 @@ CATALOG = {'lti_rhc': {'name': 'lti-rhc',
                           'high_inclusive': True,
                           'choices': None,
                           'exclude': ()}),
-              'source_sha256': '6966bca8d1d59c3f03ee63835251d7b053208241b523787b3b9339cd2d2e440c'}}
+              'source_sha256': '5357fdcab176d7e628b6f1bda5f2bc2cdaf1b582a63787e479713bedff107c9e'}}

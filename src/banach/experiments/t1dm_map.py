@@ -18,14 +18,10 @@ length, the patients' numbers are data).
 
 The cohort is the ten adolescents by default: at the default controller they are the cohort
 with hypoglycaemia and time above range (the adults are at 98–100 % in range, a flat map);
-``adults`` adds adults. Sizes (docs/performance-log.md, "The `t1dm-map` experiment"): full
-mode 3 horizons
-(40, 80, 120 steps = 2, 4, 6 h) × 3 values of A_1 (15, 30, 60 mg/dL) × 10 adolescents = 90
-patient-days, ≈ 4 min on this 2-core machine idle (426–511 s of CPU; 380 s wall measured at
-load 1–5, 771–791 s at load 6–9 from other engineers' jobs); quick mode the default and its
-lower neighbour on each axis (40, 80 steps × 15, 30 mg/dL) × the first two adolescents × 12 h
-= 8 patient-half-days, 27.9 s measured nearly idle (105 s at load 5–8), most of it the
-workers' start and compilations.
+``adults`` adds adults. Sizes: full mode 3 horizons (40, 80, 120 steps = 2, 4, 6 h) × 3 values
+of A_1 (15, 30, 60 mg/dL) × 10 adolescents = 90 patient-days; quick mode the default and its
+lower neighbour on each axis (40, 80 steps × 15, 30 mg/dL) × the first two adolescents × 12 h.
+Their times: docs/performance-log.md, "The `t1dm-map` experiment".
 
 Runs: ``map`` — the whole grid as one netCDF (per patient: dims horizon, A_1, patient; the
 cohort's mean: dims horizon, A_1), its metrics the default and the best cell; and one run per
